@@ -1,0 +1,40 @@
+# depthbench: one job = one configuration of the study = one MLflow run.
+# Defaults follow the paper (Table 1 schedule, 32 training images, RMSE loss) except the data,
+# which is synthetic until you point data=nyu at the real file.
+defaults:
+  - _self_
+  - model: pure            # pure (paper's Model 1) | transfer (Model 2, VGG19 + ResNet-50 stems)
+  - loss: rmse             # rmse | rmsle | silog
+  - schedule: table1       # table1 (paper, 1750 epochs) | quick (1/50, CPU demo) | constant
+  - data: synthetic        # synthetic (rendered rooms, exact depth); nyu comes with the NYU reader
+  - trainer: default       # device, precision, seed, evaluation interval, optimizer
+  - tracking: sqlite       # MLflow store: sqlite (file in the launch dir) | server
+  - experiment: null       # a paper study: +experiment=... sets only its deltas
+
+# Training-subset size: a value, not a group, so `subset=8` and `-m subset=8,32,128,795` work
+# (Hydra reads `subset=8` as an int, which a group option name cannot be).
+subset: 32                 # images drawn without replacement from the train split (the paper: 32; 795 = all of NYU's)
+subset_seed: 0             # which images; fixed apart from trainer.seed, so seeds vary the model, not the data
+
+hydra:
+  job:
+    chdir: false           # keep the launch dir as cwd: relative paths and mlflow.db stay where you ran
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  callbacks:
+    sweep:                 # one MLflow parent run per -m sweep, its jobs nested under it
+      _target_: depthbench.sweep.SweepCallback
+  help:
+    app_name: depthbench
+    header: |
+      depthbench: reproduce "Depth estimation using CNN with transfer learning" and go beyond it.
+      Every job trains one model and logs params, curves, metrics and artifacts to MLflow.
+
+        python -m depthbench schedule=quick                               one quick run
+        python -m depthbench -m model=pure,transfer loss=rmse,rmsle schedule=quick   the 2x2 study
+        mlflow ui --backend-store-uri sqlite:///mlflow.db                 browse the runs
+    footer: |
+      Override any key (trainer.seed=1, data.depth_norm=max_depth); --cfg job prints the resolved config.

@@ -1,0 +1,3 @@
+name: rmse
+fn:
+  _target_: depthbench.losses.RMSELoss

@@ -1,0 +1,3 @@
+# A shared MLflow tracking server (several machines, or many parallel writers).
+uri: ${oc.env:MLFLOW_TRACKING_URI,http://127.0.0.1:5000}
+experiment: depthbench

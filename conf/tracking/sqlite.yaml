@@ -1,0 +1,4 @@
+# A SQLite file; the default sits in the directory you launch from, so `mlflow ui` there finds it.
+uri: null                  # null = sqlite:///<absolute launch dir>/${tracking.db_file}
+db_file: mlflow.db
+experiment: depthbench

@@ -1,0 +1,15 @@
+device: auto               # auto (cuda if available) | cpu | cuda
+precision: fp32            # fp32 | bf16 (autocast)
+seed: 0                    # model init and batch order
+eval_every: ${schedule.eval_every}   # epochs between test evaluations; the schedule scales it
+eval_batch_size: 16
+snapshot_images: 4         # test images in each logged prediction grid
+cache_features: true       # frozen stems (model.net.freeze_backbone): compute their features once per image
+threads: null              # torch intra-op threads; null = torch's default
+optimizer:
+  # The paper does not name its optimizer. Adam: Keras' Adam defaults to lr 0.001, exactly Table 1's
+  # first LR, and it was the common choice for Keras depth models in 2019.
+  _target_: torch.optim.Adam
+  _partial_: true
+  betas: [0.9, 0.999]
+  weight_decay: 0.0

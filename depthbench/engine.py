@@ -1,0 +1,196 @@
+"""The training loop in plain torch. It knows nothing of MLflow: it reports through ``tracker``.
+
+A ``tracker`` has ``log_metrics(dict, step)`` and ``log_figure(fig, path)``; every metric carries
+the optimizer step as its x-axis (per-step values also log ``epoch`` so curves can be redrawn
+per epoch).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from depthbench.data.dataset import DepthSplit
+from depthbench.data.preprocess import normalize_depth
+from depthbench.errors import DepthbenchError
+from depthbench.figures import prediction_grid
+from depthbench.metrics import METRICS, compute_metrics, per_image_metrics
+from depthbench.schedule import Phase, phase_at
+
+__all__ = ["TrainSettings", "train", "resolve_device"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainSettings:
+    device: torch.device
+    precision: str  # fp32 | bf16
+    seed: int
+    eval_every: int  # epochs
+    eval_batch_size: int
+    snapshot_epochs: list[int]
+    snapshot_images: int
+    cache_features: bool  # frozen stems: compute their features once per image, train the rest on them
+    depth_norm: str
+    min_depth: float
+    max_depth: float
+    train_depth: str  # raw | filled
+    eval_depth: str
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DepthbenchError("trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto.")
+    if name not in ("cpu", "cuda"):
+        raise DepthbenchError(f"trainer.device={name!r}: choose auto, cpu or cuda.")
+    return torch.device(name)
+
+
+def _autocast(s: TrainSettings):
+    if s.precision == "fp32":
+        return nullcontext()
+    if s.precision == "bf16":
+        return torch.autocast(s.device.type, dtype=torch.bfloat16)
+    raise DepthbenchError(f"trainer.precision={s.precision!r}: choose fp32 or bf16.")
+
+
+def _as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """uint8 RGB → float in [0, 1] on ``device``; cached features pass through."""
+    x = x.to(device, non_blocking=True)
+    return x.float().div_(255) if x.dtype == torch.uint8 else x
+
+
+@torch.no_grad()
+def _apply(fn, model: torch.nn.Module, inputs: torch.Tensor, s: TrainSettings) -> torch.Tensor:
+    """``fn`` over ``inputs`` in eval-mode batches, results on the CPU as float32."""
+    was_training = model.training
+    model.eval()
+    out = []
+    for i in range(0, len(inputs), s.eval_batch_size):
+        with _autocast(s):
+            out.append(fn(_as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu())
+    model.train(was_training)
+    return torch.cat(out)
+
+
+def _inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, s: TrainSettings):
+    """(forward, train inputs, test inputs): RGB through the whole model, or cached frozen-stem features.
+
+    With frozen stems and no augmentation a stem sees the same image every epoch, so its output is
+    computed once; the trainable rest is then all a step costs.
+    """
+    if s.cache_features and getattr(model, "freeze_backbone", False):
+        tic = time.perf_counter()
+        train_x = _apply(model.forward_stems, model, train_set.rgb, s)
+        test_x = _apply(model.forward_stems, model, test_set.rgb, s)
+        log.info("cached frozen-stem features of %d images in %.1f s (%.0f MB)", len(train_x) + len(test_x),
+                 time.perf_counter() - tic, (train_x.numel() + test_x.numel()) * 4 / 2**20)
+        return model.forward_from_stems, train_x, test_x
+    return model, train_set.rgb, test_set.rgb
+
+
+class _Evaluator:
+    """Scores predictions on the test split in metres and in the normalised units the run trains on."""
+
+    def __init__(self, test: DepthSplit, s: TrainSettings) -> None:
+        self.gt_m = test.depth(s.eval_depth)
+        self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
+        self.s = s
+
+    def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        s, scale = self.s, self.scale.double().numpy()
+        pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
+        metres = per_image_metrics(pred_m, self.gt_m, s.min_depth, s.max_depth)
+        norm = per_image_metrics(pred_n, self.gt_n, s.min_depth / scale, s.max_depth / scale)
+        return metres, norm
+
+    def summary(self, pred_n: torch.Tensor, prefix: str) -> dict[str, float]:
+        metres, norm = self.scores(pred_n)
+        out = {}
+        for unit, rows in (("m", metres), ("norm", norm)):
+            for k in METRICS:
+                v = rows[k]
+                out[f"{prefix}_{unit}/{k}"] = float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
+        return out
+
+
+def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
+          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker) -> dict[str, float]:
+    """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``)."""
+    s = settings
+    torch.manual_seed(s.seed)
+    model.to(s.device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = optimizer_factory(params, lr=phases[0].lr)
+    target, _ = normalize_depth(train_set.depth(s.train_depth), s.depth_norm, s.max_depth)
+    evaluator = _Evaluator(test_set, s)
+    n, total_epochs = len(train_set), phases[-1].end
+    forward, train_x, test_x = _inputs(model, train_set, test_set, s)
+    gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
+
+    # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
+    valid = target > 0
+    baseline = torch.full_like(evaluator.gt_n, float(target[valid].mean()))
+    tracker.log_metrics(evaluator.summary(baseline, "baseline"), step=0)
+
+    steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
+    bar = tqdm(total=steps_total, desc="train", disable=None, dynamic_ncols=True)
+    step, final = 0, {}
+    model.train()
+    for epoch in range(total_epochs):
+        tic = time.perf_counter()
+        phase = phase_at(phases, epoch)
+        for group in optimizer.param_groups:  # 2. LR and batch size come from the schedule alone
+            group["lr"] = phase.lr
+        order = torch.randperm(n, generator=gen)
+        epoch_loss = 0.0
+        for i in range(0, n, phase.batch_size):
+            idx = order[i : i + phase.batch_size]
+            x = _as_input(train_x[idx], s.device)
+            y = target[idx].to(s.device)
+            with _autocast(s):
+                pred = forward(x)
+            loss = loss_fn(pred.float(), y)
+            if not torch.isfinite(loss):  # 3. stop at once: later steps would only spread the NaN
+                raise DepthbenchError(
+                    f"the {type(loss_fn).__name__} became {loss.item()} at step {step} (epoch {epoch}, lr {phase.lr}): "
+                    f"training diverged. Lower the schedule's lr, try trainer.precision=fp32, or another seed."
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            epoch_loss += loss.item() * len(idx)
+            tracker.log_metrics({"train/loss": loss.item(), "train/lr": phase.lr,
+                                 "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=step)
+            bar.update(1)
+            bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.4f}")
+        done = epoch + 1
+        tracker.log_metrics({"train/epoch_loss": epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
+                            step=step)
+        line = f"epoch {done}/{total_epochs} step {step} lr {phase.lr:g} batch {phase.batch_size} loss {epoch_loss / n:.5f}"
+        # 4. evaluate every eval_every epochs, at every snapshot and at the end
+        if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
+            pred = _apply(forward, model, test_x, s)
+            final = evaluator.summary(pred, "test")
+            final["test/epoch"] = done
+            tracker.log_metrics(final, step=step)
+            line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
+            if done in s.snapshot_epochs:
+                k = min(s.snapshot_images, len(test_set))
+                fig = prediction_grid(test_set.rgb[:k], evaluator.gt_n[:k], pred[:k], title=f"epoch {done}")
+                tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
+        log.info(line)
+        if hasattr(tracker, "flush"):
+            tracker.flush(force=False)
+    bar.close()
+    return final

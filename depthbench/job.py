@@ -1,0 +1,36 @@
+"""What a Hydra job does around ``runner.run``: overrides as provenance, and errors a user can read."""
+from __future__ import annotations
+
+import logging
+import sys
+
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
+
+from depthbench.errors import DepthbenchError
+from depthbench.runner import run
+
+log = logging.getLogger("depthbench")
+
+
+def run_job(cfg: DictConfig) -> dict | None:
+    """Runs one job. A failure is already recorded as a FAILED run by then; here it is reported.
+
+    In a sweep the error is logged and the next job goes on (Hydra would otherwise stop the sweep
+    and skip ``on_multirun_end``, leaving the parent run open); the sweep callback turns failed
+    children into a non-zero exit. A single run exits with status 2 after a one-paragraph message.
+    """
+    hc = HydraConfig.get()
+    multirun = hc.mode == RunMode.MULTIRUN
+    try:
+        return run(cfg, overrides=list(hc.overrides.task))
+    except DepthbenchError as e:
+        log.error("%s", e)
+        if not multirun:
+            sys.exit(2)
+    except Exception:
+        if not multirun:
+            raise
+        log.exception("job %s failed", hc.job.get("num", ""))
+    return None

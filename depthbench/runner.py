@@ -1,0 +1,95 @@
+"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
+from __future__ import annotations
+
+import logging
+import signal
+import socket
+from contextlib import contextmanager
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from depthbench import tracking
+from depthbench.data import load_splits
+from depthbench.engine import TrainSettings, resolve_device, train
+from depthbench.errors import DepthbenchError
+from depthbench.models import count_parameters
+from depthbench.schedule import parse_phases, snapshot_epochs
+
+__all__ = ["run", "run_name"]
+
+log = logging.getLogger(__name__)
+GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
+
+
+def run_name(cfg: DictConfig) -> str:
+    return f"{cfg.model.name}-{cfg.loss.name}-{cfg.schedule.name}-n{cfg.subset}-seed{cfg.trainer.seed}"
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (a scheduler's kill, ``kill PID``) ends the run as KILLED, like Ctrl-C, instead of leaving it RUNNING."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _settings(cfg: DictConfig) -> TrainSettings:
+    t, d = cfg.trainer, cfg.data
+    if int(t.eval_every) <= 0:
+        raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
+    for key in ("train_depth", "eval_depth"):
+        if d[key] not in ("raw", "filled"):
+            raise DepthbenchError(f"data.{key}={d[key]!r}: choose raw (Kinect, holes masked) or filled.")
+    return TrainSettings(
+        device=resolve_device(t.device), precision=t.precision, seed=int(t.seed), eval_every=int(t.eval_every),
+        eval_batch_size=int(t.eval_batch_size), snapshot_epochs=snapshot_epochs(cfg.schedule, cfg.schedule.phases[-1].end),
+        snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features), depth_norm=d.depth_norm, min_depth=float(d.min_depth),
+        max_depth=float(d.max_depth), train_depth=d.train_depth, eval_depth=d.eval_depth,
+    )
+
+
+def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
+    """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics."""
+    if cfg.trainer.get("threads"):
+        torch.set_num_threads(int(cfg.trainer.threads))
+    uri = tracking.resolve_uri(cfg.tracking)
+    tags = {
+        "overrides": " ".join(overrides or []),
+        "data_source": cfg.data.name,
+        "backbone_weights": cfg.model.backbone_weights,
+        "host": socket.gethostname(),
+    }
+    with _sigterm_as_interrupt(), tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags) as tracker:
+        tracker.log_params({**tracking.flatten(cfg), **{g: str(cfg[g].name) for g in GROUPS}})
+        tracker.log_dict(OmegaConf.to_container(cfg, resolve=True), "config.yaml")
+        # everything that can be wrong with the input is checked before the first training step
+        settings = _settings(cfg)
+        tracker.set_tags({"device": str(settings.device)})
+        phases = parse_phases(cfg.schedule, int(cfg.subset))
+        source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+        tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set)})
+        tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
+        model = instantiate(cfg.model.net)
+        loss_fn = instantiate(cfg.loss.fn)
+        n_params = count_parameters(model)
+        tracker.log_params({"n_parameters": str(n_params),
+                            "n_trainable": str(sum(p.numel() for p in model.parameters() if p.requires_grad))})
+        log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg), f"{n_params:,}",
+                 len(train_set), len(test_set), phases[-1].end, settings.device)
+        final = train(model, loss_fn, train_set, test_set, phases=phases,
+                      optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker)
+        tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end,
+                           "config": OmegaConf.to_container(cfg, resolve=True)}, "checkpoints/final.pt")
+        final["run_id"] = tracker.run_id
+        return final

@@ -1,0 +1,65 @@
+"""Hydra callback for ``-m`` sweeps: one MLflow parent run, created before any job starts.
+
+Creating the store and the experiment here, in the launching process, is what keeps a fresh
+SQLite store from being migrated by several jobs at once. Each job finds the parent's id in
+``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
+when any child failed, in which case the process exits non-zero after listing the failures.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+
+from hydra.experimental.callback import Callback
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME, MLFLOW_USER
+from omegaconf import DictConfig
+
+from depthbench import tracking
+
+__all__ = ["SweepCallback"]
+
+log = logging.getLogger("depthbench.sweep")
+
+
+class SweepCallback(Callback):
+    def __init__(self) -> None:
+        self.uri: str | None = None
+        self.parent_id: str | None = None
+        self.started = 0.0
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        self.uri = tracking.resolve_uri(config.tracking)
+        exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
+        name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
+        command = " ".join(["python -m depthbench", *sys.argv[1:]])
+        tags = {MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", "command": command,
+                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true",
+                **tracking.git_info()}
+        tags[MLFLOW_USER] = os.environ.get("USER", "")
+        client = MlflowClient(self.uri)
+        self.parent_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+        os.environ[tracking.PARENT_ENV] = self.parent_id
+        self.started = time.perf_counter()
+        log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        if self.parent_id is None:
+            return
+        os.environ.pop(tracking.PARENT_ENV, None)
+        client = MlflowClient(self.uri)
+        runs = client.search_runs([client.get_run(self.parent_id).info.experiment_id],
+                                  filter_string=f"tags.mlflow.parentRunId = '{self.parent_id}'")
+        failed = [r for r in runs if r.info.status != "FINISHED"]
+        seconds = time.perf_counter() - self.started
+        client.set_tag(self.parent_id, "sweep_seconds", f"{seconds:.1f}")
+        client.set_tag(self.parent_id, "n_children", str(len(runs)))
+        client.set_terminated(self.parent_id, "FAILED" if failed else "FINISHED")
+        log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
+        if failed:
+            lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
+                              for r in failed)
+            log.error("%d of %d runs did not finish:\n%s", len(failed), len(runs), lines)
+            raise SystemExit(1)  # not an Exception: Hydra would turn that into a warning
