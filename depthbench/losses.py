@@ -30,6 +30,7 @@ class RMSELoss(nn.Module):
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         mask = valid_mask(target)
+        target = torch.where(mask, target, torch.zeros_like(target))  # NaN/inf holes would poison the gradient
         return torch.sqrt(_masked_mean((pred - target) ** 2, mask) + self.eps)
 
 

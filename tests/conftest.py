@@ -1,0 +1,47 @@
+"""Fixtures: the real config composed with Hydra's compose API, shrunk to tiny sizes.
+
+Everything a test writes (MLflow store, artifacts, frame cache) lands under pytest's tmp dirs;
+the rendered-frame cache is shared by the whole session so each frame is rendered once.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import open_dict
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+TINY = [
+    "schedule=constant",
+    "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]",
+    "schedule.snapshot_epochs=[1]",
+    "subset=4",
+    "data.source.test_size=3",
+    "trainer.eval_every=1",
+    "trainer.snapshot_images=2",
+]
+
+
+@pytest.fixture(scope="session")
+def frame_cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("frames")
+
+
+@pytest.fixture
+def make_cfg(tmp_path, frame_cache):
+    """``make_cfg(*overrides, tiny=True)`` → a composed config writing into this test's tmp dir."""
+
+    def make(*overrides: str, tiny: bool = True, hydra_config: bool = False):
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+            cfg = compose("config", overrides=[*(TINY if tiny else []), *overrides],
+                          return_hydra_config=hydra_config)
+        with open_dict(cfg):
+            cfg.tracking.uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+            cfg.data.source.cache_dir = str(frame_cache)
+        return cfg
+
+    yield make
+    GlobalHydra.instance().clear()

@@ -1,0 +1,62 @@
+"""The command line as a user meets it: sweeps, parent/child runs, and readable failures."""
+import os
+import subprocess
+import sys
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from tests.conftest import TINY
+
+
+def depthbench(cwd, *args, cache):
+    env = {**os.environ, "DEPTHBENCH_CACHE": str(cache), "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true"}
+    env.pop("DEPTHBENCH_PARENT_RUN_ID", None)
+    return subprocess.run([sys.executable, "-m", "depthbench", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=900)
+
+
+def runs(cwd):
+    client = MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("depthbench")
+    return client.search_runs([exp.experiment_id])
+
+
+def test_bad_value_exits_nonzero_with_one_paragraph_and_a_failed_run(tmp_path, frame_cache):
+    out = depthbench(tmp_path, *TINY, "trainer.device=tpu", cache=frame_cache)
+    assert out.returncode == 2
+    assert "trainer.device='tpu': choose auto, cpu or cuda." in out.stderr + out.stdout
+    assert "Traceback" not in out.stderr + out.stdout
+    (r,) = runs(tmp_path)
+    assert r.info.status == "FAILED" and "trainer.device" in r.data.tags["error"]
+
+
+@pytest.mark.slow
+def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_cache):
+    out = depthbench(tmp_path, "-m", "model=pure,transfer", "loss=rmse,rmsle", *TINY, cache=frame_cache)
+    assert out.returncode == 0, out.stderr[-3000:]
+    all_runs = runs(tmp_path)
+    parents = [r for r in all_runs if r.data.tags.get("sweep") == "true"]
+    children = [r for r in all_runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parents) == 1 and len(children) == 4 and len(all_runs) == 5
+    parent = parents[0]
+    assert parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "4"
+    assert "-m model=pure,transfer loss=rmse,rmsle" in parent.data.tags["command"]
+    assert {r.data.tags["mlflow.parentRunId"] for r in children} == {parent.info.run_id}
+    assert {(r.data.params["model"], r.data.params["loss"]) for r in children} == {
+        ("pure", "rmse"), ("pure", "rmsle"), ("transfer", "rmse"), ("transfer", "rmsle")}
+    assert all(r.info.status == "FINISHED" for r in children)
+    assert {r.data.tags["backbone_weights"] for r in children} == {"none", "random"}
+
+
+@pytest.mark.slow
+def test_a_failed_job_does_not_stop_the_sweep(tmp_path, frame_cache):
+    # subset=1 cannot hold a batch of 2: that job fails before training, the subset=4 job still runs
+    out = depthbench(tmp_path, "-m", *TINY, "subset=1,4", cache=frame_cache)
+    assert out.returncode != 0
+    assert "1 of 2 runs did not finish" in out.stderr + out.stdout
+    by_subset = {r.data.params.get("subset"): r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags}
+    assert by_subset["1"].info.status == "FAILED" and "batch_size=2" in by_subset["1"].data.tags["error"]
+    assert by_subset["4"].info.status == "FINISHED"
+    (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
+    assert parent.info.status == "FAILED"

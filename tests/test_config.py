@@ -1,0 +1,62 @@
+"""Every option of every config group composes and instantiates; the schedules are the paper's."""
+import subprocess
+import sys
+
+import pytest
+import torch
+from hydra.utils import instantiate
+
+from tests.conftest import CONF
+
+GROUPS = ["model", "loss", "schedule", "data", "trainer", "tracking"]
+OPTIONS = [(g, p.stem) for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
+
+
+def test_every_group_has_options():
+    assert {g for g, _ in OPTIONS} == set(GROUPS)
+
+
+@pytest.mark.parametrize("group,option", OPTIONS, ids=[f"{g}={o}" for g, o in OPTIONS])
+def test_option_composes(make_cfg, group, option):
+    cfg = make_cfg(f"{group}={option}", tiny=False)
+    if "name" in cfg[group]:
+        assert cfg[group].name == option
+    if group == "model":
+        model = instantiate(cfg.model.net)
+        assert isinstance(model, torch.nn.Module)
+    if group == "loss":
+        loss = instantiate(cfg.loss.fn)
+        assert torch.isfinite(loss(torch.ones(1, 1, 2, 2), torch.full((1, 1, 2, 2), 2.0)))
+
+
+def test_defaults_follow_the_paper(make_cfg):
+    cfg = make_cfg(tiny=False)
+    assert (cfg.model.name, cfg.loss.name, cfg.schedule.name, cfg.subset) == ("pure", "rmse", "table1", 32)
+    assert cfg.trainer.eval_every == cfg.schedule.eval_every
+
+
+def test_table1_is_the_papers_table(make_cfg):
+    phases = [dict(p) for p in make_cfg("schedule=table1", tiny=False).schedule.phases]
+    assert phases == [
+        {"start": 0, "end": 250, "lr": 1e-3, "batch_size": 4},
+        {"start": 250, "end": 750, "lr": 1e-3, "batch_size": 16},
+        {"start": 750, "end": 1750, "lr": 1e-4, "batch_size": 32},
+    ]
+
+
+def test_quick_is_table1_at_one_fiftieth(make_cfg):
+    t1 = make_cfg("schedule=table1", tiny=False).schedule
+    q = make_cfg("schedule=quick", tiny=False).schedule
+    for a, b in zip(t1.phases, q.phases, strict=True):
+        assert (a.start, a.end) == (b.start * 50, b.end * 50)
+        assert (a.lr, a.batch_size) == (b.lr, b.batch_size)
+    assert [e * 50 for e in q.snapshot_epochs] == list(t1.snapshot_epochs)
+
+
+def test_help_lists_the_groups():
+    out = subprocess.run([sys.executable, "-m", "depthbench", "--help"], capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    for line in ("model: pure, transfer", "loss: rmse, rmsle, silog", "schedule: constant, quick, table1",
+                 "data: synthetic", "trainer: default", "tracking: server, sqlite"):
+        assert line in out
+    assert "subset: 32" in out

@@ -1,0 +1,117 @@
+"""A short end-to-end run into a temp SQLite store, read back through MLflow."""
+import math
+
+import mlflow
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from mlflow.tracking import MlflowClient
+from omegaconf import open_dict
+
+from depthbench.errors import DepthbenchError
+from depthbench.runner import run
+from depthbench.tracking import resolve_uri
+from tests.conftest import CONF, TINY
+
+
+def _artifacts(client, run_id, path=""):
+    out = []
+    for f in client.list_artifacts(run_id, path):
+        out += _artifacts(client, run_id, f.path) if f.is_dir else [f.path]
+    return out
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One tiny pure/rmsle run, shared by the tests below."""
+    tmp = tmp_path_factory.mktemp("run")
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=[*TINY, "model=pure", "loss=rmsle"])
+    GlobalHydra.instance().clear()
+    with open_dict(cfg):
+        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.data.source.cache_dir = str(tmp / "frames")
+    result = run(cfg, overrides=["model=pure", "loss=rmsle"])
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    return cfg, result, client, client.get_run(result["run_id"])
+
+
+def test_run_finishes_with_group_params_and_flat_config(finished):
+    cfg, result, client, r = finished
+    assert r.info.status == "FINISHED"
+    p = r.data.params
+    assert (p["model"], p["loss"], p["schedule"], p["subset"], p["data"]) == ("pure", "rmsle", "constant", "4", "synthetic")
+    assert p["trainer.seed"] == "0" and p["data.depth_norm"] == "per_image_max"
+    assert p["schedule.phases"].startswith("[{'start': 0, 'end': 2")
+    assert p["n_parameters"] == "711697"
+
+
+def test_provenance_tags(finished):
+    _, _, _, r = finished
+    t = r.data.tags
+    assert len(t["mlflow.source.git.commit"]) in (40, len("unknown"))
+    assert t["overrides"] == "model=pure loss=rmsle"
+    assert t["device"] == "cpu" and t["torch_version"] == torch.__version__
+    assert t["backbone_weights"] == "none" and t["data_source"] == "synthetic"
+    assert t["mlflow.runName"] == "pure-rmsle-constant-n4-seed0"
+
+
+def test_metric_histories_have_steps(finished):
+    _, result, client, r = finished
+    loss = client.get_metric_history(r.info.run_id, "train/loss")
+    assert [m.step for m in loss] == [1, 2, 3, 4]  # 4 images, batch 2, 2 epochs
+    assert all(math.isfinite(m.value) for m in loss)
+    assert [m.value for m in client.get_metric_history(r.info.run_id, "train/batch_size")] == [2] * 4
+    assert [m.value for m in client.get_metric_history(r.info.run_id, "train/epoch")] == [0, 0, 1, 1]
+    assert [m.value for m in client.get_metric_history(r.info.run_id, "train/lr")] == pytest.approx([1e-3] * 4)
+    for unit in ("m", "norm"):
+        hist = client.get_metric_history(r.info.run_id, f"test_{unit}/abs_rel")
+        assert [m.step for m in hist] == [2, 4]  # eval_every=1 → after each epoch
+        assert hist[-1].value == pytest.approx(result[f"test_{unit}/abs_rel"])
+        base = client.get_metric_history(r.info.run_id, f"baseline_{unit}/rmse")
+        assert [m.step for m in base] == [0] and base[0].value > 0
+    keys = set(r.data.metrics)
+    assert {f"test_m/{k}" for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "delta1", "delta2",
+                                     "delta3", "silog")} <= keys
+
+
+def test_artifacts(finished, tmp_path):
+    _, _, client, r = finished
+    files = set(_artifacts(client, r.info.run_id))
+    assert {"config.yaml", "checkpoints/final.pt", "data/train_indices.txt",
+            "predictions/epoch_00001.png", "predictions/epoch_00002.png"} <= files
+    ckpt = torch.load(mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="checkpoints/final.pt",
+                                                          dst_path=str(tmp_path), tracking_uri=client.tracking_uri),
+                      weights_only=False)
+    assert "context.0.0.weight" in ckpt["model"] and ckpt["epochs"] == 2
+    png = mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="predictions/epoch_00002.png",
+                                              dst_path=str(tmp_path), tracking_uri=client.tracking_uri)
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_config_marks_the_run_failed_and_leaks_nothing(make_cfg):
+    cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:8}]")
+    with pytest.raises(DepthbenchError, match="batch_size=8 but the training subset has 4"):
+        run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert r.info.status == "FAILED"
+    assert "batch_size=8" in r.data.tags["error"]
+    assert mlflow.active_run() is None
+
+
+def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
+    import depthbench.runner as runner
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "train", interrupted)
+    cfg = make_cfg()
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert r.info.status == "KILLED"
