@@ -56,11 +56,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def _autocast(s: TrainSettings):
-    if s.precision == "fp32":
-        return nullcontext()
-    if s.precision == "bf16":
-        return torch.autocast(s.device.type, dtype=torch.bfloat16)
-    raise DepthbenchError(f"trainer.precision={s.precision!r}: choose fp32 or bf16.")
+    return torch.autocast(s.device.type, dtype=torch.bfloat16) if s.precision == "bf16" else nullcontext()
 
 
 def _as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:

@@ -12,6 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from depthbench import tracking
 from depthbench.data import load_splits
+from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
 from depthbench.models import count_parameters
@@ -48,6 +49,10 @@ def _settings(cfg: DictConfig) -> TrainSettings:
     t, d = cfg.trainer, cfg.data
     if int(t.eval_every) <= 0:
         raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
+    if t.precision not in ("fp32", "bf16"):
+        raise DepthbenchError(f"trainer.precision={t.precision!r}: choose fp32 or bf16.")
+    if d.depth_norm not in DEPTH_NORMS:
+        raise DepthbenchError(f"data.depth_norm={d.depth_norm!r}: choose one of {', '.join(DEPTH_NORMS)}.")
     for key in ("train_depth", "eval_depth"):
         if d[key] not in ("raw", "filled"):
             raise DepthbenchError(f"data.{key}={d[key]!r}: choose raw (Kinect, holes masked) or filled.")

@@ -7,6 +7,7 @@ when any child failed, in which case the process exits non-zero after listing th
 """
 from __future__ import annotations
 
+import atexit
 import logging
 import os
 import sys
@@ -43,20 +44,27 @@ class SweepCallback(Callback):
         self.parent_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
         os.environ[tracking.PARENT_ENV] = self.parent_id
         self.started = time.perf_counter()
+        atexit.register(self._close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
         log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
+
+    def _close_if_open(self) -> None:
+        if self.parent_id is not None:
+            MlflowClient(self.uri).set_terminated(self.parent_id, "KILLED")
+            self.parent_id = None
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:
             return
+        parent_id, self.parent_id = self.parent_id, None
         os.environ.pop(tracking.PARENT_ENV, None)
         client = MlflowClient(self.uri)
-        runs = client.search_runs([client.get_run(self.parent_id).info.experiment_id],
-                                  filter_string=f"tags.mlflow.parentRunId = '{self.parent_id}'")
+        runs = client.search_runs([client.get_run(parent_id).info.experiment_id],
+                                  filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
         failed = [r for r in runs if r.info.status != "FINISHED"]
         seconds = time.perf_counter() - self.started
-        client.set_tag(self.parent_id, "sweep_seconds", f"{seconds:.1f}")
-        client.set_tag(self.parent_id, "n_children", str(len(runs)))
-        client.set_terminated(self.parent_id, "FAILED" if failed else "FINISHED")
+        client.set_tag(parent_id, "sweep_seconds", f"{seconds:.1f}")
+        client.set_tag(parent_id, "n_children", str(len(runs)))
+        client.set_terminated(parent_id, "FAILED" if failed else "FINISHED")
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
         if failed:
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"

@@ -60,3 +60,17 @@ def test_help_lists_the_groups():
                  "data: synthetic", "trainer: default", "tracking: server, sqlite"):
         assert line in out
     assert "subset: 32" in out
+
+
+@pytest.mark.parametrize("experiment,expected", [
+    ("paper_models", {"loss.name": "rmse", "schedule.name": "constant"}),
+    ("paper_losses", {"model.name": "transfer", "schedule.phases.0.end": 1000}),
+    ("paper_table2", {"model.name": "transfer", "schedule.name": "table1"}),
+])
+def test_paper_experiments_compose(make_cfg, experiment, expected):
+    from omegaconf import OmegaConf
+
+    cfg = make_cfg(f"experiment={experiment}", tiny=False, hydra_config=True)
+    for key, value in expected.items():
+        assert OmegaConf.select(cfg, key) == value
+    assert cfg.hydra.sweeper.params

@@ -115,3 +115,37 @@ def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
     client = MlflowClient(resolve_uri(cfg.tracking))
     (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
     assert r.info.status == "KILLED"
+
+
+@pytest.mark.parametrize("override,message", [
+    ("trainer.precision=fp16", "trainer.precision='fp16': choose fp32 or bf16."),
+    ("data.depth_norm=log", "data.depth_norm='log': choose one of none, per_image_max, max_depth."),
+    ("data.eval_depth=dense", "data.eval_depth='dense': choose raw"),
+    ("trainer.eval_every=0", "trainer.eval_every=0"),
+    ("data.test_limit=0", "data.test_limit=0"),
+])
+def test_bad_values_are_named(make_cfg, override, message):
+    with pytest.raises(DepthbenchError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        run(make_cfg(override))
+
+
+def test_diverging_loss_stops_the_run_and_keeps_the_metrics_so_far(make_cfg, monkeypatch):
+    import depthbench.losses as losses
+
+    calls = {"n": 0}
+    real = losses.RMSELoss.forward
+
+    def nan_on_third(self, pred, target):
+        calls["n"] += 1
+        value = real(self, pred, target)
+        return value * float("nan") if calls["n"] == 3 else value
+
+    monkeypatch.setattr(losses.RMSELoss, "forward", nan_on_third)
+    cfg = make_cfg()
+    with pytest.raises(DepthbenchError, match="training diverged"):
+        run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert r.info.status == "FAILED" and "step 2" in r.data.tags["error"]
+    assert [m.step for m in client.get_metric_history(r.info.run_id, "train/loss")] == [1, 2]  # buffer flushed
+    assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [2]

@@ -1,0 +1,33 @@
+"""The sweep callback on its own (Hydra would swallow its exceptions as warnings)."""
+import os
+
+from mlflow.tracking import MlflowClient
+
+from depthbench.sweep import SweepCallback
+from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
+
+
+def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg):
+    cfg = make_cfg(hydra_config=True)
+    cb = SweepCallback()
+    cb.on_multirun_start(config=cfg)
+    parent = os.environ[PARENT_ENV]
+    uri = resolve_uri(cfg.tracking)
+    with RunTracker(uri, "depthbench", "child") as child:
+        pass
+    cb.on_multirun_end(config=cfg)
+    client = MlflowClient(uri)
+    assert PARENT_ENV not in os.environ
+    assert client.get_run(child.run_id).data.tags["mlflow.parentRunId"] == parent
+    p = client.get_run(parent)
+    assert p.info.status == "FINISHED" and p.data.tags["n_children"] == "1" and p.data.tags["sweep"] == "true"
+
+
+def test_an_interrupted_sweep_leaves_no_running_parent(make_cfg):
+    cfg = make_cfg(hydra_config=True)
+    cb = SweepCallback()
+    cb.on_multirun_start(config=cfg)
+    parent = os.environ.pop(PARENT_ENV)
+    cb._close_if_open()  # what atexit runs when on_multirun_end never comes
+    assert MlflowClient(resolve_uri(cfg.tracking)).get_run(parent).info.status == "KILLED"
+    cb._close_if_open()  # idempotent: the real atexit call after a normal end does nothing
