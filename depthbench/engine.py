@@ -1,6 +1,6 @@
 """The training loop in plain torch. It knows nothing of MLflow: it reports through ``tracker``.
 
-A ``tracker`` has ``log_metrics(dict, step)`` and ``log_figure(fig, path)``; every metric carries
+A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)`` and ``flush(force)``; every metric carries
 the optimizer step as its x-axis (per-step values also log ``epoch`` so curves can be redrawn
 per epoch).
 """
@@ -20,7 +20,7 @@ from depthbench.data.dataset import DepthSplit
 from depthbench.data.preprocess import normalize_depth
 from depthbench.errors import DepthbenchError
 from depthbench.figures import prediction_grid
-from depthbench.metrics import METRICS, compute_metrics, per_image_metrics
+from depthbench.metrics import average, per_image_metrics
 from depthbench.schedule import Phase, phase_at
 
 __all__ = ["TrainSettings", "train", "resolve_device"]
@@ -111,12 +111,8 @@ class _Evaluator:
 
     def summary(self, pred_n: torch.Tensor, prefix: str) -> dict[str, float]:
         metres, norm = self.scores(pred_n)
-        out = {}
-        for unit, rows in (("m", metres), ("norm", norm)):
-            for k in METRICS:
-                v = rows[k]
-                out[f"{prefix}_{unit}/{k}"] = float(np.nanmean(v)) if np.isfinite(v).any() else math.nan
-        return out
+        return {f"{prefix}_{unit}/{k}": v for unit, rows in (("m", metres), ("norm", norm))
+                for k, v in average(rows).items()}
 
 
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
@@ -139,54 +135,54 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     tracker.log_metrics(evaluator.summary(baseline, "baseline"), step=0)
 
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
-    bar = tqdm(total=steps_total, desc="train", disable=None, dynamic_ncols=True)
     step, final = 0, {}
     model.train()
-    for epoch in range(total_epochs):
-        tic = time.perf_counter()
-        phase = phase_at(phases, epoch)
-        for group in optimizer.param_groups:  # 2. LR and batch size come from the schedule alone
-            group["lr"] = phase.lr
-        order = torch.randperm(n, generator=gen)
-        epoch_loss = 0.0
-        for i in range(0, n, phase.batch_size):
-            idx = order[i : i + phase.batch_size]
-            x = _as_input(train_x[idx], s.device)
-            y = target[idx].to(s.device)
-            with _autocast(s):
-                pred = forward(x)
-            loss = loss_fn(pred.float(), y)
-            if not torch.isfinite(loss):  # 3. stop at once: later steps would only spread the NaN
-                raise DepthbenchError(
-                    f"the {type(loss_fn).__name__} became {loss.item()} at step {step} (epoch {epoch}, lr {phase.lr}): "
-                    f"training diverged. Lower the schedule's lr, try trainer.precision=fp32, or another seed."
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            epoch_loss += loss.item() * len(idx)
-            tracker.log_metrics({"train/loss": loss.item(), "train/lr": phase.lr,
-                                 "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=step)
-            bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.4f}")
-        done = epoch + 1
-        tracker.log_metrics({"train/epoch_loss": epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
-                            step=step)
-        line = f"epoch {done}/{total_epochs} step {step} lr {phase.lr:g} batch {phase.batch_size} loss {epoch_loss / n:.5f}"
-        # 4. evaluate every eval_every epochs, at every snapshot and at the end
-        if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
-            pred = _apply(forward, model, test_x, s)
-            final = evaluator.summary(pred, "test")
-            final["test/epoch"] = done
-            tracker.log_metrics(final, step=step)
-            line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
-            if done in s.snapshot_epochs:
-                k = min(s.snapshot_images, len(test_set))
-                fig = prediction_grid(test_set.rgb[:k], evaluator.gt_n[:k], pred[:k], title=f"epoch {done}")
-                tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
-        log.info(line)
-        if hasattr(tracker, "flush"):
-            tracker.flush(force=False)
-    bar.close()
+    with tqdm(total=steps_total, desc="train", disable=None, dynamic_ncols=True) as bar:  # closed on errors too
+        for epoch in range(total_epochs):
+            tic = time.perf_counter()
+            phase = phase_at(phases, epoch)
+            for group in optimizer.param_groups:  # 2. LR and batch size come from the schedule alone
+                group["lr"] = phase.lr
+            order = torch.randperm(n, generator=gen)
+            epoch_loss = 0.0
+            for i in range(0, n, phase.batch_size):
+                idx = order[i : i + phase.batch_size]
+                x = _as_input(train_x[idx], s.device)
+                y = target[idx].to(s.device)
+                with _autocast(s):
+                    pred = forward(x)
+                loss = loss_fn(pred.float(), y)
+                if not torch.isfinite(loss):  # 3. stop at once: later steps would only spread the NaN
+                    raise DepthbenchError(
+                        f"the {type(loss_fn).__name__} became {loss.item()} at step {step + 1} (epoch {epoch}, "
+                        f"lr {phase.lr}): training diverged. Lower the schedule's lr, try trainer.precision=fp32, "
+                        f"or another seed."
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                value = loss.item()
+                epoch_loss += value * len(idx)
+                tracker.log_metrics({"train/loss": value, "train/lr": phase.lr,
+                                     "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=step)
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{value:.4f}")
+            done = epoch + 1
+            tracker.log_metrics({"train/epoch_loss": epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
+                                step=step)
+            line = f"epoch {done}/{total_epochs} step {step} lr {phase.lr:g} batch {phase.batch_size} loss {epoch_loss / n:.5f}"
+            # 4. evaluate every eval_every epochs, at every snapshot and at the end
+            if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
+                pred = _apply(forward, model, test_x, s)
+                final = evaluator.summary(pred, "test")
+                final["test/epoch"] = done
+                tracker.log_metrics(final, step=step)
+                line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
+                if done in s.snapshot_epochs:
+                    k = min(s.snapshot_images, len(test_set))
+                    fig = prediction_grid(test_set.rgb[:k], evaluator.gt_n[:k], pred[:k], title=f"epoch {done}")
+                    tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
+            log.info(line)
+            tracker.flush(force=False)  # at most every few seconds: the UI follows the run
     return final

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["METRICS", "per_image_metrics", "compute_metrics"]
+__all__ = ["METRICS", "per_image_metrics", "average", "compute_metrics"]
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "delta1", "delta2", "delta3", "silog")
 
@@ -66,7 +66,11 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -
     return {k: v.numpy() for k, v in out.items()}  # n == 0 → NaN rows
 
 
-def compute_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -> dict[str, float]:
-    """Mean over images of :func:`per_image_metrics`; NaN for a metric only when no image has a valid pixel."""
-    rows = per_image_metrics(pred, target, min_depth, max_depth, mask)
+def average(rows: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean over the images that had valid pixels; NaN only when none had."""
     return {k: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan for k, v in rows.items()}
+
+
+def compute_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -> dict[str, float]:
+    """Mean over images of :func:`per_image_metrics`."""
+    return average(per_image_metrics(pred, target, min_depth, max_depth, mask))

@@ -146,6 +146,6 @@ def test_diverging_loss_stops_the_run_and_keeps_the_metrics_so_far(make_cfg, mon
         run(cfg)
     client = MlflowClient(resolve_uri(cfg.tracking))
     (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
-    assert r.info.status == "FAILED" and "step 2" in r.data.tags["error"]
+    assert r.info.status == "FAILED" and "at step 3 " in r.data.tags["error"]
     assert [m.step for m in client.get_metric_history(r.info.run_id, "train/loss")] == [1, 2]  # buffer flushed
     assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [2]
