@@ -85,6 +85,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
         tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set)})
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
+        for split, part in (("train", train_set), ("test", test_set)):
+            tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)
         model = instantiate(cfg.model.net)
         loss_fn = instantiate(cfg.loss.fn)
         n_params = count_parameters(model)

@@ -14,13 +14,17 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import matplotlib.pyplot as plt
+import mlflow.data
+import numpy as np
 import torch
-from mlflow.entities import Metric, Param
+from mlflow.entities import DatasetInput, InputTag, Metric, Param
 from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME, MLFLOW_USER
+from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
+                                     MLFLOW_SOURCE_NAME, MLFLOW_USER)
 from omegaconf import DictConfig, OmegaConf
 
 __all__ = ["resolve_uri", "ensure_experiment", "RunTracker", "flatten", "git_info", "PARENT_ENV"]
@@ -177,6 +181,14 @@ class RunTracker:
 
     def log_text(self, text: str, path: str) -> None:
         self._timed(self.client.log_text, self.run_id, text, path)
+
+    def log_dataset(self, indices: np.ndarray, name: str, source: str, context: str) -> None:
+        """Dataset lineage in the run's inputs: which frames (by index) of which source, with a digest."""
+        with warnings.catch_warnings():  # a local path matches MLflow's local-artifact source twice; harmless
+            warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted")
+            ds = mlflow.data.from_numpy(np.asarray(indices), source=source, name=name)
+        tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)]
+        self._timed(self.client.log_inputs, self.run_id, [DatasetInput(ds._to_mlflow_entity(), tags)])
 
     def log_state(self, state: dict, path: str) -> None:
         """``torch.save`` to a temp file, then upload as an artifact at ``path`` (e.g. checkpoints/final.pt)."""

@@ -77,6 +77,14 @@ def test_metric_histories_have_steps(finished):
                                      "delta3", "silog")} <= keys
 
 
+def test_dataset_inputs_record_the_subset(finished):
+    _, _, _, r = finished
+    by_context = {d.tags[0].value: d.dataset for d in r.inputs.dataset_inputs}
+    assert set(by_context) == {"train", "test"}
+    assert by_context["train"].name.endswith("/train-n4") and by_context["test"].name.endswith("/test-n3")
+    assert by_context["train"].digest
+
+
 def test_artifacts(finished, tmp_path):
     _, _, client, r = finished
     files = set(_artifacts(client, r.info.run_id))

@@ -37,6 +37,11 @@ class SyntheticSource:
         return self.sizes[split]
 
     @property
+    def location(self) -> str:
+        """Where the frames live, for dataset lineage."""
+        return str(self.cache_dir / self.identity)
+
+    @property
     def identity(self) -> str:
         return f"synthetic-v{RENDER_VERSION}-seed{self.seed}-{self.frame_size[0]}x{self.frame_size[1]}"
 
