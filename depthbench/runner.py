@@ -57,10 +57,12 @@ def _settings(cfg: DictConfig) -> TrainSettings:
         if d[key] not in ("raw", "filled"):
             raise DepthbenchError(f"data.{key}={d[key]!r}: choose raw (Kinect, holes masked) or filled.")
     return TrainSettings(
-        device=resolve_device(t.device), precision=t.precision, seed=int(t.seed), eval_every=int(t.eval_every),
-        eval_batch_size=int(t.eval_batch_size), snapshot_epochs=snapshot_epochs(cfg.schedule, cfg.schedule.phases[-1].end),
-        snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features), depth_norm=d.depth_norm, min_depth=float(d.min_depth),
-        max_depth=float(d.max_depth), train_depth=d.train_depth, eval_depth=d.eval_depth,
+        device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
+        eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
+        snapshot_epochs=snapshot_epochs(cfg.schedule, cfg.schedule.phases[-1].end),
+        snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features),
+        depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
+        train_depth=d.train_depth, eval_depth=d.eval_depth,
     )
 
 
@@ -76,8 +78,9 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         "host": socket.gethostname(),
     }
     with _sigterm_as_interrupt(), tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags) as tracker:
-        tracker.log_params({**tracking.flatten(cfg), **{g: str(cfg[g].name) for g in GROUPS}})
-        tracker.log_dict(OmegaConf.to_container(cfg, resolve=True), "config.yaml")
+        resolved = OmegaConf.to_container(cfg, resolve=True)
+        tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
+        tracker.log_dict(resolved, "config.yaml")
         # everything that can be wrong with the input is checked before the first training step
         settings = _settings(cfg)
         tracker.set_tags({"device": str(settings.device)})
@@ -96,7 +99,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
                  len(train_set), len(test_set), phases[-1].end, settings.device)
         final = train(model, loss_fn, train_set, test_set, phases=phases,
                       optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker)
-        tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end,
-                           "config": OmegaConf.to_container(cfg, resolve=True)}, "checkpoints/final.pt")
+        tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
+                          "checkpoints/final.pt")
         final["run_id"] = tracker.run_id
         return final
