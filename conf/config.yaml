@@ -6,7 +6,7 @@ defaults:
   - model: pure            # pure (paper's Model 1) | transfer (Model 2, VGG19 + ResNet-50 stems)
   - loss: rmse             # rmse | rmsle | silog
   - schedule: table1       # table1 (paper, 1750 epochs) | quick (1/50, CPU demo) | constant
-  - data: synthetic        # synthetic (rendered rooms, exact depth); nyu comes with the NYU reader
+  - data: synthetic        # synthetic (rendered rooms, exact depth) | nyu (the labeled file, official split)
   - trainer: default       # device, precision, seed, evaluation interval, optimizer
   - tracking: sqlite       # MLflow store: sqlite (file in the launch dir) | server
   - experiment: null       # a paper study: +experiment=... sets only its deltas

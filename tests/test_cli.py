@@ -31,6 +31,18 @@ def test_bad_value_exits_nonzero_with_one_paragraph_and_a_failed_run(tmp_path, f
     assert r.info.status == "FAILED" and "trainer.device" in r.data.tags["error"]
 
 
+def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
+    tiny = [o for o in TINY if not o.startswith("data.source.")]  # the synthetic source's keys
+    out = depthbench(tmp_path, *tiny, "data=nyu", "data.source.path=missing/nyu_depth_v2_labeled.mat",
+                     cache=frame_cache)
+    assert out.returncode == 2
+    text = out.stderr + out.stdout
+    assert "NYU Depth v2 labeled file not found at" in text and "data.source.path=" in text
+    assert "Traceback" not in text
+    (r,) = runs(tmp_path)
+    assert r.info.status == "FAILED" and r.data.tags["data_source"] == "nyu"
+
+
 @pytest.mark.slow
 def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_cache):
     out = depthbench(tmp_path, "-m", "model=pure,transfer", "loss=rmse,rmsle", *TINY, cache=frame_cache)

@@ -1,0 +1,139 @@
+"""``data=nyu``: NYU Depth v2's labeled file (``nyu_depth_v2_labeled.mat``) and its official split.
+
+The file is MATLAB v7.3, i.e. HDF5 behind a 512-byte header, so h5py reads it; h5py shows
+MATLAB's column-major arrays with their axes reversed (SPEC §3):
+
+    images    (N, 3, 640, 480) uint8    → one RGB frame is images[i].transpose(2, 1, 0)  (480, 640, 3)
+    depths    (N, 640, 480)    float32  → one filled depth map is depths[i].T             (480, 640)
+    rawDepths (N, 640, 480)    float32  → raw Kinect depth, 0 = missing
+
+Transposing, never reshaping, keeps pixels where they belong. Only the requested indices are
+read (h5py slices lazily): the 2.8 GB file is never loaded whole.
+"""
+from __future__ import annotations
+
+import os
+from importlib import resources
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from depthbench.data.dataset import DepthSplit
+from depthbench.data.frames import load_cached
+from depthbench.errors import DepthbenchError
+
+__all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES"]
+
+NYU_URL = "http://horatio.cs.nyu.edu/mit/silberman/nyu_depth_v2/nyu_depth_v2_labeled.mat"
+NYU_BYTES = 2_972_037_809
+_KEYS = {"images": (3, 640, 480, np.uint8), "depths": (640, 480, np.float32), "rawDepths": (640, 480, np.float32)}
+_DEPTH_KEY = {"filled": "depths", "raw": "rawDepths"}
+
+
+def _missing_file(path: Path) -> DepthbenchError:
+    return DepthbenchError(
+        f"NYU Depth v2 labeled file not found at {path}. Download it (2.97 GB) from {NYU_URL} — e.g. "
+        f"`wget -c {NYU_URL} -O {path}` — or point data.source.path at your copy "
+        f"(python -m depthbench data=nyu data.source.path=/abs/path/nyu_depth_v2_labeled.mat)."
+    )
+
+
+def _open(path: Path):
+    if not path.exists():
+        raise _missing_file(path)
+    if not h5py.is_hdf5(path):
+        raise DepthbenchError(
+            f"{path} is not an HDF5 / MATLAB v7.3 file ({path.stat().st_size:,} bytes; the labeled file has "
+            f"{NYU_BYTES:,}): a truncated or corrupt download. Delete it and download it again from {NYU_URL}."
+        )
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DepthbenchError(f"{path} cannot be read as HDF5 ({e}): the file is damaged. Download it again.") from e
+    try:
+        _check_layout(f, path)
+    except DepthbenchError:
+        f.close()
+        raise
+    return f
+
+
+def _check_layout(f, path: Path) -> None:
+    n = None
+    for key, (*shape, dtype) in _KEYS.items():
+        if key not in f:
+            raise DepthbenchError(f"{path} has no '{key}' dataset: not the NYU Depth v2 labeled file "
+                                  f"(expected keys {', '.join(_KEYS)}; found {', '.join(sorted(f.keys()))}).")
+        d = f[key]
+        if tuple(d.shape[1:]) != tuple(shape) or d.dtype != dtype or (n is not None and d.shape[0] != n):
+            raise DepthbenchError(f"{path}: '{key}' is {d.dtype} {tuple(d.shape)}, expected {np.dtype(dtype)} "
+                                  f"(N, {', '.join(map(str, shape))}) as in the labeled file (h5py shows MATLAB's "
+                                  f"axes reversed). Is this another NYU file (e.g. the raw dataset)?")
+        n = d.shape[0]
+
+
+def read_labeled(path, indices, depth: str = "filled") -> dict[str, np.ndarray]:
+    """``{"rgb": uint8 (N,480,640,3), "depth": float32 metres (N,480,640)}`` for 0-based ``indices``.
+
+    ``depth="raw"`` reads ``rawDepths`` (0 = missing) instead of the filled ``depths``.
+    """
+    if depth not in _DEPTH_KEY:
+        raise ValueError(f"depth={depth!r}: choose filled or raw")
+    path = Path(path)
+    idx = np.asarray(indices, dtype=np.int64)
+    with _open(path) as f:
+        n = f["images"].shape[0]
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise DepthbenchError(f"{path} has {n} images (0-based indices 0..{n - 1}); asked for "
+                                  f"{idx[(idx < 0) | (idx >= n)][:5].tolist()}.")
+        order = np.unique(idx)  # h5py reads increasing, distinct indices; map back afterwards
+        back = np.searchsorted(order, idx)
+        rgb = f["images"][order][back].transpose(0, 3, 2, 1)  # (N,3,W,H) → (N,H,W,3)
+        dep = f[_DEPTH_KEY[depth]][order][back].transpose(0, 2, 1)  # (N,W,H) → (N,H,W)
+    return {"rgb": np.ascontiguousarray(rgb), "depth": np.ascontiguousarray(dep, dtype=np.float32)}
+
+
+def official_split(split: str) -> np.ndarray:
+    """0-based indices of the official 795/654 split (shipped as 1-based text lists, as in splits.mat)."""
+    name = {"train": "nyu_train_idx.txt", "test": "nyu_test_idx.txt"}[split]
+    text = resources.files("depthbench.data").joinpath("splits", name).read_text()
+    return np.array([int(line) for line in text.split()], dtype=np.int64) - 1
+
+
+class NYULabeledSource:
+    """The labeled file, split officially; frames read in chunks and cached preprocessed."""
+
+    def __init__(self, *, path: str, cache_dir: str, chunk: int = 32) -> None:
+        self.path = Path(os.path.expanduser(path)).resolve()
+        self.cache_dir = Path(os.path.expanduser(cache_dir))
+        self.chunk = int(chunk)
+        self.splits = {s: official_split(s) for s in ("train", "test")}
+
+    def size(self, split: str) -> int:
+        return len(self.splits[split])
+
+    @property
+    def identity(self) -> str:
+        """Name, size and mtime of the file: a replaced file never reuses another file's cache."""
+        if not self.path.exists():
+            raise _missing_file(self.path)
+        st = self.path.stat()
+        return f"nyu-labeled-{st.st_size}-{int(st.st_mtime)}"
+
+    @property
+    def location(self) -> str:
+        return str(self.path)
+
+    def load(self, split: str, indices: np.ndarray, input_size, output_size) -> DepthSplit:
+        file_index = self.splits[split]
+
+        def read(missing: list[int]):
+            for start in range(0, len(missing), self.chunk):
+                part = missing[start : start + self.chunk]
+                filled = read_labeled(self.path, file_index[part], "filled")
+                raw = read_labeled(self.path, file_index[part], "raw")["depth"]
+                for k, i in enumerate(part):
+                    yield i, {"rgb": filled["rgb"][k], "raw": raw[k], "filled": filled["depth"][k]}
+
+        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading")

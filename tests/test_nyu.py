@@ -1,0 +1,87 @@
+"""The NYU labeled-file reader on a file in the exact labeled layout; official split; bad files."""
+import numpy as np
+import pytest
+
+from depthbench.data.nyu import NYULabeledSource, official_split, read_labeled
+from depthbench.errors import DepthbenchError
+from tests.nyu_file import filled_of, raw_of, rgb_of, write_labeled
+
+
+@pytest.fixture(scope="module")
+def labeled(tmp_path_factory):
+    path = tmp_path_factory.mktemp("nyu") / "nyu_depth_v2_labeled.mat"
+    write_labeled(path, n=5)
+    return path
+
+
+def test_file_has_the_matlab_header_and_is_hdf5(labeled):
+    import h5py
+
+    assert labeled.read_bytes()[:10] == b"MATLAB 7.3" and h5py.is_hdf5(labeled)
+    with h5py.File(labeled) as f:
+        assert f["images"].shape == (5, 3, 640, 480) and f["depths"].shape == (5, 640, 480)
+
+
+def test_rgb_and_filled_depth_are_pixel_exact(labeled):
+    out = read_labeled(labeled, [3, 0, 3])  # unsorted, repeated
+    assert out["rgb"].shape == (3, 480, 640, 3) and out["rgb"].dtype == np.uint8
+    assert out["depth"].shape == (3, 480, 640) and out["depth"].dtype == np.float32
+    for k, i in enumerate([3, 0, 3]):
+        assert np.array_equal(out["rgb"][k], rgb_of(i))
+        assert np.array_equal(out["depth"][k], filled_of(i))
+    assert out["depth"][0, 0, 0] < out["depth"][0, 0, -1] and out["depth"][0, 0, 0] < out["depth"][0, -1, 0]
+
+
+def test_raw_depth_is_pixel_exact_with_holes(labeled):
+    out = read_labeled(labeled, [1, 4], depth="raw")
+    assert np.array_equal(out["depth"][0], raw_of(1)) and np.array_equal(out["depth"][1], raw_of(4))
+    assert (out["depth"] == 0).any()
+
+
+def test_out_of_range_says_how_many_images(labeled):
+    with pytest.raises(DepthbenchError, match=r"has 5 images .*\[5\]"):
+        read_labeled(labeled, [0, 5])
+
+
+def test_missing_file_says_how_to_get_it(tmp_path):
+    with pytest.raises(DepthbenchError, match="not found") as e:
+        read_labeled(tmp_path / "nope.mat", [0])
+    assert "horatio.cs.nyu.edu" in str(e.value) and "data.source.path=" in str(e.value)
+
+
+def test_truncated_file_is_reported(labeled, tmp_path):
+    bad = tmp_path / "truncated.mat"
+    bad.write_bytes(labeled.read_bytes()[:600])
+    with pytest.raises(DepthbenchError, match="truncated or corrupt download|damaged"):
+        read_labeled(bad, [0])
+    txt = tmp_path / "page.mat"
+    txt.write_text("<html>404</html>")
+    with pytest.raises(DepthbenchError, match="not an HDF5"):
+        read_labeled(txt, [0])
+
+
+def test_missing_key_and_wrong_shape_are_named(tmp_path):
+    write_labeled(tmp_path / "a.mat", n=2, drop="rawDepths")
+    with pytest.raises(DepthbenchError, match="no 'rawDepths' dataset"):
+        read_labeled(tmp_path / "a.mat", [0])
+    write_labeled(tmp_path / "b.mat", n=2, bad_shape="depths")
+    with pytest.raises(DepthbenchError, match=r"'depths' is float32 \(2, 639, 480\), expected float32 \(N, 640, 480\)"):
+        read_labeled(tmp_path / "b.mat", [0])
+
+
+def test_official_split_is_795_654_and_disjoint():
+    train, test = official_split("train"), official_split("test")
+    assert len(train) == 795 and len(test) == 654
+    assert set(train).isdisjoint(test) and set(train) | set(test) == set(range(1449))
+    assert train[0] == 2  # the text lists are 1-based: their first line is 3
+
+
+def test_source_preprocesses_and_caches(labeled, tmp_path):
+    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
+    src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}  # the tiny file has 5 frames
+    part = src.load("train", np.array([0, 2]), (228, 304), (55, 74))
+    assert part.rgb.shape == (2, 3, 228, 304) and part.filled.shape == (2, 1, 55, 74)
+    assert part.filled[0, 0, 0, 0] < part.filled[0, 0, -1, -1]  # orientation survives resizing
+    assert (part.raw > 0).all()  # 1 hole in 7 pixels is averaged over, not propagated
+    assert abs(float(part.filled[0].mean()) - float(filled_of(4).mean())) < 1e-3
+    assert len(list(tmp_path.rglob("train_*.npz"))) == 2
