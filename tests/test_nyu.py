@@ -46,7 +46,7 @@ def test_out_of_range_says_how_many_images(labeled):
 def test_missing_file_says_how_to_get_it(tmp_path):
     with pytest.raises(DepthbenchError, match="not found") as e:
         read_labeled(tmp_path / "nope.mat", [0])
-    assert "horatio.cs.nyu.edu" in str(e.value) and "data.source.path=" in str(e.value)
+    assert "python -m depthbench.data download nyu" in str(e.value) and "data.source.path=" in str(e.value)
 
 
 def test_truncated_file_is_reported(labeled, tmp_path):

@@ -23,18 +23,19 @@ from depthbench.data.dataset import DepthSplit
 from depthbench.data.frames import load_cached
 from depthbench.errors import DepthbenchError
 
-__all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES"]
+__all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES", "NYU_SHA256"]
 
 NYU_URL = "http://horatio.cs.nyu.edu/mit/silberman/nyu_depth_v2/nyu_depth_v2_labeled.mat"
 NYU_BYTES = 2_972_037_809
+NYU_SHA256 = "2d724b0c0ab358aa1ce5df855e5bd14a2279ab7202efe22f32a30d612dcb86aa"  # unofficial (SPEC §3)
 _KEYS = {"images": (3, 640, 480, np.uint8), "depths": (640, 480, np.float32), "rawDepths": (640, 480, np.float32)}
 _DEPTH_KEY = {"filled": "depths", "raw": "rawDepths"}
 
 
 def _missing_file(path: Path) -> DepthbenchError:
     return DepthbenchError(
-        f"NYU Depth v2 labeled file not found at {path}. Download it (2.97 GB) from {NYU_URL} — e.g. "
-        f"`wget -c {NYU_URL} -O {path}` — or point data.source.path at your copy "
+        f"NYU Depth v2 labeled file not found at {path}. Download it (2.97 GB, resumable) with "
+        f"`python -m depthbench.data download nyu --dest {path}`, or point data.source.path at your copy "
         f"(python -m depthbench data=nyu data.source.path=/abs/path/nyu_depth_v2_labeled.mat)."
     )
 
