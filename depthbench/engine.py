@@ -1,8 +1,8 @@
 """The training loop in plain torch. It knows nothing of MLflow: it reports through ``tracker``.
 
-A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)`` and ``flush(force)``; every metric carries
-the optimizer step as its x-axis (per-step values also log ``epoch`` so curves can be redrawn
-per epoch).
+A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)``, ``log_text(text, path)``
+and ``flush(force)``. Every metric carries the optimizer step as its x-axis (per-step values also
+log ``epoch`` so curves can be redrawn per epoch).
 """
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
@@ -99,6 +100,7 @@ class _Evaluator:
 
     def __init__(self, test: DepthSplit, s: TrainSettings) -> None:
         self.gt_m = test.depth(s.eval_depth)
+        self.indices = test.indices
         self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
         self.s = s
 
@@ -109,10 +111,14 @@ class _Evaluator:
         norm = per_image_metrics(pred_n, self.gt_n, s.min_depth / scale, s.max_depth / scale)
         return metres, norm
 
-    def summary(self, pred_n: torch.Tensor, prefix: str) -> dict[str, float]:
+    def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:
+        """Mean metrics (``<prefix>_m/*``, ``<prefix>_norm/*``) and the per-image table they average."""
         metres, norm = self.scores(pred_n)
-        return {f"{prefix}_{unit}/{k}": v for unit, rows in (("m", metres), ("norm", norm))
-                for k, v in average(rows).items()}
+        means = {f"{prefix}_{unit}/{k}": v for unit, rows in (("m", metres), ("norm", norm))
+                 for k, v in average(rows).items()}
+        table = pd.DataFrame({"index": self.indices, **{f"{k}_m": v for k, v in metres.items()},
+                              **{f"{k}_norm": v for k, v in norm.items()}})
+        return means, table
 
 
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
@@ -132,7 +138,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
     valid = target > 0
     baseline = torch.full_like(evaluator.gt_n, float(target[valid].mean()))
-    tracker.log_metrics(evaluator.summary(baseline, "baseline"), step=0)
+    tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
     step, final = 0, {}
@@ -175,9 +181,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             # 4. evaluate every eval_every epochs, at every snapshot and at the end
             if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
                 pred = _apply(forward, model, test_x, s)
-                final = evaluator.summary(pred, "test")
+                final, per_image = evaluator.summary(pred, "test")
                 final["test/epoch"] = done
                 tracker.log_metrics(final, step=step)
+                # per-image rows: what paired bootstrap comparisons between runs need
+                tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{done:05d}.csv")
                 line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
                 if done in s.snapshot_epochs:
                     k = min(s.snapshot_images, len(test_set))

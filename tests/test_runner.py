@@ -2,6 +2,7 @@
 import math
 
 import mlflow
+import pandas as pd
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -88,8 +89,13 @@ def test_dataset_inputs_record_the_subset(finished):
 def test_artifacts(finished, tmp_path):
     _, _, client, r = finished
     files = set(_artifacts(client, r.info.run_id))
-    assert {"config.yaml", "checkpoints/final.pt", "data/train_indices.txt",
-            "predictions/epoch_00001.png", "predictions/epoch_00002.png"} <= files
+    assert {"config.yaml", "checkpoints/final.pt", "data/train_indices.txt", "metrics/per_image_epoch_00001.csv",
+            "metrics/per_image_epoch_00002.csv", "predictions/epoch_00001.png", "predictions/epoch_00002.png"} <= files
+    csv = mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="metrics/per_image_epoch_00002.csv",
+                                              dst_path=str(tmp_path), tracking_uri=client.tracking_uri)
+    table = pd.read_csv(csv)
+    assert table["index"].tolist() == [0, 1, 2] and len(table.columns) == 1 + 2 * 9
+    assert table["abs_rel_norm"].mean() == pytest.approx(r.data.metrics["test_norm/abs_rel"], rel=1e-6)
     ckpt = torch.load(mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="checkpoints/final.pt",
                                                           dst_path=str(tmp_path), tracking_uri=client.tracking_uri),
                       weights_only=False)
