@@ -7,6 +7,7 @@ import socket
 from contextlib import contextmanager
 
 import torch
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -45,6 +46,16 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
+def _build(node: DictConfig):
+    """``instantiate``, with our own errors unwrapped from Hydra's InstantiationException."""
+    try:
+        return instantiate(node)
+    except InstantiationException as e:
+        if isinstance(e.__cause__, DepthbenchError):
+            raise e.__cause__ from None
+        raise
+
+
 def _settings(cfg: DictConfig) -> TrainSettings:
     t, d = cfg.trainer, cfg.data
     if int(t.eval_every) <= 0:
@@ -74,7 +85,6 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     tags = {
         "overrides": " ".join(overrides or []),
         "data_source": cfg.data.name,
-        "backbone_weights": cfg.model.backbone_weights,
         "host": socket.gethostname(),
     }
     with _sigterm_as_interrupt(), tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags) as tracker:
@@ -90,8 +100,9 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
         for split, part in (("train", train_set), ("test", test_set)):
             tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)
-        model = instantiate(cfg.model.net)
-        loss_fn = instantiate(cfg.loss.fn)
+        model = _build(cfg.model.net)
+        tracker.set_tags({"backbone_weights": model.backbone_weights})
+        loss_fn = _build(cfg.loss.fn)
         n_params = count_parameters(model)
         tracker.log_params({"n_parameters": str(n_params),
                             "n_trainable": str(sum(p.numel() for p in model.parameters() if p.requires_grad))})

@@ -5,6 +5,7 @@ the rendered-frame cache is shared by the whole session so each frame is rendere
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import open_dict
 
+os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
 CONF = Path(__file__).resolve().parent.parent / "conf"
 TINY = [
     "schedule=constant",

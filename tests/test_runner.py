@@ -163,3 +163,12 @@ def test_diverging_loss_stops_the_run_and_keeps_the_metrics_so_far(make_cfg, mon
     assert r.info.status == "FAILED" and "at step 3 " in r.data.tags["error"]
     assert [m.step for m in client.get_metric_history(r.info.run_id, "train/loss")] == [1, 2]  # buffer flushed
     assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [2]
+
+
+def test_required_imagenet_weights_missing_fail_the_run_with_our_message(make_cfg, tmp_path):
+    cfg = make_cfg("model=transfer", "model.net.pretrained=imagenet", f"model.net.checkpoint_dir={tmp_path}")
+    with pytest.raises(DepthbenchError, match="ImageNet checkpoints vgg19-dcbb9e9d.pth"):
+        run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert r.info.status == "FAILED" and "not found in" in r.data.tags["error"]

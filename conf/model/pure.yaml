@@ -1,6 +1,5 @@
 # Model 1: 8 conv+BN+ReLU layers (3 with dilation 4/8/16 for scene-wide context) + 1x1 output.
 name: pure
-backbone_weights: none     # no pretrained part
 net:
   _target_: depthbench.models.PureCNN
   stem_channels: 48

@@ -24,6 +24,8 @@ __all__ = ["PureCNN"]
 
 
 class PureCNN(nn.Module):
+    backbone_weights = "none"  # nothing pretrained
+
     def __init__(self, *, stem_channels: int = 48, width: int = 120, mix_channels: int = 48,
                  dilations: Sequence[int] = (4, 8, 16)) -> None:
         super().__init__()

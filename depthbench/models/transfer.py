@@ -19,6 +19,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from depthbench.models.layers import DepthHead, ImageNetNormalize, conv_bn_relu
+from depthbench.models.pretrained import apply_pretrained
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
 
 __all__ = ["TransferCNN"]
@@ -26,11 +27,13 @@ __all__ = ["TransferCNN"]
 
 class TransferCNN(nn.Module):
     def __init__(self, *, head_channels: Sequence[int] = (256, 256, 144, 144, 48, 48), valid_layer: int = 3,
-                 freeze_backbone: bool = True) -> None:
+                 freeze_backbone: bool = True, pretrained: str = "none", checkpoint_dir: str | None = None) -> None:
         super().__init__()
         self.normalize = ImageNetNormalize()
         self.vgg = VGG19Stem()
         self.resnet = ResNet50Stem()
+        # "imagenet" or "random": recorded in every run's tags and report rows
+        self.backbone_weights = apply_pretrained({"vgg": self.vgg, "resnet": self.resnet}, pretrained, checkpoint_dir)
         layers, cin = [], VGG19Stem.out_channels + ResNet50Stem.out_channels
         for i, cout in enumerate(head_channels):
             layers.append(conv_bn_relu(cin, cout, padding=0 if i == valid_layer else None))

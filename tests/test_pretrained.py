@@ -1,0 +1,115 @@
+"""ImageNet stem loading against checkpoints written with torchvision's exact key names and shapes.
+
+The files hold every key of the real ``vgg19-dcbb9e9d.pth`` / ``resnet50-0676ba61.pth``; tensors
+the stems do not use are stored as stride-0 views of one value, so the files stay small.
+"""
+import pytest
+import torch
+
+from depthbench.errors import DepthbenchError
+from depthbench.models import TransferCNN
+from depthbench.models.pretrained import apply_pretrained
+from depthbench.models.stems import ResNet50Stem, VGG19Stem
+
+
+def _t(*shape, real: bool):
+    return torch.randn(*shape) if real else torch.zeros(1).expand(*shape)
+
+
+def vgg19_state() -> dict:
+    state, cin = {}, 3
+    convs = [0, 2, 5, 7, 10, 12, 14, 16, 19, 21, 23, 25, 28, 30, 32, 34]
+    widths = [64, 64, 128, 128, 256, 256, 256, 256, 512, 512, 512, 512, 512, 512, 512, 512]
+    for i, cout in zip(convs, widths):
+        state[f"features.{i}.weight"] = _t(cout, cin, 3, 3, real=i <= 14)
+        state[f"features.{i}.bias"] = _t(cout, real=i <= 14)
+        cin = cout
+    for i, (o, n) in {0: (4096, 25088), 3: (4096, 4096), 6: (1000, 4096)}.items():
+        state[f"classifier.{i}.weight"], state[f"classifier.{i}.bias"] = _t(o, n, real=False), _t(o, real=False)
+    return state
+
+
+def _bn(state, prefix, c, real):
+    for k in ("weight", "bias", "running_mean"):
+        state[f"{prefix}.{k}"] = _t(c, real=real)
+    state[f"{prefix}.running_var"] = torch.rand(c) + 0.5 if real else torch.ones(1).expand(c)
+    state[f"{prefix}.num_batches_tracked"] = torch.tensor(0)
+
+
+def resnet50_state() -> dict:
+    state = {"conv1.weight": _t(64, 3, 7, 7, real=True)}
+    _bn(state, "bn1", 64, True)
+    cin = 64
+    for layer, (blocks, width) in enumerate([(3, 64), (4, 128), (6, 256), (3, 512)], start=1):
+        for b in range(blocks):
+            p = f"layer{layer}.{b}"
+            real = p == "layer1.0"
+            state[f"{p}.conv1.weight"] = _t(width, cin, 1, 1, real=real)
+            _bn(state, f"{p}.bn1", width, real)
+            state[f"{p}.conv2.weight"] = _t(width, width, 3, 3, real=real)
+            _bn(state, f"{p}.bn2", width, real)
+            state[f"{p}.conv3.weight"] = _t(width * 4, width, 1, 1, real=False)
+            _bn(state, f"{p}.bn3", width * 4, False)
+            if b == 0:
+                state[f"{p}.downsample.0.weight"] = _t(width * 4, cin, 1, 1, real=False)
+                _bn(state, f"{p}.downsample.1", width * 4, False)
+            cin = width * 4
+    state["fc.weight"], state["fc.bias"] = _t(1000, 2048, real=False), _t(1000, real=False)
+    return state
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ckpt")
+    vgg, res = vgg19_state(), resnet50_state()
+    torch.save(vgg, folder / "vgg19-dcbb9e9d.pth")
+    torch.save(res, folder / "resnet50-0676ba61.pth")
+    return folder, vgg, res
+
+
+def test_full_resnet50_key_set_matches_torchvision_size():
+    state = resnet50_state()
+    assert len(state) == 320  # torchvision's resnet50 state_dict has 320 entries
+    assert sum(v.numel() for k, v in state.items() if not k.endswith("num_batches_tracked")
+               and "running" not in k) == 25_557_032  # resnet50's parameter count
+
+
+def test_imagenet_weights_load_into_the_stems(checkpoints):
+    folder, vgg, res = checkpoints
+    m = TransferCNN(pretrained="imagenet", checkpoint_dir=str(folder))
+    assert m.backbone_weights == "imagenet"
+    assert torch.equal(m.vgg.features[14].weight, vgg["features.14.weight"])
+    assert torch.equal(m.resnet.layer1[0].conv2.weight, res["layer1.0.conv2.weight"])
+    assert torch.equal(m.resnet.bn1.running_var, res["bn1.running_var"])
+
+
+def test_imagenet_required_but_missing_names_the_files(tmp_path):
+    with pytest.raises(DepthbenchError, match=r"vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth not found in .*checkpoint_dir"):
+        TransferCNN(pretrained="imagenet", checkpoint_dir=str(tmp_path))
+
+
+def test_auto_without_files_warns_and_stays_random(tmp_path, caplog):
+    m = TransferCNN(pretrained="auto", checkpoint_dir=str(tmp_path))
+    assert m.backbone_weights == "random"
+    assert "stems stay RANDOM" in caplog.text
+
+
+def test_mismatched_checkpoint_fails_loudly(tmp_path):
+    bad = vgg19_state()
+    bad["features.14.weight"] = torch.randn(128, 256, 3, 3)
+    del bad["features.12.bias"]
+    torch.save(bad, tmp_path / "vgg19-dcbb9e9d.pth")
+    torch.save(resnet50_state(), tmp_path / "resnet50-0676ba61.pth")
+    with pytest.raises(DepthbenchError, match=r"missing \['features.12.bias'\].*features.14.weight \(128, 256, 3, 3\)"):
+        apply_pretrained({"vgg": VGG19Stem(), "resnet": ResNet50Stem()}, "imagenet", str(tmp_path))
+
+
+def test_corrupt_checkpoint_says_so(tmp_path):
+    (tmp_path / "vgg19-dcbb9e9d.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(DepthbenchError, match="cannot be read as a PyTorch checkpoint"):
+        apply_pretrained({"vgg": VGG19Stem()}, "imagenet", str(tmp_path))
+
+
+def test_bad_mode_is_named():
+    with pytest.raises(DepthbenchError, match="model.net.pretrained='yes'"):
+        apply_pretrained({"vgg": VGG19Stem()}, "yes")
