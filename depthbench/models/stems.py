@@ -16,6 +16,22 @@ from torch import nn
 __all__ = ["VGG19Stem", "ResNet50Stem"]
 
 
+def _init_like_torchvision(module: nn.Module) -> None:
+    """torchvision's initialisation (He, fan-out), so random stems keep activations at a usable scale.
+
+    PyTorch's default conv init shrinks the variance at every layer: seven of them left VGG's
+    features ~30x smaller than ResNet's, and the head all but ignored the VGG branch.
+    """
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
 class VGG19Stem(nn.Module):
     """VGG19 ``features[0:16]``: block1, block2, block3_conv1..3 (Keras' first 10 layers). 256 ch, ÷4."""
 
@@ -32,6 +48,7 @@ class VGG19Stem(nn.Module):
                 layers += [nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True)]
                 cin = cout
         self.features = nn.Sequential(*layers)
+        _init_like_torchvision(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.features(x)
@@ -64,6 +81,7 @@ class ResNet50Stem(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         self.layer1 = nn.Sequential(OrderedDict([("0", _Bottleneck1Start())]))
+        _init_like_torchvision(self)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layer1(self.maxpool(self.relu(self.bn1(self.conv1(x)))))
