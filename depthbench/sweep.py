@@ -10,12 +10,11 @@ from __future__ import annotations
 import atexit
 import logging
 import os
-import sys
 import time
 
 from hydra.experimental.callback import Callback
 from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME, MLFLOW_USER
+from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
 from omegaconf import DictConfig
 
 from depthbench import tracking
@@ -35,11 +34,8 @@ class SweepCallback(Callback):
         self.uri = tracking.resolve_uri(config.tracking)
         exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
         name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
-        command = " ".join(["python -m depthbench", *sys.argv[1:]])
-        tags = {MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", "command": command,
-                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true",
-                **tracking.git_info()}
-        tags[MLFLOW_USER] = os.environ.get("USER", "")
+        tags = {**tracking.source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m",
+                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true"}
         client = MlflowClient(self.uri)
         self.parent_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
         os.environ[tracking.PARENT_ENV] = self.parent_id

@@ -27,7 +27,7 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["resolve_uri", "ensure_experiment", "RunTracker", "flatten", "git_info", "PARENT_ENV"]
+__all__ = ["resolve_uri", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -94,7 +94,8 @@ def git_info() -> dict[str, str]:
     return {"mlflow.source.git.commit": commit, "git_dirty": str(dirty).lower()}
 
 
-def _source_tags() -> dict[str, str]:
+def source_tags() -> dict[str, str]:
+    """Who ran what from which commit: the tags MLflow's fluent API would set, set by hand."""
     return {MLFLOW_USER: getpass.getuser(), MLFLOW_SOURCE_NAME: "python -m depthbench", **git_info(),
             "command": " ".join(["python -m depthbench", *sys.argv[1:]]),
             "torch_version": torch.__version__}
@@ -121,7 +122,7 @@ class RunTracker:
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
         exp_id = ensure_experiment(self.uri, self.experiment)
-        tags = {MLFLOW_RUN_NAME: self.run_name, **_source_tags(), **self.extra_tags}
+        tags = {MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags}
         parent = os.environ.get(PARENT_ENV)
         if parent:
             tags[MLFLOW_PARENT_RUN_ID] = parent
