@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import torch
+import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from depthbench.data.dataset import DepthSplit
@@ -22,6 +23,7 @@ from depthbench.data.preprocess import normalize_depth
 from depthbench.errors import DepthbenchError
 from depthbench.figures import prediction_grid
 from depthbench.metrics import average, per_image_metrics
+from depthbench.protocol import crop_mask
 from depthbench.schedule import Phase, phase_at
 
 __all__ = ["TrainSettings", "train", "resolve_device"]
@@ -43,7 +45,10 @@ class TrainSettings:
     min_depth: float
     max_depth: float
     train_depth: str  # raw | filled
-    eval_depth: str
+    eval_gt: str  # raw | filled
+    eval_crop: str  # none | eigen | bts
+    eval_full: bool  # upsample predictions to the frame size instead of scoring at the output grid
+    median_scaling: bool
 
 
 def resolve_device(name: str) -> torch.device:
@@ -99,16 +104,20 @@ class _Evaluator:
     """Scores predictions on the test split in metres and in the normalised units the run trains on."""
 
     def __init__(self, test: DepthSplit, s: TrainSettings) -> None:
-        self.gt_m = test.depth(s.eval_depth)
+        self.gt_m = test.full if s.eval_full else test.depth(s.eval_gt)
         self.indices = test.indices
         self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
+        self.mask = crop_mask(s.eval_crop, tuple(self.gt_m.shape[-2:]))
         self.s = s
 
     def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         s, scale = self.s, self.scale.double().numpy()
+        if s.eval_full:  # the field's way: the 55x74 prediction upsampled onto the 480x640 ground truth
+            pred_n = F.interpolate(pred_n, size=self.gt_m.shape[-2:], mode="bilinear", align_corners=False)
         pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
-        metres = per_image_metrics(pred_m, self.gt_m, s.min_depth, s.max_depth)
-        norm = per_image_metrics(pred_n, self.gt_n, s.min_depth / scale, s.max_depth / scale)
+        metres = per_image_metrics(pred_m, self.gt_m, s.min_depth, s.max_depth, self.mask, s.median_scaling)
+        norm = per_image_metrics(pred_n, self.gt_n, s.min_depth / scale, s.max_depth / scale, self.mask,
+                                 s.median_scaling)
         return metres, norm
 
     def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:
@@ -137,7 +146,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
 
     # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
     valid = target > 0
-    baseline = torch.full_like(evaluator.gt_n, float(target[valid].mean()))
+    baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
@@ -189,7 +198,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
                 if done in s.snapshot_epochs:
                     k = min(s.snapshot_images, len(test_set))
-                    fig = prediction_grid(test_set.rgb[:k], evaluator.gt_n[:k], pred[:k], title=f"epoch {done}")
+                    gt_n, _ = normalize_depth(test_set.depth(s.eval_gt)[:k], s.depth_norm, s.max_depth)
+                    fig = prediction_grid(test_set.rgb[:k], gt_n, pred[:k], title=f"epoch {done}")
                     tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run

@@ -34,8 +34,13 @@ def _bound(b, n: int) -> torch.Tensor:
     return torch.as_tensor(np.asarray(b, dtype=np.float64)).expand(n).reshape(n, 1, 1)
 
 
-def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -> dict[str, np.ndarray]:
-    """Each metric as an array of one value per image. ``mask`` (optional) further restricts valid pixels."""
+def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
+                      median_scaling: bool = False) -> dict[str, np.ndarray]:
+    """Each metric as an array of one value per image. ``mask`` (optional) further restricts valid pixels.
+
+    ``median_scaling`` multiplies each prediction by median(g) / median(p) over its valid pixels
+    (monodepth2's protocol for relative depth) before clipping.
+    """
     p, g = _as_batch(pred), _as_batch(target)
     if p.shape != g.shape:
         raise ValueError(f"prediction {tuple(p.shape)} and target {tuple(g.shape)} differ in shape")
@@ -43,7 +48,10 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -
     valid = torch.isfinite(g) & (g > lo) & (g < hi)
     if mask is not None:
         valid &= _as_batch(mask).bool()
-    p = torch.nan_to_num(p, nan=0.0).clamp(min=lo, max=hi)  # NaN → clipped to min_depth: a bad prediction, not a skip
+    p = torch.nan_to_num(p, nan=0.0)  # NaN → clipped to min_depth below: a bad prediction, not a skip
+    if median_scaling:
+        p = p * torch.stack([_median_ratio(g[i][valid[i]], p[i][valid[i]]) for i in range(len(g))]).view(-1, 1, 1)
+    p = p.clamp(min=lo, max=hi)
     g = torch.where(valid, g, torch.ones_like(g))
     n = valid.sum((1, 2)).to(torch.float64)
 
@@ -66,11 +74,18 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -
     return {k: v.numpy() for k, v in out.items()}  # n == 0 → NaN rows
 
 
+def _median_ratio(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    if g.numel() == 0:
+        return torch.ones((), dtype=torch.float64)
+    return g.median() / p.median().clamp(min=1e-12)
+
+
 def average(rows: dict[str, np.ndarray]) -> dict[str, float]:
     """Mean over the images that had valid pixels; NaN only when none had."""
     return {k: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan for k, v in rows.items()}
 
 
-def compute_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None) -> dict[str, float]:
+def compute_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
+                    median_scaling: bool = False) -> dict[str, float]:
     """Mean over images of :func:`per_image_metrics`."""
-    return average(per_image_metrics(pred, target, min_depth, max_depth, mask))
+    return average(per_image_metrics(pred, target, min_depth, max_depth, mask, median_scaling))

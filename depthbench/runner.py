@@ -17,6 +17,7 @@ from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
 from depthbench.models import count_parameters
+from depthbench.protocol import check_protocol, protocol_tags
 from depthbench.schedule import parse_phases, snapshot_epochs
 
 __all__ = ["run", "run_name"]
@@ -64,16 +65,17 @@ def _settings(cfg: DictConfig) -> TrainSettings:
         raise DepthbenchError(f"trainer.precision={t.precision!r}: choose fp32 or bf16.")
     if d.depth_norm not in DEPTH_NORMS:
         raise DepthbenchError(f"data.depth_norm={d.depth_norm!r}: choose one of {', '.join(DEPTH_NORMS)}.")
-    for key in ("train_depth", "eval_depth"):
-        if d[key] not in ("raw", "filled"):
-            raise DepthbenchError(f"data.{key}={d[key]!r}: choose raw (Kinect, holes masked) or filled.")
+    if d.train_depth not in ("raw", "filled"):
+        raise DepthbenchError(f"data.train_depth={d.train_depth!r}: choose raw (Kinect, holes masked) or filled.")
+    check_protocol(d.eval)
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
         snapshot_epochs=snapshot_epochs(cfg.schedule, cfg.schedule.phases[-1].end),
         snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features),
         depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
-        train_depth=d.train_depth, eval_depth=d.eval_depth,
+        train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
+        median_scaling=bool(d.eval.median_scaling),
     )
 
 
@@ -93,7 +95,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.log_dict(resolved, "config.yaml")
         # everything that can be wrong with the input is checked before the first training step
         settings = _settings(cfg)
-        tracker.set_tags({"device": str(settings.device)})
+        tracker.set_tags({"device": str(settings.device),
+                          **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         phases = parse_phases(cfg.schedule, int(cfg.subset))
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
         tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set)})

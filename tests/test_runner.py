@@ -134,7 +134,9 @@ def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
 @pytest.mark.parametrize("override,message", [
     ("trainer.precision=fp16", "trainer.precision='fp16': choose fp32 or bf16."),
     ("data.depth_norm=log", "data.depth_norm='log': choose one of none, per_image_max, max_depth."),
-    ("data.eval_depth=dense", "data.eval_depth='dense': choose raw"),
+    ("data.eval.gt=dense", "data.eval.gt='dense': choose raw"),
+    ("data.eval.crop=kitti", "data.eval.crop='kitti': choose one of none, eigen, bts."),
+    ("data.eval.resolution=half", "data.eval.resolution='half': choose output"),
     ("trainer.eval_every=0", "trainer.eval_every=0"),
     ("data.test_limit=0", "data.test_limit=0"),
 ])

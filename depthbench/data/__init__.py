@@ -27,5 +27,6 @@ def load_splits(data_cfg, size: int, seed: int):
         n_test = min(n_test, int(limit))
     sizes = (tuple(data_cfg.input_size), tuple(data_cfg.output_size))
     train = source.load("train", draw_subset(pool, size, seed), *sizes)
-    test = source.load("test", np.arange(n_test), *sizes)
+    full = data_cfg.eval.gt if data_cfg.eval.resolution == "full" else None
+    test = source.load("test", np.arange(n_test), *sizes, full=full)
     return source, train, test

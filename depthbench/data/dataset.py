@@ -11,12 +11,14 @@ __all__ = ["DepthSplit", "draw_subset"]
 
 @dataclass
 class DepthSplit:
-    """``rgb`` (N,3,h,w) uint8; ``raw``/``filled`` (N,1,h',w') float32 metres (0 = missing); source ``indices``."""
+    """``rgb`` (N,3,h,w) uint8; ``raw``/``filled`` (N,1,h',w') float32 metres (0 = missing); source ``indices``;
+    ``full`` (N,1,H,W): one depth map at the frame's own size, when the evaluation protocol asks for it."""
 
     rgb: torch.Tensor
     raw: torch.Tensor
     filled: torch.Tensor
     indices: np.ndarray
+    full: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.indices)

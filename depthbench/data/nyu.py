@@ -126,7 +126,7 @@ class NYULabeledSource:
     def location(self) -> str:
         return str(self.path)
 
-    def load(self, split: str, indices: np.ndarray, input_size, output_size) -> DepthSplit:
+    def load(self, split: str, indices: np.ndarray, input_size, output_size, full: str | None = None) -> DepthSplit:
         file_index = self.splits[split]
 
         def read(missing: list[int]):
@@ -137,4 +137,4 @@ class NYULabeledSource:
                 for k, i in enumerate(part):
                     yield i, {"rgb": filled["rgb"][k], "raw": raw[k], "filled": filled["depth"][k]}
 
-        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading")
+        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading", full)

@@ -44,10 +44,11 @@ class SyntheticSource:
     def frame_seed(self, split: str, index: int) -> int:
         return int(np.random.SeedSequence([self.seed, _SPLIT_CODE[split], int(index)]).generate_state(1)[0])
 
-    def load(self, split: str, indices: np.ndarray, input_size, output_size) -> DepthSplit:
+    def load(self, split: str, indices: np.ndarray, input_size, output_size, full: str | None = None) -> DepthSplit:
         def render(missing: list[int]):
             for i in missing:
                 frame = render_scene(self.frame_seed(split, i), *self.frame_size)
                 yield i, {"rgb": frame["rgb"], "raw": frame["raw"], "filled": frame["depth"]}
 
-        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, render, "rendering")
+        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, render, "rendering",
+                           full)
