@@ -14,7 +14,21 @@ defaults:
 # Training-subset size: a value, not a group, so `subset=8` and `-m subset=8,32,128,795` work
 # (Hydra reads `subset=8` as an int, which a group option name cannot be).
 subset: 32                 # images drawn without replacement from the train split (the paper: 32; 795 = all of NYU's)
-subset_seed: 0             # which images; fixed apart from trainer.seed, so seeds vary the model, not the data
+subset_seed: 0
+
+data:                      # shared by every data source; each data/*.yaml adds its source and deltas
+  input_size: [228, 304]   # RGB fed to the models (H, W)
+  output_size: [55, 74]    # depth the models predict (H, W)
+  depth_norm: per_image_max  # none | per_image_max (the paper's public re-implementation) | max_depth
+  train_depth: raw         # the paper trains on "raw Kinect data": holes masked out of the loss
+  min_depth: 1.0e-3        # metres: valid ground truth is (min_depth, max_depth), predictions clipped to it
+  max_depth: 10.0
+  eval:                    # the evaluation protocol, written to every run's tags (eval.*)
+    gt: filled             # ground truth: filled (dense; FCRN, DenseDepth) or raw (Kinect; BTS, AdaBins)
+    crop: none             # none | eigen (rows 20-459, cols 24-615) | bts ([45:471, 41:601]) of the 480x640 frame
+    resolution: output     # output: the model's 55x74 grid | full: prediction upsampled to 480x640 (the field's)
+    median_scaling: false  # scale each prediction by median(gt)/median(pred): relative-depth error (monodepth2)
+  test_limit: null         # evaluate on the first N test images only             # which images; fixed apart from trainer.seed, so seeds vary the model, not the data
 
 hydra:
   job:

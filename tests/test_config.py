@@ -57,7 +57,7 @@ def test_help_lists_the_groups():
     out = subprocess.run([sys.executable, "-m", "depthbench", "--help"], capture_output=True, text=True,
                          timeout=60, check=True).stdout
     for line in ("model: pure, transfer", "loss: rmse, rmsle, silog", "schedule: constant, quick, table1",
-                 "data: nyu, synthetic", "trainer: default", "tracking: server, sqlite"):
+                 "data: nyu, nyu_csv, synthetic", "trainer: default", "tracking: server, sqlite"):
         assert line in out
     assert "subset: 32" in out
 
