@@ -103,6 +103,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
         for split, part in (("train", train_set), ("test", test_set)):
             tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)
+        torch.manual_seed(settings.seed)  # the model's initial weights depend on trainer.seed alone
         model = _build(cfg.model.net)
         tracker.set_tags({"backbone_weights": model.backbone_weights})
         loss_fn = _build(cfg.loss.fn)

@@ -174,3 +174,12 @@ def test_required_imagenet_weights_missing_fail_the_run_with_our_message(make_cf
     client = MlflowClient(resolve_uri(cfg.tracking))
     (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
     assert r.info.status == "FAILED" and "not found in" in r.data.tags["error"]
+
+
+def test_same_seed_same_run(make_cfg, tmp_path):
+    """trainer.seed fixes the initial weights and the batch order: two runs give the same curve."""
+    cfg = make_cfg()
+    a, b = run(cfg), run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    curves = [[m.value for m in client.get_metric_history(r["run_id"], "train/loss")] for r in (a, b)]
+    assert curves[0] == curves[1] and a["test_norm/abs_rel"] == b["test_norm/abs_rel"]
