@@ -1,6 +1,6 @@
 # depthbench: one job = one configuration of the study = one MLflow run.
 # Defaults follow the paper (Table 1 schedule, 32 training images, RMSE loss) except the data,
-# which is synthetic until you point data=nyu at the real file.
+# which is synthetic so it runs anywhere: data=nyu reads the real labeled file.
 defaults:
   - _self_
   - model: pure            # pure (paper's Model 1) | transfer (Model 2, VGG19 + ResNet-50 stems)
