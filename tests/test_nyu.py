@@ -76,6 +76,20 @@ def test_official_split_is_795_654_and_disjoint():
     assert train[0] == 2  # the text lists are 1-based: their first line is 3
 
 
+def test_shipped_text_lists_equal_the_official_splits_mat():
+    import hashlib
+    from importlib import resources
+
+    import scipy.io
+
+    mat = resources.files("depthbench.data").joinpath("splits", "splits.mat")
+    assert hashlib.sha256(mat.read_bytes()).hexdigest() == (
+        "6e081404491a8bfba2f066beaa9713ef6046f9007aa5f799f2a350506a580cee")  # SPEC §3
+    m = scipy.io.loadmat(str(mat))
+    assert np.array_equal(official_split("train"), m["trainNdxs"].ravel().astype(int) - 1)
+    assert np.array_equal(official_split("test"), m["testNdxs"].ravel().astype(int) - 1)
+
+
 def test_source_preprocesses_and_caches(labeled, tmp_path):
     src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
     src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}  # the tiny file has 5 frames
@@ -85,3 +99,20 @@ def test_source_preprocesses_and_caches(labeled, tmp_path):
     assert (part.raw > 0).all()  # 1 hole in 7 pixels is averaged over, not propagated
     assert abs(float(part.filled[0].mean()) - float(filled_of(4).mean())) < 1e-3
     assert len(list(tmp_path.rglob("train_*.npz"))) == 2
+
+
+def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
+    """hdf5storage writes MAT v7.3 the way MATLAB does: arrays in MATLAB's own (H, W, 3, N) order,
+    transposed on disk by the writer, not by us — the reader must still get every pixel right."""
+    import hdf5storage  # a test dependency: fail, not skip, when it is missing
+    n = 3
+    images = np.stack([rgb_of(i) for i in range(n)], axis=-1)  # MATLAB: 480 x 640 x 3 x N
+    depths = np.stack([filled_of(i) for i in range(n)], axis=-1)  # MATLAB: 480 x 640 x N
+    raw = np.stack([raw_of(i) for i in range(n)], axis=-1)
+    path = tmp_path / "matlab_written.mat"
+    hdf5storage.savemat(str(path), {"images": images, "depths": depths, "rawDepths": raw}, format="7.3",
+                        matlab_compatible=True)
+    assert path.read_bytes()[:6] == b"MATLAB"
+    out = read_labeled(path, [2, 0])
+    assert np.array_equal(out["rgb"][0], rgb_of(2)) and np.array_equal(out["depth"][1], filled_of(0))
+    assert np.array_equal(read_labeled(path, [1], depth="raw")["depth"][0], raw_of(1))
