@@ -57,6 +57,16 @@ def _build(node: DictConfig):
         raise
 
 
+def _missing_depth(*splits) -> dict[str, str]:
+    """Share of depth cells that are holes (0, NaN or inf in the source, masked everywhere), per split and map."""
+    out = {}
+    for name, part in zip(("train", "test"), splits):
+        for kind in ("raw", "filled"):
+            d = part.depth(kind)
+            out[f"data.{name}_{kind}_missing"] = f"{float((~(torch.isfinite(d) & (d > 0))).float().mean()):.4f}"
+    return out
+
+
 def _settings(cfg: DictConfig) -> TrainSettings:
     t, d = cfg.trainer, cfg.data
     if int(t.eval_every) <= 0:
@@ -99,7 +109,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
                           **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         phases = parse_phases(cfg.schedule, int(cfg.subset))
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-        tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set)})
+        tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
+                          **_missing_depth(train_set, test_set)})
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
         for split, part in (("train", train_set), ("test", test_set)):
             tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)

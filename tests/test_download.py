@@ -81,3 +81,10 @@ def test_unreachable_host_fails_fast_with_a_message(tmp_path, capsys):
                  "--timeout", "5"])
     assert code == 1 and time.perf_counter() - tic < 10
     assert "cannot download" in capsys.readouterr().err
+
+
+def test_splits_download_checks_the_official_checksum(server, tmp_path, capsys):
+    # the test server serves 1 MiB, not the 2,626-byte splits.mat: the size check must refuse it
+    code = main(["download", "splits", "--dest", str(tmp_path / "splits.mat"), "--url", server])
+    assert code == 1 and "expected 2,626" in capsys.readouterr().err
+    assert not (tmp_path / "splits.mat").exists()

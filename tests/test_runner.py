@@ -57,6 +57,7 @@ def test_provenance_tags(finished):
     assert t["device"] == "cpu" and t["torch_version"] == torch.__version__
     assert t["backbone_weights"] == "none" and t["data_source"] == "synthetic"
     assert t["mlflow.runName"] == "pure-rmsle-constant-n4-seed0"
+    assert 0 < float(t["data.train_raw_missing"]) < 0.5 and float(t["data.test_filled_missing"]) == 0.0
 
 
 def test_metric_histories_have_steps(finished):
@@ -183,3 +184,15 @@ def test_same_seed_same_run(make_cfg, tmp_path):
     client = MlflowClient(resolve_uri(cfg.tracking))
     curves = [[m.value for m in client.get_metric_history(r["run_id"], "train/loss")] for r in (a, b)]
     assert curves[0] == curves[1] and a["test_norm/abs_rel"] == b["test_norm/abs_rel"]
+
+
+def test_cached_stem_features_give_the_same_losses(make_cfg):
+    """Frozen stems computed once per image train exactly like stems run at every step."""
+    curves = []
+    for cached in ("true", "false"):
+        cfg = make_cfg("model=transfer", "model.net.pretrained=none", f"trainer.cache_features={cached}")
+        result = run(cfg)
+        history = MlflowClient(resolve_uri(cfg.tracking)).get_metric_history(result["run_id"], "train/loss")
+        curves.append([m.value for m in history])
+    assert len(curves[0]) == 4
+    assert curves[0] == pytest.approx(curves[1], rel=1e-4)
