@@ -110,6 +110,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         phases = parse_phases(cfg.schedule, int(cfg.subset))
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
         tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
+                          "data.test_limit": str(cfg.data.test_limit),
                           **_missing_depth(train_set, test_set)})
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
         for split, part in (("train", train_set), ("test", test_set)):

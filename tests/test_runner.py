@@ -57,6 +57,7 @@ def test_provenance_tags(finished):
     assert t["device"] == "cpu" and t["torch_version"] == torch.__version__
     assert t["backbone_weights"] == "none" and t["data_source"] == "synthetic"
     assert t["mlflow.runName"] == "pure-rmsle-constant-n4-seed0"
+    assert t["n_test"] == "3" and t["data.test_limit"] == "None"
     assert 0 < float(t["data.train_raw_missing"]) < 0.5 and float(t["data.test_filled_missing"]) == 0.0
 
 
