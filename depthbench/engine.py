@@ -142,6 +142,13 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     evaluator = _Evaluator(test_set, s)
     n, total_epochs = len(train_set), phases[-1].end
     forward, train_x, test_x = _inputs(model, train_set, test_set, s)
+    out = _apply(forward, model, train_x[:1], s).shape[-2:]
+    if out != target.shape[-2:]:
+        raise DepthbenchError(
+            f"the model predicts {tuple(out)} depth maps for {tuple(train_set.rgb.shape[-2:])} images but "
+            f"data.output_size is {tuple(target.shape[-2:])}: the models are built for data.input_size=[228, 304] "
+            f"→ data.output_size=[55, 74]; change both together with the model's layers, or keep the defaults."
+        )
     gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
 
     # 1. what "no model" scores: every pixel the mean valid training depth (in training units)

@@ -67,7 +67,7 @@ def _missing_depth(*splits) -> dict[str, str]:
     return out
 
 
-def _settings(cfg: DictConfig) -> TrainSettings:
+def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     t, d = cfg.trainer, cfg.data
     if int(t.eval_every) <= 0:
         raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
@@ -81,7 +81,7 @@ def _settings(cfg: DictConfig) -> TrainSettings:
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
-        snapshot_epochs=snapshot_epochs(cfg.schedule, cfg.schedule.phases[-1].end),
+        snapshot_epochs=snapshot_epochs(cfg.schedule, total_epochs),
         snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features),
         depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
         train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
@@ -104,10 +104,10 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
         tracker.log_dict(resolved, "config.yaml")
         # everything that can be wrong with the input is checked before the first training step
-        settings = _settings(cfg)
+        phases = parse_phases(cfg.schedule, int(cfg.subset))
+        settings = _settings(cfg, phases[-1].end)
         tracker.set_tags({"device": str(settings.device),
                           **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
-        phases = parse_phases(cfg.schedule, int(cfg.subset))
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
         tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
                           "data.test_limit": str(cfg.data.test_limit),

@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import logging
 import os
+import sys
 import time
 
 from hydra.experimental.callback import Callback
@@ -44,9 +45,16 @@ class SweepCallback(Callback):
         log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
 
     def _close_if_open(self) -> None:
-        if self.parent_id is not None:
-            MlflowClient(self.uri).set_terminated(self.parent_id, "KILLED")
-            self.parent_id = None
+        """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
+        job's config that failed to compose after the sweep had started (FAILED)."""
+        if self.parent_id is None:
+            return
+        interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
+        client = MlflowClient(self.uri)
+        client.set_tag(self.parent_id, "error", "the sweep stopped before all its jobs ended"
+                       + (" (interrupted)" if interrupted else " (see the launching process' output)"))
+        client.set_terminated(self.parent_id, "KILLED" if interrupted else "FAILED")
+        self.parent_id = None
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:

@@ -27,6 +27,8 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
 from omegaconf import DictConfig, OmegaConf
 
+from depthbench.errors import DepthbenchError
+
 __all__ = ["resolve_uri", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
 
 log = logging.getLogger(__name__)
@@ -64,7 +66,8 @@ def ensure_experiment(uri: str, name: str) -> str:
             artifacts = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").as_uri()
         return client.create_experiment(name, artifact_location=artifacts)
     if exp.lifecycle_stage != "active":
-        raise RuntimeError(f"MLflow experiment {name!r} in {uri} is deleted: restore it or set tracking.experiment.")
+        raise DepthbenchError(f"MLflow experiment {name!r} in {uri} is deleted: restore it (mlflow experiments restore "
+                              f"--experiment-id {exp.experiment_id}) or choose another name with tracking.experiment=….")
     return exp.experiment_id
 
 
@@ -131,19 +134,23 @@ class RunTracker:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        status = "FINISHED"
+        flush_error = None
         try:
             self.flush(force=True)
-        except Exception as flush_error:  # keep the original error visible; report this one too
-            log.error("could not write the last metrics to %s: %s", self.uri, flush_error)
-            status = "FAILED"
-        if exc_type is not None:
-            status = "KILLED" if issubclass(exc_type, KeyboardInterrupt) else "FAILED"
-            message = f"{exc_type.__name__}: {exc}"
+        except Exception as e:  # keep the original error visible; report this one too
+            log.error("could not write the last metrics to %s: %s", self.uri, e)
+            flush_error = e
+        error = exc if exc_type is not None else flush_error
+        status = "FINISHED"
+        if error is not None:
+            status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
+            message = f"{type(error).__name__}: {error}"
             self.client.set_tag(self.run_id, "error", message[:5000])
             self.client.log_text(self.run_id, message, "error.txt")
         self.client.set_tag(self.run_id, "logging_seconds", f"{self.logging_seconds:.3f}")
         self.client.set_terminated(self.run_id, status)
+        if exc_type is None and flush_error is not None:
+            raise flush_error  # a run whose metrics were not all written must not look successful
         return False
 
     # -- what a run logs -------------------------------------------------------------------------

@@ -113,3 +113,12 @@ def test_corrupt_checkpoint_says_so(tmp_path):
 def test_bad_mode_is_named():
     with pytest.raises(DepthbenchError, match="model.net.pretrained='yes'"):
         apply_pretrained({"vgg": VGG19Stem()}, "yes")
+
+
+def test_checkpoint_without_batchnorm_step_counters_loads(tmp_path):
+    """torchvision files saved before PyTorch 0.4.1 have no num_batches_tracked entries."""
+    res = {k: v for k, v in resnet50_state().items() if not k.endswith("num_batches_tracked")}
+    torch.save(res, tmp_path / "resnet50-0676ba61.pth")
+    stem = ResNet50Stem()
+    apply_pretrained({"resnet": stem}, "imagenet", str(tmp_path))
+    assert torch.equal(stem.conv1.weight, res["conv1.weight"])

@@ -141,6 +141,8 @@ def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
     ("data.eval.resolution=half", "data.eval.resolution='half': choose output"),
     ("trainer.eval_every=0", "trainer.eval_every=0"),
     ("data.test_limit=0", "data.test_limit=0"),
+    ("schedule.phases=[]", "schedule=constant has no phases"),
+    ("data.output_size=[110,148]", "the model predicts (55, 74) depth maps"),
 ])
 def test_bad_values_are_named(make_cfg, override, message):
     with pytest.raises(DepthbenchError, match=message.replace("(", r"\(").replace(")", r"\)")):
@@ -197,3 +199,23 @@ def test_cached_stem_features_give_the_same_losses(make_cfg):
         curves.append([m.value for m in history])
     assert len(curves[0]) == 4
     assert curves[0] == pytest.approx(curves[1], rel=1e-4)
+
+
+def test_deleted_experiment_is_explained(make_cfg):
+    cfg = make_cfg()
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    client.delete_experiment(client.create_experiment("depthbench"))
+    with pytest.raises(DepthbenchError, match="is deleted: restore it"):
+        run(cfg)
+
+
+def test_a_failed_final_write_fails_the_run(make_cfg, monkeypatch):
+    from depthbench.tracking import RunTracker
+
+    cfg = make_cfg()
+    with pytest.raises(OSError, match="disk full"):
+        with RunTracker(resolve_uri(cfg.tracking), "depthbench", "x") as tracker:
+            tracker.log_metrics({"a": 1.0}, step=1)
+            monkeypatch.setattr(tracker.client, "log_batch", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+    r = MlflowClient(resolve_uri(cfg.tracking)).get_run(tracker.run_id)
+    assert r.info.status == "FAILED" and "disk full" in r.data.tags["error"]

@@ -1,5 +1,8 @@
 """The sweep callback on its own (Hydra would swallow its exceptions as warnings)."""
 import os
+import sys
+
+import pytest
 
 from mlflow.tracking import MlflowClient
 
@@ -23,11 +26,14 @@ def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg):
     assert p.info.status == "FINISHED" and p.data.tags["n_children"] == "1" and p.data.tags["sweep"] == "true"
 
 
-def test_an_interrupted_sweep_leaves_no_running_parent(make_cfg):
+@pytest.mark.parametrize("last_error,status", [(KeyboardInterrupt(), "KILLED"), (None, "FAILED")])
+def test_a_sweep_that_never_ends_leaves_no_running_parent(make_cfg, monkeypatch, last_error, status):
     cfg = make_cfg(hydra_config=True)
     cb = SweepCallback()
     cb.on_multirun_start(config=cfg)
     parent = os.environ.pop(PARENT_ENV)
+    monkeypatch.setattr(sys, "last_value", last_error, raising=False)
     cb._close_if_open()  # what atexit runs when on_multirun_end never comes
-    assert MlflowClient(resolve_uri(cfg.tracking)).get_run(parent).info.status == "KILLED"
+    run = MlflowClient(resolve_uri(cfg.tracking)).get_run(parent)
+    assert run.info.status == status and "stopped before all its jobs ended" in run.data.tags["error"]
     cb._close_if_open()  # idempotent: the real atexit call after a normal end does nothing

@@ -34,7 +34,9 @@ def _checkpoint_dir(directory: str | None) -> Path:
 def load_stem(stem: nn.Module, state: dict[str, torch.Tensor], source: str, expected: tuple[str, ...] = ()) -> None:
     """Copies the stem's keys from a full torchvision state dict; any missing key or other shape is an error."""
     own = stem.state_dict()
-    missing = [k for k in own if k not in state]
+    # checkpoints saved before PyTorch 0.4.1 have no BatchNorm step counter; it does not affect the weights
+    optional = [k for k in own if k.endswith("num_batches_tracked") and k not in state]
+    missing = [k for k in own if k not in state and k not in optional]
     wrong = [f"{k} {tuple(state[k].shape)} (expected {tuple(own[k].shape)})"
              for k in own if k in state and state[k].shape != own[k].shape]
     if missing or wrong:
@@ -42,7 +44,7 @@ def load_stem(stem: nn.Module, state: dict[str, torch.Tensor], source: str, expe
             f"{source} does not fit the {type(stem).__name__}: missing {missing[:4] or 'none'}, "
             f"wrong shapes {wrong[:4] or 'none'}. Use torchvision's own file ({', '.join(expected) or 'see SPEC §7'})."
         )
-    stem.load_state_dict({k: state[k] for k in own}, strict=True)
+    stem.load_state_dict({k: own[k] if k in optional else state[k] for k in own}, strict=True)
 
 
 def _state_for(attr: str, directory: Path, may_fetch: bool) -> tuple[dict | None, str]:
