@@ -25,7 +25,6 @@ from mlflow.entities import DatasetInput, InputTag, Metric, Param
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
-from omegaconf import DictConfig, OmegaConf
 
 from depthbench.errors import DepthbenchError
 
@@ -71,9 +70,8 @@ def ensure_experiment(uri: str, name: str) -> str:
     return exp.experiment_id
 
 
-def flatten(cfg, prefix: str = "") -> dict[str, str]:
-    """Resolved config as ``{"a.b.c": "value"}`` strings, lists kept whole (MLflow params are strings)."""
-    data = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+def flatten(data: dict, prefix: str = "") -> dict[str, str]:
+    """A resolved config container as ``{"a.b.c": "value"}`` strings, lists kept whole (MLflow params are strings)."""
     out: dict[str, str] = {}
     for k, v in data.items():
         key = f"{prefix}{k}"
