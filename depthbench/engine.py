@@ -108,6 +108,9 @@ class _Evaluator:
         self.indices = test.indices
         self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
         self.mask = crop_mask(s.eval_crop, tuple(self.gt_m.shape[-2:]))
+        # the grids show ground truth on the prediction's grid, whatever resolution is scored
+        k = min(s.snapshot_images, len(test))
+        self.grid_gt = normalize_depth(test.depth(s.eval_gt)[:k], s.depth_norm, s.max_depth)[0]
         self.s = s
 
     def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -204,9 +207,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{done:05d}.csv")
                 line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
                 if done in s.snapshot_epochs:
-                    k = min(s.snapshot_images, len(test_set))
-                    gt_n, _ = normalize_depth(test_set.depth(s.eval_gt)[:k], s.depth_norm, s.max_depth)
-                    fig = prediction_grid(test_set.rgb[:k], gt_n, pred[:k], title=f"epoch {done}")
+                    k = len(evaluator.grid_gt)
+                    fig = prediction_grid(test_set.rgb[:k], evaluator.grid_gt, pred[:k], title=f"epoch {done}")
                     tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
