@@ -81,7 +81,12 @@ def read_labeled(path, indices, depth: str = "filled") -> dict[str, np.ndarray]:
     """
     if depth not in _DEPTH_KEY:
         raise ValueError(f"depth={depth!r}: choose filled or raw")
-    path = Path(path)
+    frames = _read_frames(Path(path), indices, (depth,))
+    return {"rgb": frames["rgb"], "depth": frames[depth]}
+
+
+def _read_frames(path: Path, indices, depths: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """RGB and the named depth maps (filled / raw) of ``indices``, in one pass over the file."""
     idx = np.asarray(indices, dtype=np.int64)
     with _open(path) as f:
         n = f["images"].shape[0]
@@ -90,9 +95,10 @@ def read_labeled(path, indices, depth: str = "filled") -> dict[str, np.ndarray]:
                                   f"{idx[(idx < 0) | (idx >= n)][:5].tolist()}.")
         order = np.unique(idx)  # h5py reads increasing, distinct indices; map back afterwards
         back = np.searchsorted(order, idx)
-        rgb = f["images"][order][back].transpose(0, 3, 2, 1)  # (N,3,W,H) → (N,H,W,3)
-        dep = f[_DEPTH_KEY[depth]][order][back].transpose(0, 2, 1)  # (N,W,H) → (N,H,W)
-    return {"rgb": np.ascontiguousarray(rgb), "depth": np.ascontiguousarray(dep, dtype=np.float32)}
+        out = {"rgb": np.ascontiguousarray(f["images"][order][back].transpose(0, 3, 2, 1))}  # (N,3,W,H) → (N,H,W,3)
+        for d in depths:  # (N,W,H) → (N,H,W)
+            out[d] = np.ascontiguousarray(f[_DEPTH_KEY[d]][order][back].transpose(0, 2, 1), dtype=np.float32)
+    return out
 
 
 def official_split(split: str) -> np.ndarray:
@@ -132,9 +138,8 @@ class NYULabeledSource:
         def read(missing: list[int]):
             for start in range(0, len(missing), self.chunk):
                 part = missing[start : start + self.chunk]
-                filled = read_labeled(self.path, file_index[part], "filled")
-                raw = read_labeled(self.path, file_index[part], "raw")["depth"]
+                frames = _read_frames(self.path, file_index[part], ("filled", "raw"))  # RGB read once
                 for k, i in enumerate(part):
-                    yield i, {"rgb": filled["rgb"][k], "raw": raw[k], "filled": filled["depth"][k]}
+                    yield i, {"rgb": frames["rgb"][k], "raw": frames["raw"][k], "filled": frames["filled"][k]}
 
         return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading", full)
