@@ -14,7 +14,7 @@ defaults:
 # Training-subset size: a value, not a group, so `subset=8` and `-m subset=8,32,128,795` work
 # (Hydra reads `subset=8` as an int, which a group option name cannot be).
 subset: 32                 # images drawn without replacement from the train split (the paper: 32; 795 = all of NYU's)
-subset_seed: 0
+subset_seed: 0             # which images; fixed apart from trainer.seed, so seeds vary the model, not the data
 
 data:                      # shared by every data source; each data/*.yaml adds its source and deltas
   input_size: [228, 304]   # RGB fed to the models (H, W)
@@ -28,7 +28,11 @@ data:                      # shared by every data source; each data/*.yaml adds 
     crop: none             # none | eigen (rows 20-459, cols 24-615) | bts ([45:471, 41:601]) of the 480x640 frame
     resolution: output     # output: the model's 55x74 grid | full: prediction upsampled to 480x640 (the field's)
     median_scaling: false  # scale each prediction by median(gt)/median(pred): relative-depth error (monodepth2)
-  test_limit: null         # evaluate on the first N test images only             # which images; fixed apart from trainer.seed, so seeds vary the model, not the data
+  test_limit: null         # evaluate on the first N test images only
+
+report:                    # after every -m sweep: <dir>/<experiment choice or sweep name>/README.md (python -m depthbench.report)
+  auto: true
+  dir: reports
 
 hydra:
   job:

@@ -160,7 +160,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
-    step, final = 0, {}
+    step, final, snapshot_inputs_logged = 0, {}, False
     model.train()
     with tqdm(total=steps_total, desc="train", disable=None, dynamic_ncols=True) as bar:  # closed on errors too
         for epoch in range(total_epochs):
@@ -210,6 +210,12 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                     k = len(evaluator.grid_gt)
                     fig = prediction_grid(test_set.rgb[:k], evaluator.grid_gt, pred[:k], title=f"epoch {done}")
                     tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
+                    # the arrays too, so the report redraws every run's snapshots on one shared depth scale
+                    if not snapshot_inputs_logged:
+                        tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.grid_gt,
+                                           "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
+                        snapshot_inputs_logged = True
+                    tracker.log_state({"pred": pred[:k].half(), "epoch": done}, f"predictions/epoch_{done:05d}.pt")
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
     return final

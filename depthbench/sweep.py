@@ -3,7 +3,8 @@
 Creating the store and the experiment here, in the launching process, is what keeps a fresh
 SQLite store from being migrated by several jobs at once. Each job finds the parent's id in
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
-when any child failed, in which case the process exits non-zero after listing the failures.
+when any child failed, the sweep's report is written (``report.auto``), and the process exits
+non-zero after listing the failures if there were any.
 """
 from __future__ import annotations
 
@@ -12,13 +13,14 @@ import logging
 import os
 import sys
 import time
+from pathlib import Path
 
 from hydra.experimental.callback import Callback
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
 from omegaconf import DictConfig
 
-from depthbench import tracking
+from depthbench import report, tracking
 
 __all__ = ["SweepCallback"]
 
@@ -56,6 +58,18 @@ class SweepCallback(Callback):
         client.set_terminated(self.parent_id, "KILLED" if interrupted else "FAILED")
         self.parent_id = None
 
+    def _report(self, config: DictConfig, parent_id: str, name: str) -> None:
+        """The sweep's report in ``<report.dir>/<experiment choice or sweep name>/``; a failure is logged, not raised:
+        the runs are safe in the store and ``python -m depthbench.report`` can be rerun."""
+        study = config.hydra.runtime.choices.get("experiment") or name
+        try:
+            path = report.build(self.uri, Path(config.report.dir) / study, config.tracking.experiment, parent_id)
+        except Exception as e:
+            log.error("the sweep's report failed (%s: %s); rebuild it with: python -m depthbench.report --tracking-uri "
+                      "%s --sweep %s", type(e).__name__, e, self.uri, parent_id)
+            return
+        print(f"report: {path}")
+
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:
             return
@@ -70,6 +84,8 @@ class SweepCallback(Callback):
         client.set_tag(parent_id, "n_children", str(len(runs)))
         client.set_terminated(parent_id, "FAILED" if failed else "FINISHED")
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
+        if config.report.auto:
+            self._report(config, parent_id, client.get_run(parent_id).info.run_name)
         if failed:
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)

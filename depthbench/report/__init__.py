@@ -1,0 +1,41 @@
+"""The report: the paper's tables and figures rebuilt from the MLflow store, beside the paper's numbers.
+
+``build(uri, ...)`` selects runs (``query``), computes tables (``tables``), paired-bootstrap comparisons
+(``stats``) and figures (``plots``) from DataFrames alone, and writes ``<out>/README.md``,
+``<out>/figures/*.png`` and ``<out>/runs.csv`` (``markdown``).
+"""
+from __future__ import annotations
+
+import logging
+import shlex
+import time
+from pathlib import Path
+
+from depthbench.report import markdown, plots, stats, tables
+from depthbench.report.query import select
+
+__all__ = ["build"]
+
+log = logging.getLogger(__name__)
+
+
+def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench", sweep: str | None = None,
+          filter_string: str = "", title: str | None = None, n_boot: int = 10_000) -> Path:
+    """Writes the report for the selected runs into ``out`` (default ``reports/<sweep or experiment>``);
+    returns the README's path."""
+    tic = time.perf_counter()
+    sel = select(uri, experiment, sweep, filter_string)
+    out = Path(out) if out else Path("reports") / (sel.sweep.get("name") or experiment)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    sel.runs.drop(columns=["phases"]).assign(phases=sel.runs["phases"].map(repr)).to_csv(out / "runs.csv")
+    runs = sel.runs
+    command = " ".join(["python -m depthbench.report", f"--tracking-uri {uri}", f"--experiment {experiment}",
+                        *([f"--sweep {sel.sweep['run_id']}"] if sweep else []),
+                        *([f"--filter {shlex.quote(filter_string)}"] if filter_string else []), f"--out {out}"])
+    figures = plots.draw_all(runs, sel.curves, sel.snapshots, out / "figures")
+    markdown.render(sel, tables.table1(runs), tables.table2(runs, "norm"), tables.table2(runs, "m"),
+                    tables.model_comparison(runs, sel.curves),
+                    stats.comparisons(runs, sel.per_image, n_boot=n_boot), tables.incomplete(runs, sel.curves),
+                    figures, out, command, title or f"Report: {sel.sweep.get('name') or experiment}")
+    log.info("report of %d runs in %.1f s: %s", len(runs), time.perf_counter() - tic, out / "README.md")
+    return out / "README.md"

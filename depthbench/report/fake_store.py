@@ -1,0 +1,98 @@
+"""Runs with known numbers, written through the real ``RunTracker`` but without training.
+
+The report's tests check its tables against these numbers, and ``python -m depthbench.report.bench``
+times a report over hundreds of them. Every value a run logs derives from its ``abs_rel`` and ``rmse``
+(normalised units): per-image rows are centred on them, so the logged means equal them exactly.
+"""
+from __future__ import annotations
+
+import time
+import zlib
+
+import numpy as np
+import pandas as pd
+import torch
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+
+from depthbench import tracking
+from depthbench.metrics import METRICS
+
+__all__ = ["fake_sweep", "fake_run"]
+
+PROTOCOL = {"eval.gt": "filled", "eval.crop": "none", "eval.resolution": "output", "eval.median_scaling": "false"}
+METRES_PER_UNIT = 4.0  # a fake per-image depth scale
+PHASES = [{"start": 0, "end": 5, "lr": 1e-3, "batch_size": 4}, {"start": 5, "end": 10, "lr": 1e-4, "batch_size": 8}]
+
+
+def fake_sweep(uri: str, experiment: str = "depthbench", command: str = "python -m depthbench -m fake") -> str:
+    """A sweep's parent run, as the sweep callback makes it; returns its id."""
+    client = MlflowClient(uri)
+    exp_id = tracking.ensure_experiment(uri, experiment)
+    name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}-{np.random.default_rng().integers(1 << 30)}"
+    tags = {MLFLOW_RUN_NAME: name, "sweep": "true", "command": command}
+    run_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+    client.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+def _metrics(abs_rel: float, rmse: float, unit: str = "norm") -> dict[str, float]:
+    """All nine metrics from the two the tests set; in metres only the scale-bearing ones change."""
+    k = METRES_PER_UNIT if unit == "m" else 1.0
+    return {"abs_rel": abs_rel, "sq_rel": abs_rel * rmse * k, "rmse": rmse * k, "rmse_log": 1.5 * abs_rel,
+            "log10": 0.4 * abs_rel, "delta1": 1 - 2 * abs_rel, "delta2": 1 - abs_rel, "delta3": 1 - abs_rel / 2,
+            "silog": 100 * abs_rel}
+
+
+def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", loss: str = "rmse", seed: int = 0,
+             subset: int = 32, abs_rel: float = 0.2, rmse: float = 0.15, n_test: int = 16, parent: str | None = None,
+             outcome: str = "FINISHED", data_source: str = "synthetic", backbone_weights: str | None = None,
+             snapshots: bool = True) -> str:
+    """One run as ``runner.run`` logs it; ``outcome`` FINISHED, FAILED (an error mid-training) or RUNNING
+    (never closed, like a run whose process was killed). Returns its id."""
+    epochs = PHASES[-1]["end"]
+    name = f"{model}-{loss}-fake-n{subset}-seed{seed}"
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    tags = {"data_source": data_source, "n_test": str(n_test), **PROTOCOL,
+            "backbone_weights": backbone_weights or ("none" if model == "pure" else "random")}
+    if parent:
+        tags[MLFLOW_PARENT_RUN_ID] = parent
+    tracker = tracking.RunTracker(uri, experiment, name, tags)
+    tracker.__enter__()
+    try:
+        tracker.log_params({"model": model, "loss": loss, "schedule": "fake", "subset": subset, "data": data_source,
+                            "trainer.seed": seed, "trainer.precision": "fp32", "schedule.phases": PHASES,
+                            "data.depth_norm": "per_image_max",
+                            "n_parameters": 711_697 if model == "pure" else 3_717_425})
+        step = 0
+        for epoch in range(1, epochs + 1):
+            step += 8
+            tracker.log_metrics({"train/epoch_loss": rmse + 0.5 * np.exp(-epoch / 3), "train/loss": rmse}, step)
+            if outcome == "FAILED" and epoch == epochs // 2:
+                raise RuntimeError("fake failure half way")
+            if epoch % 5 == 0:
+                final = {"test/epoch": epoch}
+                scale = 1 + (epochs - epoch) / epochs  # worse earlier in training
+                for unit in ("norm", "m"):
+                    final.update({f"test_{unit}/{m}": v * scale for m, v in _metrics(abs_rel, rmse, unit).items()})
+                tracker.log_metrics(final, step)
+                if snapshots:
+                    tracker.log_state({"pred": torch.rand(2, 1, 6, 8).half(), "epoch": epoch},
+                                      f"predictions/epoch_{epoch:05d}.pt")
+        if outcome == "RUNNING":
+            tracker.flush()
+            return tracker.run_id
+        noise = {m: rng.normal(0, 0.02, n_test) for m in METRICS}
+        table = {"index": np.arange(n_test)}
+        for unit in ("norm", "m"):
+            for m, v in _metrics(abs_rel, rmse, unit).items():
+                table[f"{m}_{unit}"] = v + noise[m] - noise[m].mean()
+        tracker.log_text(pd.DataFrame(table).to_csv(index=False), f"metrics/per_image_epoch_{epochs:05d}.csv")
+        if snapshots:
+            tracker.log_state({"rgb": torch.randint(0, 255, (2, 3, 12, 16), dtype=torch.uint8),
+                               "gt": torch.rand(2, 1, 6, 8) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
+    except Exception as e:
+        tracker.__exit__(type(e), e, e.__traceback__)
+        return tracker.run_id
+    tracker.__exit__(None, None, None)
+    return tracker.run_id

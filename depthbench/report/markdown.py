@@ -1,0 +1,132 @@
+"""The report's README.md, assembled from the tables, comparisons and figures (formatting only)."""
+from __future__ import annotations
+
+import datetime as dt
+import math
+from pathlib import Path
+
+import pandas as pd
+
+from depthbench.report.query import Selection
+from depthbench.report.tables import ORDER
+
+__all__ = ["render"]
+
+NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "rmse_log": "RMSE log", "log10": "log10",
+         "delta1": "δ1", "delta2": "δ2", "delta3": "δ3", "silog": "SILog"}
+
+
+def _num(v, digits: int = 4) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _values(series: pd.Series) -> str:
+    vals = sorted({str(v) for v in series.dropna()})
+    return ", ".join(f"`{v}`" for v in vals) if vals else "–"
+
+
+def _provenance(sel: Selection, command: str) -> tuple[str, list[str]]:
+    r = sel.runs
+    eval_cols = sorted(c for c in r.columns if c.startswith("eval."))
+    protocol = "; ".join(f"{c[5:]}: {_values(r[c])}" for c in eval_cols) or "not logged"
+    commits = sorted({f"{c[:10]}{' (dirty)' if d == 'true' else ''}" for c, d in zip(r["commit"].fillna("unknown"),
+                                                                                    r["git_dirty"])})
+    commands = ["sweep command", f"`{sel.sweep['command']}`"] if "command" in sel.sweep else [
+        "run commands", _values(r["command"])]
+    rows = [["generated", dt.datetime.now().strftime("%Y-%m-%d %H:%M")], ["git commit", ", ".join(commits)],
+            ["tracking URI", f"`{sel.uri}`"], ["selection", sel.description], commands,
+            ["data source", _values(r["data_source"])], ["evaluation protocol", protocol],
+            ["ImageNet stems", _values(r["backbone_weights"])], ["rebuild this report", f"`{command}`"]]
+    banners = []
+    transfer = r[r["model"] == "transfer"]
+    random_stems = transfer[transfer["backbone_weights"] != "imagenet"]
+    if len(random_stems):
+        banners.append(f"**{len(random_stems)} of {len(transfer)} Model 2 runs used random stems, not ImageNet** "
+                       f"(`backbone_weights` = {_values(random_stems['backbone_weights'])}): they test the "
+                       f"architecture, not transfer learning. See `model.net.pretrained`.")
+    synthetic = r[r["data_source"] != "nyu"]
+    if len(synthetic):
+        banners.append(f"**{len(synthetic)} of {len(r)} runs used {_values(synthetic['data_source'])} data, not NYU "
+                       f"Depth v2**: their numbers say nothing about the paper's. Use `data=nyu`.")
+    return _table(["", ""], rows), banners
+
+
+def _table1(t1: pd.DataFrame) -> str:
+    def known(v) -> bool:
+        return v is not None and v == v  # neither None nor NaN
+
+    rows = [[f"`{r.schedule}`", r.phase, f"{int(r.start)}–{int(r.end)}" if known(r.start) else "–",
+             f"{r.lr:g}" if known(r.lr) else "–", int(r.batch_size) if known(r.batch_size) else "–", r.runs,
+             r.paper_epochs or "–", f"{r.paper_lr:g}" if known(r.paper_lr) else "–",
+             int(r.paper_batch_size) if known(r.paper_batch_size) else "–"] for r in t1.itertuples()]
+    return _table(["schedule", "phase", "epochs", "LR", "batch", "runs", "paper epochs", "paper LR", "paper batch"],
+                  rows)
+
+
+def _table2(t2: pd.DataFrame, paper_columns: bool) -> str:
+    def cell(row, m):
+        mean, std = row[f"{m}_mean"], row[f"{m}_std"]
+        return _num(mean) + ("" if math.isnan(std) else f" ± {_num(std)}")
+
+    header = ["configuration", "n", *(NAMES[m] for m in ORDER)]
+    if paper_columns:
+        header += ["paper Abs Rel", "Δ Abs Rel", "paper RMSE", "Δ RMSE"]
+    rows = []
+    for _, row in t2.iterrows():
+        cells = [row["group"], row["n"], *(cell(row, m) for m in ORDER)]
+        if paper_columns:
+            cells += [_num(row["paper_abs_rel"]), _num(row["diff_abs_rel"]), _num(row["paper_rmse"]),
+                      _num(row["diff_rmse"])]
+        rows.append(cells)
+    return _table(header, rows)
+
+
+def _models(mc: pd.DataFrame) -> str:
+    rows = [[r.group, r.n, f"{int(r.parameters):,}" if r.parameters == r.parameters else "–",
+             f"{int(r.paper_parameters):,}" if r.paper_parameters == r.paper_parameters else "–",
+             _num(r.abs_rel), _num(r.rmse), _num(r.final_loss, 5), _num(r.loss_threshold, 5),
+             _num(r.epochs_to_threshold, 1), f"{r.wall_s / 60:.1f}"] for r in mc.itertuples()]
+    return _table(["configuration", "n", "parameters", "paper parameters", "Abs Rel", "RMSE", "final train loss",
+                   "loss threshold", "epochs to threshold", "wall min"], rows)
+
+
+def render(sel: Selection, t1, t2_norm, t2_m, mc, comparisons, incomplete, figures: list[Path], out: Path,
+           command: str, title: str) -> str:
+    provenance, banners = _provenance(sel, command)
+    n_done = len(sel.runs) - len(incomplete)
+    parts = [f"# {title}", "", provenance, ""]
+    parts += [f"> ⚠ {b}" + "\n" for b in banners]
+    parts += ["## Runs", "", f"{len(sel.runs)} runs selected: {n_done} complete, {len(incomplete)} failed or "
+              f"unfinished (listed at the end). Every number below is a logged metric or param of these runs; "
+              f"`runs.csv` holds them, one row per run.", ""]
+    parts += ["## Table 1 — the schedules trained", "", _table1(t1) if len(t1) else "No schedule logged.", ""]
+    parts += ["## Table 2 — final test metrics (normalised depth units, as the paper reports)", "",
+              "Mean ± std over seeds (n runs). The paper's Table 2 gives Model 2 only; Δ = ours − paper.", ""]
+    parts += [_table2(t2_norm, True) if len(t2_norm) else "No complete run.", ""]
+    parts += ["### The same in metres", "", _table2(t2_m, False) if len(t2_m) else "No complete run.", ""]
+    parts += ["## Model 1 vs Model 2", "",
+              "Epochs to threshold: the first epoch whose mean training loss is at or below the threshold, "
+              "1.1 × the highest final training loss among the configurations with that loss (averaged over seeds).",
+              "", _models(mc) if len(mc) else "No complete run.", ""]
+    parts += ["## How sure each comparison is", "",
+              "Paired bootstrap over test images (10,000 resamples) of the per-image metric from each run's last "
+              "evaluation, averaged over seeds; 95 % interval. It covers which test images were drawn, not seed "
+              "spread (see the std in Table 2).", ""]
+    parts += [f"- {s}" for s in comparisons["sentence"]] if len(comparisons) else [
+        "No pair of configurations differing in one factor with per-image metrics."]
+    parts += ["", "## Figures", ""]
+    parts += [f"![{p.stem}](figures/{p.name})\n" for p in figures] or ["No figure: no curve or snapshot was logged."]
+    parts += ["", "## Failed or unfinished runs", ""]
+    parts += [_table(["run", "id", "status", "last epoch", "reason"],
+                     [[r.name, f"`{r.run_id}`", r.status, _num(r.last_epoch, 0), str(r.reason).replace("\n", " ")[:300]]
+                      for r in incomplete.itertuples()]) if len(incomplete) else "None."]
+    text = "\n".join(parts) + "\n"
+    (out / "README.md").write_text(text)
+    return text
+

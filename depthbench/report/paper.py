@@ -1,0 +1,17 @@
+"""What the paper reports (../shared/SPEC.md §1–2): the numbers the report sets beside the runs'.
+
+Its Table 2 is Model 2 only, in normalised depth units (each map divided by its own maximum),
+on a test set it does not name.
+"""
+TABLE1 = [  # epochs [start, end), learning rate, batch size
+    {"start": 0, "end": 250, "lr": 1e-3, "batch_size": 4},
+    {"start": 250, "end": 750, "lr": 1e-3, "batch_size": 16},
+    {"start": 750, "end": 1750, "lr": 1e-4, "batch_size": 32},
+]
+TABLE2 = {  # (model, loss) -> metric -> value
+    ("transfer", "rmse"): {"abs_rel": 0.1594, "rmse": 0.1158},
+    ("transfer", "rmsle"): {"abs_rel": 0.1598, "rmse": 0.1156},
+}
+PARAMETERS = {"pure": 711_682, "transfer": 3_725_717}  # as Keras prints them (BatchNorm statistics included)
+MODEL_NAMES = {"pure": "Model 1 (pure CNN)", "transfer": "Model 2 (transfer)"}
+LOSS_NAMES = {"rmse": "RMSE", "rmsle": "RMSLE", "silog": "SILog"}

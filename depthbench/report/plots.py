@@ -1,0 +1,171 @@
+"""The report's figures, as pure functions of the ``Selection`` DataFrames. Each returns the files it wrote.
+
+One seaborn style, one colour per configuration across every figure, and one depth colour map whose
+range per test image is that image's ground truth, the same in every qualitative figure.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import seaborn as sns
+
+from depthbench.figures import DEPTH_CMAP
+from depthbench.report import paper
+from depthbench.report.tables import complete, epoch_curve, labelled
+
+__all__ = ["draw_all"]
+
+DPI = 110
+
+
+def _palette(groups) -> dict[str, tuple]:
+    groups = sorted(set(groups))
+    return dict(zip(groups, sns.color_palette("tab10" if len(groups) <= 10 else "husl", len(groups))))
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _lines(data: pd.DataFrame, hue: str, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
+    """Mean over seeds with a ±1 std band, one colour per configuration."""
+    order = [g for g in palette if g in set(data[hue])]
+    sns.lineplot(data=data, x="epoch", y="value", hue=hue, hue_order=order, palette=palette, errorbar="sd", ax=ax,
+                 legend=legend)
+    ax.set(xlabel="epoch", ylabel=ylabel)
+    if legend:
+        ax.legend(title="configuration")
+    if logy:
+        ax.set_yscale("log")
+
+
+def _with_runs(curve: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+    return curve.merge(runs[["group", "model", "loss"]], left_on="run_id", right_index=True)
+
+
+def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) -> list[Path]:
+    """Fig 7 (training error, Model 1 vs Model 2) and Figs 15–17 (Model 2's loss curves per loss, then together)."""
+    loss = _with_runs(epoch_curve(curves, "train/epoch_loss"), runs)
+    written = []
+    if loss.empty:
+        return written
+    models, losses = sorted(loss["model"].unique()), sorted(loss["loss"].unique())
+    if len(models) > 1:
+        first = "rmse" if "rmse" in losses else losses[0]  # §7.1 compares the models with RMSE loss
+        fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+        _lines(loss[loss["loss"] == first], "group", palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
+               logy=True)
+        ax.set_title("Fig 7 — training error, Model 1 vs Model 2")
+        written.append(_save(fig, out / "fig7_training_error.png"))
+    model = "transfer" if "transfer" in models else models[0]  # §7.2 compares the losses on Model 2
+    mine = loss[loss["model"] == model]
+    for number, name in ((15, "rmse"), (16, "rmsle")):
+        part = mine[mine["loss"] == name]
+        if not part.empty:
+            fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+            _lines(part, "group", palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
+            ax.set_title(f"Fig {number} — {paper.MODEL_NAMES.get(model, model)}, {paper.LOSS_NAMES[name]} loss")
+            written.append(_save(fig, out / f"fig{number}_{name}_loss.png"))
+    if mine["loss"].nunique() > 1:
+        fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
+        _lines(mine, "group", palette, ax, "training loss (each in its own units)", logy=True)
+        ax.set_title(f"Fig 17 — {paper.MODEL_NAMES.get(model, model)}, the losses together")
+        written.append(_save(fig, out / "fig17_losses.png"))
+    return written
+
+
+def eval_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) -> list[Path]:
+    """Test Abs Rel and RMSE (normalised units and metres) over training."""
+    panels = [("test_norm/abs_rel", "Abs Rel"), ("test_norm/rmse", "RMSE (normalised)"),
+              ("test_m/abs_rel", "Abs Rel (metres)"), ("test_m/rmse", "RMSE (m)")]
+    data = [(_with_runs(epoch_curve(curves, key), runs), label) for key, label in panels]
+    if all(d.empty for d, _ in data):
+        return []
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    for i, (ax, (d, label)) in enumerate(zip(axes.flat, data)):
+        if not d.empty:
+            _lines(d, "group", palette, ax, label, legend=i == 0)
+        ax.set_title(f"test {label}")
+    return [_save(fig, out / "eval_curves.png")]
+
+
+def subset_size(runs: pd.DataFrame, palette, out: Path) -> list[Path]:
+    """Final test metrics against the training-subset size, when the selection spans several."""
+    done = runs[complete(runs)]
+    if done["subset"].nunique() < 2:
+        return []
+    done = done.assign(config=done["model"] + " · " + done["loss"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    for ax, (m, label) in zip(axes, (("abs_rel", "Abs Rel"), ("rmse", "RMSE"))):
+        sns.lineplot(data=done, x="subset", y=f"metric.test_norm/{m}", hue="config", marker="o", errorbar="sd", ax=ax)
+        ax.set(xscale="log", xlabel="training images", ylabel=f"test {label} (normalised)")
+    return [_save(fig, out / "subset_size.png")]
+
+
+def _depth_row(axes, rgb, gt, preds: list[np.ndarray], titles: list[str] | None):
+    valid = gt > 0
+    vmin, vmax = (float(gt[valid].min()), float(gt[valid].max())) if valid.any() else (0.0, 1.0)
+    axes[0].imshow(rgb.transpose(1, 2, 0))
+    im = axes[1].imshow(np.where(valid, gt, np.nan), cmap=DEPTH_CMAP, vmin=vmin, vmax=vmax)
+    for ax, p in zip(axes[2:], preds):
+        ax.imshow(p, cmap=DEPTH_CMAP, vmin=vmin, vmax=vmax)
+    for c, ax in enumerate(axes):
+        ax.set_axis_off()
+        if titles:
+            ax.set_title(titles[c], fontsize=9)
+    return im
+
+
+def _grid(rgb, gt, columns: list[tuple[str, np.ndarray]], title: str, path: Path) -> Path:
+    k, width = len(rgb), 2 + len(columns)
+    fig, axes = plt.subplots(k, width, figsize=(2.1 * width + 0.6, 1.7 * k + 0.5), squeeze=False,
+                             constrained_layout=True)
+    names = ["RGB", "ground truth", *(name for name, _ in columns)]
+    for r in range(k):
+        im = _depth_row(axes[r], rgb[r], gt[r, 0], [pred[r, 0] for _, pred in columns], names if r == 0 else None)
+        fig.colorbar(im, ax=axes[r, -1], shrink=0.9)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
+    """Per configuration, its lowest-seed run's predictions at each snapshot epoch (Figs 3–6, 8–14);
+    then every configuration side by side at its last snapshot."""
+    done = runs[complete(runs) & runs.index.isin(list(snapshots))].sort_values("seed")
+    first = done.groupby("group", sort=True).head(1)
+    written, finals, inputs = [], [], None
+    for run_id, r in first.iterrows():
+        snaps = snapshots[run_id]
+        if "inputs" not in snaps:
+            continue
+        inputs = inputs or snaps["inputs"]
+        if not np.array_equal(np.asarray(snaps["inputs"]["index"]), np.asarray(inputs["index"])):
+            continue  # another test set: not comparable image by image
+        epochs = sorted(e for e in snaps if e != "inputs")
+        rgb, gt = snaps["inputs"]["rgb"].numpy(), snaps["inputs"]["gt"].numpy()
+        columns = [(f"epoch {e}", snaps[e].numpy()) for e in epochs]
+        slug = r["group"].replace(" · ", "_").replace("/", "-")
+        written.append(_grid(rgb, gt, columns, f"{r['group']} (seed {r['seed']}) over training",
+                             out / f"qualitative_{slug}.png"))
+        finals.append((f"{r['group']}\nepoch {epochs[-1]}", snaps[epochs[-1]].numpy()))
+    if len(finals) > 1:
+        written.append(_grid(inputs["rgb"].numpy(), inputs["gt"].numpy(), finals, "every configuration, last snapshot",
+                             out / "qualitative_all.png"))
+    return written
+
+
+def draw_all(runs: pd.DataFrame, curves: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    sns.set_theme(style="whitegrid", context="notebook")
+    runs = labelled(runs)
+    palette = _palette(runs["group"])
+    return [*training_curves(runs, curves, palette, out), *eval_curves(runs, curves, palette, out),
+            *subset_size(runs, palette, out), *qualitative(runs, snapshots, out)]

@@ -1,0 +1,184 @@
+"""The report's only contact with MLflow: select runs, read them into DataFrames.
+
+Everything downstream (tables, statistics, figures, markdown) is a pure function of the
+``Selection`` built here, so a report can be rebuilt from any store, SQLite file or server.
+"""
+from __future__ import annotations
+
+import ast
+import io
+import logging
+import os
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+import torch
+from mlflow.exceptions import MlflowException
+from mlflow.tracking import MlflowClient
+
+from depthbench.errors import DepthbenchError
+
+__all__ = ["Selection", "select", "CURVE_KEYS"]
+
+log = logging.getLogger(__name__)
+# the histories the figures and the threshold table need (finals come from the runs themselves)
+CURVE_KEYS = ("train/epoch_loss", "test/epoch", "test_norm/abs_rel", "test_norm/rmse", "test_m/abs_rel", "test_m/rmse")
+PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "subset", "data": "data",
+          "seed": "trainer.seed", "precision": "trainer.precision", "phases": "schedule.phases",
+          "n_parameters": "n_parameters", "depth_norm": "data.depth_norm"}
+TAGS = {"backbone_weights": "backbone_weights", "data_source": "data_source", "error": "error",
+        "command": "command", "commit": "mlflow.source.git.commit", "git_dirty": "git_dirty",
+        "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test"}
+
+
+@dataclass
+class Selection:
+    """What the report is built from: one row per run, metric curves, per-image metrics and snapshots."""
+
+    uri: str
+    experiment: str
+    description: str  # how the runs were selected, for the header
+    runs: pd.DataFrame  # index run_id; PARAMS, TAGS, eval.* tags, status, times, final metrics (metric.<key>)
+    curves: pd.DataFrame  # run_id, key, step, value
+    per_image: pd.DataFrame  # run_id, epoch, index, <metric>_m, <metric>_norm (each run's last evaluation)
+    snapshots: dict[str, dict] = field(default_factory=dict)  # run_id -> {"inputs": {...}, epoch: pred}
+    sweep: dict[str, str] = field(default_factory=dict)  # the parent run's tags when a sweep was selected
+
+
+def _client(uri: str) -> MlflowClient:
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per file read otherwise
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")  # a down server fails in seconds, not minutes
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        # MLflow would silently create an empty store here
+        raise DepthbenchError(f"no MLflow store at {uri}: run the report from the directory the sweep ran in, or "
+                              f"pass --tracking-uri sqlite:////abs/path/mlflow.db (or http://host:port for a server).")
+    return MlflowClient(uri)
+
+
+def _experiment(client: MlflowClient, uri: str, name: str):
+    try:
+        exp = client.get_experiment_by_name(name)
+    except Exception as e:  # MlflowException, or requests' connection errors for a server
+        first = str(e).splitlines()[0][:300] if str(e) else type(e).__name__
+        raise DepthbenchError(f"cannot reach the MLflow store at {uri} ({first}): check --tracking-uri, start the "
+                              f"server (mlflow server …), or make the file readable.") from None
+    if exp is None:
+        names = ", ".join(e.name for e in client.search_experiments()) or "none"
+        raise DepthbenchError(f"no experiment {name!r} in {uri} (it has: {names}): pass --experiment NAME.")
+    return exp
+
+
+def _sweep_parent(client: MlflowClient, exp_id: str, sweep: str):
+    """A sweep by parent run id, by run name (sweep-YYYYmmdd-HHMMSS), or ``latest``."""
+    if sweep == "latest":
+        parents = client.search_runs([exp_id], "tags.sweep = 'true'", order_by=["attributes.start_time DESC"],
+                                     max_results=1)
+    else:
+        parents = client.search_runs([exp_id], f"tags.sweep = 'true' AND attributes.run_name = '{sweep}'")
+        parents = parents or [r for r in client.search_runs([exp_id], "tags.sweep = 'true'")
+                              if r.info.run_id == sweep]
+    if not parents:
+        raise DepthbenchError(f"no sweep {sweep!r} in this experiment: pass a sweep's parent run id or name "
+                              f"(mlflow ui lists them as sweep-…), or --sweep latest.")
+    return parents[0]
+
+
+def _row(run) -> dict:
+    p, t = run.data.params, run.data.tags
+    row = {"run_id": run.info.run_id, "name": run.info.run_name, "status": run.info.status,
+           "start": pd.to_datetime(run.info.start_time, unit="ms"),
+           "end": pd.to_datetime(run.info.end_time, unit="ms") if run.info.end_time else pd.NaT}
+    row["wall_s"] = (run.info.end_time - run.info.start_time) / 1000 if run.info.end_time else float("nan")
+    row.update({k: p.get(v) for k, v in PARAMS.items()})
+    row.update({k: t.get(v) for k, v in TAGS.items()})
+    row.update({k: v for k, v in t.items() if k.startswith("eval.")})
+    row.update({f"metric.{k}": v for k, v in run.data.metrics.items()})
+    return row
+
+
+def _runs_frame(runs) -> pd.DataFrame:
+    df = pd.DataFrame([_row(r) for r in runs]).set_index("run_id")
+    for col in ("subset", "seed", "n_parameters", "n_train", "n_test"):
+        df[col] = pd.to_numeric(df[col], errors="coerce")
+    df["phases"] = [ast.literal_eval(v) if isinstance(v, str) else None for v in df["phases"]]
+    return df
+
+
+def _curves(client: MlflowClient, run_ids: list[str], workers: int) -> pd.DataFrame:
+    def history(job):
+        run_id, key = job
+        return [(run_id, key, m.step, m.value) for m in client.get_metric_history(run_id, key)]
+
+    jobs = [(r, k) for r in run_ids for k in CURVE_KEYS]
+    with ThreadPoolExecutor(workers) as pool:
+        rows = [row for rows in pool.map(history, jobs) for row in rows]
+    return pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+
+
+def _artifacts(client: MlflowClient, run_id: str, folder: str) -> list[str]:
+    try:
+        return sorted(a.path for a in client.list_artifacts(run_id, folder))
+    except Exception as e:  # a lost artifact store must not hide the run: it is reported as incomplete
+        log.warning("cannot list %s of run %s: %s", folder, run_id, e)
+        return []
+
+
+def _read_run_files(client: MlflowClient, run_id: str, tmp: str) -> tuple[pd.DataFrame | None, dict]:
+    """The last per-image CSV, and the snapshot arrays (inputs + one prediction per snapshot epoch)."""
+    csvs = [p for p in _artifacts(client, run_id, "metrics") if p.endswith(".csv")]
+    table = None
+    if csvs:
+        local = client.download_artifacts(run_id, csvs[-1], tmp)
+        table = pd.read_csv(local)
+        table.insert(0, "epoch", int(Path(csvs[-1]).stem.rsplit("_", 1)[-1]))
+        table.insert(0, "run_id", run_id)
+    snaps: dict = {}
+    for path in (p for p in _artifacts(client, run_id, "predictions") if p.endswith(".pt")):
+        with open(client.download_artifacts(run_id, path, tmp), "rb") as f:
+            data = torch.load(io.BytesIO(f.read()), weights_only=True)
+        if path.endswith("inputs.pt"):
+            snaps["inputs"] = data
+        else:
+            snaps[int(data["epoch"])] = data["pred"].float()
+    return table, snaps
+
+
+def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, filter_string: str = "",
+           workers: int = 8) -> Selection:
+    """Runs of ``experiment`` (sweep parents excluded), optionally one sweep's children and an MLflow filter."""
+    client = _client(uri)
+    exp = _experiment(client, uri, experiment)
+    filters, described, sweep_tags = [], [f"experiment `{experiment}`"], {}
+    if sweep:
+        parent = _sweep_parent(client, exp.experiment_id, sweep)
+        filters.append(f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+        described.append(f"sweep `{parent.info.run_name}` ({parent.info.run_id})")
+        sweep_tags = {**parent.data.tags, "status": parent.info.status, "run_id": parent.info.run_id,
+                      "name": parent.info.run_name}
+    if filter_string:
+        filters.append(filter_string)
+        described.append(f"filter `{filter_string}`")
+    try:
+        runs = client.search_runs([exp.experiment_id], " AND ".join(filters), max_results=50000,
+                                  order_by=["attributes.start_time ASC"])
+    except MlflowException as e:
+        raise DepthbenchError(f"MLflow rejected the selection ({str(e).splitlines()[0][:300]}): a filter reads like "
+                              f"\"params.model = 'transfer' AND tags.data_source = 'nyu'\".") from None
+    runs = [r for r in runs if r.data.tags.get("sweep") != "true"]
+    if not runs:
+        raise DepthbenchError(f"no runs match {', '.join(described)} in {uri}: check the experiment, sweep and "
+                              f"filter (mlflow ui --backend-store-uri {uri} lists what is there).")
+    frame = _runs_frame(runs)
+    ids = list(frame.index)
+    curves = _curves(client, ids, workers)
+    with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(workers) as pool:
+        files = list(pool.map(lambda r: _read_run_files(client, r, tempfile.mkdtemp(dir=tmp)), ids))
+    tables = [t for t, _ in files if t is not None]
+    per_image = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=["run_id", "epoch", "index"])
+    snapshots = {r: s for r, (_, s) in zip(ids, files) if s}
+    return Selection(uri, experiment, ", ".join(described), frame, curves, per_image, snapshots, sweep_tags)

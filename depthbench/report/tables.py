@@ -1,0 +1,127 @@
+"""The report's tables, as pure functions of the ``Selection`` DataFrames (numbers only; markdown formats them)."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from depthbench.metrics import METRICS
+from depthbench.report import paper
+
+__all__ = ["FACTORS", "ORDER", "complete", "factors", "labelled", "epoch_curve", "table1", "table2",
+           "model_comparison", "incomplete"]
+
+FACTORS = ("model", "loss", "schedule", "subset", "data", "precision", "depth_norm")  # what a study varies
+ORDER = ("abs_rel", "rmse", *(m for m in METRICS if m not in ("abs_rel", "rmse")))  # Table 2's column order
+
+
+def complete(runs: pd.DataFrame) -> pd.Series:
+    """A run counts when it FINISHED and logged its final test metrics."""
+    has = runs["metric.test_norm/abs_rel"].notna() if "metric.test_norm/abs_rel" in runs else False
+    return (runs["status"] == "FINISHED") & has
+
+
+def factors(runs: pd.DataFrame) -> list[str]:
+    """Model and loss, plus every other factor that takes more than one value in the selection."""
+    return [f for f in FACTORS if f in ("model", "loss") or runs[f].nunique(dropna=False) > 1]
+
+
+def labelled(runs: pd.DataFrame) -> pd.DataFrame:
+    """``runs`` with a ``group`` column naming its configuration without the seed, e.g. ``transfer · rmsle``."""
+    keys = factors(runs)
+    out = runs.copy()
+    out["group"] = [" · ".join(f"n{v}" if k == "subset" else str(v) for k, v in zip(keys, row))
+                    for row in runs[keys].itertuples(index=False)]
+    return out
+
+
+def epoch_curve(curves: pd.DataFrame, key: str) -> pd.DataFrame:
+    """One metric's history per run against the epoch it was logged at: run_id, epoch, value.
+
+    ``train/epoch_loss`` comes once per epoch, in order; test metrics share their step with ``test/epoch``.
+    """
+    c = curves[curves["key"] == key].sort_values(["run_id", "step"])
+    if key.startswith("train/epoch"):
+        return c.assign(epoch=c.groupby("run_id").cumcount() + 1)[["run_id", "epoch", "value"]]
+    epochs = curves[curves["key"] == "test/epoch"][["run_id", "step", "value"]].rename(columns={"value": "epoch"})
+    return c.merge(epochs, on=["run_id", "step"])[["run_id", "epoch", "value"]].astype({"epoch": int})
+
+
+def table1(runs: pd.DataFrame) -> pd.DataFrame:
+    """The schedule phases the runs trained with: schedule, start, end, lr, batch_size, runs, paper's row."""
+    rows = []
+    for (name, _), group in runs.groupby(["schedule", runs["phases"].map(repr)], dropna=False):
+        phases = group["phases"].iloc[0] or []
+        for i in range(max(len(phases), len(paper.TABLE1))):  # the paper's rows beside ours, even unmatched
+            ph = phases[i] if i < len(phases) else {}
+            ref = paper.TABLE1[i] if i < len(paper.TABLE1) else {}
+            rows.append({"schedule": name, "phase": i + 1, "start": ph.get("start"), "end": ph.get("end"),
+                         "lr": ph.get("lr"), "batch_size": ph.get("batch_size"), "runs": len(group),
+                         "paper_epochs": f"{ref['start']}–{ref['end']}" if ref else "",
+                         "paper_lr": ref.get("lr"), "paper_batch_size": ref.get("batch_size")})
+    return pd.DataFrame(rows)
+
+
+def table2(runs: pd.DataFrame, unit: str = "norm") -> pd.DataFrame:
+    """Final test metrics per configuration: ``<metric>_mean``, ``<metric>_std`` (over seeds), ``n``; with
+    ``unit="norm"`` also the paper's Abs Rel and RMSE and our mean minus the paper's."""
+    done = labelled(runs[complete(runs)])
+    keys = factors(done)
+    rows = []
+    for values, g in done.groupby(keys, sort=True, dropna=False):
+        row = dict(zip(keys, values), group=g["group"].iloc[0], n=len(g), seeds=" ".join(map(str, sorted(g["seed"]))))
+        for m in ORDER:
+            v = g[f"metric.test_{unit}/{m}"].astype(float)
+            row[f"{m}_mean"], row[f"{m}_std"] = v.mean(), v.std(ddof=1) if len(v) > 1 else np.nan
+        if unit == "norm":
+            ref = paper.TABLE2.get((row["model"], row["loss"]), {})
+            for m in ("abs_rel", "rmse"):
+                row[f"paper_{m}"] = ref.get(m, np.nan)
+                row[f"diff_{m}"] = row[f"{m}_mean"] - row[f"paper_{m}"]
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _epochs_to(curve: pd.DataFrame, threshold: float) -> float:
+    hit = curve[curve["value"] <= threshold]
+    return float(hit["epoch"].min()) if len(hit) else np.nan
+
+
+def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1.1) -> pd.DataFrame:
+    """Model 1 vs Model 2 per loss: parameters, final metrics, epochs to a training-loss threshold, wall time.
+
+    The threshold is per loss (their scales differ): ``margin`` × the highest final epoch loss among the
+    configurations trained with it, so every model reaches it and the fastest one shows.
+    """
+    done = labelled(runs[complete(runs)])
+    loss_curve = epoch_curve(curves, "train/epoch_loss")
+    finals = loss_curve.sort_values("epoch").groupby("run_id")["value"].last()
+    done = done.assign(final_loss=finals.reindex(done.index).values)
+    rows = []
+    for loss, by_loss in done.groupby("loss"):
+        threshold = margin * by_loss.groupby("group")["final_loss"].mean().max()
+        for group, g in by_loss.groupby("group"):
+            epochs = [_epochs_to(loss_curve[loss_curve["run_id"] == r], threshold) for r in g.index]
+            rows.append({"group": group, "model": g["model"].iloc[0], "loss": loss, "n": len(g),
+                         "parameters": g["n_parameters"].iloc[0],
+                         "paper_parameters": paper.PARAMETERS.get(g["model"].iloc[0], np.nan),
+                         "abs_rel": g["metric.test_norm/abs_rel"].mean(), "rmse": g["metric.test_norm/rmse"].mean(),
+                         "final_loss": g["final_loss"].mean(), "loss_threshold": threshold,
+                         "epochs_to_threshold": np.nanmean(epochs) if not np.isnan(epochs).all() else np.nan,
+                         "wall_s": g["wall_s"].mean()})
+    return pd.DataFrame(rows)
+
+
+def incomplete(runs: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
+    """Runs left out of the tables, and why: status, error, last epoch trained."""
+    bad = runs[~complete(runs)]
+    last = epoch_curve(curves[curves["run_id"].isin(bad.index)], "train/epoch_loss").groupby("run_id")["epoch"].max()
+    reason = []
+    for run_id, r in bad.iterrows():
+        if r["status"] == "RUNNING":
+            reason.append("still RUNNING: in progress, or its process was killed (kill -9) before it could close")
+        elif r["status"] == "FINISHED":
+            reason.append("finished without final test metrics")
+        else:
+            reason.append(str(r["error"]) if isinstance(r["error"], str) else "no error recorded")
+    return pd.DataFrame({"run_id": bad.index, "name": bad["name"].values, "status": bad["status"].values,
+                         "last_epoch": last.reindex(bad.index).values, "reason": reason})
