@@ -59,6 +59,13 @@ def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_c
         ("pure", "rmse"), ("pure", "rmsle"), ("transfer", "rmse"), ("transfer", "rmsle")}
     assert all(r.info.status == "FINISHED" for r in children)
     assert {r.data.tags["backbone_weights"] for r in children} == {"none", "random"}
+    # the sweep's report, written by itself from the store
+    readme = tmp_path / "reports" / parent.info.run_name / "README.md"
+    assert f"report: {readme.relative_to(tmp_path)}" in out.stdout
+    text = readme.read_text()
+    assert "4 runs selected: 4 complete" in text and "RMSLE vs RMSE on Model 2 (transfer): Abs Rel" in text
+    assert (readme.parent / "figures" / "fig7_training_error.png").is_file()
+    assert (readme.parent / "figures" / "qualitative_epoch_00001.png").is_file()
 
 
 @pytest.mark.slow

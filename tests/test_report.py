@@ -85,7 +85,7 @@ def test_failed_and_running_runs_are_listed_not_dropped(sel):
 
 def test_paired_bootstrap():
     d, lo, hi = paired_bootstrap(np.full(20, 0.01))
-    assert d == lo == hi == pytest.approx(0.01)  # no spread, no doubt
+    assert (d, lo, hi) == pytest.approx((0.01, 0.01, 0.01))  # no spread, no doubt
     diff = np.random.default_rng(0).normal(0, 1, 400)
     d, lo, hi = paired_bootstrap(diff - diff.mean())
     assert lo < 0 < hi and abs(d) < 1e-12
@@ -116,7 +116,7 @@ def test_build_writes_the_markdown_figures_and_csv(store, tmp_path):
     assert "fake failure half way" in text
     figures = {p.name: p.stat().st_size for p in (tmp_path / "study" / "figures").iterdir()}
     for name in ("fig7_training_error.png", "fig15_rmse_loss.png", "fig16_rmsle_loss.png", "fig17_losses.png",
-                 "eval_curves.png", "qualitative_transfer_rmse.png", "qualitative_all.png"):
+                 "eval_curves.png", "qualitative_epoch_00005.png", "qualitative_epoch_00010.png"):
         assert figures[name] > 10_000, name
         assert f"figures/{name}" in text
     runs = pd.read_csv(tmp_path / "study" / "runs.csv")

@@ -10,7 +10,7 @@ from depthbench.sweep import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
 
 
-def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg):
+def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg, tmp_path, capsys):
     cfg = make_cfg(hydra_config=True)
     cb = SweepCallback()
     cb.on_multirun_start(config=cfg)
@@ -24,6 +24,10 @@ def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg):
     assert client.get_run(child.run_id).data.tags["mlflow.parentRunId"] == parent
     p = client.get_run(parent)
     assert p.info.status == "FINISHED" and p.data.tags["n_children"] == "1" and p.data.tags["sweep"] == "true"
+    # then the sweep's report: this child logged nothing, so it is listed, not dropped
+    readme = tmp_path / "reports" / p.info.run_name / "README.md"
+    assert f"report: {readme}" in capsys.readouterr().out
+    assert "finished without final test metrics" in readme.read_text()
 
 
 @pytest.mark.parametrize("last_error,status", [(KeyboardInterrupt(), "KILLED"), (None, "FAILED")])

@@ -22,7 +22,6 @@ __all__ = ["fake_sweep", "fake_run"]
 
 PROTOCOL = {"eval.gt": "filled", "eval.crop": "none", "eval.resolution": "output", "eval.median_scaling": "false"}
 METRES_PER_UNIT = 4.0  # a fake per-image depth scale
-PHASES = [{"start": 0, "end": 5, "lr": 1e-3, "batch_size": 4}, {"start": 5, "end": 10, "lr": 1e-4, "batch_size": 8}]
 
 
 def fake_sweep(uri: str, experiment: str = "depthbench", command: str = "python -m depthbench -m fake") -> str:
@@ -47,10 +46,14 @@ def _metrics(abs_rel: float, rmse: float, unit: str = "norm") -> dict[str, float
 def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", loss: str = "rmse", seed: int = 0,
              subset: int = 32, abs_rel: float = 0.2, rmse: float = 0.15, n_test: int = 16, parent: str | None = None,
              outcome: str = "FINISHED", data_source: str = "synthetic", backbone_weights: str | None = None,
-             snapshots: bool = True) -> str:
+             snapshots: bool = True, epochs: int = 10, eval_every: int = 5, snapshot_epochs: tuple = (),
+             image_size: tuple[int, int] = (12, 16), output_size: tuple[int, int] = (6, 8)) -> str:
     """One run as ``runner.run`` logs it; ``outcome`` FINISHED, FAILED (an error mid-training) or RUNNING
-    (never closed, like a run whose process was killed). Returns its id."""
-    epochs = PHASES[-1]["end"]
+    (never closed, like a run whose process was killed). Snapshots at ``snapshot_epochs`` (default: every
+    evaluation). Two phases, each half of ``epochs``. Returns its id."""
+    half = epochs // 2
+    phases = [{"start": 0, "end": half, "lr": 1e-3, "batch_size": 4},
+              {"start": half, "end": epochs, "lr": 1e-4, "batch_size": 8}]
     name = f"{model}-{loss}-fake-n{subset}-seed{seed}"
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     tags = {"data_source": data_source, "n_test": str(n_test), **PROTOCOL,
@@ -61,23 +64,24 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
     tracker.__enter__()
     try:
         tracker.log_params({"model": model, "loss": loss, "schedule": "fake", "subset": subset, "data": data_source,
-                            "trainer.seed": seed, "trainer.precision": "fp32", "schedule.phases": PHASES,
+                            "trainer.seed": seed, "trainer.precision": "fp32", "schedule.phases": phases,
                             "data.depth_norm": "per_image_max",
                             "n_parameters": 711_697 if model == "pure" else 3_717_425})
         step = 0
         for epoch in range(1, epochs + 1):
             step += 8
             tracker.log_metrics({"train/epoch_loss": rmse + 0.5 * np.exp(-epoch / 3), "train/loss": rmse}, step)
-            if outcome == "FAILED" and epoch == epochs // 2:
+            tracker.flush(force=False)
+            if outcome == "FAILED" and epoch == half:
                 raise RuntimeError("fake failure half way")
-            if epoch % 5 == 0:
+            if epoch % eval_every == 0 or epoch == epochs:
                 final = {"test/epoch": epoch}
                 scale = 1 + (epochs - epoch) / epochs  # worse earlier in training
                 for unit in ("norm", "m"):
                     final.update({f"test_{unit}/{m}": v * scale for m, v in _metrics(abs_rel, rmse, unit).items()})
                 tracker.log_metrics(final, step)
-                if snapshots:
-                    tracker.log_state({"pred": torch.rand(2, 1, 6, 8).half(), "epoch": epoch},
+                if snapshots and (epoch in snapshot_epochs or not snapshot_epochs):
+                    tracker.log_state({"pred": torch.rand(2, 1, *output_size).half(), "epoch": epoch},
                                       f"predictions/epoch_{epoch:05d}.pt")
         if outcome == "RUNNING":
             tracker.flush()
@@ -89,8 +93,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
                 table[f"{m}_{unit}"] = v + noise[m] - noise[m].mean()
         tracker.log_text(pd.DataFrame(table).to_csv(index=False), f"metrics/per_image_epoch_{epochs:05d}.csv")
         if snapshots:
-            tracker.log_state({"rgb": torch.randint(0, 255, (2, 3, 12, 16), dtype=torch.uint8),
-                               "gt": torch.rand(2, 1, 6, 8) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
+            tracker.log_state({"rgb": torch.randint(0, 255, (2, 3, *image_size), dtype=torch.uint8),
+                               "gt": torch.rand(2, 1, *output_size) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
     except Exception as e:
         tracker.__exit__(type(e), e, e.__traceback__)
         return tracker.run_id

@@ -17,7 +17,7 @@ import seaborn as sns
 
 from depthbench.figures import DEPTH_CMAP
 from depthbench.report import paper
-from depthbench.report.tables import complete, epoch_curve, labelled
+from depthbench.report.tables import complete, epoch_curve, labelled, representatives
 
 __all__ = ["draw_all"]
 
@@ -25,7 +25,7 @@ DPI = 110
 
 
 def _palette(groups) -> dict[str, tuple]:
-    groups = sorted(set(groups))
+    groups = list(dict.fromkeys(groups))  # in the order labelled() sorted them
     return dict(zip(groups, sns.color_palette("tab10" if len(groups) <= 10 else "husl", len(groups))))
 
 
@@ -35,16 +35,22 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _lines(data: pd.DataFrame, hue: str, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
-    """Mean over seeds with a ±1 std band, one colour per configuration."""
-    order = [g for g in palette if g in set(data[hue])]
-    sns.lineplot(data=data, x="epoch", y="value", hue=hue, hue_order=order, palette=palette, errorbar="sd", ax=ax,
-                 legend=legend)
+def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
+    """Per configuration: the mean over its seeds, with a ±1 std band (aggregated here: seaborn's own
+    aggregation takes seconds per figure on 1750-epoch curves)."""
+    agg = data.groupby(["group", "epoch"])["value"].agg(["mean", "std"]).reset_index()
+    for group in (g for g in palette if g in set(agg["group"])):
+        part = agg[agg["group"] == group]
+        ax.plot(part["epoch"], part["mean"], color=palette[group], label=group, lw=1.5)
+        spread = part["std"].fillna(0)
+        if spread.any():
+            ax.fill_between(part["epoch"], part["mean"] - spread, part["mean"] + spread, color=palette[group],
+                            alpha=0.2, lw=0)
     ax.set(xlabel="epoch", ylabel=ylabel)
-    if legend:
-        ax.legend(title="configuration")
     if logy:
         ax.set_yscale("log")
+    if legend:
+        ax.legend(title="configuration", fontsize="small")
 
 
 def _with_runs(curve: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
@@ -61,7 +67,7 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
     if len(models) > 1:
         first = "rmse" if "rmse" in losses else losses[0]  # §7.1 compares the models with RMSE loss
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-        _lines(loss[loss["loss"] == first], "group", palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
+        _lines(loss[loss["loss"] == first], palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
                logy=True)
         ax.set_title("Fig 7 — training error, Model 1 vs Model 2")
         written.append(_save(fig, out / "fig7_training_error.png"))
@@ -71,12 +77,12 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
         part = mine[mine["loss"] == name]
         if not part.empty:
             fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-            _lines(part, "group", palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
+            _lines(part, palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
             ax.set_title(f"Fig {number} — {paper.MODEL_NAMES.get(model, model)}, {paper.LOSS_NAMES[name]} loss")
             written.append(_save(fig, out / f"fig{number}_{name}_loss.png"))
     if mine["loss"].nunique() > 1:
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-        _lines(mine, "group", palette, ax, "training loss (each in its own units)", logy=True)
+        _lines(mine, palette, ax, "training loss (each in its own units)", logy=True)
         ax.set_title(f"Fig 17 — {paper.MODEL_NAMES.get(model, model)}, the losses together")
         written.append(_save(fig, out / "fig17_losses.png"))
     return written
@@ -92,7 +98,7 @@ def eval_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) ->
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
     for i, (ax, (d, label)) in enumerate(zip(axes.flat, data)):
         if not d.empty:
-            _lines(d, "group", palette, ax, label, legend=i == 0)
+            _lines(d, palette, ax, label, legend=i == 0)
         ax.set_title(f"test {label}")
     return [_save(fig, out / "eval_curves.png")]
 
@@ -137,28 +143,27 @@ def _grid(rgb, gt, columns: list[tuple[str, np.ndarray]], title: str, path: Path
 
 
 def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
-    """Per configuration, its lowest-seed run's predictions at each snapshot epoch (Figs 3–6, 8–14);
-    then every configuration side by side at its last snapshot."""
-    done = runs[complete(runs) & runs.index.isin(list(snapshots))].sort_values("seed")
-    first = done.groupby("group", sort=True).head(1)
-    written, finals, inputs = [], [], None
-    for run_id, r in first.iterrows():
-        snaps = snapshots[run_id]
-        if "inputs" not in snaps:
-            continue
-        inputs = inputs or snaps["inputs"]
-        if not np.array_equal(np.asarray(snaps["inputs"]["index"]), np.asarray(inputs["index"])):
-            continue  # another test set: not comparable image by image
-        epochs = sorted(e for e in snaps if e != "inputs")
-        rgb, gt = snaps["inputs"]["rgb"].numpy(), snaps["inputs"]["gt"].numpy()
-        columns = [(f"epoch {e}", snaps[e].numpy()) for e in epochs]
-        slug = r["group"].replace(" · ", "_").replace("/", "-")
-        written.append(_grid(rgb, gt, columns, f"{r['group']} (seed {r['seed']}) over training",
-                             out / f"qualitative_{slug}.png"))
-        finals.append((f"{r['group']}\nepoch {epochs[-1]}", snaps[epochs[-1]].numpy()))
-    if len(finals) > 1:
-        written.append(_grid(inputs["rgb"].numpy(), inputs["gt"].numpy(), finals, "every configuration, last snapshot",
-                             out / "qualitative_all.png"))
+    """One figure per snapshot epoch (Figs 3–6, 8–14): RGB, ground truth, then each configuration's
+    prediction (its lowest-seed run) for the same test images, on the ground truth's depth range."""
+    first = runs.loc[[r for r in representatives(runs) if r in snapshots]]
+    with_inputs = [r for r in first.index if "inputs" in snapshots[r]]
+    if not with_inputs:
+        return []
+    inputs = snapshots[with_inputs[0]]["inputs"]
+    same = [r for r in with_inputs  # another test set is not comparable image by image
+            if np.array_equal(np.asarray(snapshots[r]["inputs"]["index"]), np.asarray(inputs["index"]))]
+    epochs = sorted({e for r in same for e in snapshots[r] if e != "inputs"})
+    last = {r: max(e for e in snapshots[r] if e != "inputs") for r in same}
+    written = []
+    for epoch in [*epochs, "last"]:
+        columns = [(f"{first.at[r, 'group']}" + (f"\nepoch {last[r]}" if epoch == "last" else ""),
+                    snapshots[r][last[r] if epoch == "last" else epoch].numpy())
+                   for r in same if epoch == "last" or epoch in snapshots[r]]
+        if epoch == "last" and epochs and all(last[r] == epochs[-1] for r in same):
+            break  # every run's last snapshot is already the last epoch's figure
+        name = "qualitative_last.png" if epoch == "last" else f"qualitative_epoch_{epoch:05d}.png"
+        title = "last snapshot of each configuration" if epoch == "last" else f"epoch {epoch}"
+        written.append(_grid(inputs["rgb"].numpy(), inputs["gt"].numpy(), columns, title, out / name))
     return written
 
 

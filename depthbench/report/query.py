@@ -6,13 +6,15 @@ Everything downstream (tables, statistics, figures, markdown) is a pure function
 from __future__ import annotations
 
 import ast
-import io
 import logging
 import os
+import sqlite3
 import tempfile
+from contextlib import closing
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import unquote, urlparse
 
 import pandas as pd
 import torch
@@ -20,11 +22,13 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
+from depthbench.report.tables import representatives
 
 __all__ = ["Selection", "select", "CURVE_KEYS"]
 
 log = logging.getLogger(__name__)
 # the histories the figures and the threshold table need (finals come from the runs themselves)
+MAX_DRAWN = 12  # configurations with qualitative grids: more would not be read
 CURVE_KEYS = ("train/epoch_loss", "test/epoch", "test_norm/abs_rel", "test_norm/rmse", "test_m/abs_rel", "test_m/rmse")
 PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "subset", "data": "data",
           "seed": "trainer.seed", "precision": "trainer.precision", "phases": "schedule.phases",
@@ -91,6 +95,7 @@ def _sweep_parent(client: MlflowClient, exp_id: str, sweep: str):
 def _row(run) -> dict:
     p, t = run.data.params, run.data.tags
     row = {"run_id": run.info.run_id, "name": run.info.run_name, "status": run.info.status,
+           "artifact_uri": run.info.artifact_uri,
            "start": pd.to_datetime(run.info.start_time, unit="ms"),
            "end": pd.to_datetime(run.info.end_time, unit="ms") if run.info.end_time else pd.NaT}
     row["wall_s"] = (run.info.end_time - run.info.start_time) / 1000 if run.info.end_time else float("nan")
@@ -109,43 +114,74 @@ def _runs_frame(runs) -> pd.DataFrame:
     return df
 
 
-def _curves(client: MlflowClient, run_ids: list[str], workers: int) -> pd.DataFrame:
+def _curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) -> pd.DataFrame:
+    """The ``CURVE_KEYS`` histories of ``run_ids``: one SQL query on a SQLite store (MLflow's ``metrics``
+    table), else one ``get_metric_history`` call per run and key (a server)."""
+    columns = ["run_id", "key", "step", "value"]
+    if uri.startswith("sqlite:///"):
+        marks = lambda items: ",".join("?" * len(items))  # noqa: E731
+        with closing(sqlite3.connect(f"file:{uri[len('sqlite:///'):]}?mode=ro", uri=True)) as db:
+            rows = db.execute(f"SELECT run_uuid, key, step, value FROM metrics WHERE key IN ({marks(CURVE_KEYS)}) "
+                              f"AND run_uuid IN ({marks(run_ids)})", [*CURVE_KEYS, *run_ids]).fetchall()
+        return pd.DataFrame(rows, columns=columns)
+
     def history(job):
         run_id, key = job
         return [(run_id, key, m.step, m.value) for m in client.get_metric_history(run_id, key)]
 
-    jobs = [(r, k) for r in run_ids for k in CURVE_KEYS]
     with ThreadPoolExecutor(workers) as pool:
-        rows = [row for rows in pool.map(history, jobs) for row in rows]
-    return pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+        rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]
+    return pd.DataFrame(rows, columns=columns)
 
 
-def _artifacts(client: MlflowClient, run_id: str, folder: str) -> list[str]:
-    try:
-        return sorted(a.path for a in client.list_artifacts(run_id, folder))
-    except Exception as e:  # a lost artifact store must not hide the run: it is reported as incomplete
-        log.warning("cannot list %s of run %s: %s", folder, run_id, e)
-        return []
+class _Artifacts:
+    """A run's artifact files: read in place from a local artifact store, downloaded from anything else."""
+
+    def __init__(self, client: MlflowClient, tmp: str) -> None:
+        self.client, self.tmp = client, tmp
+
+    def list(self, run_id: str, artifact_uri: str, folder: str) -> list[str]:
+        local = _local(artifact_uri)
+        try:
+            if local:
+                return sorted(f"{folder}/{p.name}" for p in (local / folder).glob("*") if p.is_file())
+            return sorted(a.path for a in self.client.list_artifacts(run_id, folder))
+        except Exception as e:  # a lost artifact store must not hide the run: it shows as incomplete
+            log.warning("cannot list %s of run %s: %s", folder, run_id, e)
+            return []
+
+    def path(self, run_id: str, artifact_uri: str, path: str) -> Path:
+        local = _local(artifact_uri)
+        return local / path if local else Path(self.client.download_artifacts(run_id, path, tempfile.mkdtemp(
+            dir=self.tmp)))
 
 
-def _read_run_files(client: MlflowClient, run_id: str, tmp: str) -> tuple[pd.DataFrame | None, dict]:
-    """The last per-image CSV, and the snapshot arrays (inputs + one prediction per snapshot epoch)."""
-    csvs = [p for p in _artifacts(client, run_id, "metrics") if p.endswith(".csv")]
-    table = None
-    if csvs:
-        local = client.download_artifacts(run_id, csvs[-1], tmp)
-        table = pd.read_csv(local)
-        table.insert(0, "epoch", int(Path(csvs[-1]).stem.rsplit("_", 1)[-1]))
-        table.insert(0, "run_id", run_id)
+def _local(artifact_uri: str) -> Path | None:
+    parsed = urlparse(artifact_uri or "")
+    return Path(unquote(parsed.path)) if parsed.scheme in ("file", "") and artifact_uri else None
+
+
+def _per_image(files: _Artifacts, run_id: str, artifact_uri: str) -> pd.DataFrame | None:
+    """The per-image metrics of the run's last evaluation (what the paired bootstrap resamples)."""
+    csvs = [p for p in files.list(run_id, artifact_uri, "metrics") if p.endswith(".csv")]
+    if not csvs:
+        return None
+    table = pd.read_csv(files.path(run_id, artifact_uri, csvs[-1]))
+    table.insert(0, "epoch", int(Path(csvs[-1]).stem.rsplit("_", 1)[-1]))
+    table.insert(0, "run_id", run_id)
+    return table
+
+
+def _snapshots(files: _Artifacts, run_id: str, artifact_uri: str) -> dict:
+    """``{"inputs": {rgb, gt, index}, epoch: prediction, ...}`` from the run's ``predictions/*.pt``."""
     snaps: dict = {}
-    for path in (p for p in _artifacts(client, run_id, "predictions") if p.endswith(".pt")):
-        with open(client.download_artifacts(run_id, path, tmp), "rb") as f:
-            data = torch.load(io.BytesIO(f.read()), weights_only=True)
+    for path in (p for p in files.list(run_id, artifact_uri, "predictions") if p.endswith(".pt")):
+        data = torch.load(files.path(run_id, artifact_uri, path), weights_only=True)
         if path.endswith("inputs.pt"):
             snaps["inputs"] = data
         else:
             snaps[int(data["epoch"])] = data["pred"].float()
-    return table, snaps
+    return snaps
 
 
 def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, filter_string: str = "",
@@ -174,11 +210,14 @@ def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, f
         raise DepthbenchError(f"no runs match {', '.join(described)} in {uri}: check the experiment, sweep and "
                               f"filter (mlflow ui --backend-store-uri {uri} lists what is there).")
     frame = _runs_frame(runs)
-    ids = list(frame.index)
-    curves = _curves(client, ids, workers)
+    ids, uris = list(frame.index), list(frame["artifact_uri"])
+    curves = _curves(client, uri, ids, workers)
+    # snapshots are drawn for the lowest-seed complete run of each configuration only: read just those
+    drawn = representatives(frame)[:MAX_DRAWN]
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(workers) as pool:
-        files = list(pool.map(lambda r: _read_run_files(client, r, tempfile.mkdtemp(dir=tmp)), ids))
-    tables = [t for t, _ in files if t is not None]
+        files = _Artifacts(client, tmp)
+        tables = [t for t in pool.map(lambda r: _per_image(files, *r), zip(ids, uris)) if t is not None]
+        snaps = dict(zip(drawn, pool.map(lambda r: _snapshots(files, r, frame.at[r, "artifact_uri"]), drawn)))
     per_image = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=["run_id", "epoch", "index"])
-    snapshots = {r: s for r, (_, s) in zip(ids, files) if s}
-    return Selection(uri, experiment, ", ".join(described), frame, curves, per_image, snapshots, sweep_tags)
+    return Selection(uri, experiment, ", ".join(described), frame, curves, per_image,
+                     {r: s for r, s in snaps.items() if s}, sweep_tags)

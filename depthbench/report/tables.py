@@ -7,7 +7,7 @@ import pandas as pd
 from depthbench.metrics import METRICS
 from depthbench.report import paper
 
-__all__ = ["FACTORS", "ORDER", "complete", "factors", "labelled", "epoch_curve", "table1", "table2",
+__all__ = ["FACTORS", "ORDER", "complete", "factors", "labelled", "representatives", "epoch_curve", "table1", "table2",
            "model_comparison", "incomplete"]
 
 FACTORS = ("model", "loss", "schedule", "subset", "data", "precision", "depth_norm")  # what a study varies
@@ -26,12 +26,20 @@ def factors(runs: pd.DataFrame) -> list[str]:
 
 
 def labelled(runs: pd.DataFrame) -> pd.DataFrame:
-    """``runs`` with a ``group`` column naming its configuration without the seed, e.g. ``transfer · rmsle``."""
+    """``runs`` with a ``group`` column naming its configuration without the seed, e.g. ``transfer · rmsle``,
+    sorted by configuration (subset sizes as numbers), so every table and figure lists them in one order."""
     keys = factors(runs)
-    out = runs.copy()
+    out = runs.sort_values(keys, kind="stable")
     out["group"] = [" · ".join(f"n{v}" if k == "subset" else str(v) for k, v in zip(keys, row))
-                    for row in runs[keys].itertuples(index=False)]
+                    for row in out[keys].itertuples(index=False)]
     return out
+
+
+def representatives(runs: pd.DataFrame) -> list[str]:
+    """Each configuration's lowest-seed complete run, in configuration order: the runs the grids show."""
+    done = labelled(runs[complete(runs)])
+    first = set(done.sort_values("seed", kind="stable").groupby("group", sort=False).head(1).index)
+    return [r for r in done.index if r in first]
 
 
 def epoch_curve(curves: pd.DataFrame, key: str) -> pd.DataFrame:

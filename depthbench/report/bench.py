@@ -1,0 +1,59 @@
+"""``python -m depthbench.report.bench``: how long a report of a large store takes (target: 200 runs ≤ 15 s).
+
+Fills a temporary SQLite store with fake runs shaped like the paper's Table 1 runs (1750 epochs, an
+evaluation every 50, snapshots at 250/750/1000/1750, 654 NYU test images), then times ``build`` on it.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from depthbench.report import build
+from depthbench.report.fake_store import fake_run, fake_sweep
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m depthbench.report.bench", description=__doc__)
+    parser.add_argument("--runs", type=int, default=200)
+    parser.add_argument("--epochs", type=int, default=1750)
+    parser.add_argument("--test-images", type=int, default=654)
+    parser.add_argument("--out", default="reports/bench/report.md", help="where the timing table goes")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    configs = itertools.cycle(itertools.product(("pure", "transfer"), ("rmse", "rmsle", "silog"), (8, 32, 128, 795)))
+    with tempfile.TemporaryDirectory() as tmp:
+        uri = f"sqlite:///{Path(tmp) / 'mlflow.db'}"
+        tic = time.perf_counter()
+        parent = fake_sweep(uri)
+        for i, (model, loss, subset) in zip(range(args.runs), configs):
+            fake_run(uri, model=model, loss=loss, subset=subset, seed=i // 24, parent=parent, epochs=args.epochs,
+                     eval_every=50, snapshot_epochs=(250, 750, 1000, args.epochs), n_test=args.test_images,
+                     image_size=(228, 304), output_size=(55, 74), abs_rel=0.2 + 0.001 * (i % 7))
+        fill = time.perf_counter() - tic
+        tic = time.perf_counter()
+        build(uri, Path(tmp) / "report", sweep=parent)
+        seconds = time.perf_counter() - tic
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    text = "\n".join([
+        "# Report benchmark", "",
+        f"`python -m depthbench.report.bench --runs {args.runs} --epochs {args.epochs} "
+        f"--test-images {args.test_images}`, {time.strftime('%Y-%m-%d %H:%M')}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
+        "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
+        "|---:|---:|---:|---:|---:|---|",
+        f"| {args.runs} | {args.epochs} | {args.test_images} | {fill:.1f} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", ""])
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
