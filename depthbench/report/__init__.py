@@ -32,10 +32,14 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
     command = " ".join(["python -m depthbench.report", f"--tracking-uri {uri}", f"--experiment {experiment}",
                         *([f"--sweep {sel.sweep['run_id']}"] if sweep else []),
                         *([f"--filter {shlex.quote(filter_string)}"] if filter_string else []), f"--out {out}"])
+    selected = time.perf_counter()
     figures = plots.draw_all(runs, sel.curves, sel.snapshots, out / "figures")
+    drawn = time.perf_counter()
     markdown.render(sel, tables.table1(runs), tables.table2(runs, "norm"), tables.table2(runs, "m"),
                     tables.model_comparison(runs, sel.curves),
                     stats.comparisons(runs, sel.per_image, n_boot=n_boot), tables.incomplete(runs, sel.curves),
                     figures, out, command, title or f"Report: {sel.sweep.get('name') or experiment}")
-    log.info("report of %d runs in %.1f s: %s", len(runs), time.perf_counter() - tic, out / "README.md")
+    done = time.perf_counter()
+    log.info("report of %d runs in %.1f s (query %.1f, figures %.1f, tables and statistics %.1f): %s", len(runs),
+             done - tic, selected - tic, drawn - selected, done - drawn, out / "README.md")
     return out / "README.md"

@@ -20,26 +20,35 @@ from depthbench.report import build
 from depthbench.report.fake_store import fake_run, fake_sweep
 
 
+def _fill(uri: str, args) -> None:
+    configs = itertools.cycle(itertools.product(("pure", "transfer"), ("rmse", "rmsle", "silog"), (8, 32, 128, 795)))
+    parent = fake_sweep(uri)
+    for i, (model, loss, subset) in zip(range(args.runs), configs):
+        fake_run(uri, model=model, loss=loss, subset=subset, seed=i // 24, parent=parent, epochs=args.epochs,
+                 eval_every=50, snapshot_epochs=(250, 750, 1000, args.epochs), n_test=args.test_images,
+                 image_size=(228, 304), output_size=(55, 74), abs_rel=0.2 + 0.001 * (i % 7))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m depthbench.report.bench", description=__doc__)
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--epochs", type=int, default=1750)
     parser.add_argument("--test-images", type=int, default=654)
     parser.add_argument("--out", default="reports/bench/report.md", help="where the timing table goes")
+    parser.add_argument("--store", help="keep the filled store in this folder and reuse it when run again")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING)
-    configs = itertools.cycle(itertools.product(("pure", "transfer"), ("rmse", "rmsle", "silog"), (8, 32, 128, 795)))
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
+    logging.getLogger("depthbench.tracking").setLevel(logging.WARNING)  # one line per fake run otherwise
     with tempfile.TemporaryDirectory() as tmp:
-        uri = f"sqlite:///{Path(tmp) / 'mlflow.db'}"
+        folder = Path(args.store or tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        uri = f"sqlite:///{folder.resolve() / 'mlflow.db'}"
         tic = time.perf_counter()
-        parent = fake_sweep(uri)
-        for i, (model, loss, subset) in zip(range(args.runs), configs):
-            fake_run(uri, model=model, loss=loss, subset=subset, seed=i // 24, parent=parent, epochs=args.epochs,
-                     eval_every=50, snapshot_epochs=(250, 750, 1000, args.epochs), n_test=args.test_images,
-                     image_size=(228, 304), output_size=(55, 74), abs_rel=0.2 + 0.001 * (i % 7))
+        if not (folder / "mlflow.db").exists():
+            _fill(uri, args)
         fill = time.perf_counter() - tic
         tic = time.perf_counter()
-        build(uri, Path(tmp) / "report", sweep=parent)
+        build(uri, Path(tmp) / "report", sweep="latest")
         seconds = time.perf_counter() - tic
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     text = "\n".join([
@@ -49,7 +58,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
         "|---:|---:|---:|---:|---:|---|",
-        f"| {args.runs} | {args.epochs} | {args.test_images} | {fill:.1f} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", ""])
+        f"| {args.runs} | {args.epochs} | {args.test_images} | {fill:.1f} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", "",
+        "The report's own log line splits its time into query, figures, and tables with statistics."])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)

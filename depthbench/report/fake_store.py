@@ -43,6 +43,13 @@ def _metrics(abs_rel: float, rmse: float, unit: str = "norm") -> dict[str, float
             "silog": 100 * abs_rel}
 
 
+def _scene(size: tuple[int, int], channels: int, seed: int) -> torch.Tensor:
+    """Two smooth images in [0, 1] (depth ramps, shaded RGB): what real frames look like to a PNG encoder."""
+    y, x = torch.meshgrid(torch.linspace(0, 1, size[0]), torch.linspace(0, 1, size[1]), indexing="ij")
+    ramps = [(0.6 * y + 0.4 * x + 0.02 * seed) % 1, (0.5 + 0.5 * torch.sin(6 * x) * y)]
+    return torch.stack([torch.stack([r] * channels) for r in ramps])
+
+
 def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", loss: str = "rmse", seed: int = 0,
              subset: int = 32, abs_rel: float = 0.2, rmse: float = 0.15, n_test: int = 16, parent: str | None = None,
              outcome: str = "FINISHED", data_source: str = "synthetic", backbone_weights: str | None = None,
@@ -81,7 +88,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
                     final.update({f"test_{unit}/{m}": v * scale for m, v in _metrics(abs_rel, rmse, unit).items()})
                 tracker.log_metrics(final, step)
                 if snapshots and (epoch in snapshot_epochs or not snapshot_epochs):
-                    tracker.log_state({"pred": torch.rand(2, 1, *output_size).half(), "epoch": epoch},
+                    pred = _scene(output_size, 1, seed) + 0.05 * torch.rand(2, 1, *output_size) * scale
+                    tracker.log_state({"pred": pred.half(), "epoch": epoch},
                                       f"predictions/epoch_{epoch:05d}.pt")
         if outcome == "RUNNING":
             tracker.flush()
@@ -93,8 +101,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
                 table[f"{m}_{unit}"] = v + noise[m] - noise[m].mean()
         tracker.log_text(pd.DataFrame(table).to_csv(index=False), f"metrics/per_image_epoch_{epochs:05d}.csv")
         if snapshots:
-            tracker.log_state({"rgb": torch.randint(0, 255, (2, 3, *image_size), dtype=torch.uint8),
-                               "gt": torch.rand(2, 1, *output_size) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
+            rgb = (255 * _scene(image_size, 3, 0)).to(torch.uint8)
+            tracker.log_state({"rgb": rgb, "gt": _scene(output_size, 1, 0) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
     except Exception as e:
         tracker.__exit__(type(e), e, e.__traceback__)
         return tracker.run_id

@@ -5,6 +5,8 @@ range per test image is that image's ground truth, the same in every qualitative
 """
 from __future__ import annotations
 
+import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import matplotlib
@@ -22,6 +24,7 @@ from depthbench.report.tables import complete, epoch_curve, labelled, representa
 __all__ = ["draw_all"]
 
 DPI = 110
+MAX_POINTS = 400  # per curve in a figure
 
 
 def _palette(groups) -> dict[str, tuple]:
@@ -39,6 +42,10 @@ def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, leg
     """Per configuration: the mean over its seeds, with a ±1 std band (aggregated here: seaborn's own
     aggregation takes seconds per figure on 1750-epoch curves)."""
     agg = data.groupby(["group", "epoch"])["value"].agg(["mean", "std"]).reset_index()
+    epochs = np.sort(agg["epoch"].unique())
+    if len(epochs) > MAX_POINTS:  # a 1750-epoch curve drawn at ~400 points looks the same, draws 4x faster
+        keep = set(epochs[:: int(np.ceil(len(epochs) / MAX_POINTS))]) | {epochs[-1]}
+        agg = agg[agg["epoch"].isin(keep)]
     for group in (g for g in palette if g in set(agg["group"])):
         part = agg[agg["group"] == group]
         ax.plot(part["epoch"], part["mean"], color=palette[group], label=group, lw=1.5)
@@ -116,30 +123,37 @@ def subset_size(runs: pd.DataFrame, palette, out: Path) -> list[Path]:
     return [_save(fig, out / "subset_size.png")]
 
 
-def _depth_row(axes, rgb, gt, preds: list[np.ndarray], titles: list[str] | None):
+def _unit_range(depth: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """``depth`` on its row's ground-truth range: 0 = the nearest valid pixel, 1 = the farthest."""
     valid = gt > 0
-    vmin, vmax = (float(gt[valid].min()), float(gt[valid].max())) if valid.any() else (0.0, 1.0)
-    axes[0].imshow(rgb.transpose(1, 2, 0))
-    im = axes[1].imshow(np.where(valid, gt, np.nan), cmap=DEPTH_CMAP, vmin=vmin, vmax=vmax)
-    for ax, p in zip(axes[2:], preds):
-        ax.imshow(p, cmap=DEPTH_CMAP, vmin=vmin, vmax=vmax)
-    for c, ax in enumerate(axes):
-        ax.set_axis_off()
-        if titles:
-            ax.set_title(titles[c], fontsize=9)
-    return im
+    lo, hi = (float(gt[valid].min()), float(gt[valid].max())) if valid.any() else (0.0, 1.0)
+    return (depth - lo) / max(hi - lo, 1e-12)
 
 
 def _grid(rgb, gt, columns: list[tuple[str, np.ndarray]], title: str, path: Path) -> Path:
+    """Rows of test images: RGB, ground truth (holes blank), then one column per prediction, all on one
+    colour scale (each row's ground-truth range), so columns compare at a glance."""
     k, width = len(rgb), 2 + len(columns)
-    fig, axes = plt.subplots(k, width, figsize=(2.1 * width + 0.6, 1.7 * k + 0.5), squeeze=False,
-                             constrained_layout=True)
+    fig, axes = plt.subplots(k, width, figsize=(1.6 * width + 0.8, 1.25 * k + 0.6), squeeze=False)
+    fig.subplots_adjust(left=0.005, right=0.93, bottom=0.01, top=1 - 0.5 / (1.25 * k + 0.6), wspace=0.03,
+                        hspace=0.04)
     names = ["RGB", "ground truth", *(name for name, _ in columns)]
     for r in range(k):
-        im = _depth_row(axes[r], rgb[r], gt[r, 0], [pred[r, 0] for _, pred in columns], names if r == 0 else None)
-        fig.colorbar(im, ax=axes[r, -1], shrink=0.9)
-    fig.suptitle(title)
-    return _save(fig, path)
+        g = gt[r, 0]
+        axes[r, 0].imshow(rgb[r].transpose(1, 2, 0))
+        im = axes[r, 1].imshow(np.where(g > 0, _unit_range(g, g), np.nan), cmap=DEPTH_CMAP, vmin=0, vmax=1)
+        for ax, (_, pred) in zip(axes[r, 2:], columns):
+            ax.imshow(_unit_range(pred[r, 0], g), cmap=DEPTH_CMAP, vmin=0, vmax=1)
+    for c, ax in enumerate(axes.flat):
+        ax.set_axis_off()
+        if c < width:
+            ax.set_title(names[c], fontsize=8)
+    bar = fig.colorbar(im, cax=fig.add_axes([0.945, 0.15, 0.012, 0.7]))
+    bar.set_label("depth within each row's ground-truth range", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
 
 
 def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
@@ -167,10 +181,23 @@ def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
     return written
 
 
-def draw_all(runs: pd.DataFrame, curves: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
+def _draw(job) -> list[Path]:
     sns.set_theme(style="whitegrid", context="notebook")
+    fn, *args = job
+    return fn(*args)
+
+
+def draw_all(runs: pd.DataFrame, curves: pd.DataFrame, snapshots: dict, out: Path, workers: int = 2) -> list[Path]:
+    """Every figure, drawn in ``workers`` forked processes (matplotlib is single-threaded; most time is
+    spent rendering and encoding PNGs). The order of the returned paths does not depend on ``workers``."""
+    out.mkdir(parents=True, exist_ok=True)
     runs = labelled(runs)
     palette = _palette(runs["group"])
-    return [*training_curves(runs, curves, palette, out), *eval_curves(runs, curves, palette, out),
-            *subset_size(runs, palette, out), *qualitative(runs, snapshots, out)]
+    jobs = [(qualitative, runs, snapshots, out), (training_curves, runs, curves, palette, out),
+            (eval_curves, runs, curves, palette, out), (subset_size, runs, palette, out)]
+    if workers > 1 and "fork" in mp.get_all_start_methods():
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+            done = list(pool.map(_draw, jobs))
+    else:
+        done = [_draw(job) for job in jobs]
+    return [*done[1], *done[2], *done[3], *done[0]]
