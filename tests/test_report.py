@@ -54,7 +54,7 @@ def test_table2_is_the_mean_and_std_over_seeds_beside_the_paper(sel):
     t2 = tables.table2(sel.runs).set_index("group")
     assert list(t2.index) == ["pure · rmse", "pure · rmsle", "transfer · rmse", "transfer · rmsle"]
     row = t2.loc["transfer · rmsle"]
-    assert row["n"] == 2 and row["seeds"] == "0 1"
+    assert row["n"] == 2 and row["seeds"] == "0 1" and row["stems"] == "random"  # backbone_weights, in every row
     assert row["abs_rel_mean"] == pytest.approx(0.205) and row["abs_rel_std"] == pytest.approx(np.std([0.2, 0.21],
                                                                                                       ddof=1))
     assert row["rmse_mean"] == pytest.approx(0.105)

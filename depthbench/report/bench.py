@@ -44,9 +44,10 @@ def main(argv: list[str] | None = None) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         uri = f"sqlite:///{folder.resolve() / 'mlflow.db'}"
         tic = time.perf_counter()
-        if not (folder / "mlflow.db").exists():
+        reused = (folder / "mlflow.db").exists()
+        if not reused:
             _fill(uri, args)
-        fill = time.perf_counter() - tic
+        fill = "reused" if reused else f"{time.perf_counter() - tic:.1f}"
         tic = time.perf_counter()
         build(uri, Path(tmp) / "report", sweep="latest")
         seconds = time.perf_counter() - tic
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
         "|---:|---:|---:|---:|---:|---|",
-        f"| {args.runs} | {args.epochs} | {args.test_images} | {fill:.1f} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", "",
+        f"| {args.runs} | {args.epochs} | {args.test_images} | {fill} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", "",
         "The report's own log line splits its time into query, figures, and tables with statistics."])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)

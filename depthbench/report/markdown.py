@@ -74,12 +74,12 @@ def _table2(t2: pd.DataFrame, paper_columns: bool) -> str:
         mean, std = row[f"{m}_mean"], row[f"{m}_std"]
         return _num(mean) + ("" if math.isnan(std) else f" ± {_num(std)}")
 
-    header = ["configuration", "n", *(NAMES[m] for m in ORDER)]
+    header = ["configuration", "stems", "n", *(NAMES[m] for m in ORDER)]
     if paper_columns:
         header += ["paper Abs Rel", "Δ Abs Rel", "paper RMSE", "Δ RMSE"]
     rows = []
     for _, row in t2.iterrows():
-        cells = [row["group"], row["n"], *(cell(row, m) for m in ORDER)]
+        cells = [row["group"], row["stems"], row["n"], *(cell(row, m) for m in ORDER)]
         if paper_columns:
             cells += [_num(row["paper_abs_rel"]), _num(row["diff_abs_rel"]), _num(row["paper_rmse"]),
                       _num(row["diff_rmse"])]

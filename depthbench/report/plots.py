@@ -130,28 +130,48 @@ def _unit_range(depth: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return (depth - lo) / max(hi - lo, 1e-12)
 
 
+CELL = (114, 152)  # pixels per panel: the 228x304 RGB at half size, a 55x74 map about doubled
+GAP = 4
+
+
+def _fit(img: np.ndarray) -> np.ndarray:
+    """Nearest-neighbour resize to one ``CELL``: no smoothing, so each predicted value stays visible."""
+    h, w = img.shape[:2]
+    return img[np.arange(CELL[0]) * h // CELL[0]][:, np.arange(CELL[1]) * w // CELL[1]]
+
+
 def _grid(rgb, gt, columns: list[tuple[str, np.ndarray]], title: str, path: Path) -> Path:
-    """Rows of test images: RGB, ground truth (holes blank), then one column per prediction, all on one
-    colour scale (each row's ground-truth range), so columns compare at a glance."""
+    """Rows of test images: RGB, ground truth (holes white), then one column per prediction, all on one
+    colour scale (each row's ground-truth range), so columns compare at a glance.
+
+    The panels are composed into one pixel mosaic and drawn as a single image: a matplotlib axes per
+    panel costs ~40 ms each to lay out and resample, which a 12-configuration grid multiplies.
+    """
+    cmap = matplotlib.colormaps[DEPTH_CMAP]
     k, width = len(rgb), 2 + len(columns)
-    fig, axes = plt.subplots(k, width, figsize=(1.6 * width + 0.8, 1.25 * k + 0.6), squeeze=False)
-    fig.subplots_adjust(left=0.005, right=0.93, bottom=0.01, top=1 - 0.5 / (1.25 * k + 0.6), wspace=0.03,
-                        hspace=0.04)
-    names = ["RGB", "ground truth", *(name for name, _ in columns)]
+    mosaic = np.ones((k * (CELL[0] + GAP) - GAP, width * (CELL[1] + GAP) - GAP, 3))
     for r in range(k):
         g = gt[r, 0]
-        axes[r, 0].imshow(rgb[r].transpose(1, 2, 0))
-        im = axes[r, 1].imshow(np.where(g > 0, _unit_range(g, g), np.nan), cmap=DEPTH_CMAP, vmin=0, vmax=1)
-        for ax, (_, pred) in zip(axes[r, 2:], columns):
-            ax.imshow(_unit_range(pred[r, 0], g), cmap=DEPTH_CMAP, vmin=0, vmax=1)
-    for c, ax in enumerate(axes.flat):
-        ax.set_axis_off()
-        if c < width:
-            ax.set_title(names[c], fontsize=8)
-    bar = fig.colorbar(im, cax=fig.add_axes([0.945, 0.15, 0.012, 0.7]))
-    bar.set_label("depth within each row's ground-truth range", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.savefig(path, dpi=80)
+        panels = [rgb[r].transpose(1, 2, 0) / 255.0,
+                  np.where((g > 0)[..., None], cmap(np.clip(_unit_range(g, g), 0, 1))[..., :3], 1.0)]
+        panels += [cmap(np.clip(_unit_range(pred[r, 0], g), 0, 1))[..., :3] for _, pred in columns]
+        for c, panel in enumerate(panels):
+            y, x = r * (CELL[0] + GAP), c * (CELL[1] + GAP)
+            mosaic[y : y + CELL[0], x : x + CELL[1]] = _fit(panel)
+    h, w = mosaic.shape[:2]
+    top, right = 48, 90  # pixels for the titles and the colour bar
+    fig = plt.figure(figsize=((w + right) / 100, (h + top) / 100), dpi=100)
+    ax = fig.add_axes((0, 0, w / (w + right), h / (h + top)))
+    ax.imshow(mosaic, interpolation="nearest")
+    ax.set_axis_off()
+    for c, name in enumerate(["RGB", "ground truth", *(name for name, _ in columns)]):
+        ax.text(c * (CELL[1] + GAP) + CELL[1] / 2, -4, name, ha="center", va="bottom", fontsize=7)
+    cax = fig.add_axes((w / (w + right) + 0.01, 0.1, 12 / (w + right), 0.7))
+    bar = fig.colorbar(matplotlib.cm.ScalarMappable(cmap=cmap), cax=cax)
+    bar.set_label("depth in the row's ground-truth range", fontsize=7)
+    bar.ax.tick_params(labelsize=7)
+    fig.suptitle(title, fontsize=9, y=1 - 8 / (h + top), va="top")
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 

@@ -20,20 +20,26 @@ LOWER_IS_BETTER = {"abs_rel": True, "rmse": True}
 def _resample_counts(n: int, n_boot: int, seed: int) -> np.ndarray:
     """How often each of ``n`` images is drawn in each of ``n_boot`` resamples (rows sum to ``n``).
 
-    Cached: every comparison over the same test images reuses the same resamples, which makes the
-    comparisons' intervals consistent with each other and costs one matrix-vector product each.
+    Cached: every comparison over the same test images reuses the same resamples, which keeps their
+    intervals consistent with each other, and a batch of comparisons is one matrix product.
     """
     draws = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
     rows = np.repeat(np.arange(n_boot) * n, n)
-    return np.bincount(rows + draws.ravel(), minlength=n_boot * n).reshape(n_boot, n).astype(np.float64)
+    return np.bincount(rows + draws.ravel(), minlength=n_boot * n).reshape(n_boot, n).astype(np.float32)
 
 
-def paired_bootstrap(diff: np.ndarray, n_boot: int = 10_000, seed: int = 0, level: float = 0.95):
-    """Mean of per-image differences and its percentile interval, resampling images with replacement."""
-    diff = np.asarray(diff, dtype=float)
-    means = _resample_counts(len(diff), n_boot, seed) @ diff / len(diff)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(diff.mean()), float(lo), float(hi)
+def paired_bootstrap(diffs: np.ndarray, n_boot: int = 10_000, seed: int = 0, level: float = 0.95):
+    """Mean per-image difference and its percentile interval, resampling images with replacement.
+
+    ``diffs`` is one comparison (n,) or a batch of them (n, k) over the same n images; the result is
+    ``(mean, lo, hi)`` as floats, or as arrays of k.
+    """
+    diffs = np.asarray(diffs, dtype=np.float64)
+    means = _resample_counts(len(diffs), n_boot, seed) @ diffs.astype(np.float32) / len(diffs)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    if diffs.ndim == 1:
+        return float(diffs.mean()), float(lo), float(hi)
+    return diffs.mean(axis=0), lo, hi
 
 
 def _name(factor: str, value) -> str:
@@ -58,7 +64,7 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
     means = {m: images.pivot_table(index="index", columns="group", values=f"{m}_{unit}", aggfunc="mean")
              for m in metrics if f"{m}_{unit}" in images}  # per configuration and test image, over seeds
     group_of = {values: done.at[ids[0], "group"] for values, ids in configs.items()}
-    rows = []
+    pairs = []  # (row without numbers, per-image differences)
     for (va, ia), (vb, ib) in combinations(sorted(configs.items()), 2):
         differ = [k for k, a, b in zip(keys, va, vb) if a != b]
         if len(differ) != 1:
@@ -72,16 +78,26 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
             paired = means[m][[ga, gb]].set_axis(["a", "b"], axis=1).dropna()
             if len(paired) < 2:
                 continue
-            d, lo, hi = paired_bootstrap((paired["b"] - paired["a"]).to_numpy(), n_boot=n_boot)
-            a_name, b_name = _name(factor, va[keys.index(factor)]), _name(factor, vb[keys.index(factor)])
-            if lo > 0 or hi < 0:
-                better = (d < 0) == LOWER_IS_BETTER[m]
-                verdict = f"significant: {b_name if better else a_name} is better"
-            else:
-                verdict = "not significant"
-            sentence = (f"{b_name} vs {a_name} on {same}: {METRIC_NAMES[m]} {d:+.4f} [{lo:+.4f}, {hi:+.4f}] — "
-                        f"{verdict} ({len(paired)} test images, {len(ia)} vs {len(ib)} runs).")
-            rows.append({"factor": factor, "a": a_name, "b": b_name, "context": same, "metric": m, "unit": unit,
-                         "diff": d, "lo": lo, "hi": hi, "n_images": len(paired), "runs_a": len(ia),
-                         "runs_b": len(ib), "significant": lo > 0 or hi < 0, "sentence": sentence})
+            pairs.append(({"factor": factor, "a": _name(factor, va[keys.index(factor)]),
+                           "b": _name(factor, vb[keys.index(factor)]), "context": same, "metric": m, "unit": unit,
+                           "n_images": len(paired), "runs_a": len(ia), "runs_b": len(ib)},
+                          (paired["b"] - paired["a"]).to_numpy()))
+    rows = []
+    for n in sorted({len(d) for _, d in pairs}):  # one matrix product per test-set size
+        batch = [(row, d) for row, d in pairs if len(d) == n]
+        diff, lo, hi = paired_bootstrap(np.stack([d for _, d in batch], axis=1), n_boot=n_boot)
+        for (row, _), d, low, high in zip(batch, diff, lo, hi):
+            rows.append({**row, "diff": float(d), "lo": float(low), "hi": float(high),
+                         "significant": bool(low > 0 or high < 0), "sentence": _sentence(row, d, low, high)})
     return pd.DataFrame(rows)
+
+
+def _sentence(row: dict, d: float, lo: float, hi: float) -> str:
+    if lo > 0 or hi < 0:
+        better = (d < 0) == LOWER_IS_BETTER[row["metric"]]
+        verdict = f"significant: {row['b'] if better else row['a']} is better"
+    else:
+        verdict = "not significant"
+    return (f"{row['b']} vs {row['a']} on {row['context']}: {METRIC_NAMES[row['metric']]} {d:+.4f} "
+            f"[{lo:+.4f}, {hi:+.4f}] — {verdict} ({row['n_images']} test images, {row['runs_a']} vs "
+            f"{row['runs_b']} runs).")

@@ -76,7 +76,8 @@ def table2(runs: pd.DataFrame, unit: str = "norm") -> pd.DataFrame:
     keys = factors(done)
     rows = []
     for values, g in done.groupby(keys, sort=True, dropna=False):
-        row = dict(zip(keys, values), group=g["group"].iloc[0], n=len(g), seeds=" ".join(map(str, sorted(g["seed"]))))
+        row = dict(zip(keys, values), group=g["group"].iloc[0], n=len(g), seeds=" ".join(map(str, sorted(g["seed"]))),
+                   stems=", ".join(sorted(g["backbone_weights"].fillna("?").unique())))
         for m in ORDER:
             v = g[f"metric.test_{unit}/{m}"].astype(float)
             row[f"{m}_mean"], row[f"{m}_std"] = v.mean(), v.std(ddof=1) if len(v) > 1 else np.nan
@@ -89,11 +90,6 @@ def table2(runs: pd.DataFrame, unit: str = "norm") -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _epochs_to(curve: pd.DataFrame, threshold: float) -> float:
-    hit = curve[curve["value"] <= threshold]
-    return float(hit["epoch"].min()) if len(hit) else np.nan
-
-
 def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1.1) -> pd.DataFrame:
     """Model 1 vs Model 2 per loss: parameters, final metrics, epochs to a training-loss threshold, wall time.
 
@@ -104,17 +100,20 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
     loss_curve = epoch_curve(curves, "train/epoch_loss")
     finals = loss_curve.sort_values("epoch").groupby("run_id")["value"].last()
     done = done.assign(final_loss=finals.reindex(done.index).values)
+    thresholds = margin * done.groupby(["loss", "group"])["final_loss"].mean().groupby("loss").max()
+    curve = loss_curve.assign(threshold=loss_curve["run_id"].map(done["loss"]).map(thresholds))
+    reached = curve[curve["value"] <= curve["threshold"]].groupby("run_id")["epoch"].min()  # NaN: never
+    done = done.assign(epochs_to_threshold=reached.reindex(done.index).values)
     rows = []
     for loss, by_loss in done.groupby("loss"):
-        threshold = margin * by_loss.groupby("group")["final_loss"].mean().max()
-        for group, g in by_loss.groupby("group"):
-            epochs = [_epochs_to(loss_curve[loss_curve["run_id"] == r], threshold) for r in g.index]
+        threshold = thresholds[loss]
+        for group, g in by_loss.groupby("group", sort=False):
             rows.append({"group": group, "model": g["model"].iloc[0], "loss": loss, "n": len(g),
                          "parameters": g["n_parameters"].iloc[0],
                          "paper_parameters": paper.PARAMETERS.get(g["model"].iloc[0], np.nan),
                          "abs_rel": g["metric.test_norm/abs_rel"].mean(), "rmse": g["metric.test_norm/rmse"].mean(),
                          "final_loss": g["final_loss"].mean(), "loss_threshold": threshold,
-                         "epochs_to_threshold": np.nanmean(epochs) if not np.isnan(epochs).all() else np.nan,
+                         "epochs_to_threshold": g["epochs_to_threshold"].mean(),  # over the seeds that reached it
                          "wall_s": g["wall_s"].mean()})
     return pd.DataFrame(rows)
 
