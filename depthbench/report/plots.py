@@ -10,6 +10,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -56,6 +57,8 @@ def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, leg
     ax.set(xlabel="epoch", ylabel=ylabel)
     if logy:
         ax.set_yscale("log")
+        for axis in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):  # 0.2, not 2×10⁻¹
+            axis(matplotlib.ticker.FormatStrFormatter("%.3g"))
     if legend:
         ax.legend(title="configuration", fontsize="small")
 
@@ -97,7 +100,7 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
 
 def eval_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) -> list[Path]:
     """Test Abs Rel and RMSE (normalised units and metres) over training."""
-    panels = [("test_norm/abs_rel", "Abs Rel"), ("test_norm/rmse", "RMSE (normalised)"),
+    panels = [("test_norm/abs_rel", "Abs Rel (normalised)"), ("test_norm/rmse", "RMSE (normalised)"),
               ("test_m/abs_rel", "Abs Rel (metres)"), ("test_m/rmse", "RMSE (m)")]
     data = [(_with_runs(epoch_curve(curves, key), runs), label) for key, label in panels]
     if all(d.empty for d, _ in data):
