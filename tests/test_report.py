@@ -2,6 +2,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -155,3 +156,19 @@ def test_cli_exits_nonzero_with_one_paragraph(store, args, message):
     out = subprocess.run([sys.executable, "-m", "depthbench.report", *full], cwd=root, capture_output=True, text=True,
                          timeout=120, env=env)
     assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_damaged_artifacts_and_rewritten_steps_do_not_break_the_report(tmp_path):
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    good, bad = fake_run(uri, seed=0), fake_run(uri, seed=1)
+    client = MlflowClient(uri)
+    csv = Path(client.get_run(bad).info.artifact_uri.removeprefix("file://")) / "metrics/per_image_epoch_00010.csv"
+    csv.write_bytes(b"\x00garbage")  # pandas cannot parse this as the table the run logged
+    client.log_metric(good, "train/epoch_loss", 9.0, step=8, timestamp=2**41)  # step 8 written again, later
+    sel = select(uri)
+    assert set(sel.per_image["run_id"]) == {good}  # the damaged run leaves the bootstrap, not the report
+    loss = tables.epoch_curve(sel.curves, "train/epoch_loss")
+    first = loss[loss["run_id"] == good].sort_values("epoch")
+    assert len(first) == 10 and first["value"].iloc[0] == 9.0  # one value per step: the latest

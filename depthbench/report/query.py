@@ -27,8 +27,8 @@ from depthbench.report.tables import representatives
 __all__ = ["Selection", "select", "CURVE_KEYS"]
 
 log = logging.getLogger(__name__)
-# the histories the figures and the threshold table need (finals come from the runs themselves)
 MAX_DRAWN = 12  # configurations with qualitative grids: more would not be read
+# the histories the figures and the threshold table need (finals come from the runs themselves)
 CURVE_KEYS = ("train/epoch_loss", "test/epoch", "test_norm/abs_rel", "test_norm/rmse", "test_m/abs_rel", "test_m/rmse")
 PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "subset", "data": "data",
           "seed": "trainer.seed", "precision": "trainer.precision", "phases": "schedule.phases",
@@ -117,21 +117,25 @@ def _runs_frame(runs) -> pd.DataFrame:
 def _curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) -> pd.DataFrame:
     """The ``CURVE_KEYS`` histories of ``run_ids``: one SQL query on a SQLite store (MLflow's ``metrics``
     table), else one ``get_metric_history`` call per run and key (a server)."""
-    columns = ["run_id", "key", "step", "value"]
+    columns = ["run_id", "key", "step", "value", "timestamp"]
     if uri.startswith("sqlite:///"):
-        marks = lambda items: ",".join("?" * len(items))  # noqa: E731
+        keys = ",".join("?" * len(CURVE_KEYS))
+        rows = []
         with closing(sqlite3.connect(f"file:{uri[len('sqlite:///'):]}?mode=ro", uri=True)) as db:
-            rows = db.execute(f"SELECT run_uuid, key, step, value FROM metrics WHERE key IN ({marks(CURVE_KEYS)}) "
-                              f"AND run_uuid IN ({marks(run_ids)})", [*CURVE_KEYS, *run_ids]).fetchall()
-        return pd.DataFrame(rows, columns=columns)
+            for i in range(0, len(run_ids), 500):  # SQLite caps the variables of one statement
+                chunk = run_ids[i : i + 500]
+                rows += db.execute(f"SELECT run_uuid, key, step, value, timestamp FROM metrics WHERE key IN ({keys}) "
+                                   f"AND run_uuid IN ({','.join('?' * len(chunk))})", [*CURVE_KEYS, *chunk]).fetchall()
+    else:
+        def history(job):
+            run_id, key = job
+            return [(run_id, key, m.step, m.value, m.timestamp) for m in client.get_metric_history(run_id, key)]
 
-    def history(job):
-        run_id, key = job
-        return [(run_id, key, m.step, m.value) for m in client.get_metric_history(run_id, key)]
-
-    with ThreadPoolExecutor(workers) as pool:
-        rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]
-    return pd.DataFrame(rows, columns=columns)
+        with ThreadPoolExecutor(workers) as pool:
+            rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]
+    # a step written twice (a resumed run, a replayed spool) counts once: its latest value
+    frame = pd.DataFrame(rows, columns=columns).sort_values("timestamp", kind="stable")
+    return frame.drop_duplicates(["run_id", "key", "step"], keep="last").drop(columns="timestamp")
 
 
 class _Artifacts:
@@ -166,7 +170,11 @@ def _per_image(files: _Artifacts, run_id: str, artifact_uri: str) -> pd.DataFram
     csvs = [p for p in files.list(run_id, artifact_uri, "metrics") if p.endswith(".csv")]
     if not csvs:
         return None
-    table = pd.read_csv(files.path(run_id, artifact_uri, csvs[-1]))
+    try:
+        table = pd.read_csv(files.path(run_id, artifact_uri, csvs[-1]))
+    except Exception as e:  # a damaged file costs this run its bootstrap rows, not the report
+        log.warning("cannot read %s of run %s (%s): left out of the comparisons", csvs[-1], run_id, e)
+        return None
     table.insert(0, "epoch", int(Path(csvs[-1]).stem.rsplit("_", 1)[-1]))
     table.insert(0, "run_id", run_id)
     return table
@@ -176,7 +184,11 @@ def _snapshots(files: _Artifacts, run_id: str, artifact_uri: str) -> dict:
     """``{"inputs": {rgb, gt, index}, epoch: prediction, ...}`` from the run's ``predictions/*.pt``."""
     snaps: dict = {}
     for path in (p for p in files.list(run_id, artifact_uri, "predictions") if p.endswith(".pt")):
-        data = torch.load(files.path(run_id, artifact_uri, path), weights_only=True)
+        try:
+            data = torch.load(files.path(run_id, artifact_uri, path), weights_only=True)
+        except Exception as e:
+            log.warning("cannot read %s of run %s (%s): left out of the grids", path, run_id, e)
+            continue
         if path.endswith("inputs.pt"):
             snaps["inputs"] = data
         else:
