@@ -9,9 +9,13 @@ from pathlib import Path
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
 
+DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
+               "numbers, Model 1 vs Model 2, paired-bootstrap comparisons, figures and failed runs, rebuilt from "
+               "the MLflow store into <out>/README.md, <out>/figures/ and <out>/runs.csv.")
+
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=__doc__.strip("`"))
+    parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=DESCRIPTION)
     parser.add_argument("--tracking-uri", default=f"sqlite:///{Path('mlflow.db').resolve()}",
                         help="MLflow store: sqlite:////abs/mlflow.db or http://host:port (default: ./mlflow.db)")
     parser.add_argument("--experiment", default="depthbench", help="MLflow experiment (tracking.experiment)")
@@ -21,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--title", help="the report's heading")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
         path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
     except DepthbenchError as e:
