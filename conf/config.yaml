@@ -15,6 +15,9 @@ defaults:
 # (Hydra reads `subset=8` as an int, which a group option name cannot be).
 subset: 32                 # images drawn without replacement from the train split (the paper: 32; 795 = all of NYU's)
 subset_seed: 0
+# Continue this configuration's checkpoint (trainer.checkpoint_dir) in the same MLflow run. With no
+# checkpoint left, a FINISHED run of the same config is reported and not redone; else a new run starts.
+resume: false
 
 data:                      # shared by every data source; each data/*.yaml adds its source and deltas
   input_size: [228, 304]   # RGB fed to the models (H, W)

@@ -10,7 +10,7 @@ import logging
 import math
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -26,7 +26,7 @@ from depthbench.metrics import average, per_image_metrics
 from depthbench.protocol import crop_mask
 from depthbench.schedule import Phase, phase_at
 
-__all__ = ["TrainSettings", "train", "resolve_device"]
+__all__ = ["TrainSettings", "LoopState", "train", "resolve_device"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,18 @@ class TrainSettings:
     eval_crop: str  # none | eigen | bts
     eval_full: bool  # upsample predictions to the frame size instead of scoring at the output grid
     median_scaling: bool
+    checkpoint_every: int = 0  # epochs between checkpoints; 0 = only when interrupted
+
+
+@dataclass
+class LoopState:
+    """Where the loop is: with the model, optimizer and RNG states, all a resume needs to continue exactly."""
+    epoch: int = 0  # the epoch being trained (0-based); all before it are complete
+    batch: int = 0  # batches of ``epoch`` already trained
+    step: int = 0  # optimizer steps so far: every metric's x-axis
+    epoch_loss: float = 0.0  # sum of loss × batch size over ``epoch``'s batches so far
+    order: torch.Tensor | None = None  # batch-order generator state at the start of ``epoch``
+    final: dict = field(default_factory=dict)  # the latest test metrics
 
 
 def resolve_device(name: str) -> torch.device:
@@ -133,9 +145,20 @@ class _Evaluator:
         return means, table
 
 
+def _finite(model: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
-          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker) -> dict[str, float]:
-    """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``)."""
+          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker,
+          resume: dict | None = None, save=None, stop=lambda: False) -> dict[str, float]:
+    """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
+
+    ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
+    ``checkpoint_every`` epochs, and when ``stop()`` turns true, checked between steps; then the
+    loop raises KeyboardInterrupt). Checkpoints are only taken at step boundaries, so they are
+    always a consistent state.
+    """
     s = settings
     torch.manual_seed(s.seed)
     model.to(s.device)
@@ -144,6 +167,14 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     target, _ = normalize_depth(train_set.depth(s.train_depth), s.depth_norm, s.max_depth)
     evaluator = _Evaluator(test_set, s)
     n, total_epochs = len(train_set), phases[-1].end
+    gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
+    state = LoopState(order=gen.get_state())
+    if resume is not None:  # before the feature cache: it is computed from the restored (frozen) stems
+        model.load_state_dict(resume["model"])
+        optimizer.load_state_dict(resume["optimizer"])
+        state = LoopState(**resume["loop"])
+        torch.set_rng_state(resume["torch_rng"])
+        log.info("resumed at epoch %d, batch %d, step %d", state.epoch, state.batch, state.step)
     forward, train_x, test_x = _inputs(model, train_set, test_set, s)
     out = _apply(forward, model, train_x[:1], s).shape[-2:]
     if out != target.shape[-2:]:
@@ -152,7 +183,20 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             f"data.output_size is {tuple(target.shape[-2:])}: the models are built for data.input_size=[228, 304] "
             f"→ data.output_size=[55, 74]; change both together with the model's layers, or keep the defaults."
         )
-    gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
+
+    def checkpoint() -> None:
+        if save is None:
+            return
+        if not _finite(model):  # never replace the last good checkpoint with a diverged state
+            log.error("not writing a checkpoint: the model has non-finite weights")
+            return
+        save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
+              "torch_rng": torch.get_rng_state()})
+
+    def stop_here() -> None:
+        if stop():
+            checkpoint()
+            raise KeyboardInterrupt("stopped by signal; checkpoint written")
 
     # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
     valid = target > 0
@@ -160,17 +204,18 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
-    step, final = 0, {}
     model.train()
-    with tqdm(total=steps_total, desc="train", disable=None, dynamic_ncols=True) as bar:  # closed on errors too
-        for epoch in range(total_epochs):
+    with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
+        while state.epoch < total_epochs:
+            epoch = state.epoch
             tic = time.perf_counter()
             phase = phase_at(phases, epoch)
             for group in optimizer.param_groups:  # 2. LR and batch size come from the schedule alone
                 group["lr"] = phase.lr
+            gen.set_state(state.order)  # a resumed epoch draws the same order, then skips the batches done
             order = torch.randperm(n, generator=gen)
-            epoch_loss = 0.0
-            for i in range(0, n, phase.batch_size):
+            for i in range(state.batch * phase.batch_size, n, phase.batch_size):
+                stop_here()
                 idx = order[i : i + phase.batch_size]
                 x = _as_input(train_x[idx], s.device)
                 y = target[idx].to(s.device)
@@ -179,21 +224,22 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 loss = loss_fn(pred.float(), y)
                 if not torch.isfinite(loss):  # 3. stop at once: later steps would only spread the NaN
                     raise DepthbenchError(
-                        f"the {type(loss_fn).__name__} became {loss.item()} at step {step + 1} (epoch {epoch}, "
+                        f"the {type(loss_fn).__name__} became {loss.item()} at step {state.step + 1} (epoch {epoch}, "
                         f"lr {phase.lr}): training diverged. Lower the schedule's lr, try trainer.precision=fp32, "
-                        f"or another seed."
+                        f"or another seed. The last good checkpoint is kept."
                     )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                step += 1
+                state.step += 1
+                state.batch += 1
                 value = loss.item()
-                epoch_loss += value * len(idx)
+                state.epoch_loss += value * len(idx)
                 tracker.log_metrics({"train/loss": value, "train/lr": phase.lr,
-                                     "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=step)
+                                     "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=state.step)
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, loss=f"{value:.4f}")
-            done = epoch + 1
+            done, step, epoch_loss = epoch + 1, state.step, state.epoch_loss
             tracker.log_metrics({"train/epoch_loss": epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
                                 step=step)
             line = f"epoch {done}/{total_epochs} step {step} lr {phase.lr:g} batch {phase.batch_size} loss {epoch_loss / n:.5f}"
@@ -202,6 +248,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 pred = _apply(forward, model, test_x, s)
                 final, per_image = evaluator.summary(pred, "test")
                 final["test/epoch"] = done
+                state.final = final
                 tracker.log_metrics(final, step=step)
                 # per-image rows: what paired bootstrap comparisons between runs need
                 tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{done:05d}.csv")
@@ -212,4 +259,9 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                     tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
-    return final
+            # 5. the epoch is complete: the state now points at the next one
+            state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
+            if s.checkpoint_every and done % s.checkpoint_every == 0 and done < total_epochs:
+                checkpoint()
+            stop_here()
+    return state.final

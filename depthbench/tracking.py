@@ -21,19 +21,29 @@ import matplotlib.pyplot as plt
 import mlflow.data
 import numpy as np
 import torch
+import requests
+import sqlalchemy.exc
 from mlflow.entities import DatasetInput, InputTag, Metric, Param
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
 
 from depthbench.errors import DepthbenchError
+from depthbench.spool import Spool, replay
 
-__all__ = ["resolve_uri", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
+__all__ = ["resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
 _BATCH_LIMIT = 1000  # MLflow's log_batch cap on metrics per call
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
+# what a store that is down or locked raises; a write failing so is spooled, not fatal
+STORE_ERRORS = (MlflowException, OSError, requests.RequestException, sqlalchemy.exc.SQLAlchemyError)
+# MLflow retries a failed HTTP call 7 times over ~2 minutes by default; a run retries itself (RETRY_SECONDS)
+HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+                 "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
+RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
 
 
 def resolve_uri(tracking_cfg) -> str:
@@ -50,6 +60,43 @@ def resolve_uri(tracking_cfg) -> str:
     return "sqlite:///" + str(Path(tracking_cfg.get("db_file", "mlflow.db")).resolve())
 
 
+def check_store(uri: str) -> None:
+    """Fails within seconds, saying what to do, when the store cannot be reached or written.
+
+    Runs before a job opens its run. For a server it also sets short HTTP retries for the rest
+    of the process (unless the user set them): a mid-run outage then costs seconds, not minutes.
+    """
+    if uri.startswith(("http://", "https://")):
+        for k, v in HTTP_DEFAULTS.items():
+            os.environ.setdefault(k, v)
+        saved = {k: os.environ.get(k) for k in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")}
+        os.environ.update(MLFLOW_HTTP_REQUEST_MAX_RETRIES="0", MLFLOW_HTTP_REQUEST_TIMEOUT="5")
+        try:
+            MlflowClient(uri).search_experiments(max_results=1)
+        except STORE_ERRORS as e:
+            raise DepthbenchError(
+                f"the MLflow tracking server {uri} does not answer ({type(e).__name__}): start it "
+                f"(mlflow server --backend-store-uri sqlite:///$PWD/mlflow.db --host 127.0.0.1 --port 5000), point "
+                f"tracking.uri (or MLFLOW_TRACKING_URI) at one that runs, or use a local store: tracking=sqlite."
+            ) from None
+        finally:
+            for k, v in saved.items():
+                os.environ[k] = v
+    elif uri.startswith("sqlite:///"):
+        folder = Path(uri[len("sqlite:///"):]).parent
+        if not folder.is_dir():
+            raise DepthbenchError(f"the SQLite store's folder {folder} does not exist: create it, or set "
+                                  f"tracking.db_file (or tracking.uri) to a file in an existing folder.")
+
+
+def _store_error(uri: str, e: Exception) -> DepthbenchError:
+    return DepthbenchError(
+        f"the MLflow store {uri} cannot be opened or written ({type(e).__name__}: {str(e)[:300]}): if it is a "
+        f"SQLite file, check that its folder is writable and that no other process holds it locked (several "
+        f"machines, or many parallel writers, need a server: tracking=server); if it is a server, check that it runs."
+    )
+
+
 def ensure_experiment(uri: str, name: str) -> str:
     """Creates the store (schema) and experiment if needed; returns the experiment id.
 
@@ -58,12 +105,20 @@ def ensure_experiment(uri: str, name: str) -> str:
     """
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     client = MlflowClient(uri)
-    exp = client.get_experiment_by_name(name)
-    if exp is None:
-        artifacts = None
-        if uri.startswith("sqlite:///"):  # artifacts beside the database, not in whatever cwd a job has
-            artifacts = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").as_uri()
-        return client.create_experiment(name, artifact_location=artifacts)
+    try:
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            artifacts = None
+            if uri.startswith("sqlite:///"):  # artifacts beside the database, not in whatever cwd a job has
+                artifacts = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").as_uri()
+            try:
+                return client.create_experiment(name, artifact_location=artifacts)
+            except MlflowException as e:
+                if e.error_code != "RESOURCE_ALREADY_EXISTS":  # else another launcher created it just now
+                    raise
+                exp = client.get_experiment_by_name(name)
+    except STORE_ERRORS as e:
+        raise _store_error(uri, e) from None
     if exp.lifecycle_stage != "active":
         raise DepthbenchError(f"MLflow experiment {name!r} in {uri} is deleted: restore it (mlflow experiments restore "
                               f"--experiment-id {exp.experiment_id}) or choose another name with tracking.experiment=….")
@@ -107,15 +162,24 @@ class RunTracker:
 
     On exit the buffered metrics are written and the run ends FINISHED, FAILED (any exception; the
     error goes into the ``error`` tag and ``error.txt``) or KILLED (Ctrl-C / SIGTERM).
+
+    ``run_id`` reopens an existing run (a resume): metric steps it already holds are not written
+    again. With ``spool_dir``, a write the store refuses (server down, SQLite locked) goes to a
+    local spool instead of failing the run; the spool is replayed at the end when the store is back.
     """
 
     def __init__(self, uri: str, experiment: str, run_name: str, tags: dict[str, str] | None = None,
-                 flush_seconds: float = 5.0) -> None:
+                 flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None) -> None:
         self.uri, self.experiment, self.run_name = uri, experiment, run_name
         self.extra_tags = dict(tags or {})
         self.flush_seconds = flush_seconds
         self.client = MlflowClient(uri)
-        self.run_id: str | None = None
+        self.run_id: str | None = run_id
+        self.resumed = run_id is not None
+        self.spool_dir = spool_dir
+        self.spool: Spool | None = None
+        self._last_step: dict[str, int] = {}  # on resume: per key, the last step the store holds
+        self._down_until = 0.0  # the store failed: until then writes go straight to the spool
         self._buffer: list[Metric] = []
         self._last_flush = time.monotonic()
         self.logging_seconds = 0.0  # time spent inside MLflow calls, reported at the end
@@ -125,11 +189,33 @@ class RunTracker:
         exp_id = ensure_experiment(self.uri, self.experiment)
         tags = {MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags}
         parent = os.environ.get(PARENT_ENV)
-        if parent:
+        if parent and not self.resumed:  # a resumed run stays under the sweep that started it
             tags[MLFLOW_PARENT_RUN_ID] = parent
-        self.run_id = self.client.create_run(exp_id, run_name=self.run_name, tags=tags).info.run_id
-        log.info("MLflow run %s (%s) in %s", self.run_name, self.run_id, self.uri)
+        try:
+            if self.resumed:
+                self._reopen()
+                for k, v in tags.items():
+                    self.client.set_tag(self.run_id, k, v)
+            else:
+                self.run_id = self.client.create_run(exp_id, run_name=self.run_name, tags=tags).info.run_id
+        except STORE_ERRORS as e:
+            raise _store_error(self.uri, e) from None
+        if self.spool_dir is not None:
+            self.spool = Spool(self.spool_dir, self.uri, self.run_id)
+        log.info("MLflow run %s (%s) in %s%s", self.run_name, self.run_id, self.uri, " (resumed)" if self.resumed else "")
         return self
+
+    def _reopen(self) -> None:
+        try:
+            run = self.client.get_run(self.run_id)
+        except MlflowException:
+            run = None
+        if run is None or run.info.lifecycle_stage != "active":
+            raise DepthbenchError(f"the checkpoint belongs to MLflow run {self.run_id}, which {self.uri} does not hold "
+                                  f"(deleted, or another store): run with resume=false to start a new run.")
+        for key in run.data.metrics:  # what was logged after the checkpoint is already there
+            self._last_step[key] = max(m.step for m in self.client.get_metric_history(self.run_id, key))
+        self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         flush_error = None
@@ -139,17 +225,45 @@ class RunTracker:
             log.error("could not write the last metrics to %s: %s", self.uri, e)
             flush_error = e
         error = exc if exc_type is not None else flush_error
-        status = "FINISHED"
+        status, tags = "FINISHED", {"logging_seconds": f"{self.logging_seconds:.3f}"}
+        message = None
         if error is not None:
             status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
             message = f"{type(error).__name__}: {error}"
-            self.client.set_tag(self.run_id, "error", message[:5000])
-            self.client.log_text(self.run_id, message, "error.txt")
-        self.client.set_tag(self.run_id, "logging_seconds", f"{self.logging_seconds:.3f}")
-        self.client.set_terminated(self.run_id, status)
+            tags["error"] = message[:5000]
+        kept = self._end(status, tags, message)
         if exc_type is None and flush_error is not None:
             raise flush_error  # a run whose metrics were not all written must not look successful
+        if exc_type is None and kept is not None:
+            raise kept  # the run trained, but its record is incomplete until the spool is replayed
         return False
+
+    def _end(self, status: str, tags: dict[str, str], message: str | None) -> DepthbenchError | None:
+        """Replays the spool if there is one, then ends the run; with the store still down, spools the end too."""
+        try:
+            if self.spool is not None and self.spool.exists():
+                counts = replay(self.spool.path)
+                log.info("the store is back: replayed %s", counts)
+            if message is not None:
+                self.client.log_text(self.run_id, message, "error.txt")
+            for k, v in tags.items():
+                self.client.set_tag(self.run_id, k, v)
+            self.client.set_terminated(self.run_id, status)
+            return None
+        except STORE_ERRORS as e:
+            if self.spool is None:
+                raise
+            if message is not None:
+                self._spool_text(message, "error.txt")
+            self.spool.end(status, tags)
+            error = DepthbenchError(
+                f"the MLflow store {self.uri} cannot be written ({type(e).__name__}), so run {self.run_id} is not "
+                f"marked {status} there yet. Nothing is lost: its unwritten metrics, artifacts and final status are "
+                f"kept in {self.spool.path} (with {self.spool.files}/); once the store answers again, run "
+                f"`{self.spool.command()}`."
+            )
+            log.error("%s", error)
+            return error
 
     # -- what a run logs -------------------------------------------------------------------------
     def log_params(self, params: dict[str, str]) -> None:
@@ -163,7 +277,8 @@ class RunTracker:
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         ts = int(time.time() * 1000)
-        self._buffer.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items())
+        self._buffer.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items()
+                            if int(step) > self._last_step.get(k, -1))  # a resume recomputes these: skip them
         if len(self._buffer) >= _BATCH_LIMIT:
             self.flush(force=True)
 
@@ -172,13 +287,13 @@ class RunTracker:
             return
         while self._buffer:
             chunk = self._buffer[:_BATCH_LIMIT]
-            self._timed(self.client.log_batch, self.run_id, metrics=chunk)
-            del self._buffer[: len(chunk)]  # only what was written leaves the buffer
+            self._write(lambda: self.client.log_batch(self.run_id, metrics=chunk), lambda: self.spool.metrics(chunk))
+            del self._buffer[: len(chunk)]  # only what was written (or spooled) leaves the buffer
         self._last_flush = time.monotonic()
 
     def log_figure(self, fig, path: str) -> None:
         try:
-            self._timed(self.client.log_figure, self.run_id, fig, path)
+            self._artifact(path, lambda local: fig.savefig(local))
         finally:
             plt.close(fig)
 
@@ -186,7 +301,13 @@ class RunTracker:
         self._timed(self.client.log_dict, self.run_id, data, path)
 
     def log_text(self, text: str, path: str) -> None:
-        self._timed(self.client.log_text, self.run_id, text, path)
+        self._artifact(path, lambda local: Path(local).write_text(text, encoding="utf-8"))
+
+    def _spool_text(self, text: str, path: str) -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            local = os.path.join(tmp, os.path.basename(path))
+            Path(local).write_text(text, encoding="utf-8")
+            self.spool.artifact(local, os.path.dirname(path) or None)
 
     def log_dataset(self, indices: np.ndarray, name: str, source: str, context: str) -> None:
         """Dataset lineage in the run's inputs: which frames (by index) of which source, with a digest."""
@@ -198,11 +319,33 @@ class RunTracker:
 
     def log_state(self, state: dict, path: str) -> None:
         """``torch.save`` to a temp file, then upload as an artifact at ``path`` (e.g. checkpoints/final.pt)."""
+        self._artifact(path, lambda local: torch.save(state, local))
+
+    def _artifact(self, path: str, write) -> None:
+        """``write(local_file)``, then upload it to ``path`` in the run's artifacts (or spool it)."""
         folder, name = os.path.split(path)
         with tempfile.TemporaryDirectory() as tmp:
             local = os.path.join(tmp, name)
-            torch.save(state, local)
-            self._timed(self.client.log_artifact, self.run_id, local, folder or None)
+            write(local)
+            self._write(lambda: self.client.log_artifact(self.run_id, local, folder or None),
+                        lambda: self.spool.artifact(local, folder or None))
+
+    def _write(self, call, spool) -> None:
+        """``call()`` against the store; if the store fails (after MLflow's own retries), ``spool()`` instead."""
+        if self.spool is not None and time.monotonic() < self._down_until:
+            spool()
+            return
+        try:
+            self._timed(call)
+        except STORE_ERRORS as e:
+            if self.spool is None:
+                raise
+            if not self.spool.exists():
+                log.warning("the MLflow store %s does not take writes (%s: %s); training goes on and what it logs "
+                            "is kept in %s until the store is back", self.uri, type(e).__name__, str(e)[:200],
+                            self.spool.path)
+            self._down_until = time.monotonic() + RETRY_SECONDS
+            spool()
 
     def _timed(self, fn, *args, **kwargs):
         tic = time.perf_counter()

@@ -5,6 +5,8 @@ eval_every: ${schedule.eval_every}   # epochs between test evaluations; the sche
 eval_batch_size: 16
 snapshot_images: 4         # test images in each logged prediction grid
 cache_features: true       # frozen stems (model.net.freeze_backbone): compute their features once per image
+checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only on Ctrl-C/SIGTERM); resume=true continues one
+checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
 threads: null              # torch intra-op threads; null = torch's default
 optimizer:
   # The paper does not name its optimizer. Adam: Keras' Adam defaults to lr 0.001, exactly Table 1's

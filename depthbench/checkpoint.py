@@ -1,0 +1,99 @@
+"""Local training checkpoints: one file per configuration, written atomically, read back on ``resume=true``.
+
+The file is keyed by a digest of the resolved config without the keys that do not change what
+is trained (``resume``, where checkpoints and caches live, thread count), so re-running the same
+command finds it. It is a plain dict: model and optimizer state, the loop position (epoch, batch,
+step), the batch-order generator and torch RNG states, and the MLflow run it belongs to.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import torch
+
+from depthbench.errors import DepthbenchError
+
+__all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
+
+log = logging.getLogger(__name__)
+# keys that say where things go or how fast, not what is trained: a resumed run may change them
+NOT_TRAINING = ("resume", "trainer.checkpoint_every", "trainer.checkpoint_dir", "trainer.threads",
+                "data.source.cache_dir")
+
+
+def config_digest(resolved: dict, uri: str) -> str:
+    """12 hex digits of the training config plus the store (a run id only means something in its store)."""
+    data = json.loads(json.dumps(resolved, default=str))
+    for key in NOT_TRAINING:
+        *parents, last = key.split(".")
+        node = data
+        for p in parents:
+            node = node.get(p, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict):
+            node.pop(last, None)
+    text = json.dumps({"config": data, "uri": uri}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def checkpoint_dir(trainer_cfg, uri: str) -> Path:
+    """``trainer.checkpoint_dir``, or ``checkpoints/`` beside a SQLite store (the launch dir for a server)."""
+    if trainer_cfg.get("checkpoint_dir"):
+        return Path(os.path.expanduser(str(trainer_cfg.checkpoint_dir))).resolve()
+    if uri.startswith("sqlite:///"):
+        return Path(uri[len("sqlite:///"):]).parent / "checkpoints"
+    return Path("checkpoints").resolve()
+
+
+class Checkpoints:
+    """The checkpoint file of one configuration: ``save`` replaces it atomically, ``load`` checks it."""
+
+    def __init__(self, folder: Path, name: str, digest: str) -> None:
+        self.folder, self.digest = folder, digest
+        self.path = folder / f"{name}-{digest}.pt"
+
+    def check_writable(self) -> None:
+        """Fails before any training when the folder cannot take a checkpoint."""
+        probe = self.folder / f".probe-{os.getpid()}"
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            raise DepthbenchError(
+                f"cannot write checkpoints to {self.folder} ({e.strerror or e}): make it writable, or point "
+                f"trainer.checkpoint_dir=<a writable folder> elsewhere (null puts them beside the SQLite store)."
+            ) from None
+
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def save(self, state: dict) -> None:
+        """temp file + fsync + ``os.replace``: a kill at any moment leaves the old file or the new one, never half."""
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                torch.save({**state, "digest": self.digest}, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        log.info("checkpoint at epoch %d step %d: %s", state["loop"]["epoch"], state["loop"]["step"], self.path)
+
+    def load(self) -> dict:
+        fix = f"delete it (rm {self.path}) to start again, or run with resume=false (which replaces it)"
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=False)
+        except Exception as e:  # truncated, zeroed or not a torch file: torch raises several types
+            raise DepthbenchError(f"the checkpoint {self.path} cannot be read ({type(e).__name__}: {e}); "
+                                  f"it is damaged: {fix}.") from None
+        if not isinstance(state, dict) or state.get("digest") != self.digest or "loop" not in state:
+            raise DepthbenchError(f"the checkpoint {self.path} is not one of this configuration's: {fix}.")
+        return state
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
