@@ -1,0 +1,208 @@
+"""Checkpoints and ``resume=true``: an interrupted run continues in the same MLflow run and ends where an
+uninterrupted one ends, with every metric step written once."""
+import os
+import signal
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from mlflow.tracking import MlflowClient
+from omegaconf import open_dict
+
+import depthbench.losses as losses
+from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
+from depthbench.errors import DepthbenchError
+from depthbench.runner import run, run_name
+from depthbench.tracking import RunTracker, resolve_uri
+from tests.conftest import CONF, TINY
+
+# 3 epochs of 2 steps, a checkpoint after each epoch, evaluation after each
+LONGER = ["schedule.phases=[{start:0,end:3,lr:1e-3,batch_size:2}]", "trainer.checkpoint_every=1"]
+
+
+def _checkpoints(cfg) -> Checkpoints:
+    from omegaconf import OmegaConf
+
+    uri = resolve_uri(cfg.tracking)
+    return Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg),
+                       config_digest(OmegaConf.to_container(cfg, resolve=True), uri))
+
+
+def _runs(cfg):
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    return client, client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+
+
+def _history(client, run_id, key):
+    return [(m.step, m.value) for m in sorted(client.get_metric_history(run_id, key), key=lambda m: m.step)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, frame_cache):
+    """The uninterrupted run, in a store of its own, shared by the tests below."""
+    tmp = tmp_path_factory.mktemp("reference")
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=[*TINY, *LONGER])
+    GlobalHydra.instance().clear()
+    with open_dict(cfg):
+        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.data.source.cache_dir = str(frame_cache)
+    result = run(cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    run_ = client.get_run(result["run_id"])
+    return result, {k: _history(client, result["run_id"], k) for k in run_.data.metrics if not k.endswith("seconds")}
+
+
+def _signal_at(monkeypatch, at: int, sig=signal.SIGTERM):
+    """Sends ``sig`` to this process when the metrics of ``step`` are logged: mid-epoch for odd steps."""
+    real = RunTracker.log_metrics
+
+    def log_metrics(self, metrics, step):
+        real(self, metrics, step=step)
+        if step == at and "train/loss" in metrics:
+            os.kill(os.getpid(), sig)
+
+    monkeypatch.setattr(RunTracker, "log_metrics", log_metrics)
+
+
+def _assert_same_as_reference(client, run_id, result, reference):
+    ref_result, ref_hist = reference
+    for key, hist in ref_hist.items():
+        got = _history(client, run_id, key)
+        steps = [s for s, _ in got]
+        assert len(steps) == len(set(steps)), f"{key}: duplicated steps {steps}"
+        assert steps == [s for s, _ in hist], key
+        assert [v for _, v in got] == pytest.approx([v for _, v in hist], rel=1e-6, abs=1e-9), key
+    for key, value in ref_result.items():
+        if key != "run_id":
+            assert result[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_run(make_cfg, monkeypatch, reference, sig):
+    cfg = make_cfg(*LONGER)
+    _signal_at(monkeypatch, 3, sig)  # step 3: the first batch of epoch 2
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    monkeypatch.undo()
+    ckpt = torch.load(_checkpoints(cfg).path, weights_only=False)
+    assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 1, "step": 3}
+    client, (killed,) = _runs(cfg)
+    assert killed.info.status == "KILLED" and ckpt["run_id"] == killed.info.run_id
+
+    with open_dict(cfg):
+        cfg.resume = True
+    result = run(cfg)
+    client, (r,) = _runs(cfg)  # the same run, continued: no second run
+    assert r.info.run_id == killed.info.run_id == result["run_id"]
+    assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 1 batch 1 step 3"
+    assert r.data.params["resume"] == "False"  # params stay as first logged
+    _assert_same_as_reference(client, r.info.run_id, result, reference)
+    assert not _checkpoints(cfg).exists()  # a finished run leaves no checkpoint behind
+
+
+def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logged(make_cfg, monkeypatch, reference):
+    """Step 5 (epoch 3) diverges after the epoch-2 checkpoint: that checkpoint stays, the run is FAILED. The
+    FAILED run resumes from it; steps 5.. are recomputed and the ones the store holds are not written twice."""
+    cfg = make_cfg(*LONGER)
+    calls = {"n": 0}
+    real = losses.RMSELoss.forward
+
+    def nan_on_fifth(self, pred, target):
+        calls["n"] += 1
+        value = real(self, pred, target)
+        return value * float("nan") if calls["n"] == 5 else value
+
+    monkeypatch.setattr(losses.RMSELoss, "forward", nan_on_fifth)
+    with pytest.raises(DepthbenchError, match="diverged.*The last good checkpoint is kept"):
+        run(cfg)
+    monkeypatch.undo()
+    ckpts = _checkpoints(cfg)
+    ckpt = torch.load(ckpts.path, weights_only=False)
+    assert ckpt["loop"]["step"] == 4 and ckpt["loop"]["epoch"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+    client, (failed,) = _runs(cfg)
+    assert failed.info.status == "FAILED"
+    assert [s for s, _ in _history(client, failed.info.run_id, "train/loss")] == [1, 2, 3, 4]
+
+    with open_dict(cfg):
+        cfg.resume = True
+    result = run(cfg)
+    client, (r,) = _runs(cfg)
+    assert r.info.run_id == failed.info.run_id and r.info.status == "FINISHED"
+    _assert_same_as_reference(client, r.info.run_id, result, reference)
+
+
+def test_metrics_logged_after_the_checkpoint_are_not_duplicated(make_cfg, monkeypatch, reference):
+    """A crash (no checkpoint at the crash) after step 5 was logged and flushed: resume recomputes step 5."""
+    cfg = make_cfg(*LONGER)
+    real = RunTracker.log_metrics
+
+    def crash_after_five(self, metrics, step):
+        real(self, metrics, step=step)
+        if step == 5 and "train/loss" in metrics:
+            raise RuntimeError("power cut")
+
+    monkeypatch.setattr(RunTracker, "log_metrics", crash_after_five)
+    with pytest.raises(RuntimeError, match="power cut"):
+        run(cfg)
+    monkeypatch.undo()
+    client, (crashed,) = _runs(cfg)
+    assert [s for s, _ in _history(client, crashed.info.run_id, "train/loss")] == [1, 2, 3, 4, 5]
+    with open_dict(cfg):
+        cfg.resume = True
+    result = run(cfg)
+    client, (r,) = _runs(cfg)
+    _assert_same_as_reference(client, r.info.run_id, result, reference)
+
+
+def test_resume_without_checkpoint_starts_once_then_reports_the_finished_run(make_cfg):
+    cfg = make_cfg("resume=true")
+    first = run(cfg)
+    again = run(cfg)  # e.g. a whole sweep re-run with resume=true: finished jobs are not redone
+    client, runs = _runs(cfg)
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
+    assert again["run_id"] == first["run_id"]
+    assert again["test_norm/abs_rel"] == pytest.approx(first["test_norm/abs_rel"])
+
+
+def test_the_digest_ignores_where_things_go_but_not_what_is_trained(make_cfg):
+    from omegaconf import OmegaConf
+
+    def digest(*overrides):
+        cfg = make_cfg(*overrides)
+        return config_digest(OmegaConf.to_container(cfg, resolve=True), resolve_uri(cfg.tracking))
+
+    base = digest()
+    assert digest("resume=true", "trainer.checkpoint_every=7", "trainer.threads=1") == base
+    assert digest("trainer.seed=1") != base and digest("loss=silog") != base
+
+
+def test_a_damaged_checkpoint_is_named_with_the_fix(make_cfg, monkeypatch):
+    cfg = make_cfg(*LONGER)
+    _signal_at(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    monkeypatch.undo()
+    path = _checkpoints(cfg).path
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # a disk that filled up, a copy that broke off
+    with open_dict(cfg):
+        cfg.resume = True
+    with pytest.raises(DepthbenchError, match="cannot be read") as e:
+        run(cfg)
+    assert str(path) in str(e.value) and f"rm {path}" in str(e.value) and "resume=false" in str(e.value)
+    client, runs = _runs(cfg)
+    failed = [r for r in runs if r.info.status == "FAILED"]
+    assert len(failed) == 1 and "damaged" in failed[0].data.tags["error"]
+    assert path.read_bytes() == data[: len(data) // 2]  # left for the user to look at or delete
+
+
+@pytest.mark.parametrize("override,message", [
+    ("trainer.checkpoint_every=-1", "trainer.checkpoint_every=-1"),
+])
+def test_bad_checkpoint_settings_are_named(make_cfg, override, message):
+    with pytest.raises(DepthbenchError, match=message):
+        run(make_cfg(override))
