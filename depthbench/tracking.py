@@ -82,11 +82,20 @@ def check_store(uri: str) -> None:
         finally:
             for k, v in saved.items():
                 os.environ[k] = v
-    elif uri.startswith("sqlite:///"):
-        folder = Path(uri[len("sqlite:///"):]).parent
-        if not folder.is_dir():
-            raise DepthbenchError(f"the SQLite store's folder {folder} does not exist: create it, or set "
-                                  f"tracking.db_file (or tracking.uri) to a file in an existing folder.")
+    elif uri.startswith("sqlite:///"):  # MLflow would retry an unwritable file for a minute, then show a traceback
+        db = Path(uri[len("sqlite:///"):])
+        try:
+            db.parent.mkdir(parents=True, exist_ok=True)
+            probe = db.parent / f".probe-{os.getpid()}"  # SQLite writes its journal beside the file
+            probe.write_bytes(b"")
+            probe.unlink()
+            if db.exists():
+                open(db, "r+b").close()
+        except OSError as e:
+            raise DepthbenchError(
+                f"the SQLite store {db} cannot be written ({e.strerror or e}): make {db.parent} writable, or put the "
+                f"store elsewhere with tracking.db_file=<path> (or tracking.uri=sqlite:////<absolute path>)."
+            ) from None
 
 
 def _store_error(uri: str, e: Exception) -> DepthbenchError:

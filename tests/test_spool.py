@@ -108,6 +108,8 @@ def test_an_unreachable_server_fails_before_the_run_with_what_to_do():
         assert part in str(e.value)
 
 
-def test_a_sqlite_store_in_a_missing_folder_is_named(tmp_path):
-    with pytest.raises(DepthbenchError, match="folder .*missing does not exist"):
-        check_store(f"sqlite:///{tmp_path / 'missing' / 'mlflow.db'}")
+def test_a_sqlite_store_that_cannot_be_written_is_named(tmp_path):
+    check_store(f"sqlite:///{tmp_path / 'new' / 'mlflow.db'}")  # a missing folder is made, as MLflow would
+    (tmp_path / "file").write_text("")
+    with pytest.raises(DepthbenchError, match="SQLite store .*file/mlflow.db cannot be written .*tracking.db_file="):
+        check_store(f"sqlite:///{tmp_path / 'file' / 'mlflow.db'}")

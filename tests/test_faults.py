@@ -1,0 +1,216 @@
+"""Faults as a user meets them, through ``python -m depthbench``: each test says what survived and what the user is told.
+
+Real processes, real signals, a real MLflow server on a loopback port; no mocks.
+"""
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from depthbench.tracking import ensure_experiment
+from tests.conftest import TINY
+
+# 30 epochs of 2 steps (60 steps), a checkpoint after every epoch: long enough to kill after the first
+LONG = [*TINY, "schedule.phases=[{start:0,end:30,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
+        "trainer.eval_every=10", "trainer.checkpoint_every=1", "trainer.threads=1"]
+
+
+def _env(cache, **extra):
+    env = {**os.environ, "DEPTHBENCH_CACHE": str(cache), "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true",
+           **extra}
+    env.pop("DEPTHBENCH_PARENT_RUN_ID", None)
+    return env
+
+
+def start(cwd, *args, cache, prefix=(), **env):
+    return subprocess.Popen([*prefix, sys.executable, "-m", "depthbench", *args], cwd=cwd, env=_env(cache, **env),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def finish(proc, timeout=300) -> tuple[int, str]:
+    out, _ = proc.communicate(timeout=timeout)
+    return proc.returncode, out
+
+
+def wait_for(predicate, timeout=120, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def checkpoint_files(folder):
+    return sorted(folder.glob("*.pt")) if folder.is_dir() else []
+
+
+def only_run(uri):
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert len(runs) == 1, [r.info.run_name for r in runs]
+    return client, runs[0]
+
+
+def assert_every_step_once(client, r, n_steps):
+    for key in r.data.metrics:
+        steps = [m.step for m in client.get_metric_history(r.info.run_id, key)]
+        assert len(steps) == len(set(steps)), f"{key}: duplicated steps"
+    assert sorted(m.step for m in client.get_metric_history(r.info.run_id, "train/loss")) == list(range(1, n_steps + 1))
+    assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [20, 40, 60]
+
+
+@pytest.mark.slow
+def test_kill_9_mid_run_then_resume_continues_the_same_run(tmp_path, frame_cache):
+    proc = start(tmp_path, *LONG, cache=frame_cache)
+    wait_for(lambda: checkpoint_files(tmp_path / "checkpoints") or proc.poll() is not None, what="a checkpoint")
+    proc.kill()  # SIGKILL: no handler runs, the run stays RUNNING, the last checkpoint is what is left
+    proc.communicate()
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client, killed = only_run(uri)
+    assert killed.info.status == "RUNNING"
+    (ckpt,) = checkpoint_files(tmp_path / "checkpoints")
+
+    rc, out = finish(start(tmp_path, *LONG, "resume=true", cache=frame_cache))
+    assert rc == 0, out[-3000:]
+    assert "resumed at epoch" in out
+    client, r = only_run(uri)  # the same run, continued
+    assert r.info.run_id == killed.info.run_id and r.info.status == "FINISHED"
+    assert_every_step_once(client, r, 60)
+    assert not ckpt.exists()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _server(tmp_path, port):
+    """A light MLflow server (see ECOSYSTEM.md) on loopback; returns the process once it answers."""
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "MLFLOW_DISABLE_TELEMETRY": "true"}
+    proc = subprocess.Popen(["mlflow", "server", "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
+                             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--host", "127.0.0.1",
+                             "--port", str(port), "--workers", "1"], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def up():
+        try:
+            return urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=1).status == 200
+        except OSError:
+            return False
+
+    wait_for(lambda: up() or proc.poll() is not None, timeout=90, what="the MLflow server")
+    assert proc.poll() is None, "mlflow server did not start"
+    return proc
+
+
+def _kill(proc):
+    os.killpg(proc.pid, signal.SIGKILL)  # the server and its worker
+    proc.wait()
+
+
+@pytest.mark.slow
+def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
+    port = _free_port()
+    uri = f"http://127.0.0.1:{port}"
+    server = _server(tmp_path, port)
+    try:
+        proc = start(tmp_path, *LONG, "tracking=server", f"tracking.uri={uri}", cache=frame_cache)
+        wait_for(lambda: checkpoint_files(tmp_path / "checkpoints") or proc.poll() is not None, what="a checkpoint")
+        _kill(server)
+        rc, out = finish(proc)
+        # training finished; the store could not be told: exit 2 with what was kept and the command
+        assert rc == 2, out[-3000:]
+        assert "training goes on" in out and "Traceback" not in out
+        (spool_file,) = (tmp_path / "checkpoints").glob("*.spool.jsonl")
+        assert f"python -m depthbench.spool {spool_file}" in out
+        assert "kept in" in out and "is not marked FINISHED" in out
+
+        server = _server(tmp_path, port)
+        replay = subprocess.run([sys.executable, "-m", "depthbench.spool", str(spool_file)], capture_output=True,
+                                text=True, timeout=120, env=_env(frame_cache))
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+        assert "1 final status set" in replay.stdout
+        client, r = only_run(uri)
+        assert r.info.status == "FINISHED"
+        assert_every_step_once(client, r, 60)
+        assert "final.pt" in {f.path.split("/")[-1] for f in client.list_artifacts(r.info.run_id, "checkpoints")}
+        assert not spool_file.exists()
+    finally:
+        if server.poll() is None:
+            _kill(server)
+
+
+@pytest.mark.slow
+def test_two_sweeps_at_once_on_one_store(tmp_path, frame_cache):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")  # an initialised store (a fresh one must not be created by two at once)
+    seeds = {"a": "0,1", "b": "2,3"}
+    procs = {k: start(tmp_path, "-m", *TINY, f"trainer.seed={v}", "trainer.threads=1",
+                      f"hydra.sweep.dir=multirun/{k}", cache=frame_cache) for k, v in seeds.items()}
+    for k, p in procs.items():
+        rc, out = finish(p)
+        assert rc == 0, out[-3000:]
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    parents = {r.data.tags["overrides"]: r for r in runs if r.data.tags.get("sweep") == "true"}
+    assert len(runs) == 6 and len(parents) == 2
+    for k, v in seeds.items():
+        (parent,) = [p for o, p in parents.items() if f"trainer.seed={v}" in o]
+        children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+        assert parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "2"
+        assert sorted(r.data.params["trainer.seed"] for r in children) == v.split(",")
+        assert all(r.info.status == "FINISHED" for r in children)
+
+
+def _read_only_prefix():
+    """Root ignores permission bits: run the job without the capability that lets it."""
+    if os.geteuid() != 0:
+        return ()
+    if not shutil.which("setpriv"):
+        pytest.skip("running as root without setpriv: a read-only folder cannot be made")
+    return ("setpriv", "--bounding-set=-dac_override,-dac_read_search")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["checkpoints", "store"])
+def test_a_read_only_folder_is_named_before_training(tmp_path, frame_cache, where):
+    prefix = _read_only_prefix()
+    ro = tmp_path / "read-only"
+    ro.mkdir()
+    ro.chmod(0o555)
+    store = (ro if where == "store" else tmp_path) / "mlflow.db"
+    try:
+        rc, out = finish(start(tmp_path, *TINY, f"tracking.uri=sqlite:///{store}", f"trainer.checkpoint_dir={ro}",
+                               cache=frame_cache, prefix=prefix))
+    finally:
+        ro.chmod(0o755)
+    assert rc == 2 and "Traceback" not in out, out[-3000:]
+    if where == "checkpoints":
+        assert f"cannot write checkpoints to {ro}" in out and "trainer.checkpoint_dir=" in out
+        _, r = only_run(f"sqlite:///{store}")
+        assert r.info.status == "FAILED" and "cannot write checkpoints" in r.data.tags["error"]
+        assert not r.data.metrics  # stopped before the first step
+    else:
+        assert f"the SQLite store {store} cannot be written (Permission denied)" in out and "tracking.db_file=" in out
+        assert list(ro.iterdir()) == []  # nothing half-written
+
+
+@pytest.mark.parametrize("override,told", [
+    ("trainer.learning_rate=0.1", ["Could not override 'trainer.learning_rate'", "Key 'learning_rate' is not in struct"]),
+    ("model=resnet", ["Could not find 'model/resnet'", "Available options in 'model'", "pure", "transfer"]),
+])
+def test_an_unknown_option_is_rejected_before_anything_runs(tmp_path, frame_cache, override, told):
+    rc, out = finish(start(tmp_path, *TINY, override, cache=frame_cache))
+    assert rc != 0
+    for part in told:
+        assert part in out
+    assert not (tmp_path / "mlflow.db").exists()  # Hydra refuses the config before a job starts
