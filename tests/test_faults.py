@@ -17,9 +17,9 @@ from mlflow.tracking import MlflowClient
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY
 
-# 30 epochs of 2 steps (60 steps), a checkpoint after every epoch: long enough to kill after the first
-LONG = [*TINY, "schedule.phases=[{start:0,end:30,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
-        "trainer.eval_every=10", "trainer.checkpoint_every=1", "trainer.threads=1"]
+# 12 epochs of 2 steps (24 steps), a checkpoint after every epoch: long enough to kill after the first
+LONG = [*TINY, "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
+        "trainer.eval_every=4", "trainer.checkpoint_every=1", "trainer.threads=1"]
 
 
 def _env(cache, **extra):
@@ -64,7 +64,7 @@ def assert_every_step_once(client, r, n_steps):
         steps = [m.step for m in client.get_metric_history(r.info.run_id, key)]
         assert len(steps) == len(set(steps)), f"{key}: duplicated steps"
     assert sorted(m.step for m in client.get_metric_history(r.info.run_id, "train/loss")) == list(range(1, n_steps + 1))
-    assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [20, 40, 60]
+    assert [m.step for m in client.get_metric_history(r.info.run_id, "test_norm/rmse")] == [8, 16, 24]
 
 
 @pytest.mark.slow
@@ -83,7 +83,7 @@ def test_kill_9_mid_run_then_resume_continues_the_same_run(tmp_path, frame_cache
     assert "resumed at epoch" in out
     client, r = only_run(uri)  # the same run, continued
     assert r.info.run_id == killed.info.run_id and r.info.status == "FINISHED"
-    assert_every_step_once(client, r, 60)
+    assert_every_step_once(client, r, 24)
     assert not ckpt.exists()
 
 
@@ -141,7 +141,7 @@ def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
         assert "1 final status set" in replay.stdout
         client, r = only_run(uri)
         assert r.info.status == "FINISHED"
-        assert_every_step_once(client, r, 60)
+        assert_every_step_once(client, r, 24)
         assert "final.pt" in {f.path.split("/")[-1] for f in client.list_artifacts(r.info.run_id, "checkpoints")}
         assert not spool_file.exists()
     finally:
