@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
 from contextlib import contextmanager
@@ -10,6 +11,7 @@ import torch
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 from omegaconf import DictConfig, OmegaConf
 
 from depthbench import tracking
@@ -158,6 +160,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     elif cfg.get("resume"):
         done = _finished_run(uri, cfg.tracking.experiment, digest)
         if done is not None:
+            if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
+                MlflowClient(uri).set_tag(done.info.run_id, MLFLOW_PARENT_RUN_ID, os.environ[tracking.PARENT_ENV])
             log.info("resume=true: %s already finished as run %s; nothing to do", run_name(cfg), done.info.run_id)
             return {**{k: v for k, v in done.data.metrics.items() if k.startswith("test")}, "run_id": done.info.run_id}
         log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
@@ -199,10 +203,16 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg), f"{n_params:,}",
                  len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
-        final = train(model, loss_fn, train_set, test_set, phases=phases,
-                      optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
-                      resume=resume, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
-                      stop=signals.requested)
+        try:
+            final = train(model, loss_fn, train_set, test_set, phases=phases,
+                          optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
+                          resume=resume, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
+                          stop=signals.requested)
+        except KeyboardInterrupt:
+            if ckpts.exists():
+                log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
+                            "resume=true to continue it.", tracker.run_id, ckpts.path)
+            raise
         signals.deferring = False
         tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
                           "checkpoints/final.pt")

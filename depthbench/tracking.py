@@ -198,7 +198,7 @@ class RunTracker:
         exp_id = ensure_experiment(self.uri, self.experiment)
         tags = {MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags}
         parent = os.environ.get(PARENT_ENV)
-        if parent and not self.resumed:  # a resumed run stays under the sweep that started it
+        if parent:  # a resumed run moves to the sweep that continues it, so that parent lists every job
             tags[MLFLOW_PARENT_RUN_ID] = parent
         try:
             if self.resumed:

@@ -20,6 +20,7 @@ from tests.conftest import TINY
 # 12 epochs of 2 steps (24 steps), a checkpoint after every epoch: long enough to kill after the first
 LONG = [*TINY, "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
         "trainer.eval_every=4", "trainer.checkpoint_every=1", "trainer.threads=1"]
+ONE_EPOCH = ["schedule.phases=[{start:0,end:1,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]"]
 
 
 def _env(cache, **extra):
@@ -154,7 +155,7 @@ def test_two_sweeps_at_once_on_one_store(tmp_path, frame_cache):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     ensure_experiment(uri, "depthbench")  # an initialised store (a fresh one must not be created by two at once)
     seeds = {"a": "0,1", "b": "2,3"}
-    procs = {k: start(tmp_path, "-m", *TINY, f"trainer.seed={v}", "trainer.threads=1",
+    procs = {k: start(tmp_path, "-m", *TINY, *ONE_EPOCH, f"trainer.seed={v}", "trainer.threads=1",
                       f"hydra.sweep.dir=multirun/{k}", cache=frame_cache) for k, v in seeds.items()}
     for k, p in procs.items():
         rc, out = finish(p)
@@ -189,7 +190,7 @@ def test_a_read_only_folder_is_named_before_training(tmp_path, frame_cache, wher
     ro.chmod(0o555)
     store = (ro if where == "store" else tmp_path) / "mlflow.db"
     try:
-        rc, out = finish(start(tmp_path, *TINY, f"tracking.uri=sqlite:///{store}", f"trainer.checkpoint_dir={ro}",
+        rc, out = finish(start(tmp_path, *TINY, *ONE_EPOCH, f"tracking.uri=sqlite:///{store}", f"trainer.checkpoint_dir={ro}",
                                cache=frame_cache, prefix=prefix))
     finally:
         ro.chmod(0o755)
