@@ -190,6 +190,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
         if not _finite(model):  # never replace the last good checkpoint with a diverged state
             log.error("not writing a checkpoint: the model has non-finite weights")
             return
+        tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
         save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
               "torch_rng": torch.get_rng_state()})
 

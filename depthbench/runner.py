@@ -170,18 +170,18 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
                     "continue it instead)", ckpts.path)
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
                                                             run_id=run_id, spool_dir=ckpts.folder) as tracker:
-        if unreadable is not None:
-            raise unreadable
-        # everything that can be wrong with the input is checked before the first training step
-        phases = parse_phases(cfg.schedule, int(cfg.subset))
-        settings = _settings(cfg, phases[-1].end)
-        ckpts.check_writable()
         if resume is None:  # a resumed run has its params already (and MLflow params cannot change)
             tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")
         else:
             loop = resume["loop"]
             tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
+        if unreadable is not None:
+            raise unreadable
+        # everything that can be wrong with the input is checked before the first training step
+        phases = parse_phases(cfg.schedule, int(cfg.subset))
+        settings = _settings(cfg, phases[-1].end)
+        ckpts.check_writable()
         tracker.set_tags({"device": str(settings.device),
                           **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))

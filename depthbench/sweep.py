@@ -19,6 +19,7 @@ from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
 from omegaconf import DictConfig
 
 from depthbench import tracking
+from depthbench.errors import DepthbenchError
 
 __all__ = ["SweepCallback"]
 
@@ -33,7 +34,12 @@ class SweepCallback(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         self.uri = tracking.resolve_uri(config.tracking)
-        exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
+        try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
+            tracking.check_store(self.uri)
+            exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
+        except DepthbenchError as e:
+            log.error("%s", e)
+            raise SystemExit(2) from None
         name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
         tags = {**tracking.source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m",
                 "overrides": " ".join(config.hydra.overrides.task), "sweep": "true"}

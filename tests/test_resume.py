@@ -158,6 +158,29 @@ def test_metrics_logged_after_the_checkpoint_are_not_duplicated(make_cfg, monkey
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 
+def test_a_checkpoint_is_never_ahead_of_the_store(make_cfg, monkeypatch, reference):
+    """A kill -9 right after the first checkpoint loses what the metric buffer held: it must be in the store by then."""
+    cfg = make_cfg(*LONGER)
+    real_save = Checkpoints.save
+
+    def save_then_die(self, state):
+        real_save(self, state)
+        monkeypatch.setattr(RunTracker, "flush", lambda self, force=True: None)  # nothing more reaches the store
+        raise RuntimeError("kill -9")
+
+    monkeypatch.setattr(Checkpoints, "save", save_then_die)
+    with pytest.raises(RuntimeError, match="kill -9"):
+        run(cfg)
+    monkeypatch.undo()
+    client, (died,) = _runs(cfg)
+    assert [s for s, _ in _history(client, died.info.run_id, "train/loss")] == [1, 2]
+    with open_dict(cfg):
+        cfg.resume = True
+    result = run(cfg)
+    client, (r,) = _runs(cfg)
+    _assert_same_as_reference(client, r.info.run_id, result, reference)
+
+
 def test_resume_without_checkpoint_starts_once_then_reports_the_finished_run(make_cfg):
     cfg = make_cfg("resume=true")
     first = run(cfg)

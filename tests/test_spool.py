@@ -113,3 +113,19 @@ def test_a_sqlite_store_that_cannot_be_written_is_named(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(DepthbenchError, match="SQLite store .*file/mlflow.db cannot be written .*tracking.db_file="):
         check_store(f"sqlite:///{tmp_path / 'file' / 'mlflow.db'}")
+
+
+def test_a_sweep_on_an_unreachable_server_stops_before_any_job(make_cfg, caplog):
+    from omegaconf import open_dict
+
+    from depthbench.sweep import SweepCallback
+
+    cfg = make_cfg(hydra_config=True)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with open_dict(cfg):
+        cfg.tracking.uri = f"http://127.0.0.1:{port}"
+    with pytest.raises(SystemExit) as e:  # not an Exception: Hydra would only warn and start the jobs
+        SweepCallback().on_multirun_start(config=cfg)
+    assert e.value.code == 2 and f"tracking server http://127.0.0.1:{port} does not answer" in caplog.text
