@@ -99,8 +99,6 @@ def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     if int(t.checkpoint_every) < 0:
         raise DepthbenchError(f"trainer.checkpoint_every={t.checkpoint_every}: write a checkpoint every N ≥ 1 "
                               f"epochs, or 0 for only when the run is stopped.")
-    if int(t.eval_every) <= 0:
-        raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
     if t.precision not in ("fp32", "bf16"):
         raise DepthbenchError(f"trainer.precision={t.precision!r}: choose fp32 or bf16.")
     if d.depth_norm not in DEPTH_NORMS:
