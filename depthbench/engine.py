@@ -49,6 +49,8 @@ class TrainSettings:
     eval_crop: str  # none | eigen | bts
     eval_full: bool  # upsample predictions to the frame size instead of scoring at the output grid
     median_scaling: bool
+    compile: bool = False  # torch.compile the trained forward (trainer.compile)
+    channels_last: bool = False  # NHWC weights and inputs (model.channels_last): faster for some models on CPU
 
 
 def resolve_device(name: str) -> torch.device:
@@ -100,6 +102,35 @@ def _inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit,
     return model, train_set.rgb, test_set.rgb
 
 
+def _fast(forward, model: torch.nn.Module, s: TrainSettings):
+    """The trained forward in the memory layout and compilation the settings ask for.
+
+    channels_last converts the weights once and each batch (RGB or cached features) as it enters.
+    torch.compile compiles at the first call of each new graph (eval, train, new batch shape), so
+    its failures surface there; they are re-raised as a DepthbenchError that says what to set.
+    """
+    if s.channels_last:
+        model.to(memory_format=torch.channels_last)
+        plain = forward
+        forward = lambda x: plain(x.contiguous(memory_format=torch.channels_last))  # noqa: E731
+    if not s.compile:
+        return forward
+    compiled = torch.compile(forward)
+
+    def compiled_forward(x: torch.Tensor) -> torch.Tensor:
+        try:
+            return compiled(x)
+        except torch._dynamo.exc.TorchDynamoException as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise DepthbenchError(
+                f"trainer.compile=true but torch.compile failed on this machine ({type(e).__name__}: {first[:300]}). "
+                f"Set trainer.compile=false (the default: eager PyTorch, same results), or fix the compiler "
+                f"toolchain (on CPU, inductor needs a working C++ compiler such as gcc)."
+            ) from e
+
+    return compiled_forward
+
+
 class _Evaluator:
     """Scores predictions on the test split in metres and in the normalised units the run trains on."""
 
@@ -145,6 +176,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     evaluator = _Evaluator(test_set, s)
     n, total_epochs = len(train_set), phases[-1].end
     forward, train_x, test_x = _inputs(model, train_set, test_set, s)
+    forward = _fast(forward, model, s)
     out = _apply(forward, model, train_x[:1], s).shape[-2:]
     if out != target.shape[-2:]:
         raise DepthbenchError(

@@ -78,6 +78,10 @@ def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     if d.train_depth not in ("raw", "filled"):
         raise DepthbenchError(f"data.train_depth={d.train_depth!r}: choose raw (Kinect, holes masked) or filled.")
     check_protocol(d.eval)
+    for key, value in (("trainer.compile", t.get("compile", False)), ("model.channels_last", cfg.model.get("channels_last", False))):
+        if not isinstance(value, bool):  # a YAML typo ("ture", "maybe") arrives as a string
+            raise DepthbenchError(f"{key}={value!r}: choose true or false (trainer.compile: torch.compile the trained "
+                                  f"forward; model.channels_last: NHWC weights and inputs).")
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
@@ -86,6 +90,7 @@ def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
         depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
         train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
         median_scaling=bool(d.eval.median_scaling),
+        compile=t.get("compile", False), channels_last=cfg.model.get("channels_last", False),
     )
 
 

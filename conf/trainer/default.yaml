@@ -6,6 +6,7 @@ eval_batch_size: 16
 snapshot_images: 4         # test images in each logged prediction grid
 cache_features: true       # frozen stems (model.net.freeze_backbone): compute their features once per image
 threads: null              # torch intra-op threads; null = torch's default
+compile: false             # torch.compile the trained forward: faster steps after a ~30-60 s compile (needs gcc on CPU)
 optimizer:
   # The paper does not name its optimizer. Adam: Keras' Adam defaults to lr 0.001, exactly Table 1's
   # first LR, and it was the common choice for Keras depth models in 2019.

@@ -1,0 +1,431 @@
+"""Speed of the harness against a textbook PyTorch loop, read against this machine's measured peak.
+
+    python -m depthbench.bench [--steps 6 --batch 4 --models pure,transfer --precisions fp32,bf16]
+    python -m depthbench.bench precision [hydra overrides]    # bf16 vs fp32 final metrics over seeds
+
+``speed`` (the default) measures, in one process:
+
+1. the machine: fp32 and bf16 matmul and 3×3 conv throughput (GFLOP/s, best of a few repeats);
+2. the harness: ``engine.train`` with the real ``RunTracker`` into a temp SQLite store, configured by
+   composing ``conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
+   (one step per epoch; the first epoch is warm-up and dropped); eval images/s from timing
+   ``engine._apply`` on the test inputs; the logging share is ``logging_seconds`` / wall;
+3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
+   forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
+
+FLOPs are counted from the layers: forward hooks on Conv2d/Linear give 2·MACs per image; a train
+step counts forward + backward ≈ 3× forward for layers with trainable weights, forward only for
+frozen layers, and nothing for stems whose features are cached.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mlflow
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.utils import instantiate
+from mlflow.tracking import MlflowClient
+from omegaconf import open_dict
+from torch import nn
+from torch.utils.data import DataLoader, TensorDataset
+
+from depthbench import engine, tracking
+from depthbench.data import load_splits
+from depthbench.data.preprocess import normalize_depth
+from depthbench.runner import _build, _settings
+from depthbench.schedule import parse_phases
+
+__all__ = ["main", "machine_peaks", "train_flops", "speed", "precision_check"]
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+REPORT = tracking.PROJECT_ROOT / "reports" / "bench"
+QUIET = ["trainer.snapshot_images=2"]
+
+
+# -- the machine ---------------------------------------------------------------------------------
+def _best_seconds(fn, reps: int) -> float:
+    fn()  # warm-up: kernel selection, allocation
+    times = []
+    for _ in range(reps):
+        tic = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - tic)
+    return min(times)
+
+
+@torch.no_grad()
+def machine_peaks(reps: int = 3, n: int = 1024) -> dict[str, float]:
+    """GFLOP/s of an n×n×n matmul and of a 3×3 conv (n/8 → n/8 channels, one image on the models' 57×76 grid)."""
+    out = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+        out[f"matmul_{name}"] = 2 * n**3 / _best_seconds(lambda: a @ b, reps) / 1e9
+        c = max(n // 8, 1)
+        conv = nn.Conv2d(c, c, 3, padding=1, bias=False).to(dtype)
+        x = torch.randn(1, c, 57, 76, dtype=dtype)
+        flops = 2 * c * c * 9 * 57 * 76
+        out[f"conv_{name}"] = flops / _best_seconds(lambda: conv(x), reps) / 1e9
+    return out
+
+
+# -- FLOPs ---------------------------------------------------------------------------------------
+@torch.no_grad()
+def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, float]:
+    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``: see the module docstring."""
+    counts = []  # (flops, trainable)
+
+    def hook(m, _inp, out):
+        if isinstance(m, nn.Conv2d):
+            macs = out.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
+        else:
+            macs = out.numel() * m.in_features
+        counts.append((2.0 * macs, m.weight.requires_grad))
+
+    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    was_training = model.training
+    model.eval()
+    try:
+        forward(x[:1])
+    finally:
+        model.train(was_training)
+        for h in hooks:
+            h.remove()
+    fwd = sum(f for f, _ in counts)
+    return fwd, sum(3 * f if trainable else f for f, trainable in counts)
+
+
+# -- one configuration, the harness's way and the textbook way ----------------------------------
+def _compose(overrides: list[str]):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    GlobalHydra.instance().clear()
+    return cfg
+
+
+def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, compiled: bool, args):
+    steps = args.steps if precision == "fp32" else args.bf16_steps
+    overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}", f"trainer.cache_features={str(cache).lower()}",
+                 f"trainer.compile={str(compiled).lower()}", "schedule=constant",
+                 f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]",
+                 f"subset={args.batch}", f"data.test_limit={args.test_images}", "trainer.eval_every=1000000",
+                 f"trainer.eval_batch_size={args.batch * 2}", *QUIET]
+    if layout is not None:
+        overrides.append(f"model.channels_last={str(layout).lower()}")
+    cfg = _compose(overrides)
+    if "pretrained" in cfg.model.net:
+        cfg.model.net.pretrained = "none"  # random stems: speed does not depend on the weights, and no download
+    return cfg
+
+
+def harness(cfg, store: str, data) -> dict:
+    """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
+    _, train_set, test_set = data
+    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    s = _settings(cfg, phases[-1].end)
+    torch.manual_seed(0)
+    model, loss_fn = _build(cfg.model.net), _build(cfg.loss.fn)
+    tic = time.perf_counter()
+    with tracking.RunTracker(store, "bench", "bench") as tracker:
+        engine.train(model, loss_fn, train_set, test_set, phases=phases,
+                     optimizer_factory=instantiate(cfg.trainer.optimizer), settings=s, tracker=tracker)
+    wall = time.perf_counter() - tic
+    epochs = [m.value for m in MlflowClient(store).get_metric_history(tracker.run_id, "train/epoch_seconds")]
+    tic = time.perf_counter()
+    plain, _, test_x = engine._inputs(model, train_set, test_set, s)
+    setup = time.perf_counter() - tic
+    fwd, step = train_flops(plain, model, engine._as_input(test_x[:1], s.device))  # hooks on the eager forward
+    forward = engine._fast(plain, model, s)
+    engine._apply(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
+    tic = time.perf_counter()
+    engine._apply(forward, model, test_x, s)
+    eval_s = time.perf_counter() - tic
+    cached = s.cache_features and getattr(model, "freeze_backbone", False)
+    return {"train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
+            "logging": tracker.logging_seconds / wall, "wall": wall, "fwd_flops": fwd, "step_flops": step,
+            "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
+
+
+def textbook(cfg, store: str, data) -> dict:
+    """The loop a tutorial writes: fp32, a DataLoader over float tensors, log_metric every step."""
+    _, train_set, test_set = data
+    torch.manual_seed(0)
+    model, loss_fn = _build(cfg.model.net), _build(cfg.loss.fn)
+    target = normalize_depth(train_set.depth("raw"), cfg.data.depth_norm, cfg.data.max_depth)[0]
+    train_loader = DataLoader(TensorDataset(train_set.rgb.float() / 255, target), batch_size=len(train_set),
+                              shuffle=True)
+    test_loader = DataLoader(TensorDataset(test_set.rgb.float() / 255), batch_size=len(train_set) * 2)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    mlflow.set_tracking_uri(store)
+    mlflow.set_experiment("bench-textbook")
+    times, step = [], 0
+    with mlflow.start_run():
+        model.train()
+        for _ in range(int(cfg.schedule.phases[0].end)):
+            tic = time.perf_counter()
+            for x, y in train_loader:
+                loss = loss_fn(model(x), y)
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                step += 1
+                mlflow.log_metric("loss", loss.item(), step=step)
+            times.append(time.perf_counter() - tic)
+    model.eval()
+    with torch.no_grad():
+        for (x,) in test_loader:  # warm-up
+            model(x)
+        tic = time.perf_counter()
+        for (x,) in test_loader:
+            model(x)
+        eval_s = time.perf_counter() - tic
+    fwd, step_flops = train_flops(model, model, test_set.rgb[:1].float() / 255)
+    return {"train": len(train_set) * len(times[1:]) / sum(times[1:]), "eval": len(test_set) / eval_s,
+            "logging": None, "fwd_flops": fwd, "step_flops": step_flops, "cache_s": None}
+
+
+def logging_cost(store: str, steps: int = 200) -> dict[str, float]:
+    """Seconds of MLflow logging per train step: the harness's tracker (4 values, flushed with log_batch
+    after every step — it flushes at most once per epoch, so this is its worst case) vs ``mlflow.log_metric``."""
+    values = {"train/loss": 0.5, "train/lr": 1e-3, "train/batch_size": 4, "train/epoch": 0}
+    with tracking.RunTracker(store, "bench", "logging") as tracker:
+        tic = time.perf_counter()
+        for step in range(steps):
+            tracker.log_metrics(values, step=step)
+            tracker.flush(force=True)
+        harness = (time.perf_counter() - tic) / steps
+    mlflow.set_tracking_uri(store)
+    mlflow.set_experiment("bench-textbook")
+    with mlflow.start_run():
+        tic = time.perf_counter()
+        for step in range(steps):
+            mlflow.log_metric("loss", 0.5, step=step)
+        textbook = (time.perf_counter() - tic) / steps
+    return {"harness": harness, "textbook": textbook}
+
+
+# -- the report ----------------------------------------------------------------------------------
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _header(command: str) -> list[str]:
+    return [f"- command: `{command}`",
+            f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; git commit "
+            f"`{tracking.git_info()['mlflow.source.git.commit'][:10]}` (dirty: {tracking.git_info()['git_dirty']})",
+            f"- torch {torch.__version__}, {torch.get_num_threads()} threads; CPU: {_cpu_name()}, "
+            f"{os.cpu_count()} logical cores",
+            f"- load average (1, 5, 15 min) at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}"]
+
+
+def _fmt(v, spec=".1f", pct=False) -> str:
+    if v is None:
+        return "–"
+    return f"{100 * v:{spec}} %" if pct else f"{v:{spec}}"
+
+
+def speed(args) -> str:
+    command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
+    lines = ["# Benchmark: harness vs textbook loop", "", *_header(command)]
+    print("\n".join(lines), flush=True)
+    peaks = machine_peaks(args.peak_reps, args.peak_size)
+    rows, targets = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        store = f"sqlite:///{tmp}/mlflow.db"
+        logging = logging_cost(store)
+        for model in args.models:
+            base = _bench_cfg(model, "fp32", True, None, False, args)
+            data = load_splits(base.data, int(base.subset), int(base.subset_seed))
+            variants = [("fp32", True, None, False)]  # the model's config: cache on, its YAML layout
+            config_layout = bool(base.model.get("channels_last", False))
+            if "fp32" in args.precisions:
+                variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence
+                if getattr(_build(base.model.net), "freeze_backbone", False):
+                    variants.append(("fp32", False, None, False))  # frozen stems recomputed every step
+                if args.compile:
+                    variants.append(("fp32", True, None, True))
+            else:
+                variants = []
+            variants += [(p, True, None, False) for p in args.precisions if p != "fp32"]
+            runs = {"textbook": [], **{v: [] for v in variants}}
+            for r in range(args.repeats):  # interleaved: drifting load hits every variant alike
+                runs["textbook"].append(textbook(base, store, data))
+                print(f"{model} textbook fp32: {runs['textbook'][-1]['train']:.2f} train img/s", flush=True)
+                for v in variants:
+                    precision, cache, layout, compiled = v
+                    out = harness(_bench_cfg(model, precision, cache, layout, compiled, args), store, data)
+                    runs[v].append(out)
+                    print(f"{model} harness {v}: {out['train']:.2f} train img/s", flush=True)
+            tb = _median(runs["textbook"])
+            rows.append(_row(model, "textbook loop", "fp32", "every step", False, False, tb, tb, peaks))
+            for (precision, cache, layout, compiled) in variants:
+                h = _median(runs[(precision, cache, layout, compiled)])
+                layout = config_layout if layout is None else layout
+                uses_cache = h["cache_s"] is not None
+                rows.append(_row(model, "harness", precision, "cached" if uses_cache else "every step", layout,
+                                 compiled, h, tb, peaks))
+                if (precision, cache, compiled) == ("fp32", True, False) and layout == config_layout:
+                    targets.append((model, h, tb, uses_cache, logging))
+    lines += ["", "## Machine peak (measured)", "",
+              "| kernel | fp32 GFLOP/s | bf16 GFLOP/s |", "|---|---:|---:|",
+              f"| matmul {args.peak_size}³ | {peaks['matmul_fp32']:.1f} | {peaks['matmul_bf16']:.1f} |",
+              f"| conv 3×3 {max(args.peak_size // 8, 1)}→{max(args.peak_size // 8, 1)} ch, 57×76 | {peaks['conv_fp32']:.1f} | {peaks['conv_bf16']:.1f} |",
+              "", f"MLflow logging per train step (in the same store): harness tracker "
+              f"{1e3 * logging['harness']:.2f} ms (flushing every step, its worst case), textbook "
+              f"`mlflow.log_metric` {1e3 * logging['textbook']:.2f} ms.",
+              "", f"## Throughput ({args.steps} timed steps (bf16: {args.bf16_steps}) of batch {args.batch} after one "
+              f"warm-up step; "
+              f"eval over {args.test_images} test images; median of {args.repeats} interleaved repeat(s))", "",
+              "| model | path | precision | stems | layout | compile | train img/s | eval img/s | fwd GFLOP/img "
+              "| train GFLOP/img | train GFLOP/s | % fp32 matmul | % bf16 matmul | × textbook | MLflow share "
+              "| stem cache s/img |", "|---|---|---|---|---|---|" + "---:|" * 10, *rows,
+              "", "FLOPs: 2·MACs of every Conv2d/Linear from forward hooks; a train step counts 3× forward for "
+              "layers with trainable weights, 1× for frozen layers run every step, 0 for cached stems. "
+              "\"stems: cached\" trains on frozen-stem features computed once per image (trainer.cache_features); "
+              "their one-off cost is the last column. MLflow share: the tracker's logging_seconds / wall of the "
+              "whole short run (its fixed costs — run creation, final metrics, a prediction grid — weigh more "
+              "here than in a real run of thousands of steps).", "", "## Targets", "",
+              *_targets(targets, peaks, args), ""]
+    lines.insert(6, f"- load average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def _median(outs: list[dict]) -> dict:
+    return {k: statistics.median(o[k] for o in outs) if outs[0][k] is not None else None for k in outs[0]}
+
+
+def _row(model, path, precision, stems, layout, compiled, r, tb, peaks) -> str:
+    gflops = r["step_flops"] * r["train"] / 1e9
+    return (f"| {model} | {path} | {precision} | {stems} | {'channels_last' if layout else 'contiguous'} "
+            f"| {'yes' if compiled else 'no'} | {r['train']:.2f} | {r['eval']:.2f} | {r['fwd_flops'] / 1e9:.2f} "
+            f"| {r['step_flops'] / 1e9:.2f} | {gflops:.1f} | {_fmt(gflops / peaks['matmul_fp32'], '.0f', True)} "
+            f"| {_fmt(gflops / peaks['matmul_bf16'], '.0f', True)} | {r['train'] / tb['train']:.2f}× "
+            f"| {_fmt(r['logging'], '.2f', True)} | {_fmt(r['cache_s'], '.3f')} |")
+
+
+def _targets(targets, peaks, args) -> list[str]:
+    """Each target against the measured numbers of the model's default configuration (fp32, its layout)."""
+    out = []
+    for model, h, tb, cached, logging in targets:
+        ratio, want = h["train"] / tb["train"], 6 if cached else 3
+        # with both loops equally efficient, the speed-up cannot exceed the FLOP ratio of their steps
+        bound = tb["step_flops"] / h["step_flops"]
+        out.append(f"- {model}: harness {ratio:.2f}× the textbook loop's train images/s (target ≥ {want}×: "
+                   f"{'reached' if ratio >= want else 'missed'}); the textbook step costs {bound:.2f}× the harness "
+                   f"step's FLOPs, so at equal FLOP/s the speed-up is bounded near {bound:.2f}×.")
+        frac = h["step_flops"] * h["train"] / 1e9 / peaks["matmul_bf16"]
+        out.append(f"- {model}: train step at {100 * frac:.0f} % of the measured bf16 matmul peak "
+                   f"({peaks['matmul_bf16']:.1f} GFLOP/s; {100 * frac * peaks['matmul_bf16'] / peaks['matmul_fp32']:.0f} % "
+                   f"of fp32's {peaks['matmul_fp32']:.1f}) — target ≥ 50 %: {'reached' if frac >= 0.5 else 'missed'}.")
+        per_step = logging["harness"] * h["train"] / args.batch  # logging seconds / train seconds of one step
+        out.append(f"- {model}: MLflow logging {100 * per_step:.2f} % of a train step's time (target ≤ 2 %: "
+                   f"{'reached' if per_step <= 0.02 else 'missed'}); of this short run's whole wall time "
+                   f"({h['wall']:.1f} s, fixed costs included) {100 * h['logging']:.2f} % "
+                   f"({'reached' if h['logging'] <= 0.02 else 'missed'}).")
+    return out
+
+
+# -- bf16 against fp32, final metrics over seeds ------------------------------------------------
+SHORT = ["schedule=constant", "schedule.phases=[{start:0,end:10,lr:1e-3,batch_size:4}]", "subset=8",
+         "data.test_limit=16", "trainer.eval_every=10"]
+METRICS = ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1")
+
+
+def precision_check(args) -> str:
+    """Trains every (precision, seed) with ``runner.run`` and compares the final test metrics."""
+    from depthbench.runner import run
+
+    overrides = args.overrides or ["model=pure", *SHORT]
+    results = {p: [] for p in ("fp32", "bf16")}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in args.seeds:
+            for precision in results:  # interleaved, so load drift affects both alike
+                cfg = _compose([*overrides, f"trainer.precision={precision}", f"trainer.seed={seed}"])
+                with open_dict(cfg):
+                    cfg.tracking.uri = f"sqlite:///{tmp}/mlflow.db"
+                tic = time.perf_counter()
+                final = run(cfg)
+                final["seconds"] = time.perf_counter() - tic
+                results[precision].append(final)
+                print(f"{precision} seed {seed}: " + ", ".join(f"{k} {final[k]:.4f}" for k in METRICS)
+                      + f" ({final['seconds']:.0f} s)", flush=True)
+    command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
+    lines = ["# bf16 vs fp32: final test metrics over seeds", "", *_header(command),
+             f"- runs: `python -m depthbench {' '.join(overrides)} trainer.precision=P trainer.seed=S` for "
+             f"P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}", "",
+             "| metric | fp32 mean ± sd | bf16 mean ± sd | Δ mean | 2·SE of Δ | same within seed spread |",
+             "|---|---:|---:|---:|---:|---|"]
+    for k in METRICS:
+        a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
+        sd = lambda v: statistics.stdev(v) if len(v) > 1 else 0.0  # noqa: E731
+        se2 = 2 * (sd(a) ** 2 / len(a) + sd(b) ** 2 / len(b)) ** 0.5
+        delta = statistics.mean(b) - statistics.mean(a)
+        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {sd(a):.4f} | {statistics.mean(b):.4f} ± {sd(b):.4f} "
+                     f"| {delta:+.4f} | {se2:.4f} | {'yes' if abs(delta) <= se2 else 'no'} |")
+    secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
+    lines += ["", f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s. \"Same\": |Δ mean| ≤ 2 "
+              "standard errors of the difference of the seed means.", ""]
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+# -- command line ---------------------------------------------------------------------------------
+def _csv(kind=str):
+    return lambda text: [kind(v) for v in text.split(",") if v]
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in ("speed", "precision", "-h", "--help"):
+        argv.insert(0, "speed")
+    parser = argparse.ArgumentParser(prog="python -m depthbench.bench", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sp = sub.add_parser("speed", help="train/eval images/s: harness vs textbook loop vs machine peak (default)")
+    sp.add_argument("overrides", nargs="*", help="Hydra overrides for every configuration (e.g. model.net.width=8)")
+    sp.add_argument("--steps", type=int, default=6, help="timed fp32 train steps per configuration (after 1 warm-up)")
+    sp.add_argument("--bf16-steps", type=int, default=2, help="timed bf16 steps (bf16 is ~10x slower without AMX)")
+    sp.add_argument("--batch", type=int, default=4, help="train batch size (the paper's first phase: 4)")
+    sp.add_argument("--test-images", type=int, default=8, help="images in each timed evaluation pass")
+    sp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
+    sp.add_argument("--precisions", type=_csv(), default=["fp32", "bf16"])
+    sp.add_argument("--compile", action="store_true", help="add a trainer.compile=true row per model (slow to compile)")
+    sp.add_argument("--repeats", type=int, default=1, help="interleaved repeats; the table shows medians")
+    sp.add_argument("--peak-reps", type=int, default=3)
+    sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
+    sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
+    pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")
+    pp.add_argument("overrides", nargs="*", help=f"Hydra overrides of each run (default: model=pure {' '.join(SHORT)})")
+    pp.add_argument("--seeds", type=_csv(int), default=[0, 1, 2])
+    pp.add_argument("--out", type=Path, default=REPORT / "precision.md", help="markdown report ('-': print only)")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    os.environ.setdefault("TQDM_DISABLE", "1")
+    text = speed(args) if args.command == "speed" else precision_check(args)
+    if str(args.out) != "-":
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+"""The benchmark command at tiny sizes, and its FLOP counting convention."""
+import pytest
+import torch
+from torch import nn
+
+from depthbench.bench import main, train_flops
+
+TINY_PURE = ["model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4"]
+
+
+def test_train_flops_counts_forward_and_backward_of_trainable_layers():
+    net = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.Flatten(), nn.Linear(4 * 8 * 8, 2))
+    net[0].weight.requires_grad_(False)  # frozen: forward only
+    conv, linear = 2 * 4 * 8 * 8 * 3 * 9, 2 * 2 * 256
+    fwd, step = train_flops(net, net, torch.zeros(1, 3, 8, 8))
+    assert (fwd, step) == (conv + linear, conv + 3 * linear)
+
+
+def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):
+    monkeypatch.setenv("DEPTHBENCH_CACHE", str(frame_cache))
+    out = tmp_path / "bench.md"
+    main(["--steps", "1", "--bf16-steps", "1", "--batch", "1", "--test-images", "1", "--models", "pure",
+          "--precisions", "fp32", "--peak-size", "64", "--peak-reps", "1", "--out", str(out), *TINY_PURE])
+    text = out.read_text()
+    assert "| matmul 64³ |" in text and "load average" in text and "torch " + torch.__version__ in text
+    rows = [line for line in text.splitlines() if line.startswith("| pure |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["textbook loop", "harness", "harness"]
+    assert {r.split("|")[5].strip() for r in rows[1:]} == {"contiguous", "channels_last"}
+    assert "pure: harness" in text and "MLflow logging" in text
+
+
+def test_bench_rejects_an_unknown_subcommand_option():
+    with pytest.raises(SystemExit):
+        main(["--no-such-option"])

@@ -1,0 +1,87 @@
+"""The fast path: channels_last and torch.compile give the eager contiguous results; bad values are rejected."""
+import pytest
+import torch
+from hydra.utils import instantiate
+
+from depthbench import engine
+from depthbench.data import load_splits
+from depthbench.errors import DepthbenchError
+from depthbench.runner import _build, _settings, run
+from depthbench.schedule import parse_phases
+
+
+class ListTracker:
+    """The tracker interface, keeping metrics in memory."""
+
+    def __init__(self):
+        self.metrics = []
+
+    def log_metrics(self, metrics, step):
+        self.metrics.append((step, dict(metrics)))
+
+    def log_figure(self, fig, path):
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+
+    def log_text(self, text, path):
+        pass
+
+    def flush(self, force=True):
+        pass
+
+
+def _losses(cfg) -> list[float]:
+    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    torch.manual_seed(0)
+    tracker = ListTracker()
+    engine.train(_build(cfg.model.net), _build(cfg.loss.fn), train_set, test_set, phases=phases,
+                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=_settings(cfg, phases[-1].end),
+                 tracker=tracker)
+    return [m["train/loss"] for _, m in tracker.metrics if "train/loss" in m]
+
+
+# SGD: Adam's first steps move every weight by ~lr whatever the gradient's size, so float-rounding
+# differences between memory layouts would grow into visibly different losses within a few steps
+SGD = ["trainer.optimizer._target_=torch.optim.SGD", "~trainer.optimizer.betas"]
+
+
+def test_channels_last_gives_the_contiguous_losses(make_cfg):
+    contiguous = _losses(make_cfg("model=pure", "model.channels_last=false", *SGD))
+    nhwc = _losses(make_cfg("model=pure", "model.channels_last=true", *SGD))
+    assert len(contiguous) == len(nhwc) == 4
+    assert nhwc == pytest.approx(contiguous, rel=1e-4, abs=1e-6)
+
+
+def test_model_configs_choose_a_layout(make_cfg):
+    for model in ("pure", "transfer"):
+        assert isinstance(make_cfg(f"model={model}").model.channels_last, bool)
+
+
+@pytest.mark.parametrize("override", ["trainer.compile=maybe", "model.channels_last=2", "trainer.compile=yes please"])
+def test_bad_fast_path_values_are_rejected(make_cfg, override):
+    key = override.split("=")[0]
+    with pytest.raises(DepthbenchError, match=f"{key}=.*choose true or false"):
+        _settings(make_cfg(override), 2)
+
+
+def test_compile_failure_is_a_readable_error(make_cfg, monkeypatch):
+    def broken_compile(fn):
+        def call(x):
+            raise torch._dynamo.exc.TorchDynamoException("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    s = _settings(make_cfg("trainer.compile=true"), 2)
+    forward = engine._fast(torch.nn.Identity(), torch.nn.Identity(), s)
+    with pytest.raises(DepthbenchError, match=r"trainer.compile=true but torch.compile failed.*no C\+\+ compiler"):
+        forward(torch.zeros(1))
+
+
+@pytest.mark.slow  # compiling the train and eval graphs takes ~1 min on 2 CPU cores
+def test_compiled_tiny_run_trains(make_cfg):
+    eager = _losses(make_cfg("model=pure", *SGD))
+    compiled = _losses(make_cfg("model=pure", "trainer.compile=true", *SGD))
+    assert compiled == pytest.approx(eager, rel=1e-3, abs=1e-5)
+    final = run(make_cfg("model=pure", "trainer.compile=true"))
+    assert 0 < final["test_norm/rmse"] < 10
