@@ -195,15 +195,18 @@ def textbook(cfg, store: str, data) -> dict:
             "logging": None, "fwd_flops": fwd, "step_flops": step_flops, "cache_s": None}
 
 
-def logging_cost(store: str, steps: int = 200) -> dict[str, float]:
-    """Seconds of MLflow logging per train step: the harness's tracker (4 values, flushed with log_batch
-    after every step — it flushes at most once per epoch, so this is its worst case) vs ``mlflow.log_metric``."""
+def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str, float]:
+    """Seconds of MLflow logging per train step: the harness's tracker (4 values a step, one ``log_batch`` per
+    ``flush_every`` steps) vs the textbook's ``mlflow.log_metric``. The engine flushes at an epoch's end if 5 s
+    have passed: at most once per 8 steps in the paper's first phase (32 images, batch 4)."""
     values = {"train/loss": 0.5, "train/lr": 1e-3, "train/batch_size": 4, "train/epoch": 0}
     with tracking.RunTracker(store, "bench", "logging") as tracker:
         tic = time.perf_counter()
         for step in range(steps):
             tracker.log_metrics(values, step=step)
-            tracker.flush(force=True)
+            if (step + 1) % flush_every == 0:
+                tracker.flush(force=True)
+        tracker.flush(force=True)
         harness = (time.perf_counter() - tic) / steps
     mlflow.set_tracking_uri(store)
     mlflow.set_experiment("bench-textbook")
@@ -249,7 +252,7 @@ def speed(args) -> str:
     rows, targets = [], []
     with tempfile.TemporaryDirectory() as tmp:
         store = f"sqlite:///{tmp}/mlflow.db"
-        logging = logging_cost(store)
+        logging = logging_cost(store, args.logging_steps)
         for model in args.models:
             base = _bench_cfg(model, "fp32", True, None, False, args)
             data = load_splits(base.data, int(base.subset), int(base.subset_seed))
@@ -288,7 +291,8 @@ def speed(args) -> str:
               f"| matmul {args.peak_size}³ | {peaks['matmul_fp32']:.1f} | {peaks['matmul_bf16']:.1f} |",
               f"| conv 3×3 {max(args.peak_size // 8, 1)}→{max(args.peak_size // 8, 1)} ch, 57×76 | {peaks['conv_fp32']:.1f} | {peaks['conv_bf16']:.1f} |",
               "", f"MLflow logging per train step (in the same store): harness tracker "
-              f"{1e3 * logging['harness']:.2f} ms (flushing every step, its worst case), textbook "
+              f"{1e3 * logging['harness']:.2f} ms (4 values, one log_batch per 8 steps: the engine's most frequent flush "
+              f"in the paper's first phase), textbook "
               f"`mlflow.log_metric` {1e3 * logging['textbook']:.2f} ms.",
               "", f"## Throughput ({args.steps} timed steps (bf16: {args.bf16_steps}) of batch {args.batch} after one "
               f"warm-up step; "
@@ -403,7 +407,7 @@ def main(argv: list[str] | None = None) -> None:
     sp = sub.add_parser("speed", help="train/eval images/s: harness vs textbook loop vs machine peak (default)")
     sp.add_argument("overrides", nargs="*", help="Hydra overrides for every configuration (e.g. model.net.width=8)")
     sp.add_argument("--steps", type=int, default=6, help="timed fp32 train steps per configuration (after 1 warm-up)")
-    sp.add_argument("--bf16-steps", type=int, default=2, help="timed bf16 steps (bf16 is ~10x slower without AMX)")
+    sp.add_argument("--bf16-steps", type=int, default=1, help="timed bf16 steps (bf16 is ~10x slower without AMX)")
     sp.add_argument("--batch", type=int, default=4, help="train batch size (the paper's first phase: 4)")
     sp.add_argument("--test-images", type=int, default=8, help="images in each timed evaluation pass")
     sp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
@@ -411,6 +415,7 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--compile", action="store_true", help="add a trainer.compile=true row per model (slow to compile)")
     sp.add_argument("--repeats", type=int, default=1, help="interleaved repeats; the table shows medians")
     sp.add_argument("--peak-reps", type=int, default=3)
+    sp.add_argument("--logging-steps", type=int, default=200, help="steps of the MLflow logging-cost measurement")
     sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
     pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")

@@ -20,7 +20,7 @@ def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):
     monkeypatch.setenv("DEPTHBENCH_CACHE", str(frame_cache))
     out = tmp_path / "bench.md"
     main(["--steps", "1", "--bf16-steps", "1", "--batch", "1", "--test-images", "1", "--models", "pure",
-          "--precisions", "fp32", "--peak-size", "64", "--peak-reps", "1", "--out", str(out), *TINY_PURE])
+          "--precisions", "fp32", "--peak-size", "64", "--peak-reps", "1", "--logging-steps", "8", "--out", str(out), *TINY_PURE])
     text = out.read_text()
     assert "| matmul 64³ |" in text and "load average" in text and "torch " + torch.__version__ in text
     rows = [line for line in text.splitlines() if line.startswith("| pure |")]
