@@ -266,7 +266,8 @@ def speed(args) -> str:
                     variants.append(("fp32", True, None, True))
             else:
                 variants = []
-            variants += [(p, True, None, False) for p in args.precisions if p != "fp32"]
+            if model in args.bf16_models:
+                variants += [(p, True, None, False) for p in args.precisions if p != "fp32"]
             runs = {"textbook": [], **{v: [] for v in variants}}
             for r in range(args.repeats):  # interleaved: drifting load hits every variant alike
                 runs["textbook"].append(textbook(base, store, data))
@@ -412,6 +413,8 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--test-images", type=int, default=8, help="images in each timed evaluation pass")
     sp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
     sp.add_argument("--precisions", type=_csv(), default=["fp32", "bf16"])
+    sp.add_argument("--bf16-models", type=_csv(), default=["pure"],
+                    help="models with bf16 rows: without AMX, bf16 runs the transfer stems at <1 GFLOP/s (tens of minutes)")
     sp.add_argument("--compile", action="store_true", help="add a trainer.compile=true row per model (slow to compile)")
     sp.add_argument("--repeats", type=int, default=1, help="interleaved repeats; the table shows medians")
     sp.add_argument("--peak-reps", type=int, default=3)
