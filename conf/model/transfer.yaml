@@ -11,5 +11,4 @@ net:
   freeze_backbone: true
   pretrained: auto         # auto: ImageNet if found/fetchable, else random + warning | imagenet: required | none
   checkpoint_dir: null     # folder with vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth; null = $TORCH_HOME/hub/checkpoints
-# NHWC weights and inputs: measured slower for this head on CPU (python -m depthbench.bench)
-channels_last: false
+channels_last: false       # NHWC weights and inputs: the cached-stem head trained 0.52x as fast on CPU (reports/bench/)
