@@ -8,6 +8,7 @@ cache_features: true       # frozen stems (model.net.freeze_backbone): compute t
 checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only on Ctrl-C/SIGTERM); resume=true continues one
 checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
 threads: null              # torch intra-op threads; null = torch's default
+compile: false             # torch.compile the trained forward: faster steps after a ~30-60 s compile (needs gcc on CPU)
 optimizer:
   # The paper does not name its optimizer. Adam: Keras' Adam defaults to lr 0.001, exactly Table 1's
   # first LR, and it was the common choice for Keras depth models in 2019.
