@@ -1,8 +1,8 @@
 """The training loop in plain torch. It knows nothing of MLflow: it reports through ``tracker``.
 
-A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)``, ``log_text(text, path)``
-and ``flush(force)``. Every metric carries the optimizer step as its x-axis (per-step values also
-log ``epoch`` so curves can be redrawn per epoch).
+A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)``, ``log_text(text, path)``,
+``log_state(dict, path)`` and ``flush(force)``. Every metric carries the optimizer step as its x-axis
+(per-step values also log ``epoch`` so curves can be redrawn per epoch).
 """
 from __future__ import annotations
 

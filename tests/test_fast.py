@@ -26,6 +26,9 @@ class ListTracker:
     def log_text(self, text, path):
         pass
 
+    def log_state(self, state, path):
+        pass
+
     def flush(self, force=True):
         pass
 
