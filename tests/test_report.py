@@ -172,3 +172,17 @@ def test_damaged_artifacts_and_rewritten_steps_do_not_break_the_report(tmp_path)
     loss = tables.epoch_curve(sel.curves, "train/epoch_loss")
     first = loss[loss["run_id"] == good].sort_values("epoch")
     assert len(first) == 10 and first["value"].iloc[0] == 9.0  # one value per step: the latest
+
+
+def test_the_sqlite_fast_path_reads_the_same_curves_as_the_client(store):
+    from mlflow.tracking import MlflowClient
+
+    from depthbench.report.query import _curves
+
+    uri, parent, _ = store
+    ids = list(select(uri, sweep=parent).runs.index)
+    fast = _curves(MlflowClient(uri), uri, ids, workers=2)
+    slow = _curves(MlflowClient(uri), "http://server-branch", ids, workers=2)  # the URI only picks the branch
+    key = ["run_id", "key", "step"]
+    assert len(fast) > 0 and fast.sort_values(key).reset_index(drop=True).equals(
+        slow.sort_values(key).reset_index(drop=True))
