@@ -48,19 +48,24 @@ def main(argv: list[str] | None = None) -> None:
         if not reused:
             _fill(uri, args)
         fill = "reused" if reused else f"{time.perf_counter() - tic:.1f}"
+        lines: list[str] = []  # the report's own log line splits its time
+        catch = logging.Handler()
+        catch.emit = lambda record: lines.append(record.getMessage())
+        logging.getLogger("depthbench.report").addHandler(catch)
         tic = time.perf_counter()
         build(uri, Path(tmp) / "report", sweep="latest")
         seconds = time.perf_counter() - tic
+        logging.getLogger("depthbench.report").removeHandler(catch)
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     text = "\n".join([
         "# Report benchmark", "",
         f"`python -m depthbench.report.bench --runs {args.runs} --epochs {args.epochs} "
-        f"--test-images {args.test_images}`, {time.strftime('%Y-%m-%d %H:%M')}, {platform.processor() or platform.machine()}, "
+        f"--test-images {args.test_images}{' --store ' + args.store if args.store else ''}`, {time.strftime('%Y-%m-%d %H:%M')}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
         "|---:|---:|---:|---:|---:|---|",
         f"| {args.runs} | {args.epochs} | {args.test_images} | {fill} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", "",
-        "The report's own log line splits its time into query, figures, and tables with statistics."])
+        f"The report's own log line: `{lines[-1].split(': /')[0] if lines else 'none'}`.", ""])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)
