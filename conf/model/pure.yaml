@@ -6,4 +6,4 @@ net:
   width: 120               # with these widths: 711,697 parameters (paper: 711,682)
   mix_channels: 48
   dilations: [4, 8, 16]
-channels_last: true        # NHWC weights and inputs: 1.05-1.27x faster training on CPU (reports/bench/)
+channels_last: true        # NHWC weights and inputs: 1.15x faster training on CPU (reports/bench/README.md)
