@@ -42,7 +42,7 @@ def _provenance(sel: Selection, command: str) -> tuple[str, list[str]]:
     rows = [["generated", dt.datetime.now().strftime("%Y-%m-%d %H:%M")], ["git commit", ", ".join(commits)],
             ["tracking URI", f"`{sel.uri}`"], ["selection", sel.description], commands,
             ["data source", _values(r["data_source"])], ["evaluation protocol", protocol],
-            ["ImageNet stems", _values(r["backbone_weights"])], ["rebuild this report", f"`{command}`"]]
+            ["stems (backbone_weights)", _values(r["backbone_weights"])], ["rebuild this report", f"`{command}`"]]
     banners = []
     transfer = r[r["model"] == "transfer"]
     random_stems = transfer[transfer["backbone_weights"] != "imagenet"]
@@ -50,7 +50,7 @@ def _provenance(sel: Selection, command: str) -> tuple[str, list[str]]:
         banners.append(f"**{len(random_stems)} of {len(transfer)} Model 2 runs used random stems, not ImageNet** "
                        f"(`backbone_weights` = {_values(random_stems['backbone_weights'])}): they test the "
                        f"architecture, not transfer learning. See `model.net.pretrained`.")
-    synthetic = r[r["data_source"] != "nyu"]
+    synthetic = r[~r["data_source"].fillna("").str.startswith("nyu")]  # nyu: the labeled file; nyu_csv: DenseDepth's
     if len(synthetic):
         banners.append(f"**{len(synthetic)} of {len(r)} runs used {_values(synthetic['data_source'])} data, not NYU "
                        f"Depth v2**: their numbers say nothing about the paper's. Use `data=nyu`.")
