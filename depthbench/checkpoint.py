@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
+from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
 
@@ -43,8 +44,8 @@ def checkpoint_dir(trainer_cfg, uri: str) -> Path:
     """``trainer.checkpoint_dir``, or ``checkpoints/`` beside a SQLite store (the launch dir for a server)."""
     if trainer_cfg.get("checkpoint_dir"):
         return Path(os.path.expanduser(str(trainer_cfg.checkpoint_dir))).resolve()
-    if uri.startswith("sqlite:///"):
-        return Path(uri[len("sqlite:///"):]).parent / "checkpoints"
+    if (db := sqlite_path(uri)) is not None:
+        return db.parent / "checkpoints"
     return Path("checkpoints").resolve()
 
 

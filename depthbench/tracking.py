@@ -32,7 +32,7 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_
 from depthbench.errors import DepthbenchError
 from depthbench.spool import Spool, replay
 
-__all__ = ["resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
+__all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -46,6 +46,11 @@ HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BA
 RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
 
 
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI; None for any other store (a server)."""
+    return Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
+
+
 def resolve_uri(tracking_cfg) -> str:
     """``tracking.uri`` as given, or ``sqlite:///<abs launch dir>/<tracking.db_file>`` when null.
 
@@ -55,7 +60,7 @@ def resolve_uri(tracking_cfg) -> str:
     uri = tracking_cfg.get("uri")
     if uri:
         if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
-            uri = "sqlite:///" + str(Path(uri[len("sqlite:///"):]).resolve())
+            uri = "sqlite:///" + str(sqlite_path(uri).resolve())
         return uri
     return "sqlite:///" + str(Path(tracking_cfg.get("db_file", "mlflow.db")).resolve())
 
@@ -82,8 +87,7 @@ def check_store(uri: str) -> None:
         finally:
             for k, v in saved.items():
                 os.environ[k] = v
-    elif uri.startswith("sqlite:///"):  # MLflow would retry an unwritable file for a minute, then show a traceback
-        db = Path(uri[len("sqlite:///"):])
+    elif (db := sqlite_path(uri)) is not None:  # MLflow would retry an unwritable file for a minute, then trace back
         try:
             db.parent.mkdir(parents=True, exist_ok=True)
             probe = db.parent / f".probe-{os.getpid()}"  # SQLite writes its journal beside the file
@@ -118,8 +122,8 @@ def ensure_experiment(uri: str, name: str) -> str:
         exp = client.get_experiment_by_name(name)
         if exp is None:
             artifacts = None
-            if uri.startswith("sqlite:///"):  # artifacts beside the database, not in whatever cwd a job has
-                artifacts = (Path(uri[len("sqlite:///"):]).parent / "mlartifacts").as_uri()
+            if sqlite_path(uri):  # artifacts beside the database, not in whatever cwd a job has
+                artifacts = (sqlite_path(uri).parent / "mlartifacts").as_uri()
             try:
                 return client.create_experiment(name, artifact_location=artifacts)
             except MlflowException as e:

@@ -22,6 +22,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
+from depthbench.tracking import HTTP_DEFAULTS, sqlite_path
 from depthbench.report.tables import representatives
 
 __all__ = ["Selection", "select", "CURVE_KEYS"]
@@ -55,9 +56,9 @@ class Selection:
 def _client(uri: str) -> MlflowClient:
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per file read otherwise
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")  # a down server fails in seconds, not minutes
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
-    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+    for key, value in HTTP_DEFAULTS.items():  # a down server fails in seconds, not MLflow's minutes
+        os.environ.setdefault(key, value)
+    if sqlite_path(uri) is not None and not sqlite_path(uri).is_file():
         # MLflow would silently create an empty store here
         raise DepthbenchError(f"no MLflow store at {uri}: run the report from the directory the sweep ran in, or "
                               f"pass --tracking-uri sqlite:////abs/path/mlflow.db (or http://host:port for a server).")
@@ -118,10 +119,10 @@ def _curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) ->
     """The ``CURVE_KEYS`` histories of ``run_ids``: one SQL query on a SQLite store (MLflow's ``metrics``
     table), else one ``get_metric_history`` call per run and key (a server)."""
     columns = ["run_id", "key", "step", "value", "timestamp"]
-    if uri.startswith("sqlite:///"):
+    if (db_file := sqlite_path(uri)) is not None:
         keys = ",".join("?" * len(CURVE_KEYS))
         rows = []
-        with closing(sqlite3.connect(f"file:{uri[len('sqlite:///'):]}?mode=ro", uri=True)) as db:
+        with closing(sqlite3.connect(f"file:{db_file}?mode=ro", uri=True)) as db:
             for i in range(0, len(run_ids), 500):  # SQLite caps the variables of one statement
                 chunk = run_ids[i : i + 500]
                 rows += db.execute(f"SELECT run_uuid, key, step, value, timestamp FROM metrics WHERE key IN ({keys}) "
