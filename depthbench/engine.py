@@ -236,6 +236,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
+    # what the snapshot predictions are of, once per run (the end is always a snapshot; a resume rewrites it)
+    k = len(evaluator.grid_gt)
+    tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.grid_gt,
+                       "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
+
     steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
     model.train()
     with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
@@ -287,12 +292,9 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{done:05d}.csv")
                 line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
                 if done in s.snapshot_epochs:
-                    k = len(evaluator.grid_gt)
                     fig = prediction_grid(test_set.rgb[:k], evaluator.grid_gt, pred[:k], title=f"epoch {done}")
                     tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
-                    # the arrays too, so the report redraws every run's snapshots on one shared depth scale
-                    tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.grid_gt,
-                                       "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
+                    # the array too, so the report redraws every run's snapshots on one shared depth scale
                     tracker.log_state({"pred": pred[:k].half(), "epoch": done}, f"predictions/epoch_{done:05d}.pt")
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
