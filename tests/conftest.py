@@ -26,6 +26,21 @@ TINY = [
 ]
 
 
+def diverge_at_call(monkeypatch, n: int) -> None:
+    """The RMSE loss turns NaN at its n-th call (a training step), as a diverging run's does."""
+    from depthbench import losses
+
+    calls = {"n": 0}
+    real = losses.RMSELoss.forward
+
+    def forward(self, pred, target):
+        calls["n"] += 1
+        value = real(self, pred, target)
+        return value * float("nan") if calls["n"] == n else value
+
+    monkeypatch.setattr(losses.RMSELoss, "forward", forward)
+
+
 @pytest.fixture(scope="session")
 def frame_cache(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("frames")

@@ -10,12 +10,11 @@ from hydra.core.global_hydra import GlobalHydra
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 
-import depthbench.losses as losses
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run, run_name
 from depthbench.tracking import RunTracker, resolve_uri
-from tests.conftest import CONF, TINY
+from tests.conftest import CONF, TINY, diverge_at_call
 
 # 3 epochs of 2 steps, a checkpoint after each epoch, evaluation after each
 LONGER = ["schedule.phases=[{start:0,end:3,lr:1e-3,batch_size:2}]", "trainer.checkpoint_every=1"]
@@ -32,6 +31,15 @@ def _checkpoints(cfg) -> Checkpoints:
 def _runs(cfg):
     client = MlflowClient(resolve_uri(cfg.tracking))
     return client, client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+
+
+def _resume(cfg):
+    """The same command again with resume=true: its result, then the store's client and (only) run."""
+    with open_dict(cfg):
+        cfg.resume = True
+    result = run(cfg)
+    client, (r,) = _runs(cfg)
+    return result, client, r
 
 
 def _history(client, run_id, key):
@@ -92,10 +100,7 @@ def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_ru
     client, (killed,) = _runs(cfg)
     assert killed.info.status == "KILLED" and ckpt["run_id"] == killed.info.run_id
 
-    with open_dict(cfg):
-        cfg.resume = True
-    result = run(cfg)
-    client, (r,) = _runs(cfg)  # the same run, continued: no second run
+    result, client, r = _resume(cfg)  # the same run, continued: no second run
     assert r.info.run_id == killed.info.run_id == result["run_id"]
     assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 1 batch 1 step 3"
     assert r.data.params["resume"] == "False"  # params stay as first logged
@@ -107,15 +112,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
     """Step 5 (epoch 3) diverges after the epoch-2 checkpoint: that checkpoint stays, the run is FAILED. The
     FAILED run resumes from it; steps 5.. are recomputed and the ones the store holds are not written twice."""
     cfg = make_cfg(*LONGER)
-    calls = {"n": 0}
-    real = losses.RMSELoss.forward
-
-    def nan_on_fifth(self, pred, target):
-        calls["n"] += 1
-        value = real(self, pred, target)
-        return value * float("nan") if calls["n"] == 5 else value
-
-    monkeypatch.setattr(losses.RMSELoss, "forward", nan_on_fifth)
+    diverge_at_call(monkeypatch, 5)
     with pytest.raises(DepthbenchError, match="diverged.*The last good checkpoint is kept"):
         run(cfg)
     monkeypatch.undo()
@@ -127,10 +124,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
     assert failed.info.status == "FAILED"
     assert [s for s, _ in _history(client, failed.info.run_id, "train/loss")] == [1, 2, 3, 4]
 
-    with open_dict(cfg):
-        cfg.resume = True
-    result = run(cfg)
-    client, (r,) = _runs(cfg)
+    result, client, r = _resume(cfg)
     assert r.info.run_id == failed.info.run_id and r.info.status == "FINISHED"
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
@@ -151,10 +145,7 @@ def test_metrics_logged_after_the_checkpoint_are_not_duplicated(make_cfg, monkey
     monkeypatch.undo()
     client, (crashed,) = _runs(cfg)
     assert [s for s, _ in _history(client, crashed.info.run_id, "train/loss")] == [1, 2, 3, 4, 5]
-    with open_dict(cfg):
-        cfg.resume = True
-    result = run(cfg)
-    client, (r,) = _runs(cfg)
+    result, client, r = _resume(cfg)
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 
@@ -174,10 +165,7 @@ def test_a_checkpoint_is_never_ahead_of_the_store(make_cfg, monkeypatch, referen
     monkeypatch.undo()
     client, (died,) = _runs(cfg)
     assert [s for s, _ in _history(client, died.info.run_id, "train/loss")] == [1, 2]
-    with open_dict(cfg):
-        cfg.resume = True
-    result = run(cfg)
-    client, (r,) = _runs(cfg)
+    result, client, r = _resume(cfg)
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 

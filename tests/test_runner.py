@@ -13,7 +13,7 @@ from omegaconf import open_dict
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
-from tests.conftest import CONF, TINY
+from tests.conftest import CONF, TINY, diverge_at_call
 
 
 def _artifacts(client, run_id, path=""):
@@ -150,17 +150,7 @@ def test_bad_values_are_named(make_cfg, override, message):
 
 
 def test_diverging_loss_stops_the_run_and_keeps_the_metrics_so_far(make_cfg, monkeypatch):
-    import depthbench.losses as losses
-
-    calls = {"n": 0}
-    real = losses.RMSELoss.forward
-
-    def nan_on_third(self, pred, target):
-        calls["n"] += 1
-        value = real(self, pred, target)
-        return value * float("nan") if calls["n"] == 3 else value
-
-    monkeypatch.setattr(losses.RMSELoss, "forward", nan_on_third)
+    diverge_at_call(monkeypatch, 3)
     cfg = make_cfg()
     with pytest.raises(DepthbenchError, match="training diverged"):
         run(cfg)
