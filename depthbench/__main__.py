@@ -5,7 +5,7 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    from depthbench.job import run_job  # imported late: --help stays fast
+    from depthbench.runner import run_job  # imported late: --help stays fast
 
     run_job(cfg)
 

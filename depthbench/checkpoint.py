@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
+from depthbench.files import probe_writable
 from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
@@ -58,11 +59,8 @@ class Checkpoints:
 
     def check_writable(self) -> None:
         """Fails before any training when the folder cannot take a checkpoint."""
-        probe = self.folder / f".probe-{os.getpid()}"
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            probe.write_bytes(b"")
-            probe.unlink()
+            probe_writable(self.folder)
         except OSError as e:
             raise DepthbenchError(
                 f"cannot write checkpoints to {self.folder} ({e.strerror or e}): make it writable, or point "

@@ -1,8 +1,7 @@
-"""The training loop in plain torch. It knows nothing of MLflow: it reports through ``tracker``.
+"""The training loop in plain torch. It knows nothing of MLflow: it reports through a ``Tracker``.
 
-A ``tracker`` has ``log_metrics(dict, step)``, ``log_figure(fig, path)``, ``log_text(text, path)``,
-``log_state(dict, path)`` and ``flush(force)``. Every metric carries the optimizer step as its x-axis
-(per-step values also log ``epoch`` so curves can be redrawn per epoch).
+Every metric carries the optimizer step as its x-axis (per-step values also log ``epoch`` so curves
+can be redrawn per epoch). ``train`` is the loop; ``evaluate`` scores, logs and snapshots the test split.
 """
 from __future__ import annotations
 
@@ -11,24 +10,33 @@ import math
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
+from typing import Callable, Protocol
 
-import numpy as np
-import pandas as pd
 import torch
-import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from depthbench.data.dataset import DepthSplit
 from depthbench.data.preprocess import normalize_depth
+from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
+from depthbench.evaluation import EvalProtocol, Evaluator
 from depthbench.figures import prediction_grid
-from depthbench.metrics import average, per_image_metrics
-from depthbench.protocol import crop_mask
+from depthbench.models import has_frozen_stems
 from depthbench.schedule import Phase, phase_at
 
-__all__ = ["TrainSettings", "LoopState", "train", "resolve_device"]
+__all__ = ["Tracker", "TrainSettings", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
+           "training_inputs", "fast_forward"]
 
 log = logging.getLogger(__name__)
+
+
+class Tracker(Protocol):
+    """Where the loop reports: ``tracking.RunTracker`` (MLflow), or anything with these methods."""
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None: ...
+    def log_figure(self, fig, path: str) -> None: ...  # a matplotlib figure, closed by the tracker
+    def log_text(self, text: str, path: str) -> None: ...
+    def log_state(self, state: dict, path: str) -> None: ...  # tensors, written with torch.save
+    def flush(self, force: bool = True) -> None: ...  # buffered metrics out (force: now, else when due)
 
 
 @dataclass
@@ -53,6 +61,11 @@ class TrainSettings:
     compile: bool = False  # torch.compile the trained forward (trainer.compile)
     channels_last: bool = False  # NHWC weights and inputs (model.channels_last): faster for some models on CPU
 
+    @property
+    def protocol(self) -> EvalProtocol:
+        return EvalProtocol(self.depth_norm, self.min_depth, self.max_depth, self.eval_gt, self.eval_crop,
+                            self.eval_full, self.median_scaling)
+
 
 @dataclass
 class LoopState:
@@ -75,46 +88,46 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _autocast(s: TrainSettings):
+def autocast(s: TrainSettings):
     return torch.autocast(s.device.type, dtype=torch.bfloat16) if s.precision == "bf16" else nullcontext()
 
 
-def _as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+def as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
     """uint8 RGB → float in [0, 1] on ``device``; cached features pass through."""
     x = x.to(device, non_blocking=True)
     return x.float().div_(255) if x.dtype == torch.uint8 else x
 
 
 @torch.no_grad()
-def _apply(fn, model: torch.nn.Module, inputs: torch.Tensor, s: TrainSettings) -> torch.Tensor:
+def predict(fn, model: torch.nn.Module, inputs: torch.Tensor, s: TrainSettings) -> torch.Tensor:
     """``fn`` over ``inputs`` in eval-mode batches, results on the CPU as float32."""
     was_training = model.training
     model.eval()
     out = []
     for i in range(0, len(inputs), s.eval_batch_size):
-        with _autocast(s):
-            out.append(fn(_as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu())
+        with autocast(s):
+            out.append(fn(as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu())
     model.train(was_training)
     return torch.cat(out)
 
 
-def _inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, s: TrainSettings):
+def training_inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, s: TrainSettings):
     """(forward, train inputs, test inputs): RGB through the whole model, or cached frozen-stem features.
 
     With frozen stems and no augmentation a stem sees the same image every epoch, so its output is
     computed once; the trainable rest is then all a step costs.
     """
-    if s.cache_features and getattr(model, "freeze_backbone", False):
+    if s.cache_features and has_frozen_stems(model):
         tic = time.perf_counter()
-        train_x = _apply(model.forward_stems, model, train_set.rgb, s)
-        test_x = _apply(model.forward_stems, model, test_set.rgb, s)
+        train_x = predict(model.forward_stems, model, train_set.rgb, s)
+        test_x = predict(model.forward_stems, model, test_set.rgb, s)
         log.info("cached frozen-stem features of %d images in %.1f s (%.0f MB)", len(train_x) + len(test_x),
                  time.perf_counter() - tic, (train_x.numel() + test_x.numel()) * 4 / 2**20)
         return model.forward_from_stems, train_x, test_x
     return model, train_set.rgb, test_set.rgb
 
 
-def _fast(forward, model: torch.nn.Module, s: TrainSettings):
+def fast_forward(forward, model: torch.nn.Module, s: TrainSettings):
     """The trained forward in the memory layout and compilation the settings ask for.
 
     channels_last converts the weights once and each batch (RGB or cached features) as it enters.
@@ -143,46 +156,10 @@ def _fast(forward, model: torch.nn.Module, s: TrainSettings):
     return compiled_forward
 
 
-class _Evaluator:
-    """Scores predictions on the test split in metres and in the normalised units the run trains on."""
-
-    def __init__(self, test: DepthSplit, s: TrainSettings) -> None:
-        self.gt_m = test.full if s.eval_full else test.depth(s.eval_gt)
-        self.indices = test.indices
-        self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
-        self.mask = crop_mask(s.eval_crop, tuple(self.gt_m.shape[-2:]))
-        # the grids show ground truth on the prediction's grid, whatever resolution is scored
-        k = min(s.snapshot_images, len(test))
-        self.grid_gt = normalize_depth(test.depth(s.eval_gt)[:k], s.depth_norm, s.max_depth)[0]
-        self.s = s
-
-    def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        s, scale = self.s, self.scale.double().numpy()
-        if s.eval_full:  # the field's way: the 55x74 prediction upsampled onto the 480x640 ground truth
-            pred_n = F.interpolate(pred_n, size=self.gt_m.shape[-2:], mode="bilinear", align_corners=False)
-        pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
-        metres = per_image_metrics(pred_m, self.gt_m, s.min_depth, s.max_depth, self.mask, s.median_scaling)
-        norm = per_image_metrics(pred_n, self.gt_n, s.min_depth / scale, s.max_depth / scale, self.mask,
-                                 s.median_scaling)
-        return metres, norm
-
-    def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:
-        """Mean metrics (``<prefix>_m/*``, ``<prefix>_norm/*``) and the per-image table they average."""
-        metres, norm = self.scores(pred_n)
-        means = {f"{prefix}_{unit}/{k}": v for unit, rows in (("m", metres), ("norm", norm))
-                 for k, v in average(rows).items()}
-        table = pd.DataFrame({"index": self.indices, **{f"{k}_m": v for k, v in metres.items()},
-                              **{f"{k}_norm": v for k, v in norm.items()}})
-        return means, table
-
-
-def _finite(model: torch.nn.Module) -> bool:
-    return all(bool(torch.isfinite(p).all()) for p in model.parameters())
-
-
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
-          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker,
-          resume: dict | None = None, save=None, stop=lambda: False) -> dict[str, float]:
+          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker: Tracker,
+          resume: dict | None = None, save: Callable[[dict], None] | None = None,
+          stop: Callable[[], bool] = lambda: False) -> dict[str, float]:
     """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
 
     ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
@@ -193,22 +170,73 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     s = settings
     torch.manual_seed(s.seed)
     model.to(s.device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = optimizer_factory(params, lr=phases[0].lr)
+    optimizer = optimizer_factory([p for p in model.parameters() if p.requires_grad], lr=phases[0].lr)
     target, _ = normalize_depth(train_set.depth(s.train_depth), s.depth_norm, s.max_depth)
-    evaluator = _Evaluator(test_set, s)
-    n, total_epochs = len(train_set), phases[-1].end
+    evaluator = Evaluator(test_set, s.protocol)
     gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
-    state = LoopState(order=gen.get_state())
-    if resume is not None:  # before the feature cache: it is computed from the restored (frozen) stems
-        model.load_state_dict(resume["model"])
-        optimizer.load_state_dict(resume["optimizer"])
-        state = LoopState(**resume["loop"])
-        torch.set_rng_state(resume["torch_rng"])
-        log.info("resumed at epoch %d, batch %d, step %d", state.epoch, state.batch, state.step)
-    forward, train_x, test_x = _inputs(model, train_set, test_set, s)
-    forward = _fast(forward, model, s)
-    out = _apply(forward, model, train_x[:1], s).shape[-2:]
+    state = LoopState(order=gen.get_state()) if resume is None else _restore(resume, model, optimizer)
+    # before the feature cache: it is computed from the restored (frozen) stems
+    forward, train_x, test_x = training_inputs(model, train_set, test_set, s)
+    forward = fast_forward(forward, model, s)
+    _check_output_size(forward, model, train_x[:1], target, train_set, s)
+
+    def checkpoint() -> None:
+        if save is None:
+            return
+        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+            log.error("not writing a checkpoint: the model has non-finite weights")  # the last good one stays
+            return
+        tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
+        save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
+              "torch_rng": torch.get_rng_state()})
+
+    def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
+        if stop():
+            checkpoint()
+            return True
+        return False
+
+    _log_references(tracker, evaluator, target, test_set, s)
+    total_epochs = phases[-1].end
+    steps_total = sum(math.ceil(len(train_set) / p.batch_size) * (p.end - p.start) for p in phases)
+    model.train()
+    with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
+        while state.epoch < total_epochs:
+            tic = time.perf_counter()
+            phase = phase_at(phases, state.epoch)
+            _train_epoch(forward, loss_fn, optimizer, train_x, target, phase, gen, state, tracker, bar, s, stopped)
+            done, n = state.epoch + 1, len(train_set)
+            tracker.log_metrics({"train/epoch_loss": state.epoch_loss / n,
+                                 "train/epoch_seconds": time.perf_counter() - tic}, step=state.step)
+            line = (f"epoch {done}/{total_epochs} step {state.step} lr {phase.lr:g} batch {phase.batch_size} "
+                    f"loss {state.epoch_loss / n:.5f}")
+            # evaluate every eval_every epochs, at every snapshot and at the end
+            if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
+                state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, s)
+                line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
+                         f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
+            log.info(line)
+            tracker.flush(force=False)  # at most every few seconds: the UI follows the run
+            # the epoch is complete: the state now points at the next one
+            state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
+            if s.checkpoint_every and done % s.checkpoint_every == 0 and done < total_epochs:
+                checkpoint()
+            if stopped():
+                raise KeyboardInterrupt("stopped by signal; checkpoint written")
+    return state.final
+
+
+def _restore(resume: dict, model: torch.nn.Module, optimizer) -> LoopState:
+    model.load_state_dict(resume["model"])
+    optimizer.load_state_dict(resume["optimizer"])
+    torch.set_rng_state(resume["torch_rng"])
+    state = LoopState(**resume["loop"])
+    log.info("resumed at epoch %d, batch %d, step %d", state.epoch, state.batch, state.step)
+    return state
+
+
+def _check_output_size(forward, model, x, target, train_set, s: TrainSettings) -> None:
+    out = predict(forward, model, x, s).shape[-2:]
     if out != target.shape[-2:]:
         raise DepthbenchError(
             f"the model predicts {tuple(out)} depth maps for {tuple(train_set.rgb.shape[-2:])} images but "
@@ -216,91 +244,70 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             f"→ data.output_size=[55, 74]; change both together with the model's layers, or keep the defaults."
         )
 
-    def checkpoint() -> None:
-        if save is None:
-            return
-        if not _finite(model):  # never replace the last good checkpoint with a diverged state
-            log.error("not writing a checkpoint: the model has non-finite weights")
-            return
-        tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
-        save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-              "torch_rng": torch.get_rng_state()})
 
-    def stop_here() -> None:
-        if stop():
-            checkpoint()
-            raise KeyboardInterrupt("stopped by signal; checkpoint written")
-
-    # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
+def _log_references(tracker: Tracker, evaluator: Evaluator, target: torch.Tensor, test_set: DepthSplit,
+                    s: TrainSettings) -> None:
+    """What "no model" scores (every pixel the mean valid training depth, at step 0), and what the
+    snapshot predictions are of (once per run; a resume rewrites it)."""
     valid = target > 0
     baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
-
-    # what the snapshot predictions are of, once per run (the end is always a snapshot; a resume rewrites it)
-    k = len(evaluator.grid_gt)
-    tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.grid_gt,
+    k = min(s.snapshot_images, len(test_set))
+    tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.gt_grid_n[:k],
                        "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
 
-    steps_total = sum(math.ceil(n / p.batch_size) * (p.end - p.start) for p in phases)
-    model.train()
-    with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
-        while state.epoch < total_epochs:
-            epoch = state.epoch
-            tic = time.perf_counter()
-            phase = phase_at(phases, epoch)
-            for group in optimizer.param_groups:  # 2. LR and batch size come from the schedule alone
-                group["lr"] = phase.lr
-            gen.set_state(state.order)  # a resumed epoch draws the same order, then skips the batches done
-            order = torch.randperm(n, generator=gen)
-            for i in range(state.batch * phase.batch_size, n, phase.batch_size):
-                stop_here()
-                idx = order[i : i + phase.batch_size]
-                x = _as_input(train_x[idx], s.device)
-                y = target[idx].to(s.device)
-                with _autocast(s):
-                    pred = forward(x)
-                loss = loss_fn(pred.float(), y)
-                if not torch.isfinite(loss):  # 3. stop at once: later steps would only spread the NaN
-                    raise DepthbenchError(
-                        f"the {type(loss_fn).__name__} became {loss.item()} at step {state.step + 1} (epoch {epoch}, "
-                        f"lr {phase.lr}): training diverged. Lower the schedule's lr, try trainer.precision=fp32, "
-                        f"or another seed. The last good checkpoint is kept."
-                    )
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                state.step += 1
-                state.batch += 1
-                value = loss.item()
-                state.epoch_loss += value * len(idx)
-                tracker.log_metrics({"train/loss": value, "train/lr": phase.lr,
-                                     "train/batch_size": phase.batch_size, "train/epoch": epoch}, step=state.step)
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{value:.4f}")
-            done, step, epoch_loss = epoch + 1, state.step, state.epoch_loss
-            tracker.log_metrics({"train/epoch_loss": epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
-                                step=step)
-            line = f"epoch {done}/{total_epochs} step {step} lr {phase.lr:g} batch {phase.batch_size} loss {epoch_loss / n:.5f}"
-            # 4. evaluate every eval_every epochs, at every snapshot and at the end
-            if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
-                pred = _apply(forward, model, test_x, s)
-                final, per_image = evaluator.summary(pred, "test")
-                final["test/epoch"] = done
-                state.final = final
-                tracker.log_metrics(final, step=step)
-                # per-image rows: what paired bootstrap comparisons between runs need
-                tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{done:05d}.csv")
-                line += f" | test abs_rel {final['test_norm/abs_rel']:.4f} rmse {final['test_norm/rmse']:.4f} (norm)"
-                if done in s.snapshot_epochs:
-                    fig = prediction_grid(test_set.rgb[:k], evaluator.grid_gt, pred[:k], title=f"epoch {done}")
-                    tracker.log_figure(fig, f"predictions/epoch_{done:05d}.png")
-                    # the array too, so the report redraws every run's snapshots on one shared depth scale
-                    tracker.log_state({"pred": pred[:k].half(), "epoch": done}, f"predictions/epoch_{done:05d}.pt")
-            log.info(line)
-            tracker.flush(force=False)  # at most every few seconds: the UI follows the run
-            # 5. the epoch is complete: the state now points at the next one
-            state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
-            if s.checkpoint_every and done % s.checkpoint_every == 0 and done < total_epochs:
-                checkpoint()
-            stop_here()
-    return state.final
+
+def _train_epoch(forward, loss_fn, optimizer, train_x, target, phase: Phase, gen: torch.Generator, state: LoopState,
+                 tracker: Tracker, bar, s: TrainSettings, stopped: Callable[[], bool]) -> None:
+    """The batches of ``state.epoch`` not trained yet, at the phase's LR and batch size (the schedule's alone).
+
+    ``stopped()`` is asked before each step; true (it has written a checkpoint) ends the loop.
+    """
+    for group in optimizer.param_groups:
+        group["lr"] = phase.lr
+    gen.set_state(state.order)  # a resumed epoch draws the same order, then skips the batches done
+    order = torch.randperm(len(train_x), generator=gen)
+    for i in range(state.batch * phase.batch_size, len(train_x), phase.batch_size):
+        if stopped():
+            raise KeyboardInterrupt("stopped by signal; checkpoint written")
+        idx = order[i : i + phase.batch_size]
+        with autocast(s):
+            pred = forward(as_input(train_x[idx], s.device))
+        loss = loss_fn(pred.float(), target[idx].to(s.device))
+        if not torch.isfinite(loss):  # stop at once: later steps would only spread the NaN
+            raise DepthbenchError(
+                f"the {type(loss_fn).__name__} became {loss.item()} at step {state.step + 1} (epoch {state.epoch}, "
+                f"lr {phase.lr}): training diverged. Lower the schedule's lr, try trainer.precision=fp32, "
+                f"or another seed. The last good checkpoint is kept."
+            )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        state.step += 1
+        state.batch += 1
+        value = loss.item()
+        state.epoch_loss += value * len(idx)
+        tracker.log_metrics({"train/loss": value, "train/lr": phase.lr, "train/batch_size": phase.batch_size,
+                             "train/epoch": state.epoch}, step=state.step)
+        bar.update(1)
+        bar.set_postfix(epoch=state.epoch + 1, loss=f"{value:.4f}")
+
+
+@torch.no_grad()
+def evaluate(forward, model: torch.nn.Module, test_x: torch.Tensor, test_set: DepthSplit, evaluator: Evaluator,
+             tracker: Tracker, epoch: int, step: int, s: TrainSettings) -> dict[str, float]:
+    """Scores the test split after ``epoch`` (``test_m/*``, ``test_norm/*`` at ``step``) with its per-image rows,
+    and at a snapshot epoch logs the prediction grid and its array; returns the metrics."""
+    pred = predict(forward, model, test_x, s)
+    final, per_image = evaluator.summary(pred, "test")
+    final["test/epoch"] = epoch
+    tracker.log_metrics(final, step=step)
+    # per-image rows: what paired bootstrap comparisons between runs need
+    tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{epoch:05d}.csv")
+    if epoch in s.snapshot_epochs:
+        k = min(s.snapshot_images, len(test_set))
+        fig = prediction_grid(test_set.rgb[:k], evaluator.gt_grid_n[:k], [("prediction", pred[:k])], f"epoch {epoch}")
+        tracker.log_figure(fig, f"predictions/epoch_{epoch:05d}.png")
+        # the array too, so the report redraws every run's snapshots on one shared depth scale
+        tracker.log_state({"pred": pred[:k].half(), "epoch": epoch}, f"predictions/epoch_{epoch:05d}.pt")
+    return final

@@ -1,17 +1,20 @@
-"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
+"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra;
+``run_job(cfg)`` is what the Hydra app calls (overrides as provenance, errors a user can read)."""
 from __future__ import annotations
 
 import logging
 import os
 import signal
 import socket
+import sys
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import torch
+from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
+from hydra.types import RunMode
 from hydra.utils import instantiate
-from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 from omegaconf import DictConfig, OmegaConf
 
 from depthbench import tracking
@@ -20,11 +23,11 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
-from depthbench.models import count_parameters
-from depthbench.protocol import check_protocol, protocol_tags
+from depthbench.models import check_model, count_parameters
+from depthbench.evaluation import check_protocol, protocol_tags
 from depthbench.schedule import parse_phases, snapshot_epochs
 
-__all__ = ["run", "run_name"]
+__all__ = ["run", "run_job", "run_name", "build", "train_settings"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
@@ -72,7 +75,7 @@ def _handle_signals():
             signal.signal(sig, old)
 
 
-def _build(node: DictConfig):
+def build(node: DictConfig):
     """``instantiate``, with our own errors unwrapped from Hydra's InstantiationException."""
     try:
         return instantiate(node)
@@ -92,7 +95,8 @@ def _missing_depth(*splits) -> dict[str, str]:
     return out
 
 
-def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
+def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
+    """The engine's settings from the config, each value checked."""
     t, d = cfg.trainer, cfg.data
     if int(t.eval_every) <= 0:
         raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
@@ -122,15 +126,59 @@ def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     )
 
 
-def _finished_run(uri: str, experiment: str, digest: str):
-    """A FINISHED run of this configuration in the store, if any (what ``resume=true`` finds after success)."""
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        return None
-    runs = client.search_runs([exp.experiment_id], max_results=1, order_by=["attributes.end_time DESC"],
-                              filter_string=f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'")
-    return runs[0] if runs else None
+@dataclass
+class _Start:
+    """Where ``resume`` says a job starts: a checkpoint's run, a FINISHED run's metrics, or a new run."""
+    checkpoint: dict | None = None  # continue this state, in run ``run_id``
+    run_id: str | None = None
+    unreadable: DepthbenchError | None = None  # a damaged checkpoint: reported through a FAILED run
+    finished: dict | None = None  # nothing to do: this configuration's FINISHED run's test metrics
+
+
+def _start(cfg: DictConfig, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
+    if cfg.get("resume") and ckpts.exists():
+        try:
+            checkpoint = ckpts.load()
+            return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
+        except DepthbenchError as e:
+            return _Start(unreadable=e)
+    if cfg.get("resume"):
+        done = tracking.find_finished_run(uri, cfg.tracking.experiment, digest)
+        if done is not None:
+            if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
+                tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
+            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(cfg), done.info.run_id)
+            return _Start(finished={**{k: v for k, v in done.data.metrics.items() if k.startswith("test")},
+                                    "run_id": done.info.run_id})
+        log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
+    elif ckpts.exists():
+        log.warning("resume=false: starting a new run; the first checkpoint replaces %s (add resume=true to "
+                    "continue it instead)", ckpts.path)
+    return _Start()
+
+
+def _load_data(cfg: DictConfig, tracker, new_run: bool):
+    """The train subset and the test split, with their identity and holes as tags and (new runs) lineage."""
+    source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
+                      "data.test_limit": str(cfg.data.test_limit), **_missing_depth(train_set, test_set)})
+    if new_run:
+        tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
+        for split, part in (("train", train_set), ("test", test_set)):
+            tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)
+    return train_set, test_set
+
+
+def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
+    """The model (initial weights from ``trainer.seed`` alone) and the loss, with the stems' and counts' records."""
+    torch.manual_seed(seed)
+    model = check_model(build(cfg.model.net), cfg.model.net._target_)
+    tracker.set_tags({"backbone_weights": model.backbone_weights})
+    loss_fn = build(cfg.loss.fn)
+    if new_run:
+        tracker.log_params({"n_parameters": str(count_parameters(model)),
+                            "n_trainable": str(sum(p.numel() for p in model.parameters() if p.requires_grad))})
+    return model, loss_fn
 
 
 def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
@@ -146,70 +194,36 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     resolved = OmegaConf.to_container(cfg, resolve=True)
     digest = config_digest(resolved, uri)
     ckpts = Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg), digest)
-    tags = {
-        "overrides": " ".join(overrides or []),
-        "data_source": cfg.data.name,
-        "host": socket.gethostname(),
-        "config_digest": digest,
-        "checkpoint": str(ckpts.path),
-    }
-    resume, run_id, unreadable = None, None, None
-    if cfg.get("resume") and ckpts.exists():
-        try:
-            resume = ckpts.load()
-            run_id = resume["run_id"]
-        except DepthbenchError as e:  # reported through a FAILED run of its own below
-            unreadable = e
-    elif cfg.get("resume"):
-        done = _finished_run(uri, cfg.tracking.experiment, digest)
-        if done is not None:
-            if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
-                MlflowClient(uri).set_tag(done.info.run_id, MLFLOW_PARENT_RUN_ID, os.environ[tracking.PARENT_ENV])
-            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(cfg), done.info.run_id)
-            return {**{k: v for k, v in done.data.metrics.items() if k.startswith("test")}, "run_id": done.info.run_id}
-        log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
-    elif ckpts.exists():
-        log.warning("resume=false: starting a new run; the first checkpoint replaces %s (add resume=true to "
-                    "continue it instead)", ckpts.path)
+    start = _start(cfg, uri, digest, ckpts)
+    if start.finished is not None:
+        return start.finished
+    tags = {"overrides": " ".join(overrides or []), "data_source": cfg.data.name, "host": socket.gethostname(),
+            "config_digest": digest, "checkpoint": str(ckpts.path)}
+    new_run = start.checkpoint is None
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
-                                                            run_id=run_id, spool_dir=ckpts.folder) as tracker:
-        if resume is None:  # a resumed run has its params already (and MLflow params cannot change)
+                                                            run_id=start.run_id, spool_dir=ckpts.folder) as tracker:
+        if new_run:  # a resumed run has its params already (and MLflow params cannot change)
             tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")
         else:
-            loop = resume["loop"]
+            loop = start.checkpoint["loop"]
             tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
-        if unreadable is not None:
-            raise unreadable
+        if start.unreadable is not None:
+            raise start.unreadable
         # everything that can be wrong with the input is checked before the first training step
         phases = parse_phases(cfg.schedule, int(cfg.subset))
-        settings = _settings(cfg, phases[-1].end)
+        settings = train_settings(cfg, phases[-1].end)
         ckpts.check_writable()
-        tracker.set_tags({"device": str(settings.device),
-                          **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
-        source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-        tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
-                          "data.test_limit": str(cfg.data.test_limit),
-                          **_missing_depth(train_set, test_set)})
-        if resume is None:
-            tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
-            for split, part in (("train", train_set), ("test", test_set)):
-                tracker.log_dataset(part.indices, f"{source.identity}/{split}-n{len(part)}", source.location, split)
-        torch.manual_seed(settings.seed)  # the model's initial weights depend on trainer.seed alone
-        model = _build(cfg.model.net)
-        tracker.set_tags({"backbone_weights": model.backbone_weights})
-        loss_fn = _build(cfg.loss.fn)
-        n_params = count_parameters(model)
-        if resume is None:
-            tracker.log_params({"n_parameters": str(n_params),
-                                "n_trainable": str(sum(p.numel() for p in model.parameters() if p.requires_grad))})
-        log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg), f"{n_params:,}",
-                 len(train_set), len(test_set), phases[-1].end, settings.device)
+        tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
+        train_set, test_set = _load_data(cfg, tracker, new_run)
+        model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
+        log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
+                 f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
         try:
             final = train(model, loss_fn, train_set, test_set, phases=phases,
                           optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
-                          resume=resume, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
+                          resume=start.checkpoint, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
                           stop=signals.requested)
         except KeyboardInterrupt:
             if ckpts.exists():
@@ -222,3 +236,26 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         final["run_id"] = tracker.run_id
     ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)
     return final
+
+
+def run_job(cfg: DictConfig) -> dict | None:
+    """What ``python -m depthbench`` runs per job. A failure is already recorded as a FAILED run by then;
+    here it is reported.
+
+    In a sweep the error is logged and the next job goes on (Hydra would otherwise stop the sweep
+    and skip ``on_multirun_end``, leaving the parent run open); the sweep callback turns failed
+    children into a non-zero exit. A single run exits with status 2 after a one-paragraph message.
+    """
+    hc = HydraConfig.get()
+    multirun = hc.mode == RunMode.MULTIRUN
+    try:
+        return run(cfg, overrides=list(hc.overrides.task))
+    except DepthbenchError as e:
+        log.error("%s", e)
+        if not multirun:
+            sys.exit(2)
+    except Exception:
+        if not multirun:
+            raise
+        log.exception("job %s failed", hc.job.get("num", ""))
+    return None

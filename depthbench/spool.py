@@ -16,10 +16,10 @@ from pathlib import Path
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-__all__ = ["Spool", "replay"]
+__all__ = ["Spool", "replay", "BATCH_LIMIT"]
 
 log = logging.getLogger(__name__)
-_BATCH_LIMIT = 1000  # MLflow's log_batch cap on metrics per call
+BATCH_LIMIT = 1000  # MLflow's log_batch cap on metrics per call
 
 
 class Spool:
@@ -75,8 +75,8 @@ def replay(path: str | Path, uri: str | None = None) -> dict[str, int]:
                     continue
                 steps.add(step)
                 new.append(Metric(key, value, ts, step))
-            for i in range(0, len(new), _BATCH_LIMIT):
-                client.log_batch(run_id, metrics=new[i : i + _BATCH_LIMIT])
+            for i in range(0, len(new), BATCH_LIMIT):
+                client.log_batch(run_id, metrics=new[i : i + BATCH_LIMIT])
             written["metrics"] += len(new)
         elif rec["kind"] == "artifact":
             client.log_artifact(run_id, str(files / rec["file"]), rec["folder"])

@@ -16,8 +16,6 @@ import time
 from pathlib import Path
 
 from hydra.experimental.callback import Callback
-from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
 from omegaconf import DictConfig
 
 from depthbench import report, tracking
@@ -43,10 +41,8 @@ class SweepCallback(Callback):
             log.error("%s", e)
             raise SystemExit(2) from None
         name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
-        tags = {**tracking.source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m",
-                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true"}
-        client = MlflowClient(self.uri)
-        self.parent_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
+        self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {
+            "overrides": " ".join(config.hydra.overrides.task), "sweep": "true"})
         os.environ[tracking.PARENT_ENV] = self.parent_id
         self.started = time.perf_counter()
         atexit.register(self._close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
@@ -58,10 +54,9 @@ class SweepCallback(Callback):
         if self.parent_id is None:
             return
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
-        client = MlflowClient(self.uri)
-        client.set_tag(self.parent_id, "error", "the sweep stopped before all its jobs ended"
-                       + (" (interrupted)" if interrupted else " (see the launching process' output)"))
-        client.set_terminated(self.parent_id, "KILLED" if interrupted else "FAILED")
+        error = "the sweep stopped before all its jobs ended" + (
+            " (interrupted)" if interrupted else " (see the launching process' output)")
+        tracking.end_parent_run(self.uri, self.parent_id, "KILLED" if interrupted else "FAILED", {"error": error})
         self.parent_id = None
 
     def _report(self, config: DictConfig, parent_id: str, name: str) -> None:
@@ -81,17 +76,14 @@ class SweepCallback(Callback):
             return
         parent_id, self.parent_id = self.parent_id, None
         os.environ.pop(tracking.PARENT_ENV, None)
-        client = MlflowClient(self.uri)
-        runs = client.search_runs([client.get_run(parent_id).info.experiment_id],
-                                  filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
+        runs = tracking.child_runs(self.uri, parent_id)
         failed = [r for r in runs if r.info.status != "FINISHED"]
         seconds = time.perf_counter() - self.started
-        client.set_tag(parent_id, "sweep_seconds", f"{seconds:.1f}")
-        client.set_tag(parent_id, "n_children", str(len(runs)))
-        client.set_terminated(parent_id, "FAILED" if failed else "FINISHED")
+        name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed else "FINISHED",
+                                       {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs))})
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
         if config.report.auto:
-            self._report(config, parent_id, client.get_run(parent_id).info.run_name)
+            self._report(config, parent_id, name)
         if failed:
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)

@@ -1,4 +1,5 @@
-"""Every MLflow call of depthbench lives here.
+"""Every MLflow call a job or a sweep makes lives here (``spool.py`` keeps what a store refused; the
+report's reads are in ``report/query.py``).
 
 Runs are written through ``MlflowClient`` only, never through ``mlflow.start_run``'s global
 "active run", so a failed job cannot leak an active run into the next job of a sweep. Per-step
@@ -30,13 +31,14 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
 
 from depthbench.errors import DepthbenchError
-from depthbench.spool import Spool, replay
+from depthbench.files import probe_writable
+from depthbench.spool import BATCH_LIMIT, Spool, replay
 
-__all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
+__all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags",
+           "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
-_BATCH_LIMIT = 1000  # MLflow's log_batch cap on metrics per call
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
 STORE_ERRORS = (MlflowException, OSError, requests.RequestException, sqlalchemy.exc.SQLAlchemyError)
@@ -89,10 +91,7 @@ def check_store(uri: str) -> None:
                 os.environ[k] = v
     elif (db := sqlite_path(uri)) is not None:  # MLflow would retry an unwritable file for a minute, then trace back
         try:
-            db.parent.mkdir(parents=True, exist_ok=True)
-            probe = db.parent / f".probe-{os.getpid()}"  # SQLite writes its journal beside the file
-            probe.write_bytes(b"")
-            probe.unlink()
+            probe_writable(db.parent)  # SQLite writes its journal beside the file
             if db.exists():
                 open(db, "r+b").close()
         except OSError as e:
@@ -148,6 +147,44 @@ def flatten(data: dict, prefix: str = "") -> dict[str, str]:
         else:
             out[key] = str(v)
     return out
+
+
+def find_finished_run(uri: str, experiment: str, digest: str):
+    """The latest FINISHED run of this configuration (tag ``config_digest``) in the store, or None."""
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    runs = client.search_runs([exp.experiment_id], max_results=1, order_by=["attributes.end_time DESC"],
+                              filter_string=f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'")
+    return runs[0] if runs else None
+
+
+def set_parent(uri: str, run_id: str, parent_id: str) -> None:
+    """Nests a run under a sweep's parent run."""
+    MlflowClient(uri).set_tag(run_id, MLFLOW_PARENT_RUN_ID, parent_id)
+
+
+def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, str]) -> str:
+    """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags)."""
+    tags = {**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags}
+    return MlflowClient(uri).create_run(experiment_id, run_name=name, tags=tags).info.run_id
+
+
+def child_runs(uri: str, parent_id: str):
+    """The runs nested under ``parent_id``."""
+    client = MlflowClient(uri)
+    return client.search_runs([client.get_run(parent_id).info.experiment_id],
+                              filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
+
+
+def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) -> str:
+    """Sets ``tags`` and ends the parent run with ``status``; returns its name."""
+    client = MlflowClient(uri)
+    for k, v in tags.items():
+        client.set_tag(parent_id, k, v)
+    client.set_terminated(parent_id, status)
+    return client.get_run(parent_id).info.run_name
 
 
 def git_info() -> dict[str, str]:
@@ -292,14 +329,14 @@ class RunTracker:
         ts = int(time.time() * 1000)
         self._buffer.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items()
                             if int(step) > self._last_step.get(k, -1))  # a resume recomputes these: skip them
-        if len(self._buffer) >= _BATCH_LIMIT:
+        if len(self._buffer) >= BATCH_LIMIT:
             self.flush(force=True)
 
     def flush(self, force: bool = True) -> None:
         if not self._buffer or (not force and time.monotonic() - self._last_flush < self.flush_seconds):
             return
         while self._buffer:
-            chunk = self._buffer[:_BATCH_LIMIT]
+            chunk = self._buffer[:BATCH_LIMIT]
             self._write(lambda: self.client.log_batch(self.run_id, metrics=chunk), lambda: self.spool.metrics(chunk))
             del self._buffer[: len(chunk)]  # only what was written (or spooled) leaves the buffer
         self._last_flush = time.monotonic()

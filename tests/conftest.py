@@ -9,12 +9,12 @@ import os
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import open_dict
 
+from depthbench.config import CONF_DIR, compose_config
+
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
-CONF = Path(__file__).resolve().parent.parent / "conf"
+CONF = CONF_DIR  # the conf/ folder the tests glob
 TINY = [
     "schedule=constant",
     "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]",
@@ -51,15 +51,11 @@ def make_cfg(tmp_path, frame_cache):
     """``make_cfg(*overrides, tiny=True)`` → a composed config writing into this test's tmp dir."""
 
     def make(*overrides: str, tiny: bool = True, hydra_config: bool = False):
-        GlobalHydra.instance().clear()
-        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-            cfg = compose("config", overrides=[*(TINY if tiny else []), *overrides],
-                          return_hydra_config=hydra_config)
+        cfg = compose_config([*(TINY if tiny else []), *overrides], return_hydra_config=hydra_config)
         with open_dict(cfg):
             cfg.tracking.uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
             cfg.data.source.cache_dir = str(frame_cache)
             cfg.report.dir = str(tmp_path / "reports")
         return cfg
 
-    yield make
-    GlobalHydra.instance().clear()
+    return make

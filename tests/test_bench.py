@@ -3,7 +3,8 @@ import pytest
 import torch
 from torch import nn
 
-from depthbench.bench import main, train_flops
+from depthbench.bench import main
+from depthbench.bench.training import train_flops
 
 TINY_PURE = ["model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4"]
 

@@ -6,12 +6,12 @@ from hydra.utils import instantiate
 from depthbench import engine
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
-from depthbench.runner import _build, _settings, run
+from depthbench.runner import build, run, train_settings
 from depthbench.schedule import parse_phases
 
 
-class ListTracker:
-    """The tracker interface, keeping metrics in memory."""
+class ListTracker(engine.Tracker):
+    """A tracker keeping metrics in memory."""
 
     def __init__(self):
         self.metrics = []
@@ -38,8 +38,8 @@ def _losses(cfg) -> list[float]:
     _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     torch.manual_seed(0)
     tracker = ListTracker()
-    engine.train(_build(cfg.model.net), _build(cfg.loss.fn), train_set, test_set, phases=phases,
-                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=_settings(cfg, phases[-1].end),
+    engine.train(build(cfg.model.net), build(cfg.loss.fn), train_set, test_set, phases=phases,
+                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=train_settings(cfg, phases[-1].end),
                  tracker=tracker)
     return [m["train/loss"] for _, m in tracker.metrics if "train/loss" in m]
 
@@ -65,7 +65,7 @@ def test_model_configs_choose_a_layout(make_cfg):
 def test_bad_fast_path_values_are_rejected(make_cfg, override):
     key = override.split("=")[0]
     with pytest.raises(DepthbenchError, match=f"{key}=.*choose true or false"):
-        _settings(make_cfg(override), 2)
+        train_settings(make_cfg(override), 2)
 
 
 def test_compile_failure_is_a_readable_error(make_cfg, monkeypatch):
@@ -75,8 +75,8 @@ def test_compile_failure_is_a_readable_error(make_cfg, monkeypatch):
         return call
 
     monkeypatch.setattr(torch, "compile", broken_compile)
-    s = _settings(make_cfg("trainer.compile=true"), 2)
-    forward = engine._fast(torch.nn.Identity(), torch.nn.Identity(), s)
+    s = train_settings(make_cfg("trainer.compile=true"), 2)
+    forward = engine.fast_forward(torch.nn.Identity(), torch.nn.Identity(), s)
     with pytest.raises(DepthbenchError, match=r"trainer.compile=true but torch.compile failed.*no C\+\+ compiler"):
         forward(torch.zeros(1))
 

@@ -5,8 +5,6 @@ import signal
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 
@@ -14,7 +12,8 @@ from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run, run_name
 from depthbench.tracking import RunTracker, resolve_uri
-from tests.conftest import CONF, TINY, diverge_at_call
+from depthbench.config import compose_config
+from tests.conftest import TINY, diverge_at_call
 
 # 3 epochs of 2 steps, a checkpoint after each epoch, evaluation after each
 LONGER = ["schedule.phases=[{start:0,end:3,lr:1e-3,batch_size:2}]", "trainer.checkpoint_every=1"]
@@ -50,10 +49,7 @@ def _history(client, run_id, key):
 def reference(tmp_path_factory, frame_cache):
     """The uninterrupted run, in a store of its own, shared by the tests below."""
     tmp = tmp_path_factory.mktemp("reference")
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=[*TINY, *LONGER])
-    GlobalHydra.instance().clear()
+    cfg = compose_config([*TINY, *LONGER])
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
         cfg.data.source.cache_dir = str(frame_cache)

@@ -5,15 +5,14 @@ import mlflow
 import pandas as pd
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
-from tests.conftest import CONF, TINY, diverge_at_call
+from depthbench.config import compose_config
+from tests.conftest import TINY, diverge_at_call
 
 
 def _artifacts(client, run_id, path=""):
@@ -27,10 +26,7 @@ def _artifacts(client, run_id, path=""):
 def finished(tmp_path_factory):
     """One tiny pure/rmsle run, shared by the tests below."""
     tmp = tmp_path_factory.mktemp("run")
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=[*TINY, "model=pure", "loss=rmsle"])
-    GlobalHydra.instance().clear()
+    cfg = compose_config([*TINY, "model=pure", "loss=rmsle"])
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
         cfg.data.source.cache_dir = str(tmp / "frames")

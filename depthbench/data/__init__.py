@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 from hydra.utils import instantiate
 
-from depthbench.data.dataset import DepthSplit, draw_subset
+from depthbench.data.split import DepthSplit, draw_subset
 from depthbench.errors import DepthbenchError
 
 __all__ = ["DepthSplit", "draw_subset", "load_splits"]

@@ -19,8 +19,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from depthbench.data.dataset import DepthSplit
-from depthbench.data.frames import load_cached
+from depthbench.data.split import DepthSplit
+from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError
 
 __all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES", "NYU_SHA256"]

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from depthbench.data.dataset import DepthSplit
-from depthbench.data.frames import load_cached
+from depthbench.data.split import DepthSplit
+from depthbench.data.frame_cache import load_cached
 from depthbench.data.render import render_scene
 
 __all__ = ["SyntheticSource"]

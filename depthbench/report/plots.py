@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import seaborn as sns
 
-from depthbench.figures import DEPTH_CMAP
+from depthbench.figures import prediction_grid
 from depthbench.report import paper
 from depthbench.report.tables import complete, epoch_curve, labelled, representatives
 
@@ -33,8 +33,8 @@ def _palette(groups) -> dict[str, tuple]:
     return dict(zip(groups, sns.color_palette("tab10" if len(groups) <= 10 else "husl", len(groups))))
 
 
-def _save(fig, path: Path) -> Path:
-    fig.savefig(path, dpi=DPI)
+def _save(fig, path: Path, dpi: int = DPI) -> Path:
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 
@@ -126,59 +126,6 @@ def subset_size(runs: pd.DataFrame, palette, out: Path) -> list[Path]:
     return [_save(fig, out / "subset_size.png")]
 
 
-def _unit_range(depth: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """``depth`` on its row's ground-truth range: 0 = the nearest valid pixel, 1 = the farthest."""
-    valid = gt > 0
-    lo, hi = (float(gt[valid].min()), float(gt[valid].max())) if valid.any() else (0.0, 1.0)
-    return (depth - lo) / max(hi - lo, 1e-12)
-
-
-CELL = (114, 152)  # pixels per panel: the 228x304 RGB at half size, a 55x74 map about doubled
-GAP = 4
-
-
-def _fit(img: np.ndarray) -> np.ndarray:
-    """Nearest-neighbour resize to one ``CELL``: no smoothing, so each predicted value stays visible."""
-    h, w = img.shape[:2]
-    return img[np.arange(CELL[0]) * h // CELL[0]][:, np.arange(CELL[1]) * w // CELL[1]]
-
-
-def _grid(rgb, gt, columns: list[tuple[str, np.ndarray]], title: str, path: Path) -> Path:
-    """Rows of test images: RGB, ground truth (holes white), then one column per prediction, all on one
-    colour scale (each row's ground-truth range), so columns compare at a glance.
-
-    The panels are composed into one pixel mosaic and drawn as a single image: a matplotlib axes per
-    panel costs ~40 ms each to lay out and resample, which a 12-configuration grid multiplies.
-    """
-    cmap = matplotlib.colormaps[DEPTH_CMAP]
-    k, width = len(rgb), 2 + len(columns)
-    mosaic = np.ones((k * (CELL[0] + GAP) - GAP, width * (CELL[1] + GAP) - GAP, 3))
-    for r in range(k):
-        g = gt[r, 0]
-        panels = [rgb[r].transpose(1, 2, 0) / 255.0,
-                  np.where((g > 0)[..., None], cmap(np.clip(_unit_range(g, g), 0, 1))[..., :3], 1.0)]
-        panels += [cmap(np.clip(_unit_range(pred[r, 0], g), 0, 1))[..., :3] for _, pred in columns]
-        for c, panel in enumerate(panels):
-            y, x = r * (CELL[0] + GAP), c * (CELL[1] + GAP)
-            mosaic[y : y + CELL[0], x : x + CELL[1]] = _fit(panel)
-    h, w = mosaic.shape[:2]
-    top, right = 48, 90  # pixels for the titles and the colour bar
-    fig = plt.figure(figsize=((w + right) / 100, (h + top) / 100), dpi=100)
-    ax = fig.add_axes((0, 0, w / (w + right), h / (h + top)))
-    ax.imshow(mosaic, interpolation="nearest")
-    ax.set_axis_off()
-    for c, name in enumerate(["RGB", "ground truth", *(name for name, _ in columns)]):
-        ax.text(c * (CELL[1] + GAP) + CELL[1] / 2, -4, name, ha="center", va="bottom", fontsize=7)
-    cax = fig.add_axes((w / (w + right) + 0.01, 0.1, 12 / (w + right), 0.7))
-    bar = fig.colorbar(matplotlib.cm.ScalarMappable(cmap=cmap), cax=cax)
-    bar.set_label("depth in the row's ground-truth range", fontsize=7)
-    bar.ax.tick_params(labelsize=7)
-    fig.suptitle(title, fontsize=9, y=1 - 8 / (h + top), va="top")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
 def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
     """One figure per snapshot epoch (Figs 3–6, 8–14): RGB, ground truth, then each configuration's
     prediction (its lowest-seed run) for the same test images, on the ground truth's depth range."""
@@ -200,7 +147,8 @@ def qualitative(runs: pd.DataFrame, snapshots: dict, out: Path) -> list[Path]:
             break  # every run's last snapshot is already the last epoch's figure
         name = "qualitative_last.png" if epoch == "last" else f"qualitative_epoch_{epoch:05d}.png"
         title = "last snapshot of each configuration" if epoch == "last" else f"epoch {epoch}"
-        written.append(_grid(inputs["rgb"].numpy(), inputs["gt"].numpy(), columns, title, out / name))
+        fig = prediction_grid(inputs["rgb"].numpy(), inputs["gt"].numpy(), columns, title)
+        written.append(_save(fig, out / name, dpi=100))  # the grid's own pixel size
     return written
 
 

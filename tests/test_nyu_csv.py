@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from depthbench.data.densedepth import DenseDepthSource, decode_depth
+from depthbench.data.nyu_csv import DenseDepthSource, decode_depth
 from depthbench.errors import DepthbenchError
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from depthbench.data.dataset import DepthSplit
+from depthbench.data.split import DepthSplit
 from depthbench.data.preprocess import resize_depth, resize_rgb
 
 __all__ = ["load_cached"]

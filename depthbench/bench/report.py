@@ -1,4 +1,4 @@
-"""``python -m depthbench.report.bench``: how long a report of a large store takes (target: 200 runs ≤ 15 s).
+"""``python -m depthbench.bench report``: how long a report of a large store takes (target: 200 runs ≤ 15 s).
 
 Fills a temporary SQLite store with fake runs shaped like the paper's Table 1 runs (1750 epochs, an
 evaluation every 50, snapshots at 250/750/1000/1750, 654 NYU test images), then times ``build`` on it.
@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from depthbench.report import build
-from depthbench.report.fake_store import fake_run, fake_sweep
+from depthbench.bench.fake_store import fake_run, fake_sweep
 
 
 def _fill(uri: str, args) -> None:
@@ -30,7 +30,7 @@ def _fill(uri: str, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m depthbench.report.bench", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m depthbench.bench report", description=__doc__)
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--epochs", type=int, default=1750)
     parser.add_argument("--test-images", type=int, default=654)
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     text = "\n".join([
         "# Report benchmark", "",
-        f"`python -m depthbench.report.bench --runs {args.runs} --epochs {args.epochs} "
+        f"`python -m depthbench.bench report --runs {args.runs} --epochs {args.epochs} "
         f"--test-images {args.test_images}{' --store ' + args.store if args.store else ''}`, {time.strftime('%Y-%m-%d %H:%M')}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
@@ -69,7 +69,3 @@ def main(argv: list[str] | None = None) -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     print(text)
-
-
-if __name__ == "__main__":
-    main()

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from depthbench.data.dataset import DepthSplit
-from depthbench.data.frames import load_cached
+from depthbench.data.split import DepthSplit
+from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError
 
 __all__ = ["DenseDepthSource", "decode_depth"]

@@ -9,7 +9,7 @@
 2. the harness: ``engine.train`` with the real ``RunTracker`` into a temp SQLite store, configured by
    composing ``conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
    (one step per epoch; the first epoch is warm-up and dropped); eval images/s from timing
-   ``engine._apply`` on the test inputs; the logging share is ``logging_seconds`` / wall;
+   ``engine.predict`` on the test inputs; the logging share is ``logging_seconds`` / wall;
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
    forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
 
@@ -20,7 +20,6 @@ frozen layers, and nothing for stems whose features are cached.
 from __future__ import annotations
 
 import argparse
-import copy
 import datetime
 import os
 import platform
@@ -32,8 +31,6 @@ from pathlib import Path
 
 import mlflow
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
@@ -43,12 +40,13 @@ from torch.utils.data import DataLoader, TensorDataset
 from depthbench import engine, tracking
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
-from depthbench.runner import _build, _settings
+from depthbench.config import compose_config
+from depthbench.models import has_frozen_stems
+from depthbench.runner import build, train_settings
 from depthbench.schedule import parse_phases
 
 __all__ = ["main", "machine_peaks", "train_flops", "speed", "precision_check"]
 
-CONF = Path(__file__).resolve().parent.parent / "conf"
 REPORT = tracking.PROJECT_ROOT / "reports" / "bench"
 QUIET = ["trainer.snapshot_images=2"]
 
@@ -106,14 +104,6 @@ def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, floa
 
 
 # -- one configuration, the harness's way and the textbook way ----------------------------------
-def _compose(overrides: list[str]):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
-    GlobalHydra.instance().clear()
-    return cfg
-
-
 def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, compiled: bool, args):
     steps = args.steps if precision == "fp32" else args.bf16_steps
     overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}", f"trainer.cache_features={str(cache).lower()}",
@@ -123,7 +113,7 @@ def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, com
                  f"trainer.eval_batch_size={args.batch * 2}", *QUIET]
     if layout is not None:
         overrides.append(f"model.channels_last={str(layout).lower()}")
-    cfg = _compose(overrides)
+    cfg = compose_config(overrides)
     if "pretrained" in cfg.model.net:
         cfg.model.net.pretrained = "none"  # random stems: speed does not depend on the weights, and no download
     return cfg
@@ -133,9 +123,9 @@ def harness(cfg, store: str, data) -> dict:
     """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
     _, train_set, test_set = data
     phases = parse_phases(cfg.schedule, int(cfg.subset))
-    s = _settings(cfg, phases[-1].end)
+    s = train_settings(cfg, phases[-1].end)
     torch.manual_seed(0)
-    model, loss_fn = _build(cfg.model.net), _build(cfg.loss.fn)
+    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     tic = time.perf_counter()
     with tracking.RunTracker(store, "bench", "bench") as tracker:
         engine.train(model, loss_fn, train_set, test_set, phases=phases,
@@ -143,13 +133,13 @@ def harness(cfg, store: str, data) -> dict:
     wall = time.perf_counter() - tic
     epochs = [m.value for m in MlflowClient(store).get_metric_history(tracker.run_id, "train/epoch_seconds")]
     tic = time.perf_counter()
-    plain, _, test_x = engine._inputs(model, train_set, test_set, s)
+    plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
     setup = time.perf_counter() - tic
-    fwd, step = train_flops(plain, model, engine._as_input(test_x[:1], s.device))  # hooks on the eager forward
-    forward = engine._fast(plain, model, s)
-    engine._apply(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
+    fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device))  # hooks on the eager forward
+    forward = engine.fast_forward(plain, model, s)
+    engine.predict(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
     tic = time.perf_counter()
-    engine._apply(forward, model, test_x, s)
+    engine.predict(forward, model, test_x, s)
     eval_s = time.perf_counter() - tic
     cached = s.cache_features and getattr(model, "freeze_backbone", False)
     return {"train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
@@ -161,7 +151,7 @@ def textbook(cfg, store: str, data) -> dict:
     """The loop a tutorial writes: fp32, a DataLoader over float tensors, log_metric every step."""
     _, train_set, test_set = data
     torch.manual_seed(0)
-    model, loss_fn = _build(cfg.model.net), _build(cfg.loss.fn)
+    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     target = normalize_depth(train_set.depth("raw"), cfg.data.depth_norm, cfg.data.max_depth)[0]
     train_loader = DataLoader(TensorDataset(train_set.rgb.float() / 255, target), batch_size=len(train_set),
                               shuffle=True)
@@ -260,7 +250,7 @@ def speed(args) -> str:
             config_layout = bool(base.model.get("channels_last", False))
             if "fp32" in args.precisions:
                 variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence
-                if getattr(_build(base.model.net), "freeze_backbone", False):
+                if has_frozen_stems(build(base.model.net)):
                     variants.append(("fp32", False, None, False))  # frozen stems recomputed every step
                 if args.compile:
                     variants.append(("fp32", True, None, True))
@@ -364,7 +354,7 @@ def precision_check(args) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
             for precision in results:  # interleaved, so load drift affects both alike
-                cfg = _compose([*overrides, f"trainer.precision={precision}", f"trainer.seed={seed}"])
+                cfg = compose_config([*overrides, f"trainer.precision={precision}", f"trainer.seed={seed}"])
                 with open_dict(cfg):
                     cfg.tracking.uri = f"sqlite:///{tmp}/mlflow.db"
                 tic = time.perf_counter()
@@ -433,7 +423,3 @@ def main(argv: list[str] | None = None) -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
         print(f"wrote {args.out}")
-
-
-if __name__ == "__main__":
-    main()

@@ -5,7 +5,7 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from depthbench.metrics import compute_metrics
-from depthbench.protocol import crop_mask
+from depthbench.evaluation import crop_mask
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 

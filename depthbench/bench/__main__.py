@@ -1,0 +1,3 @@
+from depthbench.bench import main
+
+main()

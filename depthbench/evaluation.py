@@ -1,0 +1,118 @@
+"""Evaluation: the protocol (which ground truth, crop, resolution and scaling) and the ``Evaluator`` that
+scores a run's test predictions under it, in metres and in the units the run trains on.
+
+The field evaluates NYU in several incompatible ways (BTS and AdaBins: raw Kinect depth, their own
+crop, full resolution; FCRN and DenseDepth: filled depth, the Eigen crop); every run records the one
+it used in its tags (``eval.*``) so no two numbers are compared across protocols by accident. The
+formulas themselves are in ``metrics.py``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+import torch.nn.functional as F
+
+from depthbench.data.preprocess import normalize_depth
+from depthbench.data.split import DepthSplit
+from depthbench.errors import DepthbenchError
+from depthbench.metrics import average, per_image_metrics
+
+__all__ = ["CROPS", "crop_mask", "protocol_tags", "check_protocol", "EvalProtocol", "Evaluator"]
+
+FRAME = (480, 640)
+# 0-based inclusive (row0, row1, col0, col1) on the 640×480 frame
+CROPS = {
+    "none": None,
+    "eigen": (20, 459, 24, 615),  # Eigen et al. / DenseDepth / DORN
+    "bts": (45, 470, 41, 600),  # BTS / AdaBins: [45:471, 41:601]
+}
+RESOLUTIONS = ("output", "full")
+
+
+def check_protocol(eval_cfg) -> None:
+    if eval_cfg.gt not in ("raw", "filled"):
+        raise DepthbenchError(f"data.eval.gt={eval_cfg.gt!r}: choose raw (Kinect, holes masked) or filled.")
+    if eval_cfg.crop not in CROPS:
+        raise DepthbenchError(f"data.eval.crop={eval_cfg.crop!r}: choose one of {', '.join(CROPS)}.")
+    if eval_cfg.resolution not in RESOLUTIONS:
+        raise DepthbenchError(f"data.eval.resolution={eval_cfg.resolution!r}: choose output (the model's 55x74 "
+                              f"grid, ground truth downsampled) or full (prediction upsampled to 480x640).")
+
+
+def crop_mask(name: str, shape: tuple[int, int]) -> torch.Tensor:
+    """(H, W) bool: pixels whose centre falls inside the crop, for any grid laid over the frame."""
+    h, w = shape
+    box = CROPS[name]
+    if box is None:
+        return torch.ones(h, w, dtype=torch.bool)
+    r0, r1, c0, c1 = box
+    rows = (torch.arange(h) + 0.5) * FRAME[0] / h - 0.5  # centres in frame pixel coordinates
+    cols = (torch.arange(w) + 0.5) * FRAME[1] / w - 0.5
+    return ((rows >= r0) & (rows <= r1))[:, None] & ((cols >= c0) & (cols <= c1))[None, :]
+
+
+def protocol_tags(eval_cfg, data_cfg, output_size) -> dict[str, str]:
+    res = "480x640 (bilinear upsampling)" if eval_cfg.resolution == "full" else f"{output_size[0]}x{output_size[1]}"
+    return {
+        "eval.gt": eval_cfg.gt,
+        "eval.crop": eval_cfg.crop,
+        "eval.resolution": res,
+        "eval.depth_range": f"({data_cfg.min_depth}, {data_cfg.max_depth}) m",
+        "eval.median_scaling": str(bool(eval_cfg.median_scaling)).lower(),
+        "eval.averaging": "per image, then mean over images",
+        "eval.metres_scale": {"per_image_max": "each test image's own ground-truth max (oracle scale)",
+                              "max_depth": f"fixed {data_cfg.max_depth} m", "none": "metres throughout"}
+        [data_cfg.depth_norm],
+    }
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """The evaluation settings of one run (``data.eval.*`` and the depth range and units of ``data``)."""
+    depth_norm: str
+    min_depth: float
+    max_depth: float
+    gt: str  # raw | filled
+    crop: str  # none | eigen | bts
+    full: bool  # upsample predictions to the frame size instead of scoring at the output grid
+    median_scaling: bool
+
+
+class Evaluator:
+    """Scores predictions on the test split in metres and in the normalised units the run trains on.
+
+    Metres are recovered with the scale the model's units were made with: the output-grid ground
+    truth's (``normalize_depth`` of the 55x74 map), also when scoring the upsampled prediction
+    against the 480x640 map, so a perfect prediction costs only what upsampling costs.
+    """
+
+    def __init__(self, test: DepthSplit, p: EvalProtocol) -> None:
+        self.p, self.indices = p, test.indices
+        _, self.scale = normalize_depth(test.depth(p.gt), p.depth_norm, p.max_depth)
+        self.gt_m = test.full if p.full else test.depth(p.gt)
+        self.gt_n = self.gt_m / self.scale.view(-1, 1, 1, 1)
+        self.mask = crop_mask(p.crop, tuple(self.gt_m.shape[-2:]))
+        self.gt_grid_n = test.depth(p.gt) / self.scale.view(-1, 1, 1, 1)  # on the prediction's grid: for the figures
+
+    def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Per-image metrics of ``pred_n`` (N,1,h,w, training units): (in metres, in training units)."""
+        p, scale = self.p, self.scale.double().numpy()
+        if p.full:  # the field's way: the 55x74 prediction upsampled onto the 480x640 ground truth
+            pred_n = F.interpolate(pred_n, size=self.gt_m.shape[-2:], mode="bilinear", align_corners=False)
+        pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
+        metres = per_image_metrics(pred_m, self.gt_m, p.min_depth, p.max_depth, self.mask, p.median_scaling)
+        norm = per_image_metrics(pred_n, self.gt_n, p.min_depth / scale, p.max_depth / scale, self.mask,
+                                 p.median_scaling)
+        return metres, norm
+
+    def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:
+        """Mean metrics (``<prefix>_m/*``, ``<prefix>_norm/*``) and the per-image table they average."""
+        metres, norm = self.scores(pred_n)
+        means = {f"{prefix}_{unit}/{k}": v for unit, rows in (("m", metres), ("norm", norm))
+                 for k, v in average(rows).items()}
+        table = pd.DataFrame({"index": self.indices, **{f"{k}_m": v for k, v in metres.items()},
+                              **{f"{k}_norm": v for k, v in norm.items()}})
+        return means, table
