@@ -1,4 +1,5 @@
-"""The field's nine depth metrics (SPEC §4), computed per image then averaged (BTS/AdaBins convention).
+"""The field's nine depth metrics (as BTS, AdaBins and monodepth2 compute them), per image then averaged
+(the BTS/AdaBins convention; DenseDepth and FCRN pool all pixels).
 
 One implementation, in torch; numpy inputs are converted. A pixel counts when
 ``min_depth < g < max_depth`` (and g is finite); predictions are clipped to ``[min_depth, max_depth]``.
@@ -12,9 +13,11 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["METRICS", "per_image_metrics", "average", "compute_metrics"]
+__all__ = ["METRICS", "METRIC_NAMES", "per_image_metrics", "average", "compute_metrics"]
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "log10", "delta1", "delta2", "delta3", "silog")
+METRIC_NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "rmse_log": "RMSE log", "log10": "log10",
+                "delta1": "δ1", "delta2": "δ2", "delta3": "δ3", "silog": "SILog"}  # as papers print them
 
 
 def _as_batch(x) -> torch.Tensor:

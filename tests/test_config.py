@@ -1,4 +1,6 @@
-"""Every option of every config group composes and instantiates; the schedules are the paper's."""
+"""Every option of every config group composes and instantiates, every study runs a smoke-size job, and
+``--help`` lists what conf/ holds: a new option or study is tested with no edit here. The schedules are the paper's."""
+import math
 import subprocess
 import sys
 
@@ -53,13 +55,43 @@ def test_quick_is_table1_at_one_fiftieth(make_cfg):
     assert [e * 50 for e in q.snapshot_epochs] == list(t1.snapshot_epochs)
 
 
-def test_help_lists_the_groups():
+def test_help_lists_every_option_of_every_group():
     out = subprocess.run([sys.executable, "-m", "depthbench", "--help"], capture_output=True, text=True,
                          timeout=60, check=True).stdout
-    for line in ("model: pure, transfer", "loss: rmse, rmsle, silog", "schedule: constant, quick, table1",
-                 "data: nyu, nyu_csv, synthetic", "trainer: default", "tracking: server, sqlite"):
-        assert line in out
+    folders = sorted(p for p in CONF.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
+    assert {p.name for p in folders} == {*GROUPS, "experiment"}
+    for folder in folders:
+        assert f"{folder.name}: {', '.join(sorted(p.stem for p in folder.glob('*.yaml')))}" in out
     assert "subset: 32" in out
+
+
+STUDIES = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
+
+
+def _first_job(sweep_params) -> list[str]:
+    """The first job of a study's sweep: each swept key at its first value."""
+    return [f"{k}={str(v).split(',')[0]}" for k, v in sweep_params.items()]
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_study_composes_at_full_size(make_cfg, study):
+    from depthbench.runner import train_settings
+    from depthbench.schedule import parse_phases
+
+    cfg = make_cfg(f"experiment={study}", tiny=False, hydra_config=True)
+    assert cfg.hydra.sweeper.params, "a study sweeps something (hydra.sweeper.params)"
+    cfg = make_cfg(f"experiment={study}", *_first_job(cfg.hydra.sweeper.params), tiny=False)
+    phases = parse_phases(cfg.schedule, int(cfg.subset))  # its real schedule fits its real subset
+    train_settings(cfg, phases[-1].end)
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_study_runs_a_smoke_job(make_cfg, study):
+    from depthbench.runner import run
+
+    sweep = make_cfg(f"experiment={study}", tiny=False, hydra_config=True).hydra.sweeper.params
+    result = run(make_cfg(f"experiment={study}", *_first_job(sweep)))
+    assert result["run_id"] and all(math.isfinite(result[f"test_norm/{m}"]) for m in ("abs_rel", "rmse", "delta1"))
 
 
 @pytest.mark.parametrize("experiment,expected", [
@@ -67,10 +99,9 @@ def test_help_lists_the_groups():
     ("paper_losses", {"model.name": "transfer", "schedule.phases.0.end": 1000}),
     ("paper_table2", {"model.name": "transfer", "schedule.name": "table1"}),
 ])
-def test_paper_experiments_compose(make_cfg, experiment, expected):
+def test_paper_experiments_are_the_papers(make_cfg, experiment, expected):
     from omegaconf import OmegaConf
 
     cfg = make_cfg(f"experiment={experiment}", tiny=False, hydra_config=True)
     for key, value in expected.items():
         assert OmegaConf.select(cfg, key) == value
-    assert cfg.hydra.sweeper.params

@@ -48,3 +48,30 @@ def test_full_resolution_cropped_median_scaled_run(make_cfg):
     assert t["eval.resolution"].startswith("480x640")
     assert np.isfinite(result["test_m/abs_rel"]) and 0 < result["test_m/delta1"] <= 1
     assert torch.isfinite(torch.tensor(r.data.metrics["baseline_m/rmse"]))
+
+
+@pytest.mark.parametrize("gt", ["filled", "raw"])
+def test_a_perfect_prediction_costs_only_the_upsampling(make_cfg, gt):
+    """At the output grid a perfect prediction scores 0; at full resolution it scores exactly what upsampling the
+    perfect 55x74 map onto the 480x640 ground truth costs, in metres and in training units alike."""
+    from depthbench.data import load_splits
+    from depthbench.evaluation import Evaluator
+    from depthbench.runner import train_settings
+
+    def evaluator(resolution):
+        cfg = make_cfg(f"data.eval.gt={gt}", f"data.eval.resolution={resolution}")
+        _, _, test = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+        return Evaluator(test, train_settings(cfg, 2).protocol), test
+
+    small, test = evaluator("output")
+    metres, norm = small.scores(small.gt_grid_n)
+    assert np.nanmax(metres["abs_rel"]) < 1e-6 and np.nanmax(norm["abs_rel"]) < 1e-6 and metres["delta1"].min() == 1
+
+    full, test = evaluator("full")
+    metres, norm = full.scores(full.gt_grid_n)
+    upsampled = torch.nn.functional.interpolate(test.depth(gt), size=(480, 640), mode="bilinear", align_corners=False)
+    cost = compute_metrics(upsampled, test.full)
+    assert np.nanmean(metres["abs_rel"]) == pytest.approx(cost["abs_rel"], rel=1e-5)
+    assert np.nanmean(metres["rmse"]) == pytest.approx(cost["rmse"], rel=1e-5)
+    assert np.nanmean(norm["abs_rel"]) == pytest.approx(cost["abs_rel"], rel=1e-5)  # one scale for both units
+    assert 0 < cost["abs_rel"] < 0.05

@@ -1,18 +1,27 @@
-"""Models run on random input with no download: shapes, finiteness, parameter counts, names."""
+"""Models run on random input with no download: shapes, finiteness, parameter counts, names.
+
+Every ``conf/model/*.yaml`` is tested as the runner builds it: a new model needs no edit here.
+"""
 import pytest
 import torch
 
-from depthbench.models import PureCNN, TransferCNN, count_parameters
+from depthbench.models import PureCNN, StemModel, TransferCNN, check_model, count_parameters, has_frozen_stems
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
 from depthbench.models.summary import layer_table, markdown_table
+from depthbench.report.paper import PARAMETERS
+from depthbench.runner import build
+from tests.conftest import CONF
 
-PAPER_COUNTS = {PureCNN: 711_682, TransferCNN: 3_725_717}
+MODELS = sorted(p.stem for p in (CONF / "model").glob("*.yaml"))
 
 
-@pytest.fixture(scope="module", params=[PureCNN, TransferCNN], ids=["pure", "transfer"])
+@pytest.fixture(scope="module", params=MODELS)
 def model(request):
+    from depthbench.config import compose_config
+
+    cfg = compose_config([f"model={request.param}"])
     torch.manual_seed(0)
-    return request.param()
+    return check_model(build(cfg.model.net), cfg.model.net._target_)
 
 
 def test_forward_shape_and_positive_depth(model):
@@ -21,11 +30,15 @@ def test_forward_shape_and_positive_depth(model):
         y = model(torch.rand(2, 3, 228, 304))
     assert y.shape == (2, 1, 55, 74)
     assert torch.isfinite(y).all() and (y > 0).all()
+    assert model.backbone_weights in ("none", "random", "imagenet")
 
 
-def test_parameter_count_within_one_percent_of_paper(model):
-    paper = PAPER_COUNTS[type(model)]
-    assert abs(count_parameters(model) - paper) / paper < 0.01
+@pytest.mark.parametrize("name", sorted(PARAMETERS))
+def test_parameter_count_within_one_percent_of_paper(name):
+    from depthbench.config import compose_config
+
+    paper = PARAMETERS[name]
+    assert abs(count_parameters(build(compose_config([f"model={name}"]).model.net)) - paper) / paper < 0.01
 
 
 def test_backward_reaches_trainable_parameters(model):
@@ -34,6 +47,13 @@ def test_backward_reaches_trainable_parameters(model):
     trainable = [p for p in model.parameters() if p.requires_grad]
     assert trainable and all(p.grad is not None and torch.isfinite(p.grad).all() for p in trainable)
     model.zero_grad(set_to_none=True)
+
+
+def test_a_module_without_the_contract_is_named():
+    from depthbench.errors import DepthbenchError
+
+    with pytest.raises(DepthbenchError, match="backbone_weights.*CONTRIBUTING"):
+        check_model(torch.nn.Conv2d(3, 1, 1), "torch.nn.Conv2d")
 
 
 def test_stems_use_torchvision_names_and_cut_at_57x76():
@@ -60,11 +80,14 @@ def test_frozen_backbone_stays_frozen_and_in_eval_mode():
     assert all(p.requires_grad for p in m2.backbone_parameters()) and m2.resnet.training
 
 
-def test_stem_features_path_equals_the_full_forward():
-    m = TransferCNN().eval()
+def test_stem_features_path_equals_the_full_forward(model):
+    if not isinstance(model, StemModel):
+        assert not has_frozen_stems(model)  # the engine feeds it RGB, never cached features
+        return
+    model.eval()
     x = torch.rand(2, 3, 228, 304)
     with torch.no_grad():
-        torch.testing.assert_close(m.forward_from_stems(m.forward_stems(x)), m(x))
+        torch.testing.assert_close(model.forward_from_stems(model.forward_stems(x)), model(x))
 
 
 def test_layer_table_matches_the_model():

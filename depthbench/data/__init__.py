@@ -1,5 +1,12 @@
-"""Data sources and the split/subset logic every source shares."""
+"""Data sources, the contract they keep, and the split/subset logic every source shares.
+
+A source is what ``data.source`` in ``conf/data/<name>.yaml`` builds: ``synthetic.SyntheticSource``,
+``nyu.NYULabeledSource``, ``nyu_csv.DenseDepthSource``. Each reads its frames and hands them to
+``frame_cache.load_cached``, which preprocesses and caches them.
+"""
 from __future__ import annotations
+
+from typing import Protocol
 
 import numpy as np
 from hydra.utils import instantiate
@@ -7,12 +14,28 @@ from hydra.utils import instantiate
 from depthbench.data.split import DepthSplit, draw_subset
 from depthbench.errors import DepthbenchError
 
-__all__ = ["DepthSplit", "draw_subset", "load_splits"]
+__all__ = ["DataSource", "DepthSplit", "draw_subset", "load_splits"]
 
 
-def load_splits(data_cfg, size: int, seed: int):
+class DataSource(Protocol):
+    """Frames of a dataset's ``train`` and ``test`` splits, by index."""
+
+    @property
+    def identity(self) -> str: ...  # names the frames' content (version, seed, file size): the cache and the run's tag key on it
+
+    @property
+    def location(self) -> str: ...  # where the frames live, for the run's dataset lineage
+
+    def size(self, split: str) -> int: ...
+
+    def load(self, split: str, indices: np.ndarray, input_size, output_size, full: str | None = None) -> DepthSplit:
+        """The frames ``indices`` of ``split``, RGB at ``input_size`` and depth at ``output_size``; ``full``
+        ("raw" or "filled") also keeps that depth map at the frame's own size."""
+
+
+def load_splits(data_cfg, size: int, seed: int) -> tuple[DataSource, DepthSplit, DepthSplit]:
     """(source, train subset, test split) as the config asks."""
-    source = instantiate(data_cfg.source)
+    source: DataSource = instantiate(data_cfg.source)
     pool = source.size("train")
     if not 0 < size <= pool:
         raise DepthbenchError(

@@ -1,7 +1,7 @@
 """``data=nyu``: NYU Depth v2's labeled file (``nyu_depth_v2_labeled.mat``) and its official split.
 
 The file is MATLAB v7.3, i.e. HDF5 behind a 512-byte header, so h5py reads it; h5py shows
-MATLAB's column-major arrays with their axes reversed (SPEC §3):
+MATLAB's column-major arrays with their axes reversed:
 
     images    (N, 3, 640, 480) uint8    → one RGB frame is images[i].transpose(2, 1, 0)  (480, 640, 3)
     depths    (N, 640, 480)    float32  → one filled depth map is depths[i].T             (480, 640)
@@ -27,7 +27,7 @@ __all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU
 
 NYU_URL = "http://horatio.cs.nyu.edu/mit/silberman/nyu_depth_v2/nyu_depth_v2_labeled.mat"
 NYU_BYTES = 2_972_037_809
-NYU_SHA256 = "2d724b0c0ab358aa1ce5df855e5bd14a2279ab7202efe22f32a30d612dcb86aa"  # unofficial (SPEC §3)
+NYU_SHA256 = "2d724b0c0ab358aa1ce5df855e5bd14a2279ab7202efe22f32a30d612dcb86aa"  # unofficial: NYU publishes no checksum
 _KEYS = {"images": (3, 640, 480, np.uint8), "depths": (640, 480, np.float32), "rawDepths": (640, 480, np.float32)}
 _DEPTH_KEY = {"filled": "depths", "raw": "rawDepths"}
 

@@ -1,4 +1,4 @@
-"""``data=nyu_csv``: NYU Depth v2 as DenseDepth ships it (``nyu_data.zip``, SPEC §6).
+"""``data=nyu_csv``: NYU Depth v2 as DenseDepth ships it (``nyu_data.zip``, github.com/ialhashim/DenseDepth).
 
 ``data/nyu2_train.csv`` lists ≈50K ``rgb.jpg,depth.png`` pairs with 8-bit depth (metres =
 v / 255 · 10); ``data/nyu2_test.csv`` the 654 official test pairs with 16-bit depth in millimetres

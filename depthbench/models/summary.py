@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from depthbench.models import PureCNN, TransferCNN, count_parameters
+from depthbench.models import count_parameters
 
 __all__ = ["layer_table", "markdown_table"]
 
@@ -40,6 +40,12 @@ def markdown_table(model: nn.Module, input_size=(1, 3, 228, 304)) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":
-    for title, model in (("pure (Model 1)", PureCNN()), ("transfer (Model 2)", TransferCNN())):
-        print(f"### {title}\n\n{markdown_table(model)}\n")
+if __name__ == "__main__":  # one table per conf/model/*.yaml, built as a run builds it
+    from hydra.utils import instantiate
+
+    from depthbench.config import CONF_DIR, compose_config
+    from depthbench.report.paper import MODEL_NAMES
+
+    for name in sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml")):
+        title = f"{name} ({MODEL_NAMES[name].split(' (')[0]})" if name in MODEL_NAMES else name
+        print(f"### {title}\n\n{markdown_table(instantiate(compose_config([f'model={name}']).model.net))}\n")

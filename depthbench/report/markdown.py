@@ -7,13 +7,12 @@ from pathlib import Path
 
 import pandas as pd
 
+from depthbench.metrics import METRIC_NAMES
 from depthbench.report.query import Selection
 from depthbench.report.tables import ORDER
 
 __all__ = ["render"]
 
-NAMES = {"abs_rel": "Abs Rel", "sq_rel": "Sq Rel", "rmse": "RMSE", "rmse_log": "RMSE log", "log10": "log10",
-         "delta1": "δ1", "delta2": "δ2", "delta3": "δ3", "silog": "SILog"}
 
 
 def _num(v, digits: int = 4) -> str:
@@ -74,7 +73,7 @@ def _table2(t2: pd.DataFrame, paper_columns: bool) -> str:
         mean, std = row[f"{m}_mean"], row[f"{m}_std"]
         return _num(mean) + ("" if math.isnan(std) else f" ± {_num(std)}")
 
-    header = ["configuration", "stems", "n", *(NAMES[m] for m in ORDER)]
+    header = ["configuration", "stems", "n", *(METRIC_NAMES[m] for m in ORDER)]
     if paper_columns:
         header += ["paper Abs Rel", "Δ Abs Rel", "paper RMSE", "Δ RMSE"]
     rows = []

@@ -1,4 +1,4 @@
-"""What the paper reports (../shared/SPEC.md §1–2): the numbers the report sets beside the runs'.
+"""What the paper reports (its Tables 1 and 2 and its parameter counts): the numbers the report sets beside the runs'.
 
 Its Table 2 is Model 2 only, in normalised depth units (each map divided by its own maximum),
 on a test set it does not name.

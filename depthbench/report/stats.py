@@ -7,12 +7,12 @@ from itertools import combinations
 import numpy as np
 import pandas as pd
 
+from depthbench.metrics import METRIC_NAMES
 from depthbench.report import paper
 from depthbench.report.tables import complete, factors, labelled
 
 __all__ = ["paired_bootstrap", "comparisons"]
 
-METRIC_NAMES = {"abs_rel": "Abs Rel", "rmse": "RMSE"}
 LOWER_IS_BETTER = {"abs_rel": True, "rmse": True}
 
 
