@@ -1,10 +1,13 @@
-"""Losses against hand-computed values; masking of holes; never NaN."""
+"""Losses against hand-computed values; masking of holes; every conf/loss option never NaN."""
 import math
 
 import pytest
 import torch
 
+from depthbench.config import compose_config
 from depthbench.losses import RMSELoss, RMSLELoss, SILogLoss
+from depthbench.runner import build
+from tests.conftest import CONF
 
 # valid pixels: (p, g) = (1, 1), (3, 2), (4, 4); the 0 in the target is a Kinect hole
 PRED = torch.tensor([[[[1.0, 2.0], [3.0, 4.0]]]])
@@ -45,9 +48,10 @@ def test_silog_is_per_image_then_averaged():
     assert SILogLoss()(pred, target).item() == pytest.approx(sum(per) / 2, rel=1e-5)
 
 
-@pytest.mark.parametrize("loss", [RMSELoss(), RMSLELoss(), SILogLoss()], ids=["rmse", "rmsle", "silog"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONF / "loss").glob("*.yaml")))  # every loss option
 @pytest.mark.parametrize("case", ["all_holes", "nan_target", "zero_pred", "exact"])
-def test_never_nan(loss, case):
+def test_never_nan(name, case):
+    loss = build(compose_config([f"loss={name}"]).loss.fn)
     pred = torch.rand(2, 1, 4, 4, requires_grad=True)
     target = torch.rand(2, 1, 4, 4) + 0.1
     if case == "all_holes":
