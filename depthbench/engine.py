@@ -42,7 +42,7 @@ class Tracker(Protocol):
 @dataclass
 class TrainSettings:
     device: torch.device
-    precision: str  # fp32 | bf16
+    precision: str  # fp32 | bf16 (| auto until precision.resolve measured it)
     seed: int
     eval_every: int  # epochs
     eval_batch_size: int
@@ -59,7 +59,7 @@ class TrainSettings:
     median_scaling: bool
     checkpoint_every: int = 0  # epochs between checkpoints; 0 = only when interrupted
     compile: bool = False  # torch.compile the trained forward (trainer.compile)
-    channels_last: bool = False  # NHWC weights and inputs (model.channels_last): faster for some models on CPU
+    channels_last: bool | None = False  # NHWC weights and inputs (model.channels_last; None until measured)
 
     @property
     def protocol(self) -> EvalProtocol:
@@ -168,6 +168,12 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     always a consistent state.
     """
     s = settings
+    if s.precision not in ("fp32", "bf16") or s.channels_last is None:
+        raise ValueError(f"precision {s.precision!r}, channels_last {s.channels_last!r}: resolve them first "
+                         f"(precision.resolve measures auto on this machine)")
+    if s.device.type == "cuda":  # fp32 matmuls and convs on tensor cores (TF32): the field's default for training
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cudnn.benchmark = True  # the input sizes are fixed: pick the fastest conv algorithm once
     torch.manual_seed(s.seed)
     model.to(s.device)
     optimizer = optimizer_factory([p for p in model.parameters() if p.requires_grad], lr=phases[0].lr)
@@ -188,7 +194,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             return
         tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
         save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-              "torch_rng": torch.get_rng_state()})
+              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last}})
 
     def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
         if stop():

@@ -2,13 +2,13 @@
 ``run_job(cfg)`` is what the Hydra app calls (overrides as provenance, errors a user can read)."""
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
 import socket
 import sys
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -17,7 +17,7 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from depthbench import tracking
+from depthbench import precision, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
 from depthbench.data.preprocess import DEPTH_NORMS
@@ -27,7 +27,7 @@ from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import check_protocol, protocol_tags
 from depthbench.schedule import parse_phases, snapshot_epochs
 
-__all__ = ["run", "run_job", "run_name", "build", "train_settings"]
+__all__ = ["run", "run_job", "run_name", "build", "train_settings", "fast_path"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
@@ -103,17 +103,17 @@ def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     if int(t.checkpoint_every) < 0:
         raise DepthbenchError(f"trainer.checkpoint_every={t.checkpoint_every}: write a checkpoint every N ≥ 1 "
                               f"epochs, or 0 for only when the run is stopped.")
-    if t.precision not in ("fp32", "bf16"):
-        raise DepthbenchError(f"trainer.precision={t.precision!r}: choose fp32 or bf16.")
+    if t.precision not in ("auto", "fp32", "bf16"):
+        raise DepthbenchError(f"trainer.precision={t.precision!r}: choose auto (measured on this machine), fp32 or bf16.")
     if d.depth_norm not in DEPTH_NORMS:
         raise DepthbenchError(f"data.depth_norm={d.depth_norm!r}: choose one of {', '.join(DEPTH_NORMS)}.")
     if d.train_depth not in ("raw", "filled"):
         raise DepthbenchError(f"data.train_depth={d.train_depth!r}: choose raw (Kinect, holes masked) or filled.")
     check_protocol(d.eval)
     for key, value in (("trainer.compile", t.get("compile", False)), ("model.channels_last", cfg.model.get("channels_last", False))):
-        if not isinstance(value, bool):  # a YAML typo ("ture", "maybe") arrives as a string
+        if not isinstance(value, bool) and not (key == "model.channels_last" and value is None):  # a YAML typo ("ture") arrives as a string
             raise DepthbenchError(f"{key}={value!r}: choose true or false (trainer.compile: torch.compile the trained "
-                                  f"forward; model.channels_last: NHWC weights and inputs).")
+                                  f"forward; model.channels_last: NHWC weights and inputs, or null to measure it).")
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
@@ -126,7 +126,7 @@ def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
     )
 
 
-@dataclass
+@dataclasses.dataclass
 class _Start:
     """Where ``resume`` says a job starts: a checkpoint's run, a FINISHED run's metrics, or a new run."""
     checkpoint: dict | None = None  # continue this state, in run ``run_id``
@@ -181,6 +181,16 @@ def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
     return model, loss_fn
 
 
+def fast_path(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_set, batch_size: int):
+    """(``settings`` with ``trainer.precision=auto`` and ``model.channels_last=null`` measured on this machine for
+    this model and a batch of its own images, the ``precision.Choice`` with the probe's timings)."""
+    b = min(len(train_set), batch_size)
+    return precision.resolve(
+        settings, model, loss_fn, train_set.rgb[:b], train_set.depth(settings.train_depth)[:b],
+        model_cfg=OmegaConf.to_container(cfg.model, resolve=True), bf16_checked=bool(cfg.model.get("bf16_checked", False)),
+        probe_dir=cfg.trainer.probe_dir)
+
+
 def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
@@ -217,6 +227,11 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         train_set, test_set = _load_data(cfg, tracker, new_run)
         model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
+        if new_run or "fast_path" not in start.checkpoint:
+            settings, choice = fast_path(cfg, settings, model, loss_fn, train_set, phases[0].batch_size)
+            tracker.set_tags(choice.tags())
+        else:  # a resumed run goes on as its checkpoint was trained, whatever a new probe would say
+            settings = dataclasses.replace(settings, **start.checkpoint["fast_path"])
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True

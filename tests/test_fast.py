@@ -6,7 +6,7 @@ from hydra.utils import instantiate
 from depthbench import engine
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
-from depthbench.runner import build, run, train_settings
+from depthbench.runner import build, fast_path, run, train_settings
 from depthbench.schedule import parse_phases
 
 
@@ -38,9 +38,10 @@ def _losses(cfg) -> list[float]:
     _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     torch.manual_seed(0)
     tracker = ListTracker()
-    engine.train(build(cfg.model.net), build(cfg.loss.fn), train_set, test_set, phases=phases,
-                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=train_settings(cfg, phases[-1].end),
-                 tracker=tracker)
+    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
+    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, 2)
+    engine.train(model, loss_fn, train_set, test_set, phases=phases,
+                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker)
     return [m["train/loss"] for _, m in tracker.metrics if "train/loss" in m]
 
 
@@ -56,9 +57,9 @@ def test_channels_last_gives_the_contiguous_losses(make_cfg):
     assert nhwc == pytest.approx(contiguous, rel=1e-4, abs=1e-6)
 
 
-def test_model_configs_choose_a_layout(make_cfg):
+def test_model_configs_leave_the_layout_to_the_probe_or_fix_it(make_cfg):
     for model in ("pure", "transfer"):
-        assert isinstance(make_cfg(f"model={model}").model.channels_last, bool)
+        assert make_cfg(f"model={model}").model.channels_last in (None, True, False)
 
 
 @pytest.mark.parametrize("override", ["trainer.compile=maybe", "model.channels_last=2", "trainer.compile=yes please"])

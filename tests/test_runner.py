@@ -130,7 +130,7 @@ def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("trainer.precision=fp16", "trainer.precision='fp16': choose fp32 or bf16."),
+    ("trainer.precision=fp16", "trainer.precision='fp16': choose auto (measured on this machine), fp32 or bf16."),
     ("data.depth_norm=log", "data.depth_norm='log': choose one of none, per_image_max, max_depth."),
     ("data.eval.gt=dense", "data.eval.gt='dense': choose raw"),
     ("data.eval.crop=kitti", "data.eval.crop='kitti': choose one of none, eigen, bts."),
@@ -179,7 +179,8 @@ def test_cached_stem_features_give_the_same_losses(make_cfg):
     """Frozen stems computed once per image train exactly like stems run at every step."""
     curves = []
     for cached in ("true", "false"):
-        cfg = make_cfg("model=transfer", "model.net.pretrained=none", f"trainer.cache_features={cached}")
+        cfg = make_cfg("model=transfer", "model.net.pretrained=none", f"trainer.cache_features={cached}",
+                       "model.channels_last=false")  # one layout for both: the probe may pick per path
         result = run(cfg)
         history = MlflowClient(resolve_uri(cfg.tracking)).get_metric_history(result["run_id"], "train/loss")
         curves.append([m.value for m in history])

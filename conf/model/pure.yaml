@@ -6,4 +6,5 @@ net:
   width: 120               # with these widths: 711,697 parameters (paper: 711,682)
   mix_channels: 48
   dilations: [4, 8, 16]
-channels_last: true        # NHWC weights and inputs: 1.15x faster training on CPU (reports/bench/README.md)
+channels_last: null        # null: measured on this machine by the precision probe (trainer.precision) | true | false
+bf16_checked: false        # bf16 and fp32 final metrics agree within seed spread (reports/bench/precision.md): auto may pick bf16

@@ -11,4 +11,5 @@ net:
   freeze_backbone: true
   pretrained: auto         # auto: ImageNet if found/fetchable, else random + warning | imagenet: required | none
   checkpoint_dir: null     # folder with vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth; null = $TORCH_HOME/hub/checkpoints
-channels_last: false       # NHWC weights and inputs: the cached-stem head trained 0.85x as fast on CPU (reports/bench/README.md)
+channels_last: null        # null: measured on this machine by the precision probe (trainer.precision) | true | false
+bf16_checked: false        # bf16 and fp32 final metrics agree within seed spread (reports/bench/precision.md): auto may pick bf16

@@ -1,5 +1,6 @@
 device: auto               # auto (cuda if available) | cpu | cuda
-precision: fp32            # fp32 | bf16 (autocast)
+precision: auto            # auto: bf16 autocast where a probe on this machine finds it clearly faster and the model's bf16 check passed, else fp32 | fp32 | bf16
+probe_dir: ${oc.env:DEPTHBENCH_CACHE,'~/.cache/depthbench'}/probes  # the probe's answers, one JSON per machine × model × input
 seed: 0                    # model init and batch order
 eval_every: ${schedule.eval_every}   # epochs between test evaluations; the schedule scales it
 eval_batch_size: 16

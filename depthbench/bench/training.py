@@ -42,7 +42,7 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
 from depthbench.config import compose_config
 from depthbench.models import has_frozen_stems
-from depthbench.runner import build, train_settings
+from depthbench.runner import build, fast_path, train_settings
 from depthbench.schedule import parse_phases
 
 __all__ = ["main", "machine_peaks", "train_flops", "speed", "precision_check"]
@@ -123,9 +123,9 @@ def harness(cfg, store: str, data) -> dict:
     """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
     _, train_set, test_set = data
     phases = parse_phases(cfg.schedule, int(cfg.subset))
-    s = train_settings(cfg, phases[-1].end)
     torch.manual_seed(0)
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
+    s, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, int(cfg.subset))
     tic = time.perf_counter()
     with tracking.RunTracker(store, "bench", "bench") as tracker:
         engine.train(model, loss_fn, train_set, test_set, phases=phases,
@@ -141,8 +141,8 @@ def harness(cfg, store: str, data) -> dict:
     tic = time.perf_counter()
     engine.predict(forward, model, test_x, s)
     eval_s = time.perf_counter() - tic
-    cached = s.cache_features and getattr(model, "freeze_backbone", False)
-    return {"train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
+    cached = s.cache_features and has_frozen_stems(model)
+    return {"precision": s.precision, "channels_last": s.channels_last, "train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
             "logging": tracker.logging_seconds / wall, "wall": wall, "fwd_flops": fwd, "step_flops": step,
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
 
@@ -247,7 +247,11 @@ def speed(args) -> str:
             base = _bench_cfg(model, "fp32", True, None, False, args)
             data = load_splits(base.data, int(base.subset), int(base.subset_seed))
             variants = [("fp32", True, None, False)]  # the model's config: cache on, its YAML layout
-            config_layout = bool(base.model.get("channels_last", False))
+            config_layout = base.model.get("channels_last")
+            if config_layout is None:  # the layout the precision probe picks for fp32 on this machine
+                s, _ = fast_path(base, train_settings(base, 1), build(base.model.net), build(base.loss.fn), data[1],
+                                 int(base.subset))
+                config_layout = s.channels_last
             if "fp32" in args.precisions:
                 variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence
                 if has_frozen_stems(build(base.model.net)):
@@ -305,7 +309,8 @@ def speed(args) -> str:
 
 
 def _median(outs: list[dict]) -> dict:
-    return {k: statistics.median(o[k] for o in outs) if outs[0][k] is not None else None for k in outs[0]}
+    return {k: statistics.median(o[k] for o in outs) if isinstance(outs[0][k], (int, float)) else outs[0][k]
+            for k in outs[0]}
 
 
 def _row(model, path, precision, stems, layout, compiled, r, tb, peaks) -> str:

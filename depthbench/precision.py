@@ -1,0 +1,197 @@
+"""``trainer.precision=auto`` and ``model.channels_last=null``: the fast path measured on this machine, not fixed in YAML.
+
+The same code is 3.5× faster in bf16 on a CPU with AMX and 11× slower on one without, and NHWC
+helps one model and slows another. So a probe decides, once per (machine, torch, model, input):
+
+1. the kernels: one bf16 and one fp32 matmul. Where bf16 is not at least ``KERNEL_GATE`` × faster
+   (no AMX, no tensor cores) bf16 cannot win, fp32 is kept and no bf16 step is ever timed: a CPU
+   without AMX pays well under a second, once;
+2. otherwise one training step (forward + backward, on a copy of the model and a batch of the
+   run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept only
+   when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
+   fp32 final metrics agree within seed spread, ``reports/bench/precision.md``).
+
+The answer is cached as JSON under ``trainer.probe_dir`` and logged on every run as tags
+(``precision.chosen``, ``precision.probe``, ``channels_last.chosen``).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+
+from depthbench.models import has_frozen_stems
+
+__all__ = ["Choice", "machine", "resolve", "choose", "decide", "slowdown"]
+
+log = logging.getLogger(__name__)
+KERNEL_GATE = 2.0  # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing
+CLEARLY_FASTER = 1.3  # a bf16 step must beat fp32 by this much to be chosen (rounding costs something)
+LAYOUT_GAIN = 1.05  # NHWC must beat NCHW by this much (a tie keeps the plain layout)
+SLOWDOWN_WARNING = 1.5  # an explicit choice this much slower than the other precision gets a warning
+
+
+@dataclass
+class Choice:
+    precision: str  # fp32 | bf16
+    channels_last: bool
+    why: str
+    seconds: dict[str, float]  # per probed path ("fp32", "bf16-nhwc", "matmul_bf16", ...): seconds per step or call
+
+    def tags(self) -> dict[str, str]:
+        return {"precision.chosen": self.precision, "channels_last.chosen": str(self.channels_last).lower(),
+                "precision.why": self.why,
+                "precision.probe": ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in sorted(self.seconds.items()))}
+
+
+def machine(device: torch.device) -> str:
+    """What a probe's answer holds for: the processor, its core count and torch's version."""
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = platform.processor() or platform.machine()
+        try:
+            name = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                        if line.startswith("model name"))
+        except (OSError, StopIteration):
+            pass
+    return f"{name} · {os.cpu_count()} cores · {torch.get_num_threads()} threads · torch {torch.__version__}"
+
+
+def _best(fn, device: torch.device, reps: int = 3) -> float:
+    fn()  # warm-up: kernel selection, allocation
+    times = []
+    for _ in range(reps):
+        tic = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - tic)
+    return min(times)
+
+
+@torch.no_grad()
+def _kernels(device: torch.device, n: int = 512) -> dict[str, float]:
+    out = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device, dtype)  # the run's RNG untouched
+        out[f"matmul_{name}"] = _best(lambda: a @ a, device)
+    return out
+
+
+def _step_seconds(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, device: torch.device,
+                  precision: str, channels_last: bool, cache_stems: bool) -> float:
+    """One training step (forward + backward) of a copy of ``model``; the run's model and RNG are untouched."""
+    m = copy.deepcopy(model).to(device)
+    x, y = rgb.to(device).float().div_(255), target.to(device)
+    forward = m
+    if cache_stems:  # the run trains on cached stem features: that is the step to time
+        with torch.no_grad():
+            x = m.eval().forward_stems(x)
+        forward = m.forward_from_stems
+    m.train()
+    if channels_last:
+        m.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    ctx = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else torch.autocast(
+        device.type, enabled=False)
+
+    def step():
+        with ctx:
+            pred = forward(x)
+        loss_fn(pred.float(), y).backward()
+        m.zero_grad(set_to_none=True)
+
+    return _best(step, device, reps=2)
+
+
+def choose(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, device: torch.device,
+           cache_stems: bool, bf16_checked: bool, layouts: tuple[bool, ...] = (False, True)) -> Choice:
+    """Times the candidate paths (see the module docstring) and ``decide``s; ``layouts`` are the memory layouts
+    to consider (one when the config fixes it)."""
+    seconds = _kernels(device)
+    bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
+    for p in ("fp32", "bf16") if bf16 else ("fp32",):
+        for nhwc in layouts:
+            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, loss_fn, rgb, target, device, p, nhwc,
+                                                                   cache_stems)
+    return decide(seconds, layouts, bf16_checked)
+
+
+def decide(seconds: dict[str, float], layouts: tuple[bool, ...], bf16_checked: bool) -> Choice:
+    """The choice from the probe's timings: ``matmul_fp32``/``matmul_bf16`` per call, and per step ``fp32``,
+    ``fp32-nhwc``, ``bf16``, ``bf16-nhwc`` (the ones timed)."""
+    def layout(p: str) -> bool:
+        if len(layouts) == 1:
+            return layouts[0]
+        return seconds[p] / seconds[p + "-nhwc"] >= LAYOUT_GAIN
+
+    def step(p: str) -> float:
+        return seconds[p + ("-nhwc" if layout(p) else "")]
+
+    kernel_gain = seconds["matmul_fp32"] / seconds["matmul_bf16"]
+    if kernel_gain < KERNEL_GATE:
+        why = f"a bf16 matmul is {kernel_gain:.2f}x an fp32 one's speed here (under {KERNEL_GATE}x): fp32"
+        return Choice("fp32", layout("fp32"), why, seconds)
+    gain = step("fp32") / step("bf16")
+    if gain < CLEARLY_FASTER:
+        return Choice("fp32", layout("fp32"), f"a bf16 step is {gain:.2f}x fp32's speed (under {CLEARLY_FASTER}x): fp32",
+                      seconds)
+    if not bf16_checked:
+        return Choice("fp32", layout("fp32"), f"a bf16 step is {gain:.2f}x fp32's speed, but this model's bf16 check "
+                      f"has not passed (model.bf16_checked=false): fp32", seconds)
+    return Choice("bf16", layout("bf16"), f"a bf16 step is {gain:.2f}x fp32's speed: bf16", seconds)
+
+
+def slowdown(seconds: dict[str, float]) -> str | None:
+    """A warning for ``trainer.precision=bf16`` where the kernels say bf16 is clearly slower, else None."""
+    ratio = seconds["matmul_bf16"] / seconds["matmul_fp32"]
+    if ratio < SLOWDOWN_WARNING:
+        return None
+    return (f"trainer.precision=bf16, but a bf16 matmul takes {ratio:.0f}x as long as an fp32 one on this machine: "
+            f"training will be slower too. trainer.precision=auto measures both and picks the faster.")
+
+
+def resolve(settings, model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, *, model_cfg: dict,
+            bf16_checked: bool, probe_dir: str):
+    """(``settings`` with ``precision="auto"`` and ``channels_last=None`` replaced by the probe's choice, the
+    ``Choice``). The probe's answer is cached per machine, model and input. An explicit ``bf16`` costs only the
+    kernel probe, and is warned about where bf16 matmuls are slower than fp32's; an explicit fp32 with an explicit
+    layout costs nothing."""
+    s = settings
+    if s.precision != "auto" and s.channels_last is not None:
+        seconds = _kernels(s.device) if s.precision == "bf16" else {}
+        if seconds and (warning := slowdown(seconds)):
+            log.warning("%s (%s)", warning, machine(s.device))
+        return s, Choice(s.precision, bool(s.channels_last), "set in the config", seconds)
+    cache_stems = s.cache_features and has_frozen_stems(model)
+    layouts = (False, True) if s.channels_last is None else (bool(s.channels_last),)
+    key = {"machine": machine(s.device), "model": model_cfg, "input": list(rgb.shape), "cache_stems": cache_stems,
+           "layouts": layouts, "bf16_checked": bf16_checked, "version": 1}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = Path(os.path.expanduser(probe_dir)) / f"{digest}.json"
+    choice = None
+    if path.exists():
+        try:
+            choice = Choice(**json.loads(path.read_text())["choice"])
+        except (OSError, ValueError, TypeError, KeyError):
+            log.warning("ignoring an unreadable probe cache %s", path)
+    if choice is None:
+        tic = time.perf_counter()
+        choice = choose(model, loss_fn, rgb, target, s.device, cache_stems, bf16_checked, layouts)
+        log.info("precision probe (%.1f s, cached in %s): %s", time.perf_counter() - tic, path, choice.why)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"key": key, "choice": asdict(choice)}, indent=1))
+        os.replace(tmp, path)  # parallel jobs probing at once: the last complete answer wins, none is half-read
+    precision = choice.precision if s.precision == "auto" else s.precision
+    channels_last = choice.channels_last if s.channels_last is None else bool(s.channels_last)
+    return replace(s, precision=precision, channels_last=channels_last), choice
