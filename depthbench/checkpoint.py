@@ -24,7 +24,7 @@ __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
 log = logging.getLogger(__name__)
 # keys that say where things go or how fast, not what is trained: a resumed run may change them
 NOT_TRAINING = ("resume", "trainer.checkpoint_every", "trainer.checkpoint_dir", "trainer.threads",
-                "trainer.probe_dir", "data.source.cache_dir", "report")
+                "trainer.cache_dir", "trainer.feature_cache_gb", "data.source.cache_dir", "report")
 
 
 def config_digest(resolved: dict, uri: str) -> str:

@@ -10,6 +10,7 @@ import math
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Callable, Protocol
 
 import torch
@@ -19,6 +20,7 @@ from depthbench.data.preprocess import normalize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
 from depthbench.evaluation import EvalProtocol, Evaluator
+from depthbench.feature_cache import SpilledFeatures
 from depthbench.figures import prediction_grid
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import Phase, phase_at
@@ -60,6 +62,8 @@ class TrainSettings:
     checkpoint_every: int = 0  # epochs between checkpoints; 0 = only when interrupted
     compile: bool = False  # torch.compile the trained forward (trainer.compile)
     channels_last: bool | None = False  # NHWC weights and inputs (model.channels_last; None until measured)
+    feature_budget: int | None = None  # bytes of cached stem features kept in RAM; beyond it they spill to a file
+    spill_dir: str = "."  # where a spilled feature cache's (unlinked) file lives
 
     @property
     def protocol(self) -> EvalProtocol:
@@ -99,32 +103,52 @@ def as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
 
 
 @torch.no_grad()
-def predict(fn, model: torch.nn.Module, inputs: torch.Tensor, s: TrainSettings) -> torch.Tensor:
-    """``fn`` over ``inputs`` in eval-mode batches, results on the CPU as float32."""
+def predict(fn, model: torch.nn.Module, inputs, s: TrainSettings, out=None):
+    """``fn`` over ``inputs`` in eval-mode batches, results on the CPU as float32, or written into ``out``."""
     was_training = model.training
     model.eval()
-    out = []
+    parts = []
     for i in range(0, len(inputs), s.eval_batch_size):
         with autocast(s):
-            out.append(fn(as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu())
+            y = fn(as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu()
+        if out is None:
+            parts.append(y)
+        else:
+            out[i : i + len(y)] = y
     model.train(was_training)
-    return torch.cat(out)
+    return torch.cat(parts) if out is None else out
 
 
 def training_inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, s: TrainSettings):
     """(forward, train inputs, test inputs): RGB through the whole model, or cached frozen-stem features.
 
     With frozen stems and no augmentation a stem sees the same image every epoch, so its output is
-    computed once; the trainable rest is then all a step costs.
+    computed once; the trainable rest is then all a step costs. The features are kept in the dtype the
+    head reads and, past ``s.feature_budget`` bytes, in a file (``feature_cache``).
     """
-    if s.cache_features and has_frozen_stems(model):
-        tic = time.perf_counter()
-        train_x = predict(model.forward_stems, model, train_set.rgb, s)
-        test_x = predict(model.forward_stems, model, test_set.rgb, s)
-        log.info("cached frozen-stem features of %d images in %.1f s (%.0f MB)", len(train_x) + len(test_x),
-                 time.perf_counter() - tic, (train_x.numel() + test_x.numel()) * 4 / 2**20)
-        return model.forward_from_stems, train_x, test_x
-    return model, train_set.rgb, test_set.rgb
+    if not (s.cache_features and has_frozen_stems(model)):
+        return model, _pinned(train_set.rgb, s), test_set.rgb
+    tic = time.perf_counter()
+    dtype = torch.bfloat16 if s.precision == "bf16" else torch.float32  # bf16 autocast rounds the head's input anyway
+    shape = predict(model.forward_stems, model, train_set.rgb[:1], s).shape[1:]
+    size = (len(train_set) + len(test_set)) * shape.numel() * torch.empty((), dtype=dtype).element_size()
+    spill = s.feature_budget is not None and size > s.feature_budget
+    cached = []
+    for rgb in (train_set.rgb, test_set.rgb):
+        if spill:
+            out = SpilledFeatures(Path(s.spill_dir), (len(rgb), *shape), dtype)
+        else:
+            out = torch.empty((len(rgb), *shape), dtype=dtype)
+        cached.append(predict(model.forward_stems, model, rgb, s, out=out))
+    where = f"spilled to a file in {s.spill_dir} (budget {s.feature_budget / 2**20:.0f} MB)" if spill else "in memory"
+    log.info("cached frozen-stem features of %d images in %.1f s: %.0f MB of %s, %s", len(train_set) + len(test_set),
+             time.perf_counter() - tic, size / 2**20, str(dtype).removeprefix("torch."), where)
+    return model.forward_from_stems, cached[0] if spill else _pinned(cached[0], s), cached[1]
+
+
+def _pinned(x: torch.Tensor, s: TrainSettings) -> torch.Tensor:
+    """Page-locked on a CUDA run, so each batch's copy to the GPU is asynchronous (``as_input``'s non_blocking)."""
+    return x.pin_memory() if s.device.type == "cuda" else x
 
 
 def fast_forward(forward, model: torch.nn.Module, s: TrainSettings):

@@ -79,7 +79,7 @@ def _best(fn, device: torch.device, reps: int = 3) -> float:
 
 
 @torch.no_grad()
-def _kernels(device: torch.device, n: int = 512) -> dict[str, float]:
+def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     out = {}
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device, dtype)  # the run's RNG untouched

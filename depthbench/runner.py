@@ -23,6 +23,7 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
+from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import check_protocol, protocol_tags
 from depthbench.schedule import parse_phases, snapshot_epochs
@@ -123,6 +124,7 @@ def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
         train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
         median_scaling=bool(d.eval.median_scaling), checkpoint_every=int(t.checkpoint_every),
         compile=t.get("compile", False), channels_last=cfg.model.get("channels_last", False),
+        feature_budget=budget_bytes(t.get("feature_cache_gb")), spill_dir=os.path.join(os.path.expanduser(t.cache_dir), "features"),
     )
 
 
@@ -188,7 +190,7 @@ def fast_path(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_se
     return precision.resolve(
         settings, model, loss_fn, train_set.rgb[:b], train_set.depth(settings.train_depth)[:b],
         model_cfg=OmegaConf.to_container(cfg.model, resolve=True), bf16_checked=bool(cfg.model.get("bf16_checked", False)),
-        probe_dir=cfg.trainer.probe_dir)
+        probe_dir=os.path.join(cfg.trainer.cache_dir, "probes"))
 
 
 def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:

@@ -55,7 +55,7 @@ def make_cfg(tmp_path, frame_cache):
         with open_dict(cfg):
             cfg.tracking.uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
             cfg.data.source.cache_dir = str(frame_cache)
-            cfg.trainer.probe_dir = str(frame_cache / "probes")  # one probe per model and session
+            cfg.trainer.cache_dir = str(frame_cache)  # one precision probe per model and session
             cfg.report.dir = str(tmp_path / "reports")
         return cfg
 

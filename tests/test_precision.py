@@ -50,7 +50,7 @@ def test_explicit_bf16_on_slow_kernels_is_warned_with_the_measured_slowdown():
 
 def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path):
     cfg = make_cfg("model=pure", "model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4")
-    cfg.trainer.probe_dir = str(tmp_path / "probes")
+    cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -69,7 +69,7 @@ def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path
 
 def test_explicit_values_skip_the_probe(make_cfg, tmp_path):
     cfg = make_cfg("model=pure", "trainer.precision=fp32", "model.channels_last=false")
-    cfg.trainer.probe_dir = str(tmp_path / "probes")
+    cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     s, choice = fast_path(cfg, train_settings(cfg, 2), PureCNN(), build(cfg.loss.fn), train_set, 2)
     assert (s.precision, s.channels_last, choice.why) == ("fp32", False, "set in the config")

@@ -1,11 +1,12 @@
 device: auto               # auto (cuda if available) | cpu | cuda
 precision: auto            # auto: bf16 autocast where a probe on this machine finds it clearly faster and the model's bf16 check passed, else fp32 | fp32 | bf16
-probe_dir: ${oc.env:DEPTHBENCH_CACHE,'~/.cache/depthbench'}/probes  # the probe's answers, one JSON per machine × model × input
+cache_dir: ${oc.env:DEPTHBENCH_CACHE,'~/.cache/depthbench'}  # probes/: the precision probe's answers; features/: a spilled stem cache
 seed: 0                    # model init and batch order
 eval_every: ${schedule.eval_every}   # epochs between test evaluations; the schedule scales it
 eval_batch_size: 16
 snapshot_images: 4         # test images in each logged prediction grid
 cache_features: true       # frozen stems (model.net.freeze_backbone): compute their features once per image
+feature_cache_gb: null     # RAM for those features (null: half of what is available at the start); beyond it they spill to a file
 checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only on Ctrl-C/SIGTERM); resume=true continues one
 checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
 threads: null              # torch intra-op threads; null = torch's default
