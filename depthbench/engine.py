@@ -218,7 +218,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             return
         tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
         save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last}})
+              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last},
+              **({"cuda_rng": torch.cuda.get_rng_state_all()} if s.device.type == "cuda" else {})})
 
     def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
         if stop():
@@ -260,6 +261,8 @@ def _restore(resume: dict, model: torch.nn.Module, optimizer) -> LoopState:
     model.load_state_dict(resume["model"])
     optimizer.load_state_dict(resume["optimizer"])
     torch.set_rng_state(resume["torch_rng"])
+    if "cuda_rng" in resume and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(resume["cuda_rng"])
     state = LoopState(**resume["loop"])
     log.info("resumed at epoch %d, batch %d, step %d", state.epoch, state.batch, state.step)
     return state

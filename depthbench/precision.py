@@ -30,7 +30,7 @@ import torch
 
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "machine", "resolve", "choose", "decide", "slowdown"]
+__all__ = ["Choice", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds"]
 
 log = logging.getLogger(__name__)
 KERNEL_GATE = 2.0  # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing
@@ -66,8 +66,9 @@ def machine(device: torch.device) -> str:
     return f"{name} · {os.cpu_count()} cores · {torch.get_num_threads()} threads · torch {torch.__version__}"
 
 
-def _best(fn, device: torch.device, reps: int = 3) -> float:
-    fn()  # warm-up: kernel selection, allocation
+def best_seconds(fn, device: torch.device, reps: int = 3) -> float:
+    """The fastest of ``reps`` calls of ``fn`` after one warm-up (kernel selection, allocation)."""
+    fn()
     times = []
     for _ in range(reps):
         tic = time.perf_counter()
@@ -83,7 +84,7 @@ def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     out = {}
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device, dtype)  # the run's RNG untouched
-        out[f"matmul_{name}"] = _best(lambda: a @ a, device)
+        out[f"matmul_{name}"] = best_seconds(lambda: a @ a, device)
     return out
 
 
@@ -110,7 +111,7 @@ def _step_seconds(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: to
         loss_fn(pred.float(), y).backward()
         m.zero_grad(set_to_none=True)
 
-    return _best(step, device, reps=2)
+    return best_seconds(step, device, reps=2)
 
 
 def choose(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, device: torch.device,

@@ -42,6 +42,7 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
 from depthbench.config import compose_config
 from depthbench.models import has_frozen_stems
+from depthbench.precision import best_seconds
 from depthbench.runner import build, fast_path, train_settings
 from depthbench.schedule import parse_phases
 
@@ -52,28 +53,18 @@ QUIET = ["trainer.snapshot_images=2"]
 
 
 # -- the machine ---------------------------------------------------------------------------------
-def _best_seconds(fn, reps: int) -> float:
-    fn()  # warm-up: kernel selection, allocation
-    times = []
-    for _ in range(reps):
-        tic = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - tic)
-    return min(times)
-
-
 @torch.no_grad()
-def machine_peaks(reps: int = 3, n: int = 1024) -> dict[str, float]:
+def machine_peaks(reps: int = 3, n: int = 1024, device: torch.device = torch.device("cpu")) -> dict[str, float]:
     """GFLOP/s of an n×n×n matmul and of a 3×3 conv (n/8 → n/8 channels, one image on the models' 57×76 grid)."""
     out = {}
     for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-        out[f"matmul_{name}"] = 2 * n**3 / _best_seconds(lambda: a @ b, reps) / 1e9
+        a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
+        out[f"matmul_{name}"] = 2 * n**3 / best_seconds(lambda: a @ b, device, reps) / 1e9
         c = max(n // 8, 1)
-        conv = nn.Conv2d(c, c, 3, padding=1, bias=False).to(dtype)
-        x = torch.randn(1, c, 57, 76, dtype=dtype)
+        conv = nn.Conv2d(c, c, 3, padding=1, bias=False).to(device, dtype)
+        x = torch.randn(1, c, 57, 76, dtype=dtype, device=device)
         flops = 2 * c * c * 9 * 57 * 76
-        out[f"conv_{name}"] = flops / _best_seconds(lambda: conv(x), reps) / 1e9
+        out[f"conv_{name}"] = flops / best_seconds(lambda: conv(x), device, reps) / 1e9
     return out
 
 
@@ -150,8 +141,9 @@ def harness(cfg, store: str, data) -> dict:
 def textbook(cfg, store: str, data) -> dict:
     """The loop a tutorial writes: fp32, a DataLoader over float tensors, log_metric every step."""
     _, train_set, test_set = data
+    device = engine.resolve_device(cfg.trainer.device)
     torch.manual_seed(0)
-    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
+    model, loss_fn = build(cfg.model.net).to(device), build(cfg.loss.fn)
     target = normalize_depth(train_set.depth("raw"), cfg.data.depth_norm, cfg.data.max_depth)[0]
     train_loader = DataLoader(TensorDataset(train_set.rgb.float() / 255, target), batch_size=len(train_set),
                               shuffle=True)
@@ -165,22 +157,23 @@ def textbook(cfg, store: str, data) -> dict:
         for _ in range(int(cfg.schedule.phases[0].end)):
             tic = time.perf_counter()
             for x, y in train_loader:
+                x, y = x.to(device), y.to(device)
                 loss = loss_fn(model(x), y)
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
                 step += 1
-                mlflow.log_metric("loss", loss.item(), step=step)
+                mlflow.log_metric("loss", loss.item(), step=step)  # .item() waits for the device: the step is timed whole
             times.append(time.perf_counter() - tic)
     model.eval()
     with torch.no_grad():
         for (x,) in test_loader:  # warm-up
-            model(x)
+            model(x.to(device))
         tic = time.perf_counter()
         for (x,) in test_loader:
-            model(x)
+            model(x.to(device)).cpu()
         eval_s = time.perf_counter() - tic
-    fwd, step_flops = train_flops(model, model, test_set.rgb[:1].float() / 255)
+    fwd, step_flops = train_flops(model, model, test_set.rgb[:1].float().to(device) / 255)
     return {"train": len(train_set) * len(times[1:]) / sum(times[1:]), "eval": len(test_set) / eval_s,
             "logging": None, "fwd_flops": fwd, "step_flops": step_flops, "cache_s": None}
 
@@ -238,7 +231,7 @@ def speed(args) -> str:
     command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
     lines = ["# Benchmark: harness vs textbook loop", "", *_header(command)]
     print("\n".join(lines), flush=True)
-    peaks = machine_peaks(args.peak_reps, args.peak_size)
+    peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
     rows, targets = [], []
     with tempfile.TemporaryDirectory() as tmp:
         store = f"sqlite:///{tmp}/mlflow.db"
@@ -415,12 +408,15 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--peak-reps", type=int, default=3)
     sp.add_argument("--logging-steps", type=int, default=200, help="steps of the MLflow logging-cost measurement")
     sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
+    sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
     pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")
     pp.add_argument("overrides", nargs="*", help=f"Hydra overrides of each run (default: model=pure {' '.join(SHORT)})")
     pp.add_argument("--seeds", type=_csv(int), default=[0, 1, 2])
     pp.add_argument("--out", type=Path, default=REPORT / "precision.md", help="markdown report ('-': print only)")
     args = parser.parse_args(argv)
+    if getattr(args, "device", None):
+        args.overrides = [*args.overrides, f"trainer.device={args.device}"]
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     os.environ.setdefault("TQDM_DISABLE", "1")
     text = speed(args) if args.command == "speed" else precision_check(args)
