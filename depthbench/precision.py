@@ -80,11 +80,14 @@ def best_seconds(fn, device: torch.device, reps: int = 3) -> float:
 
 
 @torch.no_grad()
-def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
-    out = {}
-    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device, dtype)  # the run's RNG untouched
-        out[f"matmul_{name}"] = best_seconds(lambda: a @ a, device)
+def _kernels(device: torch.device, n: int = 768) -> dict[str, float]:
+    """Seconds of an n×n×n matmul in fp32 and bf16. A bf16 matmul slower than fp32's is not repeated: without
+    AMX it takes ~1 s here, and one call says enough."""
+    a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device)  # the run's RNG untouched
+    b = a.bfloat16()
+    out = {"matmul_fp32": best_seconds(lambda: a @ a, device)}
+    once = best_seconds(lambda: b @ b, device, reps=1)
+    out["matmul_bf16"] = once if once > out["matmul_fp32"] else min(once, best_seconds(lambda: b @ b, device))
     return out
 
 
