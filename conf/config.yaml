@@ -2,6 +2,7 @@
 # Defaults follow the paper (Table 1 schedule, 32 training images, RMSE loss) except the data,
 # which is synthetic so it runs anywhere: data=nyu reads the real labeled file.
 defaults:
+  - schema                 # every key's type and range (depthbench/schema.py), checked before a run opens
   - _self_
   - model: pure            # pure (paper's Model 1) | transfer (Model 2, VGG19 + ResNet-50 stems)
   - loss: rmse             # rmse | rmsle | silog

@@ -132,7 +132,7 @@ def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, com
 def harness(cfg, store: str, data) -> dict:
     """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
     _, train_set, test_set = data
-    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    phases = parse_phases(cfg.schedule)
     s = _settings(cfg, phases[-1].end)
     torch.manual_seed(0)
     model, loss_fn = _build(cfg.model.net), _build(cfg.loss.fn)

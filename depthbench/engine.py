@@ -22,6 +22,7 @@ from depthbench.data.dataset import DepthSplit
 from depthbench.data.preprocess import normalize_depth
 from depthbench.errors import DepthbenchError
 from depthbench.figures import prediction_grid
+from depthbench.losses import valid_mask
 from depthbench.metrics import average, per_image_metrics
 from depthbench.protocol import crop_mask
 from depthbench.schedule import Phase, phase_at
@@ -66,12 +67,9 @@ class LoopState:
 
 
 def resolve_device(name: str) -> torch.device:
+    """auto | cpu | cuda (``rules.check`` has refused the rest, and cuda without a GPU)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise DepthbenchError("trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto.")
-    if name not in ("cpu", "cuda"):
-        raise DepthbenchError(f"trainer.device={name!r}: choose auto, cpu or cuda.")
     return torch.device(name)
 
 
@@ -151,6 +149,14 @@ class _Evaluator:
         self.indices = test.indices
         self.gt_n, self.scale = normalize_depth(self.gt_m, s.depth_norm, s.max_depth)
         self.mask = crop_mask(s.eval_crop, tuple(self.gt_m.shape[-2:]))
+        valid = torch.isfinite(self.gt_m) & (self.gt_m > s.min_depth) & (self.gt_m < s.max_depth) & self.mask
+        if not valid.any():  # every metric would be NaN: the run measures nothing
+            known = self.gt_m[torch.isfinite(self.gt_m) & (self.gt_m > 0)]
+            spans = f"it spans {float(known.min()):.3g}-{float(known.max()):.3g} m" if known.numel() else "it has none"
+            raise DepthbenchError(
+                f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={s.min_depth} and "
+                f"data.max_depth={s.max_depth} m inside data.eval.crop={s.eval_crop} ({spans}), so nothing can be "
+                f"measured: widen the depth range to cover it (e.g. data.min_depth=0.001 data.max_depth=10.0).")
         # the grids show ground truth on the prediction's grid, whatever resolution is scored
         k = min(s.snapshot_images, len(test))
         self.grid_gt = normalize_depth(test.depth(s.eval_gt)[:k], s.depth_norm, s.max_depth)[0]
@@ -232,7 +238,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             raise KeyboardInterrupt("stopped by signal; checkpoint written")
 
     # 1. what "no model" scores: every pixel the mean valid training depth (in training units)
-    valid = target > 0
+    valid = valid_mask(target)
+    measured = valid.flatten(1).any(1)  # per training image: does its loss see any pixel
+    if not measured.any():
+        raise DepthbenchError(f"none of the {n} training images has a valid data.train_depth={s.train_depth} pixel, "
+                              f"so no loss can be computed: use data.train_depth=filled, or check the data.")
     baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
 
@@ -255,6 +265,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             for i in range(state.batch * phase.batch_size, n, phase.batch_size):
                 stop_here()
                 idx = order[i : i + phase.batch_size]
+                if not measured[idx].any():  # a zero loss would still move Adam's weights, on no evidence
+                    raise DepthbenchError(
+                        f"the training batch at step {state.step + 1} (epoch {epoch}, images {train_set.indices[idx.numpy()].tolist()}) "
+                        f"has no valid data.train_depth={s.train_depth} pixel, so its loss measures nothing: use "
+                        f"data.train_depth=filled, a larger batch, or drop those images from the data.")
                 x = _as_input(train_x[idx], s.device)
                 y = target[idx].to(s.device)
                 with _autocast(s):
@@ -285,6 +300,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
                 pred = _apply(forward, model, test_x, s)
                 final, per_image = evaluator.summary(pred, "test")
+                not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
+                if not_finite:  # a run never finishes with NaN metrics
+                    raise DepthbenchError(f"the evaluation after epoch {done} gave non-finite {', '.join(not_finite)}: "
+                                          f"no test image had a valid pixel to score; check data.min_depth, "
+                                          f"data.max_depth and data.eval.crop against the test split's depth.")
                 final["test/epoch"] = done
                 state.final = final
                 tracker.log_metrics(final, step=step)

@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import torch
 
-from depthbench.errors import DepthbenchError
 
-__all__ = ["CROPS", "crop_mask", "protocol_tags", "check_protocol"]
+__all__ = ["CROPS", "RESOLUTIONS", "crop_mask", "protocol_tags"]
 
 FRAME = (480, 640)
 # 0-based inclusive (row0, row1, col0, col1) on the 640×480 frame
@@ -19,16 +18,6 @@ CROPS = {
     "bts": (45, 470, 41, 600),  # BTS / AdaBins: [45:471, 41:601]
 }
 RESOLUTIONS = ("output", "full")
-
-
-def check_protocol(eval_cfg) -> None:
-    if eval_cfg.gt not in ("raw", "filled"):
-        raise DepthbenchError(f"data.eval.gt={eval_cfg.gt!r}: choose raw (Kinect, holes masked) or filled.")
-    if eval_cfg.crop not in CROPS:
-        raise DepthbenchError(f"data.eval.crop={eval_cfg.crop!r}: choose one of {', '.join(CROPS)}.")
-    if eval_cfg.resolution not in RESOLUTIONS:
-        raise DepthbenchError(f"data.eval.resolution={eval_cfg.resolution!r}: choose output (the model's 55x74 "
-                              f"grid, ground truth downsampled) or full (prediction upsampled to 480x640).")
 
 
 def crop_mask(name: str, shape: tuple[int, int]) -> torch.Tensor:

@@ -17,11 +17,11 @@ from omegaconf import DictConfig, OmegaConf
 from depthbench import tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
-from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
 from depthbench.models import count_parameters
-from depthbench.protocol import check_protocol, protocol_tags
+from depthbench.protocol import protocol_tags
+from depthbench.rules import check
 from depthbench.schedule import parse_phases, snapshot_epochs
 
 __all__ = ["run", "run_name"]
@@ -93,23 +93,8 @@ def _missing_depth(*splits) -> dict[str, str]:
 
 
 def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
+    """The loop's settings from a config ``rules.check`` has passed."""
     t, d = cfg.trainer, cfg.data
-    if int(t.eval_every) <= 0:
-        raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
-    if int(t.checkpoint_every) < 0:
-        raise DepthbenchError(f"trainer.checkpoint_every={t.checkpoint_every}: write a checkpoint every N ≥ 1 "
-                              f"epochs, or 0 for only when the run is stopped.")
-    if t.precision not in ("fp32", "bf16"):
-        raise DepthbenchError(f"trainer.precision={t.precision!r}: choose fp32 or bf16.")
-    if d.depth_norm not in DEPTH_NORMS:
-        raise DepthbenchError(f"data.depth_norm={d.depth_norm!r}: choose one of {', '.join(DEPTH_NORMS)}.")
-    if d.train_depth not in ("raw", "filled"):
-        raise DepthbenchError(f"data.train_depth={d.train_depth!r}: choose raw (Kinect, holes masked) or filled.")
-    check_protocol(d.eval)
-    for key, value in (("trainer.compile", t.get("compile", False)), ("model.channels_last", cfg.model.get("channels_last", False))):
-        if not isinstance(value, bool):  # a YAML typo ("ture", "maybe") arrives as a string
-            raise DepthbenchError(f"{key}={value!r}: choose true or false (trainer.compile: torch.compile the trained "
-                                  f"forward; model.channels_last: NHWC weights and inputs).")
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
@@ -118,7 +103,7 @@ def _settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
         depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
         train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
         median_scaling=bool(d.eval.median_scaling), checkpoint_every=int(t.checkpoint_every),
-        compile=t.get("compile", False), channels_last=cfg.model.get("channels_last", False),
+        compile=t.compile, channels_last=cfg.model.channels_last,
     )
 
 
@@ -139,6 +124,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
     of its FINISHED run when there is no checkpoint left, and otherwise starts a new run.
     """
+    check(cfg)  # every value and the rules between them, before any store or run exists
     if cfg.trainer.get("threads"):
         torch.set_num_threads(int(cfg.trainer.threads))
     uri = tracking.resolve_uri(cfg.tracking)
@@ -181,8 +167,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
             tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
         if unreadable is not None:
             raise unreadable
-        # everything that can be wrong with the input is checked before the first training step
-        phases = parse_phases(cfg.schedule, int(cfg.subset))
+        phases = parse_phases(cfg.schedule)
         settings = _settings(cfg, phases[-1].end)
         ckpts.check_writable()
         tracker.set_tags({"device": str(settings.device),

@@ -13,6 +13,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import open_dict
 
+import depthbench.schema  # noqa: F401  registers the groups' schemas before compose
+
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
 CONF = Path(__file__).resolve().parent.parent / "conf"
 TINY = [

@@ -34,7 +34,7 @@ class ListTracker:
 
 
 def _losses(cfg) -> list[float]:
-    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    phases = parse_phases(cfg.schedule)
     _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     torch.manual_seed(0)
     tracker = ListTracker()

@@ -1,4 +1,7 @@
 # NYU Depth v2, labeled file (1449 frames), official 795 / 654 split (shipped in depthbench/data/splits).
+defaults:
+  - /schema_data_nyu   # types and ranges: depthbench/schema.py
+  - _self_
 name: nyu
 source:
   _target_: depthbench.data.nyu.NYULabeledSource

@@ -1,4 +1,7 @@
 # NYU Depth v2 as DenseDepth ships it: nyu_data.zip (~50K train frames, 8-bit depth; 654 test, 16-bit mm).
+defaults:
+  - /schema_data_nyu_csv   # types and ranges: depthbench/schema.py
+  - _self_
 name: nyu_csv
 source:
   _target_: depthbench.data.densedepth.DenseDepthSource

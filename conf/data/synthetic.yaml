@@ -1,4 +1,7 @@
 # Rendered rooms with furniture: exact metric depth, Kinect-like holes in the raw depth.
+defaults:
+  - /schema_data_synthetic   # types and ranges: depthbench/schema.py
+  - _self_
 name: synthetic
 source:
   _target_: depthbench.data.synthetic.SyntheticSource

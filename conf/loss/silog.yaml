@@ -1,4 +1,7 @@
 # Eigen et al. 2014 scale-invariant loss: mean(d^2) - lam * mean(d)^2, d = ln p - ln g.
+defaults:
+  - /schema_loss_silog   # types and ranges: depthbench/schema.py
+  - _self_
 name: silog
 fn:
   _target_: depthbench.losses.SILogLoss

@@ -1,4 +1,7 @@
 # Model 1: 8 conv+BN+ReLU layers (3 with dilation 4/8/16 for scene-wide context) + 1x1 output.
+defaults:
+  - /schema_model_pure   # types and ranges: depthbench/schema.py
+  - _self_
 name: pure
 net:
   _target_: depthbench.models.PureCNN

@@ -1,5 +1,8 @@
 # Model 2: VGG19 (to block3_conv3) and ResNet-50 (to conv2_block1_2_bn) stems in parallel,
 # concatenated (256 + 64 ch at 57x76), six conv+BN+ReLU layers, 1x1 output.
+defaults:
+  - /schema_model_transfer   # types and ranges: depthbench/schema.py
+  - _self_
 name: transfer
 net:
   _target_: depthbench.models.TransferCNN

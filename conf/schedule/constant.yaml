@@ -1,4 +1,7 @@
 # One phase: fixed LR and batch, e.g. the paper's section 7 comparisons (250/750/1000 iterations).
+defaults:
+  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - _self_
 name: constant
 phases:
   - {start: 0, end: 250, lr: 1.0e-3, batch_size: 4}

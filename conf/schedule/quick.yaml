@@ -1,4 +1,7 @@
 # Table 1's shape at 1/50 of its epochs: a CPU demo in minutes.
+defaults:
+  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - _self_
 name: quick
 phases:
   - {start: 0, end: 5, lr: 1.0e-3, batch_size: 4}

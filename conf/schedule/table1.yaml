@@ -1,4 +1,7 @@
 # The paper's Table 1 exactly. An epoch is one pass over the training subset.
+defaults:
+  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - _self_
 name: table1
 phases:
   - {start: 0, end: 250, lr: 1.0e-3, batch_size: 4}

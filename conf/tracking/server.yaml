@@ -1,3 +1,6 @@
 # A shared MLflow tracking server (several machines, or many parallel writers).
+defaults:
+  - /schema_tracking_server   # types and ranges: depthbench/schema.py
+  - _self_
 uri: ${oc.env:MLFLOW_TRACKING_URI,http://127.0.0.1:5000}
 experiment: depthbench

@@ -1,3 +1,6 @@
+defaults:
+  - /schema_trainer   # types and ranges: depthbench/schema.py
+  - _self_
 device: auto               # auto (cuda if available) | cpu | cuda
 precision: fp32            # fp32 | bf16 (autocast)
 seed: 0                    # model init and batch order

@@ -1,0 +1,179 @@
+"""Every check on a composed config, in one place: ``check(cfg)`` runs before any store or run is created.
+
+Hydra has already refused wrong types and unknown keys (``depthbench.schema``). Here come the
+ranges the schema's fields declare (``min``/``gt``/``max``/``lt``, ``choices``, ``length``) and
+the rules between keys. Each problem is one sentence naming the key, the value, the rule and a
+value that works; all of a config's problems are reported together.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import operator
+
+from hydra.utils import instantiate
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from depthbench.errors import DepthbenchError
+from depthbench.schema import bounds
+
+__all__ = ["check", "problems"]
+
+BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
+# a value that works, for fields whose bound alone would make a poor example
+EXAMPLES = {"data.min_depth": 1e-3, "data.max_depth": 10.0, "lr": 1e-3, "eps": 1e-6, "input_size": [228, 304],
+            "output_size": [55, 74], "frame_size": [480, 640], "betas": [0.9, 0.999]}
+
+
+def check(cfg: DictConfig) -> None:
+    """Raises one DepthbenchError listing every problem of ``cfg``; returns quietly when there is none."""
+    found = problems(cfg)
+    if found:
+        raise DepthbenchError(" ".join(found))
+
+
+def problems(cfg: DictConfig) -> list[str]:
+    out = _fields(cfg, "")
+    if out:  # the rules between keys assume each key is in its own range
+        return out
+    for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _device):
+        out += rule(cfg)
+    return out
+
+
+# -- each key in its declared range -------------------------------------------------------------------
+def _fields(node: DictConfig, prefix: str) -> list[str]:
+    """The ranges of every field of every typed node under ``node`` (a structured config)."""
+    out = []
+    kind = OmegaConf.get_type(node)
+    if not dataclasses.is_dataclass(kind):
+        return out
+    for f in dataclasses.fields(kind):
+        key = f"{prefix}{f.name}"
+        if OmegaConf.is_missing(node, f.name):
+            out.append(f"{key} has no value: set it (e.g. {key}=… on the command line, or in its YAML option).")
+            continue
+        value = node[f.name]
+        if isinstance(value, DictConfig):
+            out += _fields(value, key + ".")
+        elif isinstance(value, ListConfig):
+            rule = bounds(f.metadata)
+            if "length" in rule and len(value) != rule["length"]:
+                out.append(f"{key}={_show(value)} has {len(value)} values: give {rule['length']} "
+                           f"(e.g. {key}={_show(_example(key, rule))}).")
+            for i, item in enumerate(value):
+                if isinstance(item, DictConfig):
+                    out += _fields(item, f"{key}[{i}].")
+                elif (problem := _in_range(item, bounds(f.metadata))) is not None:
+                    out.append(f"{key}={_show(value)}: each value {problem} (e.g. {key}={_show(_example(key, rule))}).")
+                    break
+        elif (problem := _in_range(value, bounds(f.metadata))) is not None:
+            out.append(f"{key}={value!r}: {problem} (e.g. {key}={_show(_example(key, bounds(f.metadata)))}).")
+    return out
+
+
+def _in_range(value, rule: dict) -> str | None:
+    """What is wrong with ``value`` under ``rule``, as a clause, or None."""
+    if value is None:  # Optional fields: null means "not set" (threads, test_limit, checkpoint_dir)
+        return None
+    if "choices" in rule:
+        return None if value in rule["choices"] else f"choose one of {', '.join(rule['choices'])}"
+    if isinstance(value, float) and not math.isfinite(value):
+        return "must be a finite number"
+    limits = [(sign, ok, rule[name]) for name, sign, ok in BOUNDS if name in rule]
+    if all(ok(value, limit) for _, ok, limit in limits):
+        return None
+    return "must be " + " and ".join(f"{sign} {limit}" for sign, _, limit in limits)
+
+
+def _example(key: str, rule: dict):
+    leaf = key.rsplit(".", 1)[-1].split("[")[0]
+    for name in (key, leaf):
+        if name in EXAMPLES:
+            return EXAMPLES[name]
+    if "choices" in rule:
+        return rule["choices"][0]
+    value = rule.get("min", rule.get("gt", 0) + 1)
+    return [value] * rule["length"] if "length" in rule else value
+
+
+def _show(value) -> str:
+    """A value as it is typed on the command line."""
+    if isinstance(value, (ListConfig, list, tuple)):
+        return "[" + ",".join(_show(v) for v in value) + "]"
+    return str(value)
+
+
+# -- rules between keys -------------------------------------------------------------------------------
+def _depth_range(cfg) -> list[str]:
+    lo, hi = cfg.data.min_depth, cfg.data.max_depth
+    if lo < hi:
+        return []
+    return [f"data.min_depth={lo} is not below data.max_depth={hi}: valid ground truth lies between them, so set "
+            f"min_depth < max_depth (e.g. data.min_depth=0.001 data.max_depth=10.0)."]
+
+
+def _phases(cfg) -> list[str]:
+    """Contiguous from epoch 0, each ending after it starts, each batch no larger than the subset."""
+    name, phases, subset = cfg.schedule.name, cfg.schedule.phases, cfg.subset
+    if not phases:
+        return [f"schedule={name} has no phases: give schedule.phases a list of {{start, end, lr, batch_size}} "
+                f"(e.g. schedule.phases=[{{start:0,end:250,lr:1e-3,batch_size:4}}])."]
+    out, expected = [], 0
+    for i, p in enumerate(phases):
+        where = f"schedule.phases[{i}] of schedule={name}"
+        if p.start != expected:
+            out.append(f"{where} starts at epoch {p.start} but the previous phase ends at {expected}: phases must be "
+                       f"contiguous from epoch 0 (set start: {expected}).")
+        if p.end <= p.start:
+            out.append(f"{where} ends at {p.end}, not after its start {p.start}: set end > start "
+                       f"(e.g. end: {p.start + 1}).")
+        if p.batch_size > subset:
+            out.append(f"{where} has batch_size={p.batch_size} but the training subset has {subset} images: use a "
+                       f"batch between 1 and {subset}, a larger subset (subset=32), or a schedule with smaller "
+                       f"batches (schedule=constant).")
+        expected = p.end
+    return out
+
+
+def _snapshots(cfg) -> list[str]:
+    if not cfg.schedule.phases:
+        return []
+    total = cfg.schedule.phases[-1].end
+    past = [e for e in cfg.schedule.snapshot_epochs if e > total]
+    if not past:
+        return []
+    within = [e for e in cfg.schedule.snapshot_epochs if e <= total] or [total]
+    return [f"schedule.snapshot_epochs={_show(cfg.schedule.snapshot_epochs)} has {_show(past)} past the schedule's "
+            f"last epoch {total}, where no snapshot is ever taken: keep them between 1 and {total} "
+            f"(e.g. schedule.snapshot_epochs={_show(within)})."]
+
+
+def _subset(cfg) -> list[str]:
+    """subset ≤ the train split, when the split's size is known without reading the data (else the run checks it)."""
+    try:
+        pool = instantiate(cfg.data.source).size("train")
+    except DepthbenchError:  # a missing data file: the run reports it, FAILED, with where to get it
+        return []
+    if cfg.subset <= pool:
+        return []
+    return [f"subset={cfg.subset} but the {cfg.data.name} train split has {pool} images: choose a subset between "
+            f"1 and {pool} (e.g. subset={min(32, pool)}), or a larger train split."]
+
+
+def _transfer_layers(cfg) -> list[str]:
+    net = cfg.model.net
+    if "valid_layer" not in net or net.valid_layer < len(net.head_channels):
+        return []
+    return [f"model.net.valid_layer={net.valid_layer} but model.net.head_channels has {len(net.head_channels)} "
+            f"layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. model.net.valid_layer=3)."]
+
+
+def _device(cfg) -> list[str]:
+    if cfg.trainer.device != "cuda":
+        return []
+    import torch  # here, not at the top: a config without cuda is checked without loading torch
+
+    if torch.cuda.is_available():
+        return []
+    return ["trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto."]
