@@ -9,7 +9,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from depthbench.errors import DepthbenchError
-from depthbench.runner import run
+from depthbench.rules import check
 
 log = logging.getLogger("depthbench")
 
@@ -24,6 +24,9 @@ def run_job(cfg: DictConfig) -> dict | None:
     hc = HydraConfig.get()
     multirun = hc.mode == RunMode.MULTIRUN
     try:
+        check(cfg)  # before importing torch and MLflow: a bad value is refused in about a second
+        from depthbench.runner import run
+
         return run(cfg, overrides=list(hc.overrides.task))
     except DepthbenchError as e:
         log.error("%s", e)

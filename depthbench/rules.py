@@ -63,7 +63,7 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
                            f"(e.g. {key}={_show(_example(key, rule))}).")
             for i, item in enumerate(value):
                 if isinstance(item, DictConfig):
-                    out += _fields(item, f"{key}[{i}].")
+                    out += _fields(item, f"{key}.{i}.")
                 elif (problem := _in_range(item, bounds(f.metadata))) is not None:
                     out.append(f"{key}={_show(value)}: each value {problem} (e.g. {key}={_show(_example(key, rule))}).")
                     break
@@ -121,7 +121,7 @@ def _phases(cfg) -> list[str]:
                 f"(e.g. schedule.phases=[{{start:0,end:250,lr:1e-3,batch_size:4}}])."]
     out, expected = [], 0
     for i, p in enumerate(phases):
-        where = f"schedule.phases[{i}] of schedule={name}"
+        where = f"schedule.phases.{i} of schedule={name}"
         if p.start != expected:
             out.append(f"{where} starts at epoch {p.start} but the previous phase ends at {expected}: phases must be "
                        f"contiguous from epoch 0 (set start: {expected}).")

@@ -1,7 +1,8 @@
 """Hydra callback for ``-m`` sweeps: one MLflow parent run, created before any job starts.
 
 Creating the store and the experiment here, in the launching process, is what keeps a fresh
-SQLite store from being migrated by several jobs at once. Each job finds the parent's id in
+SQLite store from being migrated by several jobs at once. Before any of it, every job's config is
+composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the parent's id in
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
 non-zero after listing the failures if there were any.
@@ -15,17 +16,49 @@ import sys
 import time
 from pathlib import Path
 
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
-from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
 from omegaconf import DictConfig
 
-from depthbench import report, tracking
+from depthbench import rules
 from depthbench.errors import DepthbenchError
 
-__all__ = ["SweepCallback"]
+# MLflow, tracking and the report are imported where a sweep uses them: Hydra instantiates this
+# callback for single runs too, and a bad value should be refused in a second, not after their imports.
+
+__all__ = ["SweepCallback", "job_overrides", "check_jobs"]
 
 log = logging.getLogger("depthbench.sweep")
+
+
+def job_overrides(config: DictConfig) -> list[list[str]]:
+    """Each job's overrides, as Hydra's BasicSweeper expands them: ``hydra.sweeper.params`` then the command line."""
+    params = [f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()]
+    parser = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader())
+    overrides = parser.parse_overrides([*params, *config.hydra.overrides.task])
+    return [job for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+
+
+def check_jobs(config: DictConfig) -> None:
+    """Composes every job's config as the launcher will and checks it (``rules.check``); raises one
+    DepthbenchError naming each bad job, so that a sweep with one starts nothing."""
+    if not str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper"):
+        log.warning("sweeper %s: its jobs are checked one by one as they start", config.hydra.sweeper._target_)
+        return
+    loader, jobs, bad = GlobalHydra.instance().config_loader(), job_overrides(config), []
+    for i, overrides in enumerate(jobs):
+        try:
+            found = rules.problems(loader.load_sweep_config(config, list(overrides)))
+        except HydraException as e:  # a wrong type or an unknown key: Hydra's own message, which names it
+            found = [" ".join(f"{e}: {e.__cause__ or ''}".split())]
+        if found:
+            bad.append(f"job {i} ({' '.join(overrides)}): {' '.join(found)}")
+    if bad:
+        raise DepthbenchError(f"{len(bad)} of the sweep's {len(jobs)} jobs cannot run, so none was started and no "
+                              f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
 
 
 class SweepCallback(Callback):
@@ -35,8 +68,18 @@ class SweepCallback(Callback):
         self.started = 0.0
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
-        self.uri = tracking.resolve_uri(config.tracking)
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
+            check_jobs(config)
+        except DepthbenchError as e:
+            log.error("%s", e)
+            raise SystemExit(2) from None
+        from mlflow.tracking import MlflowClient
+        from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
+
+        from depthbench import tracking
+
+        self.uri = tracking.resolve_uri(config.tracking)
+        try:
             tracking.check_store(self.uri)
             exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
         except DepthbenchError as e:
@@ -57,6 +100,8 @@ class SweepCallback(Callback):
         job's config that failed to compose after the sweep had started (FAILED)."""
         if self.parent_id is None:
             return
+        from mlflow.tracking import MlflowClient
+
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         client = MlflowClient(self.uri)
         client.set_tag(self.parent_id, "error", "the sweep stopped before all its jobs ended"
@@ -67,6 +112,8 @@ class SweepCallback(Callback):
     def _report(self, config: DictConfig, parent_id: str, name: str) -> None:
         """The sweep's report in ``<report.dir>/<experiment choice or sweep name>/``; a failure is logged, not raised:
         the runs are safe in the store and ``python -m depthbench.report`` can be rerun."""
+        from depthbench import report
+
         study = config.hydra.runtime.choices.get("experiment") or name
         try:
             path = report.build(self.uri, Path(config.report.dir) / study, config.tracking.experiment, parent_id)
@@ -79,6 +126,10 @@ class SweepCallback(Callback):
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:
             return
+        from mlflow.tracking import MlflowClient
+
+        from depthbench import tracking
+
         parent_id, self.parent_id = self.parent_id, None
         os.environ.pop(tracking.PARENT_ENV, None)
         client = MlflowClient(self.uri)
