@@ -6,6 +6,7 @@ the rendered-frame cache is shared by the whole session so each frame is rendere
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -41,6 +42,14 @@ def diverge_at_call(monkeypatch, n: int) -> None:
         return value * float("nan") if calls["n"] == n else value
 
     monkeypatch.setattr(losses.RMSELoss, "forward", forward)
+
+
+@contextmanager
+def hydra_app():
+    """Hydra initialised on conf/ as inside ``python -m depthbench``: the sweep callback composes each job with it."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -22,13 +22,12 @@ def runs(cwd):
     return client.search_runs([exp.experiment_id])
 
 
-def test_bad_value_exits_nonzero_with_one_paragraph_and_a_failed_run(tmp_path, frame_cache):
+def test_bad_value_exits_nonzero_with_one_paragraph_before_any_run(tmp_path, frame_cache):
     out = depthbench(tmp_path, *TINY, "trainer.device=tpu", cache=frame_cache)
     assert out.returncode == 2
-    assert "trainer.device='tpu': choose auto, cpu or cuda." in out.stderr + out.stdout
+    assert "trainer.device='tpu': choose one of auto, cpu, cuda" in out.stderr + out.stdout
     assert "Traceback" not in out.stderr + out.stdout
-    (r,) = runs(tmp_path)
-    assert r.info.status == "FAILED" and "trainer.device" in r.data.tags["error"]
+    assert not (tmp_path / "mlflow.db").exists()  # refused before the store is opened
 
 
 def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
@@ -70,12 +69,14 @@ def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_c
 
 @pytest.mark.slow
 def test_a_failed_job_does_not_stop_the_sweep(tmp_path, frame_cache):
-    # subset=1 cannot hold a batch of 2: that job fails before training, the subset=4 job still runs
-    out = depthbench(tmp_path, "-m", *TINY, "subset=1,4", cache=frame_cache)
+    # both jobs pass the rules; pretrained=imagenet finds no checkpoint in an empty folder and fails when
+    # its model is built, inside its run, while the pretrained=none job still runs
+    out = depthbench(tmp_path, "-m", *TINY, "model=transfer", "model.net.pretrained=imagenet,none",
+                     f"model.net.checkpoint_dir={tmp_path}", cache=frame_cache)
     assert out.returncode != 0
     assert "1 of 2 runs did not finish" in out.stderr + out.stdout
-    by_subset = {r.data.params.get("subset"): r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags}
-    assert by_subset["1"].info.status == "FAILED" and "batch_size=2" in by_subset["1"].data.tags["error"]
-    assert by_subset["4"].info.status == "FINISHED"
+    by_mode = {r.data.params.get("model.net.pretrained"): r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags}
+    assert by_mode["imagenet"].info.status == "FAILED" and "not found in" in by_mode["imagenet"].data.tags["error"]
+    assert by_mode["none"].info.status == "FINISHED"
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     assert parent.info.status == "FAILED"

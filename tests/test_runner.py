@@ -107,14 +107,11 @@ def test_artifacts(finished, tmp_path):
     assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
-def test_bad_config_marks_the_run_failed_and_leaks_nothing(make_cfg):
+def test_bad_config_is_refused_before_any_store_or_run(make_cfg, tmp_path):
     cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:8}]")
     with pytest.raises(DepthbenchError, match="batch_size=8 but the training subset has 4"):
         run(cfg)
-    client = MlflowClient(resolve_uri(cfg.tracking))
-    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
-    assert r.info.status == "FAILED"
-    assert "batch_size=8" in r.data.tags["error"]
+    assert not (tmp_path / "mlflow.db").exists()  # rules.check runs before tracking.check_store creates it
     assert mlflow.active_run() is None
 
 
@@ -134,11 +131,11 @@ def test_keyboard_interrupt_marks_the_run_killed(make_cfg, monkeypatch):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("trainer.precision=fp16", "trainer.precision='fp16': choose fp32 or bf16."),
+    ("trainer.precision=fp16", "trainer.precision='fp16': choose one of fp32, bf16"),
     ("data.depth_norm=log", "data.depth_norm='log': choose one of none, per_image_max, max_depth."),
-    ("data.eval.gt=dense", "data.eval.gt='dense': choose raw"),
+    ("data.eval.gt=dense", "data.eval.gt='dense': choose one of filled, raw"),
     ("data.eval.crop=kitti", "data.eval.crop='kitti': choose one of none, eigen, bts."),
-    ("data.eval.resolution=half", "data.eval.resolution='half': choose output"),
+    ("data.eval.resolution=half", "data.eval.resolution='half': choose one of output, full"),
     ("trainer.eval_every=0", "trainer.eval_every=0"),
     ("data.test_limit=0", "data.test_limit=0"),
     ("schedule.phases=[]", "schedule=constant has no phases"),

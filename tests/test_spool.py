@@ -119,6 +119,7 @@ def test_a_sweep_on_an_unreachable_server_stops_before_any_job(make_cfg, caplog)
     from omegaconf import open_dict
 
     from depthbench.sweep import SweepCallback
+    from tests.conftest import hydra_app
 
     cfg = make_cfg(hydra_config=True)
     with socket.socket() as sock:
@@ -127,5 +128,6 @@ def test_a_sweep_on_an_unreachable_server_stops_before_any_job(make_cfg, caplog)
     with open_dict(cfg):
         cfg.tracking.uri = f"http://127.0.0.1:{port}"
     with pytest.raises(SystemExit) as e:  # not an Exception: Hydra would only warn and start the jobs
-        SweepCallback().on_multirun_start(config=cfg)
+        with hydra_app():
+            SweepCallback().on_multirun_start(config=cfg)
     assert e.value.code == 2 and f"tracking server http://127.0.0.1:{port} does not answer" in caplog.text

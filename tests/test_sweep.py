@@ -8,12 +8,14 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.sweep import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
+from tests.conftest import hydra_app
 
 
 def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg, tmp_path, capsys):
     cfg = make_cfg(hydra_config=True)
     cb = SweepCallback()
-    cb.on_multirun_start(config=cfg)
+    with hydra_app():
+        cb.on_multirun_start(config=cfg)
     parent = os.environ[PARENT_ENV]
     uri = resolve_uri(cfg.tracking)
     with RunTracker(uri, "depthbench", "child") as child:
@@ -34,7 +36,8 @@ def test_parent_run_is_created_children_nest_and_it_finishes(make_cfg, tmp_path,
 def test_a_sweep_that_never_ends_leaves_no_running_parent(make_cfg, monkeypatch, last_error, status):
     cfg = make_cfg(hydra_config=True)
     cb = SweepCallback()
-    cb.on_multirun_start(config=cfg)
+    with hydra_app():
+        cb.on_multirun_start(config=cfg)
     parent = os.environ.pop(PARENT_ENV)
     monkeypatch.setattr(sys, "last_value", last_error, raising=False)
     cb._close_if_open()  # what atexit runs when on_multirun_end never comes

@@ -1,0 +1,250 @@
+"""Every key of every composed config is typed and range-checked before a run opens; runs that measure nothing fail.
+
+The walk below finds its keys in the composed configs and their ranges in depthbench/schema.py,
+so a key added to a YAML option (and to its schema) is covered without a new test.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+import typing
+
+import pytest
+import torch
+from hydra._internal.config_loader_impl import ConfigLoaderImpl
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import ConfigCompositionException
+from mlflow.tracking import MlflowClient
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.nodes import BooleanNode, FloatNode, IntegerNode, StringNode
+
+from depthbench import schema
+from depthbench.errors import DepthbenchError
+from depthbench.rules import check, problems
+from depthbench.runner import run
+from depthbench.tracking import resolve_uri
+from tests.conftest import CONF, TINY
+from tests.test_cli import depthbench
+
+GROUPS = ["model", "loss", "schedule", "data", "trainer", "tracking", "experiment"]
+OPTIONS = [()] + [(f"{g}={p.stem}",) for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
+PARSER = OverridesParser.create()
+
+
+def _override(cfg: DictConfig, line: str) -> DictConfig:
+    """``cfg`` with one command-line override applied by Hydra's own override code (composing again per key is slow)."""
+    out = copy.deepcopy(cfg)
+    ConfigLoaderImpl._apply_overrides_to_config(PARSER.parse_overrides([line]), out)
+    return out
+
+
+def _leaves(node: DictConfig, prefix: str = ""):
+    """(key, field metadata, node) for every value under a typed node, lists as one value."""
+    kind = OmegaConf.get_type(node)
+    for f in dataclasses.fields(kind):
+        key, child = f"{prefix}{f.name}", node._get_node(f.name)
+        if isinstance(child, DictConfig) and not child._is_none():
+            yield key, f.metadata, child
+            yield from _leaves(child, key + ".")
+        elif isinstance(child, ListConfig):
+            yield key, f.metadata, child
+            for i, item in enumerate(child):
+                if isinstance(item, DictConfig):
+                    yield from _leaves(item, f"{key}.{i}.")
+        else:
+            yield key, f.metadata, child
+
+
+def _wrong_type(child) -> str:
+    """A value of the wrong type for this node, as a user would type it."""
+    if isinstance(child, (IntegerNode, FloatNode)):
+        return "abc"
+    if isinstance(child, BooleanNode):
+        return "maybe"
+    if isinstance(child, ListConfig):
+        item = child._metadata.element_type
+        return "[abc]" if item in (int, float) or dataclasses.is_dataclass(item) else "abc"
+    if isinstance(child, (StringNode, DictConfig)):
+        return "[1,2]"
+    raise AssertionError(f"untyped node {type(child).__name__}")
+
+
+def _out_of_range(rule: dict, child):
+    """A value that breaks ``rule`` (a bound just past it, or a name not among the choices), or None."""
+    if "choices" in rule:
+        return "nonsense"
+    integer = isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
+    for name, past in (("min", -1), ("gt", 0), ("max", +1), ("lt", 0)):
+        if name in rule:
+            value = rule[name] + (past if integer else past * 0.5)
+            return f"[{value},{value}]" if isinstance(child, ListConfig) else value
+    if "length" in rule:
+        return "[" + ",".join(["1"] * (rule["length"] + 1)) + "]"
+    return None
+
+
+def _composed(make_cfg, option):
+    return make_cfg(*option, tiny=False)
+
+
+@pytest.mark.parametrize("option", OPTIONS, ids=[" ".join(o) or "default" for o in OPTIONS])
+def test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it(make_cfg, option):
+    cfg = _composed(make_cfg, option)
+    assert problems(cfg) == []  # every shipped option passes the rules
+    walked = 0
+    for key, metadata, child in _leaves(cfg):
+        line = f"{key}={_wrong_type(child)}"
+        with pytest.raises(ConfigCompositionException) as e:
+            _override(cfg, line)
+        text = f"{e.value} {e.value.__cause__}"
+        assert key in text or key.replace(".0.", "[0].") in text, (line, text)
+        bad = _out_of_range(schema.bounds(metadata), child)
+        if bad is not None:
+            with pytest.raises(DepthbenchError, match=rf"(^|\s){key.replace('.', '[.]')}="):
+                check(_override(cfg, f"{key}={bad}"))
+        walked += 1
+    assert walked > 20
+
+
+@pytest.mark.parametrize("option", OPTIONS, ids=[" ".join(o) or "default" for o in OPTIONS])
+def test_every_node_of_every_option_is_typed(make_cfg, option):
+    """A YAML option or key without a schema would escape the walk above: it is refused here instead."""
+    cfg = _composed(make_cfg, option)
+    for key, _, child in _leaves(cfg):
+        if isinstance(child, DictConfig):
+            assert dataclasses.is_dataclass(OmegaConf.get_type(child)), f"{key} has no schema"
+    for group in ("model", "loss", "data", "schedule", "trainer", "tracking", "report"):
+        assert dataclasses.is_dataclass(OmegaConf.get_type(cfg[group])), f"{group} has no schema"
+
+
+def _numbers(kind, seen=None):
+    """Every int/float field (or list of them) of a schema dataclass and those it holds."""
+    seen = seen if seen is not None else set()
+    if kind in seen:
+        return
+    seen.add(kind)
+    hints = typing.get_type_hints(kind)
+    for f in dataclasses.fields(kind):
+        hint = hints[f.name]
+        args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+        inner = typing.get_args(args[0]) or args
+        if dataclasses.is_dataclass(inner[0]):
+            yield from _numbers(inner[0], seen)
+        elif inner[0] in (int, float):
+            yield f"{kind.__name__}.{f.name}", f.metadata
+
+
+def test_every_number_in_the_schema_declares_its_range():
+    """So a new numeric key cannot arrive unchecked: the walk tries to break every declared range."""
+    fields = [n for node in schema.SCHEMAS.values() for n in _numbers(node)]
+    assert len(fields) > 25
+    unbounded = [name for name, metadata in fields if not schema.bounds(metadata)]
+    assert unbounded == []
+
+
+def test_schema_choices_are_the_codes_own():
+    from depthbench.data.preprocess import DEPTH_NORMS
+    from depthbench.protocol import CROPS, RESOLUTIONS
+
+    meta = {f.name: f.metadata for f in dataclasses.fields(schema.Eval)}
+    assert set(meta["crop"]["choices"]) == set(CROPS)
+    assert set(meta["resolution"]["choices"]) == set(RESOLUTIONS)
+    data = {f.name: f.metadata for f in dataclasses.fields(schema.Data)}
+    assert set(data["depth_norm"]["choices"]) == set(DEPTH_NORMS)
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["data.min_depth=20"], "data.min_depth=20.0 is not below data.max_depth=10.0"),
+    (["data.min_depth=10", "data.max_depth=10"], "data.min_depth=10.0 is not below data.max_depth=10.0"),
+    (["schedule.snapshot_epochs=[1,3]"], r"schedule.snapshot_epochs=\[1,3\] has \[3\] past the schedule's last epoch 2"),
+    (["subset=900", "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]"],
+     "subset=900 but the synthetic train split has 795 images"),
+    (["data.source.train_size=3"], "subset=4 but the synthetic train split has 3 images"),
+    (["subset=1"], "batch_size=2 but the training subset has 1 images"),
+    (["model=transfer", "model.net.valid_layer=6"], "model.net.valid_layer=6 but model.net.head_channels has 6"),
+    (["trainer.snapshot_images=-1"], "trainer.snapshot_images=-1: must be ≥ 1"),
+    (["data.max_depth=-1"], r"data.max_depth=-1.0: must be > 0 \(e.g. data.max_depth=10.0\)"),
+    (["data.max_depth=inf"], "data.max_depth=inf: must be a finite number"),
+])
+def test_rules_between_keys_name_key_value_rule_and_a_fix(make_cfg, overrides, message):
+    with pytest.raises(DepthbenchError, match=message) as e:
+        check(make_cfg(*overrides))
+    assert "e.g." in str(e.value) or "use " in str(e.value) or "choose " in str(e.value)
+
+
+def test_cuda_without_a_gpu_is_refused_before_a_run(make_cfg):
+    found = problems(make_cfg("trainer.device=cuda"))
+    assert found == ([] if torch.cuda.is_available() else
+                     ["trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto."])
+
+
+def test_all_of_a_configs_problems_are_named_at_once(make_cfg):
+    found = problems(make_cfg("trainer.eval_batch_size=0", "data.eval.crop=kitti", "loss=silog", "loss.fn.lam=2"))
+    assert [p.split("=")[0] for p in found] == ["data.eval.crop", "loss.fn.lam", "trainer.eval_batch_size"]
+
+
+def test_a_bad_value_creates_no_store_and_no_run(make_cfg, tmp_path):
+    cfg = make_cfg("data.max_depth=-1")
+    with pytest.raises(DepthbenchError, match="data.max_depth=-1.0"):
+        run(cfg)
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_the_command_line_refuses_in_seconds_before_any_store(tmp_path, frame_cache):
+    tic = time.perf_counter()
+    out = depthbench(tmp_path, *TINY, "data.max_depth=-1", cache=frame_cache)
+    seconds = time.perf_counter() - tic
+    text = out.stdout + out.stderr
+    assert out.returncode == 2 and "data.max_depth=-1.0: must be > 0 (e.g. data.max_depth=10.0)." in text
+    assert "Traceback" not in text and not (tmp_path / "mlflow.db").exists()
+    assert seconds < 10
+    out = depthbench(tmp_path, *TINY, "trainer.seed=abc", cache=frame_cache)  # Hydra's own message names the key
+    assert out.returncode == 1 and "full_key: trainer.seed" in out.stderr and "converted to Integer" in out.stderr
+
+
+def test_a_sweep_with_bad_jobs_starts_nothing_and_names_each(tmp_path, frame_cache):
+    out = depthbench(tmp_path, "-m", *TINY, "subset=1,4", "trainer.seed=0,abc", cache=frame_cache)
+    text = out.stdout + out.stderr
+    assert out.returncode == 2, text[-2000:]
+    assert "3 of the sweep's 4 jobs cannot run, so none was started and no run was created" in text
+    assert "job 0 (" in text and "batch_size=2 but the training subset has 1 images" in text
+    assert "job 1 (" in text and "job 3 (" in text and "full_key: trainer.seed" in text
+    assert "job 2 (" not in text  # subset=4 trainer.seed=0 is fine
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "multirun").exists()
+
+
+def _only_run(cfg):
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    return r
+
+
+def test_a_test_split_with_no_valid_pixel_fails_the_run(make_cfg):
+    cfg = make_cfg("data.min_depth=50", "data.max_depth=60")  # in range, but no room is 50 m deep
+    with pytest.raises(DepthbenchError, match="no ground-truth pixel of the 3 test images lies between"):
+        run(cfg)
+    r = _only_run(cfg)
+    assert r.info.status == "FAILED" and "nothing can be measured" in r.data.tags["error"]
+    assert not any(k.startswith("test") for k in r.data.metrics)
+
+
+def test_a_training_batch_with_no_valid_pixel_fails_the_run(make_cfg, monkeypatch):
+    import depthbench.runner as runner
+
+    real = runner.load_splits
+
+    def holes_in_image_0(*args):
+        source, train, test = real(*args)
+        train.raw = train.raw.clone()
+        train.raw[0] = 0  # a frame the Kinect saw nothing of
+        return source, train, test
+
+    monkeypatch.setattr(runner, "load_splits", holes_in_image_0)
+    cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:1}]")
+    with pytest.raises(DepthbenchError, match=r"the training batch at step \d+ .* has no valid data.train_depth=raw pixel"):
+        run(cfg)
+    r = _only_run(cfg)
+    assert r.info.status == "FAILED" and "its loss measures nothing" in r.data.tags["error"]
+    assert all(math.isfinite(v) for v in r.data.metrics.values())
