@@ -17,7 +17,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from depthbench.errors import DepthbenchError
 from depthbench.schema import bounds
 
-__all__ = ["check", "problems"]
+__all__ = ["check", "problems", "kwarg_bounds"]
 
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
@@ -36,7 +36,7 @@ def problems(cfg: DictConfig) -> list[str]:
     out = _fields(cfg, "")
     if out:  # the rules between keys assume each key is in its own range
         return out
-    for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _device):
+    for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _optimizer, _device):
         out += rule(cfg)
     return out
 
@@ -54,6 +54,8 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
             out.append(f"{key} has no value: set it (e.g. {key}=… on the command line, or in its YAML option).")
             continue
         value = node[f.name]
+        if f.metadata.get("open"):  # keyword arguments of a class: rules between keys check them
+            continue
         if isinstance(value, DictConfig):
             out += _fields(value, key + ".")
         elif isinstance(value, ListConfig):
@@ -167,6 +169,40 @@ def _transfer_layers(cfg) -> list[str]:
         return []
     return [f"model.net.valid_layer={net.valid_layer} but model.net.head_channels has {len(net.head_channels)} "
             f"layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. model.net.valid_layer=3)."]
+
+
+def kwarg_bounds(name: str) -> dict:
+    """The range of an optimizer keyword argument: betas are two decay rates, every other number is ≥ 0."""
+    return {"min": 0, "lt": 1, "length": 2} if name == "betas" else {"min": 0}
+
+
+def _optimizer(cfg) -> list[str]:
+    """``trainer.optimizer``: a class called with the parameters and each phase's lr, its other arguments numbers."""
+    opt, out = cfg.trainer.optimizer, []
+    if not isinstance(opt.get("_target_"), str):
+        out.append(f"trainer.optimizer._target_={opt.get('_target_')!r}: name an optimizer class "
+                   f"(e.g. trainer.optimizer._target_=torch.optim.Adam).")
+    if opt.get("_partial_") is not True:
+        out.append(f"trainer.optimizer._partial_={opt.get('_partial_')!r}: must be true, the harness passes the "
+                   f"parameters and each phase's lr (e.g. trainer.optimizer._partial_=true).")
+    for name, value in opt.items():
+        key, rule = f"trainer.optimizer.{name}", kwarg_bounds(name)
+        values = list(value) if isinstance(value, ListConfig) else [value]
+        if name in ("_target_", "_partial_") or value is None or isinstance(value, bool):
+            continue  # flags (amsgrad, nesterov) and unset arguments (foreach: null) take any value
+        if name == "lr":
+            out.append(f"{key}={value}: the schedule's phases set the learning rate; remove it (~{key}) and set "
+                       f"schedule.phases' lr instead.")
+        elif not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            out.append(f"{key}={_show(value)}: an optimizer argument is a number, a list of numbers, true/false or "
+                       f"null (e.g. {key}={_show(_example(key, rule))}).")
+        elif isinstance(value, ListConfig) and len(values) != rule.get("length", len(values)):
+            out.append(f"{key}={_show(value)} has {len(values)} values: give {rule['length']} "
+                       f"(e.g. {key}={_show(_example(key, rule))}).")
+        elif (problem := next(filter(None, (_in_range(v, rule) for v in values)), None)) is not None:
+            out.append(f"{key}={_show(value)}: {'each value ' if len(values) > 1 else ''}{problem} "
+                       f"(e.g. {key}={_show(_example(key, rule))}).")
+    return out
 
 
 def _device(cfg) -> list[str]:

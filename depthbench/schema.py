@@ -3,14 +3,15 @@
 Each YAML option names its schema first in its defaults list (``- /schema_model_pure``), so the
 values and their comments stay in ``conf/`` and no field here has a default. A field's metadata
 says what range of values it takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for
-a list on each element; ``choices``; ``length`` of a list); ``depthbench.rules`` checks them with
+a list on each element; ``choices``; ``length`` of a list, ``open`` for a node whose keys are a
+class's keyword arguments); ``depthbench.rules`` checks them with
 the rules between keys, before any store or run is created. Importing this module registers the
 schemas: ``depthbench.__main__`` and the tests' compose fixture do it before composing.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
@@ -185,14 +186,6 @@ class DenseDepthData(Data):
 
 # -- trainer ------------------------------------------------------------------------------------------
 @dataclass
-class Optimizer:
-    _target_: str = MISSING
-    _partial_: bool = MISSING
-    betas: List[float] = _list(min=0, lt=1, length=2)
-    weight_decay: float = _v(min=0)
-
-
-@dataclass
 class Trainer:
     device: str = _v(choices=("auto", "cpu", "cuda"))
     precision: str = _v(choices=("fp32", "bf16"))
@@ -205,7 +198,9 @@ class Trainer:
     checkpoint_dir: Optional[str] = MISSING
     threads: Optional[int] = _v(min=1)
     compile: bool = MISSING
-    optimizer: Optimizer = MISSING
+    # Open, not typed: its keys are the keyword arguments of whatever class ``_target_`` names (SGD has no
+    # betas), so ``~trainer.optimizer.betas`` and ``+trainer.optimizer.momentum=0.9`` work; rules checks them.
+    optimizer: Dict[str, Any] = field(default=MISSING, metadata={"open": True})
 
 
 # -- tracking -----------------------------------------------------------------------------------------

@@ -18,11 +18,11 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import ConfigCompositionException
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, ListConfig, OmegaConf
-from omegaconf.nodes import BooleanNode, FloatNode, IntegerNode, StringNode
+from omegaconf.nodes import AnyNode, BooleanNode, FloatNode, IntegerNode, StringNode
 
 from depthbench import schema
 from depthbench.errors import DepthbenchError
-from depthbench.rules import check, problems
+from depthbench.rules import check, kwarg_bounds, problems
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import CONF, TINY
@@ -45,7 +45,11 @@ def _leaves(node: DictConfig, prefix: str = ""):
     kind = OmegaConf.get_type(node)
     for f in dataclasses.fields(kind):
         key, child = f"{prefix}{f.name}", node._get_node(f.name)
-        if isinstance(child, DictConfig) and not child._is_none():
+        if f.metadata.get("open"):  # a class's keyword arguments: untyped, each checked by the rules
+            yield key, f.metadata, child
+            for name in child:
+                yield f"{key}.{name}", {"kwarg": name}, child._get_node(name)
+        elif isinstance(child, DictConfig) and not child._is_none():
             yield key, f.metadata, child
             yield from _leaves(child, key + ".")
         elif isinstance(child, ListConfig):
@@ -59,6 +63,9 @@ def _leaves(node: DictConfig, prefix: str = ""):
 
 def _wrong_type(child) -> str:
     """A value of the wrong type for this node, as a user would type it."""
+    if isinstance(child, AnyNode):  # an optimizer argument: the type of its current value
+        value = child._value()
+        return "maybe" if isinstance(value, bool) else "[1,2]" if isinstance(value, str) else "abc"
     if isinstance(child, (IntegerNode, FloatNode)):
         return "abc"
     if isinstance(child, BooleanNode):
@@ -71,11 +78,15 @@ def _wrong_type(child) -> str:
     raise AssertionError(f"untyped node {type(child).__name__}")
 
 
-def _out_of_range(rule: dict, child):
-    """A value that breaks ``rule`` (a bound just past it, or a name not among the choices), or None."""
+def _out_of_range(metadata, child):
+    """A value that breaks the field's range (a bound just past it, or a name not among the choices), or None."""
+    if metadata.get("kwarg") in ("_target_", "_partial_"):
+        return None
+    rule = kwarg_bounds(metadata["kwarg"]) if "kwarg" in metadata else schema.bounds(metadata)
     if "choices" in rule:
         return "nonsense"
-    integer = isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
+    integer = (isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
+               or isinstance(child._value(), int))
     for name, past in (("min", -1), ("gt", 0), ("max", +1), ("lt", 0)):
         if name in rule:
             value = rule[name] + (past if integer else past * 0.5)
@@ -93,27 +104,27 @@ def _composed(make_cfg, option):
 def test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it(make_cfg, option):
     cfg = _composed(make_cfg, option)
     assert problems(cfg) == []  # every shipped option passes the rules
-    walked = 0
+    walked = set()
     for key, metadata, child in _leaves(cfg):
         line = f"{key}={_wrong_type(child)}"
-        with pytest.raises(ConfigCompositionException) as e:
-            _override(cfg, line)
+        with pytest.raises((ConfigCompositionException, DepthbenchError)) as e:  # Hydra's schema, or the rules
+            check(_override(cfg, line))
         text = f"{e.value} {e.value.__cause__}"
         assert key in text or key.replace(".0.", "[0].") in text, (line, text)
-        bad = _out_of_range(schema.bounds(metadata), child)
+        bad = _out_of_range(metadata, child)
         if bad is not None:
             with pytest.raises(DepthbenchError, match=rf"(^|\s){key.replace('.', '[.]')}="):
                 check(_override(cfg, f"{key}={bad}"))
-        walked += 1
-    assert walked > 20
+        walked.add(key)
+    assert {"subset", "data.eval.crop", "schedule.phases.0.lr", "trainer.optimizer.betas", "model.net"} <= walked
 
 
 @pytest.mark.parametrize("option", OPTIONS, ids=[" ".join(o) or "default" for o in OPTIONS])
 def test_every_node_of_every_option_is_typed(make_cfg, option):
     """A YAML option or key without a schema would escape the walk above: it is refused here instead."""
     cfg = _composed(make_cfg, option)
-    for key, _, child in _leaves(cfg):
-        if isinstance(child, DictConfig):
+    for key, metadata, child in _leaves(cfg):
+        if isinstance(child, DictConfig) and not metadata.get("open"):
             assert dataclasses.is_dataclass(OmegaConf.get_type(child)), f"{key} has no schema"
     for group in ("model", "loss", "data", "schedule", "trainer", "tracking", "report"):
         assert dataclasses.is_dataclass(OmegaConf.get_type(cfg[group])), f"{group} has no schema"
