@@ -11,6 +11,7 @@ import dataclasses
 import math
 import operator
 
+from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
@@ -157,6 +158,9 @@ def _subset(cfg) -> list[str]:
         pool = instantiate(cfg.data.source).size("train")
     except DepthbenchError:  # a missing data file: the run reports it, FAILED, with where to get it
         return []
+    except InstantiationException as e:
+        return [f"data.source._target_={cfg.data.source._target_} cannot be built ({str(e).splitlines()[0]}): "
+                f"choose a data option instead (e.g. data=synthetic)."]
     if cfg.subset <= pool:
         return []
     return [f"subset={cfg.subset} but the {cfg.data.name} train split has {pool} images: choose a subset between "
