@@ -206,7 +206,7 @@ def test_a_read_only_folder_is_named_before_training(tmp_path, frame_cache, wher
 
 
 @pytest.mark.parametrize("override,told", [
-    ("trainer.learning_rate=0.1", ["Could not override 'trainer.learning_rate'", "Key 'learning_rate' is not in struct"]),
+    ("trainer.learning_rate=0.1", ["Could not override 'trainer.learning_rate'", "Key 'learning_rate' not in 'Trainer'"]),
     ("model=resnet", ["Could not find 'model/resnet'", "Available options in 'model'", "pure", "transfer"]),
 ])
 def test_an_unknown_option_is_rejected_before_anything_runs(tmp_path, frame_cache, override, told):
