@@ -23,7 +23,8 @@ __all__ = ["check", "problems", "kwarg_bounds"]
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
 EXAMPLES = {"data.min_depth": 1e-3, "data.max_depth": 10.0, "lr": 1e-3, "eps": 1e-6, "input_size": [228, 304],
-            "output_size": [55, 74], "frame_size": [480, 640], "betas": [0.9, 0.999]}
+            "output_size": [55, 74], "frame_size": [480, 640], "betas": [0.9, 0.999], "dilations": [4, 8, 16],
+            "head_channels": [256, 256, 144, 144, 48, 48]}
 
 
 def check(cfg: DictConfig) -> None:
@@ -61,14 +62,15 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
             out += _fields(value, key + ".")
         elif isinstance(value, ListConfig):
             rule = bounds(f.metadata)
+            example = _example(key, rule)
+            example = _show(example if isinstance(example, list) else [example])
             if "length" in rule and len(value) != rule["length"]:
-                out.append(f"{key}={_show(value)} has {len(value)} values: give {rule['length']} "
-                           f"(e.g. {key}={_show(_example(key, rule))}).")
+                out.append(f"{key}={_show(value)} has {len(value)} values: give {rule['length']} (e.g. {key}={example}).")
             for i, item in enumerate(value):
                 if isinstance(item, DictConfig):
                     out += _fields(item, f"{key}.{i}.")
-                elif (problem := _in_range(item, bounds(f.metadata))) is not None:
-                    out.append(f"{key}={_show(value)}: each value {problem} (e.g. {key}={_show(_example(key, rule))}).")
+                elif (problem := _in_range(item, rule)) is not None:
+                    out.append(f"{key}={_show(value)}: each value {problem} (e.g. {key}={example}).")
                     break
         elif (problem := _in_range(value, bounds(f.metadata))) is not None:
             out.append(f"{key}={value!r}: {problem} (e.g. {key}={_show(_example(key, bounds(f.metadata)))}).")
@@ -90,7 +92,7 @@ def _in_range(value, rule: dict) -> str | None:
 
 
 def _example(key: str, rule: dict):
-    leaf = key.rsplit(".", 1)[-1].split("[")[0]
+    leaf = key.rsplit(".", 1)[-1]
     for name in (key, leaf):
         if name in EXAMPLES:
             return EXAMPLES[name]
