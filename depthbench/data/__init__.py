@@ -20,10 +20,8 @@ def load_splits(data_cfg, size: int, seed: int):
             f"choose a subset between 1 and {pool} (e.g. subset=32), or a larger train split."
         )
     n_test = source.size("test")
-    limit = data_cfg.get("test_limit")
+    limit = data_cfg.get("test_limit")  # ≥ 1 or null (rules.check)
     if limit is not None:
-        if limit <= 0:
-            raise DepthbenchError(f"data.test_limit={limit}: use a positive number of test images, or null for all {n_test}.")
         n_test = min(n_test, int(limit))
     sizes = (tuple(data_cfg.input_size), tuple(data_cfg.output_size))
     train = source.load("train", draw_subset(pool, size, seed), *sizes)
