@@ -7,6 +7,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
+import depthbench.schema  # noqa: F401  registers the groups' schemas before Hydra composes
+
 __all__ = ["CONF_DIR", "compose_config"]
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"  # conf/ beside the package, as @hydra.main finds it

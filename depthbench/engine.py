@@ -22,6 +22,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.evaluation import EvalProtocol, Evaluator
 from depthbench.feature_cache import SpilledFeatures
 from depthbench.figures import prediction_grid
+from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import Phase, phase_at
 
@@ -83,12 +84,9 @@ class LoopState:
 
 
 def resolve_device(name: str) -> torch.device:
+    """auto | cpu | cuda (``rules.check`` has refused the rest, and cuda without a GPU)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise DepthbenchError("trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto.")
-    if name not in ("cpu", "cuda"):
-        raise DepthbenchError(f"trainer.device={name!r}: choose auto, cpu or cuda.")
     return torch.device(name)
 
 
@@ -202,6 +200,10 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     model.to(s.device)
     optimizer = optimizer_factory([p for p in model.parameters() if p.requires_grad], lr=phases[0].lr)
     target, _ = normalize_depth(train_set.depth(s.train_depth), s.depth_norm, s.max_depth)
+    measured = valid_mask(target).flatten(1).any(1)  # per training image: does its loss see any pixel
+    if not measured.any():
+        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={s.train_depth} "
+                              f"pixel, so no loss can be computed: use data.train_depth=filled, or check the data.")
     evaluator = Evaluator(test_set, s.protocol)
     gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
     state = LoopState(order=gen.get_state()) if resume is None else _restore(resume, model, optimizer)
@@ -235,7 +237,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
         while state.epoch < total_epochs:
             tic = time.perf_counter()
             phase = phase_at(phases, state.epoch)
-            _train_epoch(forward, loss_fn, optimizer, train_x, target, phase, gen, state, tracker, bar, s, stopped)
+            _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, train_set.indices, phase, gen, state,
+                         tracker, bar, s, stopped)
             done, n = state.epoch + 1, len(train_set)
             tracker.log_metrics({"train/epoch_loss": state.epoch_loss / n,
                                  "train/epoch_seconds": time.perf_counter() - tic}, step=state.step)
@@ -282,7 +285,7 @@ def _log_references(tracker: Tracker, evaluator: Evaluator, target: torch.Tensor
                     s: TrainSettings) -> None:
     """What "no model" scores (every pixel the mean valid training depth, at step 0), and what the
     snapshot predictions are of (once per run; a resume rewrites it)."""
-    valid = target > 0
+    valid = valid_mask(target)
     baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
     k = min(s.snapshot_images, len(test_set))
@@ -290,8 +293,8 @@ def _log_references(tracker: Tracker, evaluator: Evaluator, target: torch.Tensor
                        "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
 
 
-def _train_epoch(forward, loss_fn, optimizer, train_x, target, phase: Phase, gen: torch.Generator, state: LoopState,
-                 tracker: Tracker, bar, s: TrainSettings, stopped: Callable[[], bool]) -> None:
+def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices, phase: Phase, gen: torch.Generator,
+                 state: LoopState, tracker: Tracker, bar, s: TrainSettings, stopped: Callable[[], bool]) -> None:
     """The batches of ``state.epoch`` not trained yet, at the phase's LR and batch size (the schedule's alone).
 
     ``stopped()`` is asked before each step; true (it has written a checkpoint) ends the loop.
@@ -304,6 +307,11 @@ def _train_epoch(forward, loss_fn, optimizer, train_x, target, phase: Phase, gen
         if stopped():
             raise KeyboardInterrupt("stopped by signal; checkpoint written")
         idx = order[i : i + phase.batch_size]
+        if not measured[idx].any():  # a zero loss would still move Adam's weights, on no evidence
+            raise DepthbenchError(
+                f"the training batch at step {state.step + 1} (epoch {state.epoch}, images {indices[idx.numpy()].tolist()}) "
+                f"has no valid data.train_depth={s.train_depth} pixel, so its loss measures nothing: use "
+                f"data.train_depth=filled, a larger batch, or drop those images from the data.")
         with autocast(s):
             pred = forward(as_input(train_x[idx], s.device))
         loss = loss_fn(pred.float(), target[idx].to(s.device))
@@ -333,6 +341,11 @@ def evaluate(forward, model: torch.nn.Module, test_x: torch.Tensor, test_set: De
     and at a snapshot epoch logs the prediction grid and its array; returns the metrics."""
     pred = predict(forward, model, test_x, s)
     final, per_image = evaluator.summary(pred, "test")
+    not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
+    if not_finite:  # a run never finishes with NaN metrics
+        raise DepthbenchError(f"the evaluation after epoch {epoch} gave non-finite {', '.join(not_finite)}: no test "
+                              f"image had a valid pixel to score; check data.min_depth, data.max_depth and "
+                              f"data.eval.crop against the test split's depth.")
     final["test/epoch"] = epoch
     tracker.log_metrics(final, step=step)
     # per-image rows: what paired bootstrap comparisons between runs need

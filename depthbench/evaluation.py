@@ -20,7 +20,7 @@ from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
 from depthbench.metrics import average, per_image_metrics
 
-__all__ = ["CROPS", "crop_mask", "protocol_tags", "check_protocol", "EvalProtocol", "Evaluator"]
+__all__ = ["CROPS", "RESOLUTIONS", "crop_mask", "protocol_tags", "EvalProtocol", "Evaluator"]
 
 FRAME = (480, 640)
 # 0-based inclusive (row0, row1, col0, col1) on the 640×480 frame
@@ -30,16 +30,6 @@ CROPS = {
     "bts": (45, 470, 41, 600),  # BTS / AdaBins: [45:471, 41:601]
 }
 RESOLUTIONS = ("output", "full")
-
-
-def check_protocol(eval_cfg) -> None:
-    if eval_cfg.gt not in ("raw", "filled"):
-        raise DepthbenchError(f"data.eval.gt={eval_cfg.gt!r}: choose raw (Kinect, holes masked) or filled.")
-    if eval_cfg.crop not in CROPS:
-        raise DepthbenchError(f"data.eval.crop={eval_cfg.crop!r}: choose one of {', '.join(CROPS)}.")
-    if eval_cfg.resolution not in RESOLUTIONS:
-        raise DepthbenchError(f"data.eval.resolution={eval_cfg.resolution!r}: choose output (the model's 55x74 "
-                              f"grid, ground truth downsampled) or full (prediction upsampled to 480x640).")
 
 
 def crop_mask(name: str, shape: tuple[int, int]) -> torch.Tensor:
@@ -95,6 +85,14 @@ class Evaluator:
         self.gt_m = test.full if p.full else test.depth(p.gt)
         self.gt_n = self.gt_m / self.scale.view(-1, 1, 1, 1)
         self.mask = crop_mask(p.crop, tuple(self.gt_m.shape[-2:]))
+        valid = torch.isfinite(self.gt_m) & (self.gt_m > p.min_depth) & (self.gt_m < p.max_depth) & self.mask
+        if not valid.any():  # every metric would be NaN: the run measures nothing
+            known = self.gt_m[torch.isfinite(self.gt_m) & (self.gt_m > 0)]
+            spans = f"it spans {float(known.min()):.3g}-{float(known.max()):.3g} m" if known.numel() else "it has none"
+            raise DepthbenchError(
+                f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={p.min_depth} and "
+                f"data.max_depth={p.max_depth} m inside data.eval.crop={p.crop} ({spans}), so nothing can be "
+                f"measured: widen the depth range to cover it (e.g. data.min_depth=0.001 data.max_depth=10.0).")
         self.gt_grid_n = test.depth(p.gt) / self.scale.view(-1, 1, 1, 1)  # on the prediction's grid: for the figures
 
     def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

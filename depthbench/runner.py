@@ -1,5 +1,4 @@
-"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra;
-``run_job(cfg)`` is what the Hydra app calls (overrides as provenance, errors a user can read)."""
+"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
 from __future__ import annotations
 
 import dataclasses
@@ -7,28 +6,25 @@ import logging
 import os
 import signal
 import socket
-import sys
 from contextlib import contextmanager
 
 import torch
-from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
-from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from depthbench import precision, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
-from depthbench.data.preprocess import DEPTH_NORMS
 from depthbench.engine import TrainSettings, resolve_device, train
 from depthbench.errors import DepthbenchError
 from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
-from depthbench.evaluation import check_protocol, protocol_tags
+from depthbench.evaluation import protocol_tags
+from depthbench.rules import check
 from depthbench.schedule import parse_phases, snapshot_epochs
 
-__all__ = ["run", "run_job", "run_name", "build", "train_settings", "fast_path"]
+__all__ = ["run", "run_name", "build", "train_settings", "fast_path"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
@@ -97,24 +93,8 @@ def _missing_depth(*splits) -> dict[str, str]:
 
 
 def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
-    """The engine's settings from the config, each value checked."""
+    """The loop's settings from a config ``rules.check`` has passed."""
     t, d = cfg.trainer, cfg.data
-    if int(t.eval_every) <= 0:
-        raise DepthbenchError(f"trainer.eval_every={t.eval_every}: evaluate every N epochs with N ≥ 1.")
-    if int(t.checkpoint_every) < 0:
-        raise DepthbenchError(f"trainer.checkpoint_every={t.checkpoint_every}: write a checkpoint every N ≥ 1 "
-                              f"epochs, or 0 for only when the run is stopped.")
-    if t.precision not in ("auto", "fp32", "bf16"):
-        raise DepthbenchError(f"trainer.precision={t.precision!r}: choose auto (measured on this machine), fp32 or bf16.")
-    if d.depth_norm not in DEPTH_NORMS:
-        raise DepthbenchError(f"data.depth_norm={d.depth_norm!r}: choose one of {', '.join(DEPTH_NORMS)}.")
-    if d.train_depth not in ("raw", "filled"):
-        raise DepthbenchError(f"data.train_depth={d.train_depth!r}: choose raw (Kinect, holes masked) or filled.")
-    check_protocol(d.eval)
-    for key, value in (("trainer.compile", t.get("compile", False)), ("model.channels_last", cfg.model.get("channels_last", False))):
-        if not isinstance(value, bool) and not (key == "model.channels_last" and value is None):  # a YAML typo ("ture") arrives as a string
-            raise DepthbenchError(f"{key}={value!r}: choose true or false (trainer.compile: torch.compile the trained "
-                                  f"forward; model.channels_last: NHWC weights and inputs, or null to measure it).")
     return TrainSettings(
         device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
         eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
@@ -123,7 +103,7 @@ def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
         depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
         train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
         median_scaling=bool(d.eval.median_scaling), checkpoint_every=int(t.checkpoint_every),
-        compile=t.get("compile", False), channels_last=cfg.model.get("channels_last", False),
+        compile=t.compile, channels_last=cfg.model.channels_last,
         feature_budget=budget_bytes(t.get("feature_cache_gb")), spill_dir=os.path.join(os.path.expanduser(t.cache_dir), "features"),
     )
 
@@ -199,6 +179,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
     of its FINISHED run when there is no checkpoint left, and otherwise starts a new run.
     """
+    check(cfg)  # every value and the rules between them, before any store or run exists
     if cfg.trainer.get("threads"):
         torch.set_num_threads(int(cfg.trainer.threads))
     uri = tracking.resolve_uri(cfg.tracking)
@@ -222,8 +203,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
             tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
         if start.unreadable is not None:
             raise start.unreadable
-        # everything that can be wrong with the input is checked before the first training step
-        phases = parse_phases(cfg.schedule, int(cfg.subset))
+        phases = parse_phases(cfg.schedule)
         settings = train_settings(cfg, phases[-1].end)
         ckpts.check_writable()
         tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
@@ -253,26 +233,3 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         final["run_id"] = tracker.run_id
     ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)
     return final
-
-
-def run_job(cfg: DictConfig) -> dict | None:
-    """What ``python -m depthbench`` runs per job. A failure is already recorded as a FAILED run by then;
-    here it is reported.
-
-    In a sweep the error is logged and the next job goes on (Hydra would otherwise stop the sweep
-    and skip ``on_multirun_end``, leaving the parent run open); the sweep callback turns failed
-    children into a non-zero exit. A single run exits with status 2 after a one-paragraph message.
-    """
-    hc = HydraConfig.get()
-    multirun = hc.mode == RunMode.MULTIRUN
-    try:
-        return run(cfg, overrides=list(hc.overrides.task))
-    except DepthbenchError as e:
-        log.error("%s", e)
-        if not multirun:
-            sys.exit(2)
-    except Exception:
-        if not multirun:
-            raise
-        log.exception("job %s failed", hc.job.get("num", ""))
-    return None

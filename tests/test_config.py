@@ -75,14 +75,12 @@ def _first_job(sweep_params) -> list[str]:
 
 @pytest.mark.parametrize("study", STUDIES)
 def test_study_composes_at_full_size(make_cfg, study):
-    from depthbench.runner import train_settings
-    from depthbench.schedule import parse_phases
+    from depthbench.rules import problems
 
     cfg = make_cfg(f"experiment={study}", tiny=False, hydra_config=True)
     assert cfg.hydra.sweeper.params, "a study sweeps something (hydra.sweeper.params)"
     cfg = make_cfg(f"experiment={study}", *_first_job(cfg.hydra.sweeper.params), tiny=False)
-    phases = parse_phases(cfg.schedule, int(cfg.subset))  # its real schedule fits its real subset
-    train_settings(cfg, phases[-1].end)
+    assert problems(cfg) == []  # its real schedule fits its real subset, its snapshots fall inside it
 
 
 @pytest.mark.parametrize("study", STUDIES)

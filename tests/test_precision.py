@@ -86,7 +86,7 @@ def test_a_run_records_the_choice(make_cfg):
 
 def test_checkpoints_hold_the_path_they_were_trained_with(make_cfg):
     cfg = make_cfg("trainer.precision=fp32", "model.channels_last=true", "trainer.checkpoint_every=1")
-    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    phases = parse_phases(cfg.schedule)
     _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, 2)
@@ -103,5 +103,5 @@ def test_the_engine_refuses_an_unresolved_path(make_cfg):
     s = train_settings(cfg, 2)
     assert (s.precision, s.channels_last) == ("auto", None)  # the defaults leave both to the probe
     with pytest.raises(ValueError, match="resolve them first"):
-        engine.train(PureCNN(), build(cfg.loss.fn), None, None, phases=parse_phases(cfg.schedule, 4),
+        engine.train(PureCNN(), build(cfg.loss.fn), None, None, phases=parse_phases(cfg.schedule),
                      optimizer_factory=torch.optim.Adam, settings=s, tracker=None)

@@ -113,7 +113,7 @@ def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, com
 def harness(cfg, store: str, data) -> dict:
     """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
     _, train_set, test_set = data
-    phases = parse_phases(cfg.schedule, int(cfg.subset))
+    phases = parse_phases(cfg.schedule)
     torch.manual_seed(0)
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     s, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, int(cfg.subset))
