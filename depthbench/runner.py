@@ -166,7 +166,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
             if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
                 MlflowClient(uri).set_tag(done.info.run_id, MLFLOW_PARENT_RUN_ID, os.environ[tracking.PARENT_ENV])
             log.info("resume=true: %s already finished as run %s; nothing to do", run_name(cfg), done.info.run_id)
-            return {**{k: v for k, v in done.data.metrics.items() if k.startswith("test")}, "run_id": done.info.run_id}
+            return {**{k: tracking.logged_value(v) for k, v in done.data.metrics.items() if k.startswith("test")},
+                    "run_id": done.info.run_id}
         log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
     elif ckpts.exists():
         log.warning("resume=false: starting a new run; the first checkpoint replaces %s (add resume=true to "

@@ -32,7 +32,7 @@ from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_
 from depthbench.errors import DepthbenchError
 from depthbench.spool import Spool, replay
 
-__all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
+__all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags", "PARENT_ENV"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -49,6 +49,15 @@ RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the sp
 def sqlite_path(uri: str) -> Path | None:
     """The database file of a ``sqlite:///`` URI; None for any other store (a server)."""
     return Path(uri[len("sqlite:///"):]) if uri.startswith("sqlite:///") else None
+
+
+def logged_value(value: float, is_nan: bool = False) -> float:
+    """A metric value as it was logged, from what MLflow's SQL store keeps: NaN is stored as 0 with
+    ``is_nan`` set, and ±inf as ±DBL_MAX, which the client hands back as it is (mlflow's
+    ``SqlAlchemyStore.sanitize_metric_value``). A run that logged ±DBL_MAX itself reads back as ±inf."""
+    if is_nan:
+        return float("nan")
+    return value if abs(value) < sys.float_info.max else float(np.sign(value)) * float("inf")
 
 
 def resolve_uri(tracking_cfg) -> str:

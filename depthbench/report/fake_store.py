@@ -54,10 +54,15 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
              subset: int = 32, abs_rel: float = 0.2, rmse: float = 0.15, n_test: int = 16, parent: str | None = None,
              outcome: str = "FINISHED", data_source: str = "synthetic", backbone_weights: str | None = None,
              snapshots: bool = True, epochs: int = 10, eval_every: int = 5, snapshot_epochs: tuple = (),
-             image_size: tuple[int, int] = (12, 16), output_size: tuple[int, int] = (6, 8)) -> str:
+             image_size: tuple[int, int] = (12, 16), output_size: tuple[int, int] = (6, 8),
+             loss_decay: float = 3.0, image_noise: float = 0.02, shared_images: float = 0.0) -> str:
     """One run as ``runner.run`` logs it; ``outcome`` FINISHED, FAILED (an error mid-training) or RUNNING
     (never closed, like a run whose process was killed). Snapshots at ``snapshot_epochs`` (default: every
-    evaluation). Two phases, each half of ``epochs``. Returns its id."""
+    evaluation). Two phases, each half of ``epochs``. Returns its id.
+
+    The epoch loss is ``rmse + 0.5 exp(-epoch / loss_decay)``. Per-image metrics are the run's value plus
+    its own noise (sd ``image_noise``) plus a per-image difficulty (sd ``shared_images``) that every run
+    shares, as real test images are hard or easy for every model: what a paired comparison cancels."""
     half = epochs // 2
     phases = [{"start": 0, "end": half, "lr": 1e-3, "batch_size": 4},
               {"start": half, "end": epochs, "lr": 1e-4, "batch_size": 8}]
@@ -77,7 +82,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
         step = 0
         for epoch in range(1, epochs + 1):
             step += 8
-            tracker.log_metrics({"train/epoch_loss": rmse + 0.5 * np.exp(-epoch / 3), "train/loss": rmse}, step)
+            tracker.log_metrics({"train/epoch_loss": rmse + 0.5 * np.exp(-epoch / loss_decay), "train/loss": rmse},
+                                step)
             tracker.flush(force=False)
             if outcome == "FAILED" and epoch == half:
                 raise RuntimeError("fake failure half way")
@@ -94,7 +100,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
         if outcome == "RUNNING":
             tracker.flush()
             return tracker.run_id
-        noise = {m: rng.normal(0, 0.02, n_test) for m in METRICS}
+        difficulty = np.random.default_rng(12345).normal(0, shared_images, n_test)  # the same for every run
+        noise = {m: rng.normal(0, image_noise, n_test) + difficulty for m in METRICS}
         table = {"index": np.arange(n_test)}
         for unit in ("norm", "m"):
             for m, v in _metrics(abs_rel, rmse, unit).items():

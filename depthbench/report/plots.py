@@ -41,12 +41,18 @@ def _save(fig, path: Path) -> Path:
 
 def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
     """Per configuration: the mean over its seeds, with a ±1 std band (aggregated here: seaborn's own
-    aggregation takes seconds per figure on 1750-epoch curves)."""
-    agg = data.groupby(["group", "epoch"])["value"].agg(["mean", "std"]).reset_index()
+    aggregation takes seconds per figure on 1750-epoch curves). An epoch where any seed logged NaN or
+    ±inf (a diverged run) is a gap in the line with a cross on the x-axis, never a value."""
+    bad = ~np.isfinite(data["value"].astype(float))
+    data = data.assign(value=data["value"].where(~bad), bad=bad)
+    agg = data.groupby(["group", "epoch"]).agg(mean=("value", "mean"), std=("value", "std"),
+                                               bad=("bad", "any")).reset_index()
+    agg.loc[agg["bad"], ["mean", "std"]] = np.nan
     epochs = np.sort(agg["epoch"].unique())
     if len(epochs) > MAX_POINTS:  # a 1750-epoch curve drawn at ~400 points looks the same, draws 4x faster
-        keep = set(epochs[:: int(np.ceil(len(epochs) / MAX_POINTS))]) | {epochs[-1]}
+        keep = set(epochs[:: int(np.ceil(len(epochs) / MAX_POINTS))]) | {epochs[-1]} | set(agg["epoch"][agg["bad"]])
         agg = agg[agg["epoch"].isin(keep)]
+    marked = False
     for group in (g for g in palette if g in set(agg["group"])):
         part = agg[agg["group"] == group]
         ax.plot(part["epoch"], part["mean"], color=palette[group], label=group, lw=1.5)
@@ -54,6 +60,11 @@ def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, leg
         if spread.any():
             ax.fill_between(part["epoch"], part["mean"] - spread, part["mean"] + spread, color=palette[group],
                             alpha=0.2, lw=0)
+        if part["bad"].any():  # on the axis, in axes height: a diverged value has no place on the y scale
+            ax.plot(part["epoch"][part["bad"]], np.full(int(part["bad"].sum()), 0.02), ls="none", marker="x",
+                    ms=7, mew=2, color=palette[group], transform=ax.get_xaxis_transform(), clip_on=False,
+                    label=None if marked else "NaN or inf logged")
+            marked = True
     ax.set(xlabel="epoch", ylabel=ylabel)
     if logy:
         ax.set_yscale("log")

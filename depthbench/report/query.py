@@ -22,7 +22,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.tracking import HTTP_DEFAULTS, sqlite_path
+from depthbench.tracking import HTTP_DEFAULTS, logged_value, sqlite_path
 from depthbench.report.tables import representatives
 
 __all__ = ["Selection", "select", "CURVE_KEYS"]
@@ -103,7 +103,7 @@ def _row(run) -> dict:
     row.update({k: p.get(v) for k, v in PARAMS.items()})
     row.update({k: t.get(v) for k, v in TAGS.items()})
     row.update({k: v for k, v in t.items() if k.startswith("eval.")})
-    row.update({f"metric.{k}": v for k, v in run.data.metrics.items()})
+    row.update({f"metric.{k}": logged_value(v) for k, v in run.data.metrics.items()})
     return row
 
 
@@ -117,7 +117,7 @@ def _runs_frame(runs) -> pd.DataFrame:
 
 def _curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) -> pd.DataFrame:
     """The ``CURVE_KEYS`` histories of ``run_ids``: one SQL query on a SQLite store (MLflow's ``metrics``
-    table), else one ``get_metric_history`` call per run and key (a server)."""
+    table), else one ``get_metric_history`` call per run and key (a server). Both give NaN and ±inf as logged."""
     columns = ["run_id", "key", "step", "value", "timestamp"]
     if (db_file := sqlite_path(uri)) is not None:
         keys = ",".join("?" * len(CURVE_KEYS))
@@ -125,12 +125,14 @@ def _curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) ->
         with closing(sqlite3.connect(f"file:{db_file}?mode=ro", uri=True)) as db:
             for i in range(0, len(run_ids), 500):  # SQLite caps the variables of one statement
                 chunk = run_ids[i : i + 500]
-                rows += db.execute(f"SELECT run_uuid, key, step, value, timestamp FROM metrics WHERE key IN ({keys}) "
-                                   f"AND run_uuid IN ({','.join('?' * len(chunk))})", [*CURVE_KEYS, *chunk]).fetchall()
+                found = db.execute(f"SELECT run_uuid, key, step, value, timestamp, is_nan FROM metrics WHERE key IN "
+                                   f"({keys}) AND run_uuid IN ({','.join('?' * len(chunk))})", [*CURVE_KEYS, *chunk])
+                rows += [(r, k, step, logged_value(v, bool(nan)), t) for r, k, step, v, t, nan in found]
     else:
         def history(job):
             run_id, key = job
-            return [(run_id, key, m.step, m.value, m.timestamp) for m in client.get_metric_history(run_id, key)]
+            return [(run_id, key, m.step, logged_value(m.value), m.timestamp)
+                    for m in client.get_metric_history(run_id, key)]
 
         with ThreadPoolExecutor(workers) as pool:
             rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]

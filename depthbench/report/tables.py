@@ -80,7 +80,8 @@ def table2(runs: pd.DataFrame, unit: str = "norm") -> pd.DataFrame:
                    stems=", ".join(sorted(g["backbone_weights"].fillna("?").unique())))
         for m in ORDER:
             v = g[f"metric.test_{unit}/{m}"].astype(float)
-            row[f"{m}_mean"], row[f"{m}_std"] = v.mean(), v.std(ddof=1) if len(v) > 1 else np.nan
+            # a seed that logged NaN makes the mean NaN: averaging the others would hide it
+            row[f"{m}_mean"], row[f"{m}_std"] = v.mean(skipna=False), v.std(ddof=1, skipna=False) if len(v) > 1 else np.nan
         if unit == "norm":
             ref = paper.TABLE2.get((row["model"], row["loss"]), {})
             for m in ("abs_rel", "rmse"):
@@ -98,11 +99,13 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
     """
     done = labelled(runs[complete(runs)])
     loss_curve = epoch_curve(curves, "train/epoch_loss")
-    finals = loss_curve.sort_values("epoch").groupby("run_id")["value"].last()
+    # the last logged value, NaN included (groupby().last() would skip a diverged final epoch)
+    finals = loss_curve.sort_values("epoch").drop_duplicates("run_id", keep="last").set_index("run_id")["value"]
     done = done.assign(final_loss=finals.reindex(done.index).values)
     thresholds = margin * done.groupby(["loss", "group"])["final_loss"].mean().groupby("loss").max()
     curve = loss_curve.assign(threshold=loss_curve["run_id"].map(done["loss"]).map(thresholds))
-    reached = curve[curve["value"] <= curve["threshold"]].groupby("run_id")["epoch"].min()  # NaN: never
+    below = np.isfinite(curve["value"]) & (curve["value"] <= curve["threshold"])  # a NaN or -inf loss reaches nothing
+    reached = curve[below].groupby("run_id")["epoch"].min()  # NaN: never
     done = done.assign(epochs_to_threshold=reached.reindex(done.index).values)
     rows = []
     for loss, by_loss in done.groupby("loss"):
@@ -111,8 +114,9 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
             rows.append({"group": group, "model": g["model"].iloc[0], "loss": loss, "n": len(g),
                          "parameters": g["n_parameters"].iloc[0],
                          "paper_parameters": paper.PARAMETERS.get(g["model"].iloc[0], np.nan),
-                         "abs_rel": g["metric.test_norm/abs_rel"].mean(), "rmse": g["metric.test_norm/rmse"].mean(),
-                         "final_loss": g["final_loss"].mean(), "loss_threshold": threshold,
+                         "abs_rel": g["metric.test_norm/abs_rel"].mean(skipna=False),
+                         "rmse": g["metric.test_norm/rmse"].mean(skipna=False),
+                         "final_loss": g["final_loss"].mean(skipna=False), "loss_threshold": threshold,
                          "epochs_to_threshold": g["epochs_to_threshold"].mean(),  # over the seeds that reached it
                          "wall_s": g["wall_s"].mean()})
     return pd.DataFrame(rows)
