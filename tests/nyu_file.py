@@ -24,10 +24,16 @@ def filled_of(i: int) -> np.ndarray:
     return (0.5 + 0.01 * i + 4.0 * x / W + 2.0 * y / H).astype(np.float32)
 
 
+RAW_OFFSET = 0.25  # metres: raw and filled must differ clearly wherever both are measured, or a swap goes unseen
+HOLE_ROWS, HOLE_COLS = 96, 128  # a missing block in the top-left corner, a fifth of the frame each way
+
+
 def raw_of(i: int) -> np.ndarray:
-    """The filled map with holes (0) where (x + y + i) mod 7 == 0."""
+    """The filled map plus ``RAW_OFFSET``, with holes (0) where (x + y + i) mod 7 == 0 (scattered: averaged
+    over when resized) and in the top-left ``HOLE_ROWS`` x ``HOLE_COLS`` block (whole cells: stay holes)."""
     y, x = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    return np.where((x + y + i) % 7 == 0, 0.0, filled_of(i)).astype(np.float32)
+    hole = ((x + y + i) % 7 == 0) | ((y < HOLE_ROWS) & (x < HOLE_COLS))
+    return np.where(hole, 0.0, filled_of(i) + RAW_OFFSET).astype(np.float32)
 
 
 def write_labeled(path, n: int = 5, *, drop: str | None = None, bad_shape: str | None = None) -> None:

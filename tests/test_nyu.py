@@ -4,7 +4,7 @@ import pytest
 
 from depthbench.data.nyu import NYULabeledSource, official_split, read_labeled
 from depthbench.errors import DepthbenchError
-from tests.nyu_file import filled_of, raw_of, rgb_of, write_labeled
+from tests.nyu_file import RAW_OFFSET, filled_of, raw_of, rgb_of, write_labeled
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +96,24 @@ def test_source_preprocesses_and_caches(labeled, tmp_path):
     part = src.load("train", np.array([0, 2]), (228, 304), (55, 74))
     assert part.rgb.shape == (2, 3, 228, 304) and part.filled.shape == (2, 1, 55, 74)
     assert part.filled[0, 0, 0, 0] < part.filled[0, 0, -1, -1]  # orientation survives resizing
-    assert (part.raw > 0).all()  # 1 hole in 7 pixels is averaged over, not propagated
     assert abs(float(part.filled[0].mean()) - float(filled_of(4).mean())) < 1e-3
     assert len(list(tmp_path.rglob("train_*.npz"))) == 2
+    # raw is raw: the hole block stays 0 (11 x 15 of the 55 x 74 cells: 96 rows of 8.7 per cell, 128 columns
+    # of 8.6, the 15th column 80 % hole), 1 hole in 7 pixels is averaged over, and measured cells read
+    # RAW_OFFSET above filled
+    assert (part.filled > 0).all() and (part.raw[:, :, :11, :15] == 0).all()
+    measured = part.raw > 0
+    assert measured.sum() == 2 * (55 * 74 - 11 * 15)
+    assert (part.raw - part.filled)[measured].sub(RAW_OFFSET).abs().max() < 0.02
+
+
+@pytest.mark.parametrize("depth", ["raw", "filled"])
+def test_the_full_resolution_ground_truth_is_the_depth_asked_for(labeled, tmp_path, depth):
+    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
+    src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0, 3])}
+    part = src.load("test", np.array([1, 0]), (228, 304), (55, 74), full=depth)
+    of = raw_of if depth == "raw" else filled_of
+    assert np.array_equal(part.full[:, 0].numpy(), np.stack([of(3), of(0)]))
 
 
 def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
