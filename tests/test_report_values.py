@@ -163,6 +163,7 @@ def test_the_report_from_a_real_mlflow_server_matches_the_sqlite_file_behind_it(
         text = build(uri, tmp_path / "http", sweep="latest", n_boot=200).read_text()
     finally:
         _kill(server)
+    # the same store read as a file: curves and run rows (its artifacts are mlflow-artifacts: URIs, server only)
     from_file = select(f"sqlite:///{tmp_path / 'server.db'}", sweep="latest")
     key = ["run_id", "key", "step"]
     assert over_http.curves.sort_values(key).reset_index(drop=True).equals(
@@ -170,7 +171,9 @@ def test_the_report_from_a_real_mlflow_server_matches_the_sqlite_file_behind_it(
     for k, step, value in BROKEN:
         assert _same(_value(over_http.curves, broken, k, step), value), (k, step)
     assert over_http.runs.at[broken, "metric.test_m/rmse"] == float("inf")
-    assert len(over_http.per_image) == 3 * 16 and set(over_http.snapshots) == set(from_file.snapshots)
+    metrics = [c for c in over_http.runs if c.startswith("metric.")]
+    assert over_http.runs[metrics].equals(from_file.runs.loc[over_http.runs.index, metrics])
+    assert len(over_http.per_image) == 3 * 16 and len(over_http.snapshots) == 3  # read through the server
     assert "| pure · rmse | none | 1 | 0.2500 |" in text and "| transfer · rmse | random | 1 | 0.2000 |" in text
     assert "Model 2 (transfer) vs Model 1 (pure CNN) on RMSE: Abs Rel -0.0500 [" in text
     assert (tmp_path / "http" / "figures" / "qualitative_epoch_00010.png").stat().st_size > 10_000
