@@ -46,7 +46,7 @@ from depthbench.data.preprocess import normalize_depth
 from depthbench.runner import _build, _settings
 from depthbench.schedule import parse_phases
 
-__all__ = ["main", "machine_peaks", "train_flops", "speed", "precision_check"]
+__all__ = ["main", "machine_peaks", "train_flops", "speed", "peak_target", "precision_check", "paired_summary"]
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 REPORT = tracking.PROJECT_ROOT / "reports" / "bench"
@@ -249,7 +249,7 @@ def speed(args) -> str:
     lines = ["# Benchmark: harness vs textbook loop", "", *_header(command)]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size)
-    rows, targets = [], []
+    rows, targets, bf16_rows = [], [], {}
     with tempfile.TemporaryDirectory() as tmp:
         store = f"sqlite:///{tmp}/mlflow.db"
         logging = logging_cost(store, args.logging_steps)
@@ -287,6 +287,8 @@ def speed(args) -> str:
                                  compiled, h, tb, peaks))
                 if (precision, cache, compiled) == ("fp32", True, False) and layout == config_layout:
                     targets.append((model, h, tb, uses_cache, logging))
+                if (precision, cache, compiled) == ("bf16", True, False) and layout == config_layout:
+                    bf16_rows[model] = h
     lines += ["", "## Machine peak (measured)", "",
               "| kernel | fp32 GFLOP/s | bf16 GFLOP/s |", "|---|---:|---:|",
               f"| matmul {args.peak_size}³ | {peaks['matmul_fp32']:.1f} | {peaks['matmul_bf16']:.1f} |",
@@ -307,7 +309,7 @@ def speed(args) -> str:
               "their one-off cost is the last column. MLflow share: the tracker's logging_seconds / wall of the "
               "whole short run (its fixed costs — run creation, final metrics, a prediction grid — weigh more "
               "here than in a real run of thousands of steps).", "", "## Targets", "",
-              *_targets(targets, peaks, args), ""]
+              *_targets(targets, bf16_rows, peaks, args), ""]
     lines.insert(6, f"- load average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     text = "\n".join(lines)
     print(text)
@@ -327,8 +329,31 @@ def _row(model, path, precision, stems, layout, compiled, r, tb, peaks) -> str:
             f"| {_fmt(r['logging'], '.2f', True)} | {_fmt(r['cache_s'], '.3f')} |")
 
 
-def _targets(targets, peaks, args) -> list[str]:
-    """Each target against the measured numbers of the model's default configuration (fp32, its layout)."""
+def peak_target(model: str, gflops: dict[str, float | None], peaks: dict[str, float], want: float = 0.5) -> str:
+    """The "train step at ≥ 50 % of the bf16 peak" target: the harness's *bf16* train GFLOP/s over the bf16
+    matmul peak. It means something only where bf16 is the machine's fast path (a bf16 peak above fp32's,
+    as with AMX); elsewhere the line says so. fp32 is always read against the fp32 peak beside it."""
+    fp32_peak, bf16_peak = peaks["matmul_fp32"], peaks["matmul_bf16"]
+    fp32 = gflops.get("fp32")
+    fp32_part = (f"fp32 trains at {fp32:.1f} GFLOP/s, {100 * fp32 / fp32_peak:.0f} % of the fp32 matmul peak "
+                 f"({fp32_peak:.1f})" if fp32 is not None else "fp32 not measured")
+    head = f"- {model}: train step ≥ {100 * want:.0f} % of the bf16 matmul peak"
+    if bf16_peak <= fp32_peak:
+        return (f"{head} — not applicable on this machine: its bf16 peak ({bf16_peak:.1f} GFLOP/s) is not above "
+                f"fp32's ({fp32_peak:.1f}), so bf16 is not its fast path (no AMX or equivalent); {fp32_part}.")
+    bf16 = gflops.get("bf16")
+    if bf16 is None:
+        return f"{head} — not measured: no bf16 row for {model} (add --bf16-models {model}); {fp32_part}."
+    frac = bf16 / bf16_peak
+    return (f"{head}: bf16 at {bf16:.1f} GFLOP/s, {100 * frac:.0f} % of {bf16_peak:.1f} — "
+            f"{'reached' if frac >= want else 'missed'}; {fp32_part}.")
+
+
+def _targets(targets, bf16_rows, peaks, args) -> list[str]:
+    """Each target against the measured numbers of the model's default configuration (its layout, cache on)."""
+    def gflops(r):
+        return r["step_flops"] * r["train"] / 1e9 if r is not None else None
+
     out = []
     for model, h, tb, cached, logging in targets:
         ratio, want = h["train"] / tb["train"], 6 if cached else 3
@@ -337,10 +362,7 @@ def _targets(targets, peaks, args) -> list[str]:
         out.append(f"- {model}: harness {ratio:.2f}× the textbook loop's train images/s (target ≥ {want}×: "
                    f"{'reached' if ratio >= want else 'missed'}); the textbook step costs {bound:.2f}× the harness "
                    f"step's FLOPs, so at equal FLOP/s the speed-up is bounded near {bound:.2f}×.")
-        frac = h["step_flops"] * h["train"] / 1e9 / peaks["matmul_bf16"]
-        out.append(f"- {model}: train step at {100 * frac:.0f} % of the measured bf16 matmul peak "
-                   f"({peaks['matmul_bf16']:.1f} GFLOP/s; {100 * frac * peaks['matmul_bf16'] / peaks['matmul_fp32']:.0f} % "
-                   f"of fp32's {peaks['matmul_fp32']:.1f}) — target ≥ 50 %: {'reached' if frac >= 0.5 else 'missed'}.")
+        out.append(peak_target(model, {"fp32": gflops(h), "bf16": gflops(bf16_rows.get(model))}, peaks))
         per_step = logging["harness"] * h["train"] / args.batch  # logging seconds / train seconds of one step
         out.append(f"- {model}: MLflow logging {100 * per_step:.2f} % of a train step's time (target ≤ 2 %: "
                    f"{'reached' if per_step <= 0.02 else 'missed'}); of this short run's whole wall time "
@@ -355,8 +377,25 @@ SHORT = ["schedule=constant", "schedule.phases=[{start:0,end:10,lr:1e-3,batch_si
 METRICS = ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1")
 
 
+def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, power: float = 0.8) -> dict:
+    """bf16 − fp32 paired by seed (same init and batch order: only the rounding differs), with its t interval
+    and the minimum detectable difference: the true |Δ| a two-sided paired t-test at ``1 - level`` finds with
+    probability ``power``, (t_{1-α/2, n-1} + t_{power, n-1}) · sd(Δ) / √n."""
+    from scipy import stats
+
+    diffs = [b - a for a, b in zip(fp32, bf16, strict=True)]
+    n = len(diffs)
+    if n < 2:
+        raise ValueError("a paired comparison needs at least 2 seeds")
+    sd = statistics.stdev(diffs)
+    se, t = sd / n ** 0.5, stats.t.ppf((1 + level) / 2, n - 1)
+    mean = statistics.mean(diffs)
+    return {"n": n, "delta": mean, "sd": sd, "lo": mean - t * se, "hi": mean + t * se,
+            "mdd": (t + stats.t.ppf(power, n - 1)) * se}
+
+
 def precision_check(args) -> str:
-    """Trains every (precision, seed) with ``runner.run`` and compares the final test metrics."""
+    """Trains every (precision, seed) with ``runner.run`` and compares the final test metrics, paired by seed."""
     from depthbench.runner import run
 
     overrides = args.overrides or ["model=pure", *SHORT]
@@ -377,18 +416,22 @@ def precision_check(args) -> str:
     lines = ["# bf16 vs fp32: final test metrics over seeds", "", *_header(command),
              f"- runs: `python -m depthbench {' '.join(overrides)} trainer.precision=P trainer.seed=S` for "
              f"P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}", "",
-             "| metric | fp32 mean ± sd | bf16 mean ± sd | Δ mean | 2·SE of Δ | same within seed spread |",
-             "|---|---:|---:|---:|---:|---|"]
+             "| metric | fp32 mean ± sd | bf16 mean ± sd | Δ (bf16 − fp32, paired by seed) | sd of Δ | 95 % interval "
+             f"| detectable Δ (80 % power) | sees a Δ of {args.matters:g} |", "|---|---:|---:|---:|---:|---|---:|---|"]
     for k in METRICS:
         a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
-        sd = lambda v: statistics.stdev(v) if len(v) > 1 else 0.0  # noqa: E731
-        se2 = 2 * (sd(a) ** 2 / len(a) + sd(b) ** 2 / len(b)) ** 0.5
-        delta = statistics.mean(b) - statistics.mean(a)
-        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {sd(a):.4f} | {statistics.mean(b):.4f} ± {sd(b):.4f} "
-                     f"| {delta:+.4f} | {se2:.4f} | {'yes' if abs(delta) <= se2 else 'no'} |")
+        p = paired_summary(a, b)
+        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {statistics.stdev(a):.4f} | {statistics.mean(b):.4f} ± "
+                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, {p['hi']:+.4f}] "
+                     f"| {p['mdd']:.4f} | {'yes' if p['mdd'] <= args.matters else 'no: add seeds'} |")
     secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
-    lines += ["", f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s. \"Same\": |Δ mean| ≤ 2 "
-              "standard errors of the difference of the seed means.", ""]
+    lines += ["", f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s. Pairing by seed removes the "
+              "seed-to-seed spread (the sd columns), which dwarfs a rounding effect; \"detectable Δ\" is the true "
+              "difference a paired t-test at 5 % finds 80 % of the time with these seeds.", "",
+              "| seed | " + " | ".join(f"{k} fp32 | bf16" for k in METRICS) + " |",
+              "|---|" + "---:|" * (2 * len(METRICS)),
+              *(f"| {seed} | " + " | ".join(f"{results['fp32'][i][k]:.4f} | {results['bf16'][i][k]:.4f}" for k in METRICS)
+                + " |" for i, seed in enumerate(args.seeds)), ""]
     text = "\n".join(lines)
     print(text)
     return text
@@ -423,7 +466,10 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
     pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")
     pp.add_argument("overrides", nargs="*", help=f"Hydra overrides of each run (default: model=pure {' '.join(SHORT)})")
-    pp.add_argument("--seeds", type=_csv(int), default=[0, 1, 2])
+    pp.add_argument("--seeds", type=_csv(int), default=list(range(8)),
+                    help="paired seeds; 8 detect a true |Δ| of 1.15 sd of the per-seed differences (80 %% power)")
+    pp.add_argument("--matters", type=float, default=0.01,
+                    help="the smallest difference that would matter (Abs Rel, normalised RMSE, δ1): is it detectable?")
     pp.add_argument("--out", type=Path, default=REPORT / "precision.md", help="markdown report ('-': print only)")
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
