@@ -27,7 +27,7 @@ declare -A TESTS=(
   [metrics]="tests/test_metrics.py tests/test_metrics_edges.py"
   [stats]="tests/test_report_frames.py"
   [tables]="tests/test_report_frames.py"
-  [protocol]="tests/test_protocol_crops.py"
+  [protocol]="tests/test_protocol_crops.py tests/test_protocol.py --deselect tests/test_protocol.py::test_full_resolution_cropped_median_scaled_run"
   [checkpoint]="tests/test_checkpoint_file.py"
   [nyu]="tests/test_nyu.py"
 )

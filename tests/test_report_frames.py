@@ -231,6 +231,8 @@ def test_a_nan_seed_makes_its_configurations_numbers_nan():
     runs = _frame(_run("a", abs_rel=0.2), _run("b", seed=1, abs_rel=0.3, **{"metric.test_norm/rmse": np.nan}))
     (t2,) = tables.table2(runs).itertuples()
     assert t2.abs_rel_mean == pytest.approx(0.25) and math.isnan(t2.rmse_mean) and math.isnan(t2.rmse_std)
+    (t3,) = tables.table2(pd.concat([runs, _frame(_run("c", seed=2))])).itertuples()  # two finite seeds and a NaN
+    assert math.isnan(t3.rmse_mean) and math.isnan(t3.rmse_std) and t3.abs_rel_std == pytest.approx(np.std([0.2, 0.3, 0.2], ddof=1))
     curves = pd.DataFrame([("a", "train/epoch_loss", 8, 0.5), ("b", "train/epoch_loss", 8, np.nan)],
                           columns=["run_id", "key", "step", "value"])
     (mc,) = tables.model_comparison(runs, curves).itertuples()

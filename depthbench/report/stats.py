@@ -65,7 +65,8 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
              for m in metrics if f"{m}_{unit}" in images}  # per configuration and test image, over seeds
     group_of = {values: done.at[ids[0], "group"] for values, ids in configs.items()}
     pairs = []  # (row without numbers, per-image differences)
-    for (va, ia), (vb, ib) in combinations(sorted(configs.items(), key=_config_order), 2):
+    # in groupby's order: sorted by factor values, a missing one (NaN) last; sorted() would compare NaN with str
+    for (va, ia), (vb, ib) in combinations(configs.items(), 2):
         differ = [k for k, a, b in zip(keys, va, vb) if a != b]
         if len(differ) != 1:
             continue
@@ -90,12 +91,6 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
             rows.append({**row, "diff": float(d), "lo": float(low), "hi": float(high),
                          "significant": bool(low > 0 or high < 0), "sentence": _sentence(row, d, low, high)})
     return pd.DataFrame(rows)
-
-
-def _config_order(item) -> tuple:
-    """Configurations by their factor values, a missing value (NaN: a param older runs did not log) last,
-    so that it is never compared with a string."""
-    return tuple((v != v, 0 if v != v else v) for v in item[0])
 
 
 def _sentence(row: dict, d: float, lo: float, hi: float) -> str:

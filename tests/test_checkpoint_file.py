@@ -1,0 +1,93 @@
+"""The checkpoint file by itself: its digest, where it lives, atomic save, and every way a load refuses."""
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from depthbench.checkpoint import NOT_TRAINING, Checkpoints, checkpoint_dir, config_digest
+from depthbench.errors import DepthbenchError
+
+CFG = {"model": {"name": "pure"}, "trainer": {"seed": 0, "threads": 2, "checkpoint_every": 5, "checkpoint_dir": "/x"},
+       "data": {"source": {"cache_dir": "/c", "test_size": 3}}, "resume": False, "report": {"dir": "r"}}
+STATE = {"model": {"w": torch.arange(3.0)}, "loop": {"epoch": 2, "step": 7}, "run_id": "abc"}
+
+
+def _with(path: str, value, cfg=CFG):
+    out = OmegaConf.to_container(OmegaConf.create(cfg))
+    node = out
+    *parents, last = path.split(".")
+    for p in parents:
+        node = node[p]
+    node[last] = value
+    return out
+
+
+def test_the_digest_ignores_where_things_go_and_nothing_else():
+    base = config_digest(CFG, "sqlite:///a.db")
+    assert len(base) == 12 and int(base, 16) >= 0
+    for key in NOT_TRAINING:
+        assert config_digest(_with(key, "elsewhere"), "sqlite:///a.db") == base, key
+    assert config_digest(_with("trainer.seed", 1), "sqlite:///a.db") != base
+    assert config_digest(_with("data.source.test_size", 4), "sqlite:///a.db") != base
+    assert config_digest(CFG, "sqlite:///b.db") != base  # a run id only means something in its store
+    assert config_digest({**CFG, "trainer": "flat"}, "u") == config_digest({**CFG, "trainer": "flat", "resume": 1}, "u")
+    assert config_digest({"x": Path("/p")}, "u") == config_digest({"x": "/p"}, "u")  # non-JSON values as text
+
+
+def test_checkpoints_live_where_the_config_or_the_store_says(tmp_path, monkeypatch):
+    assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": str(tmp_path / "c")}), "http://h") == tmp_path / "c"
+    assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": None}), f"sqlite:///{tmp_path}/m.db") == tmp_path / "checkpoints"
+    monkeypatch.chdir(tmp_path)
+    assert checkpoint_dir(OmegaConf.create({}), "http://h") == tmp_path / "checkpoints"
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": "~/k"}), "http://h") == tmp_path / "k"
+
+
+def test_save_then_load_round_trips_atomically(tmp_path):
+    ck = Checkpoints(tmp_path, "pure-rmse", "0123456789ab")
+    assert ck.path == tmp_path / "pure-rmse-0123456789ab.pt" and not ck.exists()
+    ck.check_writable()
+    ck.save(STATE)
+    assert ck.exists() and os.listdir(tmp_path) == [ck.path.name]  # no temp file, no probe left behind
+    back = ck.load()
+    assert back["digest"] == "0123456789ab" and back["loop"] == STATE["loop"] and back["run_id"] == "abc"
+    assert torch.equal(back["model"]["w"], STATE["model"]["w"])
+    ck.save({**STATE, "loop": {"epoch": 3, "step": 9}})
+    assert ck.load()["loop"]["epoch"] == 3  # replaced
+    ck.remove()
+    assert not ck.exists()
+    ck.remove()  # a second remove is fine
+
+
+def test_a_failed_save_keeps_the_old_file_and_no_temp(tmp_path):
+    ck = Checkpoints(tmp_path, "run", "d1")
+    ck.save(STATE)
+    with pytest.raises(Exception):
+        ck.save({**STATE, "bad": lambda: 0})  # unpicklable
+    assert os.listdir(tmp_path) == [ck.path.name] and ck.load()["loop"] == STATE["loop"]
+
+
+def test_loads_that_refuse_name_the_file_and_the_fix(tmp_path):
+    ck = Checkpoints(tmp_path, "run", "d1")
+    fix = f"delete it (rm {ck.path}) to start again, or run with resume=false (which replaces it)."
+    ck.path.write_bytes(b"\x00" * 10)
+    with pytest.raises(DepthbenchError) as e:
+        ck.load()
+    assert str(e.value).startswith(f"the checkpoint {ck.path} cannot be read (") and str(e.value).endswith(
+        f"it is damaged: {fix}")
+    for other in ({**STATE, "digest": "d2"}, {"digest": "d1", "model": {}}, [1, 2]):
+        torch.save(other, ck.path)
+        with pytest.raises(DepthbenchError) as e:
+            ck.load()
+        assert str(e.value) == f"the checkpoint {ck.path} is not one of this configuration's: {fix}"
+
+
+def test_an_unwritable_folder_is_named_before_training(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    ck = Checkpoints(blocker / "sub", "run", "d1")  # a folder under a file cannot exist
+    with pytest.raises(DepthbenchError) as e:
+        ck.check_writable()
+    assert str(e.value).startswith(f"cannot write checkpoints to {blocker / 'sub'} (") and "trainer.checkpoint_dir=" in str(e.value)

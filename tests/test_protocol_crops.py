@@ -1,0 +1,60 @@
+"""The evaluation protocol's pure parts, exactly: crop boxes on any grid, the checks, the tags a run records."""
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from depthbench.errors import DepthbenchError
+from depthbench.protocol import CROPS, check_protocol, crop_mask, protocol_tags
+
+
+def test_crops_on_the_frame_are_inclusive_boxes():
+    for name, (r0, r1, c0, c1) in ((k, v) for k, v in CROPS.items() if v):
+        m = crop_mask(name, (480, 640))
+        rows, cols = m.any(1).nonzero().ravel(), m.any(0).nonzero().ravel()
+        assert (rows.min(), rows.max(), cols.min(), cols.max()) == (r0, r1, c0, c1), name
+        assert m.sum() == (r1 - r0 + 1) * (c1 - c0 + 1) and m.dtype == torch.bool
+
+
+def test_crops_on_a_coarse_grid_keep_the_cells_whose_centre_is_inside():
+    m = crop_mask("eigen", (48, 64))  # cells of 10x10 frame pixels, centres at 4.5, 14.5, ...
+    assert m.shape == (48, 64)
+    assert m.any(1).nonzero().ravel().tolist() == list(range(2, 46))  # centres 24.5 .. 454.5 within 20..459
+    assert m.any(0).nonzero().ravel().tolist() == list(range(2, 62))  # centres 24.5 .. 614.5 within 24..615
+    assert crop_mask("none", (3, 5)).all() and crop_mask("none", (3, 5)).shape == (3, 5)
+    edge = crop_mask("bts", (480, 640))
+    assert edge[45, 41] and edge[470, 600] and not edge[44, 41] and not edge[45, 40] and not edge[471, 600]
+
+
+def _eval(**kw):
+    return OmegaConf.create({"gt": "filled", "crop": "none", "resolution": "output", "median_scaling": False, **kw})
+
+
+@pytest.mark.parametrize("bad,message", [
+    ({"gt": "holes"}, "data.eval.gt='holes': choose raw (Kinect, holes masked) or filled."),
+    ({"crop": "garg"}, "data.eval.crop='garg': choose one of none, eigen, bts."),
+    ({"resolution": "half"}, "data.eval.resolution='half': choose output (the model's 55x74 grid, ground truth "
+                             "downsampled) or full (prediction upsampled to 480x640)."),
+])
+def test_each_bad_protocol_setting_is_named(bad, message):
+    with pytest.raises(DepthbenchError) as e:
+        check_protocol(_eval(**bad))
+    assert str(e.value) == message
+
+
+def test_every_good_protocol_passes():
+    for gt in ("raw", "filled"):
+        for crop in CROPS:
+            for resolution in ("output", "full"):
+                check_protocol(_eval(gt=gt, crop=crop, resolution=resolution))
+
+
+@pytest.mark.parametrize("norm,scale", [("per_image_max", "each test image's own ground-truth max (oracle scale)"),
+                                        ("max_depth", "fixed 10.0 m"), ("none", "metres throughout")])
+def test_tags_record_the_whole_protocol(norm, scale):
+    data = OmegaConf.create({"min_depth": 0.001, "max_depth": 10.0, "depth_norm": norm})
+    tags = protocol_tags(_eval(gt="raw", crop="eigen", median_scaling=True), data, (55, 74))
+    assert tags == {"eval.gt": "raw", "eval.crop": "eigen", "eval.resolution": "55x74",
+                    "eval.depth_range": "(0.001, 10.0) m", "eval.median_scaling": "true",
+                    "eval.averaging": "per image, then mean over images", "eval.metres_scale": scale}
+    full = protocol_tags(_eval(resolution="full"), data, (55, 74))
+    assert full["eval.resolution"] == "480x640 (bilinear upsampling)" and full["eval.median_scaling"] == "false"
