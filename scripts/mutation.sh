@@ -6,7 +6,8 @@
 #
 # Needs mutmut 3.8 (pip install -e ".[mutation]"). Each module is mutated in a scratch copy of the
 # working tree (tracked and untracked, not ignored, files), so the repository is never edited. Prints
-# one line per module (mutants, killed, survived, no test, timeout) and writes every survivor's diff
+# one line per module (mutants, killed, survived, no test, timeout: a "timeout" is rerun without mutmut's
+# CPU-time limit and counted as killed or survived by that rerun) and writes every survivor's diff
 # to $OUT/<module>.survivors.txt (default OUT=/tmp/depthbench-mutation). reports/tests/mutation.md
 # records a run and says, per survivor, why it is equivalent or which test now kills it.
 set -euo pipefail
@@ -55,6 +56,13 @@ TOML
   (cd "$scratch" && TQDM_DISABLE=1 MLFLOW_DISABLE_TELEMETRY=true python -m mutmut run --max-children "$JOBS" \
      > mutmut.log 2>&1) || { echo "$module: mutmut failed, see $scratch/mutmut.log" >&2; tail -5 "$scratch/mutmut.log" >&2; continue; }
   (cd "$scratch" && python -m mutmut results --all true 2>/dev/null) > "$OUT/$module.results.txt" || true
+  # mutmut's CPU-time limit misfires on a busy machine: rerun each "timeout" mutant's tests without one
+  for name in $(grep -E ": timeout$" "$OUT/$module.results.txt" | sed 's/^ *//; s/:.*//'); do
+    if (cd "$scratch/mutants" && MUTANT_UNDER_TEST="$name" PYTHONPATH=".:${PYTHONPATH:-}" TQDM_DISABLE=1 \
+          MLFLOW_DISABLE_TELEMETRY=true timeout 600 python -m pytest ${TESTS[$module]} -q -x -p no:cacheprovider \
+          > /dev/null 2>&1); then verdict=survived; else verdict=killed; fi
+    sed -i "s/^\( *\)$name: timeout\$/\1$name: $verdict/" "$OUT/$module.results.txt"
+  done
   count() { grep -c ": $1\$" "$OUT/$module.results.txt" || true; }
   total=$(grep -c ": " "$OUT/$module.results.txt" || true)
   echo "$module (${SOURCE[$module]}; ${TESTS[$module]}): $total mutants, $(count killed) killed, $(count survived) survived," \

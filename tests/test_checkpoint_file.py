@@ -1,5 +1,6 @@
 """The checkpoint file by itself: its digest, where it lives, atomic save, and every way a load refuses."""
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from depthbench.errors import DepthbenchError
 
 CFG = {"model": {"name": "pure"}, "trainer": {"seed": 0, "threads": 2, "checkpoint_every": 5, "checkpoint_dir": "/x"},
        "data": {"source": {"cache_dir": "/c", "test_size": 3}}, "resume": False, "report": {"dir": "r"}}
+GOLDEN = "182af0a3ca56"
 STATE = {"model": {"w": torch.arange(3.0)}, "loop": {"epoch": 2, "step": 7}, "run_id": "abc"}
 
 
@@ -34,6 +36,11 @@ def test_the_digest_ignores_where_things_go_and_nothing_else():
     assert config_digest(CFG, "sqlite:///b.db") != base  # a run id only means something in its store
     assert config_digest({**CFG, "trainer": "flat"}, "u") == config_digest({**CFG, "trainer": "flat", "resume": 1}, "u")
     assert config_digest({"x": Path("/p")}, "u") == config_digest({"x": "/p"}, "u")  # non-JSON values as text
+    assert config_digest({**CFG, "data": "flat"}, "u") == config_digest({**CFG, "data": "flat", "report": 2}, "u")
+    reordered = {k: CFG[k] for k in reversed(list(CFG))}
+    assert config_digest(reordered, "sqlite:///a.db") == base  # key order is not content
+    # checkpoint names must not change between versions, or an upgrade would lose every resumable run
+    assert config_digest({"model": {"name": "pure"}}, "sqlite:///m.db") == GOLDEN
 
 
 def test_checkpoints_live_where_the_config_or_the_store_says(tmp_path, monkeypatch):
@@ -45,12 +52,17 @@ def test_checkpoints_live_where_the_config_or_the_store_says(tmp_path, monkeypat
     assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": "~/k"}), "http://h") == tmp_path / "k"
 
 
-def test_save_then_load_round_trips_atomically(tmp_path):
+def test_save_then_load_round_trips_atomically(tmp_path, caplog):
+    caplog.set_level("INFO", logger="depthbench.checkpoint")
     ck = Checkpoints(tmp_path, "pure-rmse", "0123456789ab")
     assert ck.path == tmp_path / "pure-rmse-0123456789ab.pt" and not ck.exists()
     ck.check_writable()
     ck.save(STATE)
     assert ck.exists() and os.listdir(tmp_path) == [ck.path.name]  # no temp file, no probe left behind
+    assert caplog.messages == [f"checkpoint at epoch 2 step 7: {ck.path}"]
+    deep = Checkpoints(tmp_path / "a" / "b", "run", "d")
+    deep.check_writable()  # creates the missing folders
+    assert (tmp_path / "a" / "b").is_dir() and not os.listdir(tmp_path / "a" / "b")
     back = ck.load()
     assert back["digest"] == "0123456789ab" and back["loop"] == STATE["loop"] and back["run_id"] == "abc"
     assert torch.equal(back["model"]["w"], STATE["model"]["w"])
@@ -77,6 +89,7 @@ def test_loads_that_refuse_name_the_file_and_the_fix(tmp_path):
         ck.load()
     assert str(e.value).startswith(f"the checkpoint {ck.path} cannot be read (") and str(e.value).endswith(
         f"it is damaged: {fix}")
+    assert re.search(r"cannot be read \((?!NoneType)\w+: ", str(e.value))  # the error's own type
     for other in ({**STATE, "digest": "d2"}, {"digest": "d1", "model": {}}, [1, 2]):
         torch.save(other, ck.path)
         with pytest.raises(DepthbenchError) as e:
@@ -90,4 +103,5 @@ def test_an_unwritable_folder_is_named_before_training(tmp_path):
     ck = Checkpoints(blocker / "sub", "run", "d1")  # a folder under a file cannot exist
     with pytest.raises(DepthbenchError) as e:
         ck.check_writable()
-    assert str(e.value).startswith(f"cannot write checkpoints to {blocker / 'sub'} (") and "trainer.checkpoint_dir=" in str(e.value)
+    assert str(e.value).startswith(f"cannot write checkpoints to {blocker / 'sub'} (Not a directory): make it writable")
+    assert "trainer.checkpoint_dir=" in str(e.value)

@@ -131,3 +131,8 @@ def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
     out = read_labeled(path, [2, 0])
     assert np.array_equal(out["rgb"][0], rgb_of(2)) and np.array_equal(out["depth"][1], filled_of(0))
     assert np.array_equal(read_labeled(path, [1], depth="raw")["depth"][0], raw_of(1))
+
+
+def test_read_labeled_names_a_bad_depth_choice(labeled):
+    with pytest.raises(ValueError, match=r"^depth='holes': choose filled or raw$"):
+        read_labeled(labeled, [0], depth="holes")
