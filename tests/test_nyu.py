@@ -47,6 +47,7 @@ def test_missing_file_says_how_to_get_it(tmp_path):
     with pytest.raises(DepthbenchError, match="not found") as e:
         read_labeled(tmp_path / "nope.mat", [0])
     assert "python -m depthbench.data download nyu" in str(e.value) and "data.source.path=" in str(e.value)
+    assert str(e.value).startswith(f"NYU Depth v2 labeled file not found at {tmp_path / 'nope.mat'}. ")
 
 
 def test_truncated_file_is_reported(labeled, tmp_path):
@@ -62,8 +63,10 @@ def test_truncated_file_is_reported(labeled, tmp_path):
 
 def test_missing_key_and_wrong_shape_are_named(tmp_path):
     write_labeled(tmp_path / "a.mat", n=2, drop="rawDepths")
-    with pytest.raises(DepthbenchError, match="no 'rawDepths' dataset"):
+    with pytest.raises(DepthbenchError) as e:
         read_labeled(tmp_path / "a.mat", [0])
+    assert str(e.value) == (f"{tmp_path / 'a.mat'} has no 'rawDepths' dataset: not the NYU Depth v2 labeled file "
+                            f"(expected keys images, depths, rawDepths; found #refs#, depths, images, scenes).")
     write_labeled(tmp_path / "b.mat", n=2, bad_shape="depths")
     with pytest.raises(DepthbenchError, match=r"'depths' is float32 \(2, 639, 480\), expected float32 \(N, 640, 480\)"):
         read_labeled(tmp_path / "b.mat", [0])
