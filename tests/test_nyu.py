@@ -139,3 +139,43 @@ def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
 def test_read_labeled_names_a_bad_depth_choice(labeled):
     with pytest.raises(ValueError, match=r"^depth='holes': choose filled or raw$"):
         read_labeled(labeled, [0], depth="holes")
+
+
+def test_out_of_range_names_the_first_five_bad_indices(labeled):
+    with pytest.raises(DepthbenchError) as e:
+        read_labeled(labeled, [0, 5, 6, 7, 8, 9, 10])
+    assert str(e.value) == f"{labeled} has 5 images (0-based indices 0..4); asked for [5, 6, 7, 8, 9]."
+
+
+def _rewrite(src, dst, key, value):
+    import shutil
+
+    import h5py
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        del f[key]
+        f.create_dataset(key, data=value)
+
+
+def test_a_wrong_dtype_or_frame_count_is_named(labeled, tmp_path):
+    import h5py
+
+    with h5py.File(labeled) as f:
+        depths, raw = f["depths"][:], f["rawDepths"][:]
+    _rewrite(labeled, tmp_path / "f64.mat", "depths", depths.astype(np.float64))
+    with pytest.raises(DepthbenchError, match=r"'depths' is float64 \(5, 640, 480\), expected float32"):
+        read_labeled(tmp_path / "f64.mat", [0])
+    _rewrite(labeled, tmp_path / "short.mat", "rawDepths", raw[:4])
+    with pytest.raises(DepthbenchError, match=r"'rawDepths' is float32 \(4, 640, 480\)"):
+        read_labeled(tmp_path / "short.mat", [0])
+
+
+def test_the_source_knows_the_official_split_and_reads_in_chunks(labeled, tmp_path):
+    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=1)
+    assert (src.size("train"), src.size("test")) == (795, 654)
+    src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}
+    part = src.load("train", np.array([0, 1, 2]), (228, 304), (55, 74))  # three chunks of one frame
+    assert part.filled.shape == (3, 1, 55, 74)
+    assert [float(part.filled[k].mean()) for k in range(3)] == pytest.approx(
+        [float(filled_of(i).mean()) for i in (4, 1, 2)], abs=1e-3)
