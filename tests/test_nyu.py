@@ -4,7 +4,7 @@ import pytest
 
 from depthbench.data.nyu import NYULabeledSource, official_split, read_labeled
 from depthbench.errors import DepthbenchError
-from tests.nyu_file import filled_of, raw_of, rgb_of, write_labeled
+from tests.nyu_file import RAW_OFFSET, filled_of, raw_of, rgb_of, write_labeled
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,7 @@ def test_missing_file_says_how_to_get_it(tmp_path):
     with pytest.raises(DepthbenchError, match="not found") as e:
         read_labeled(tmp_path / "nope.mat", [0])
     assert "python -m depthbench.data download nyu" in str(e.value) and "data.source.path=" in str(e.value)
+    assert str(e.value).startswith(f"NYU Depth v2 labeled file not found at {tmp_path / 'nope.mat'}. ")
 
 
 def test_truncated_file_is_reported(labeled, tmp_path):
@@ -62,8 +63,10 @@ def test_truncated_file_is_reported(labeled, tmp_path):
 
 def test_missing_key_and_wrong_shape_are_named(tmp_path):
     write_labeled(tmp_path / "a.mat", n=2, drop="rawDepths")
-    with pytest.raises(DepthbenchError, match="no 'rawDepths' dataset"):
+    with pytest.raises(DepthbenchError) as e:
         read_labeled(tmp_path / "a.mat", [0])
+    assert str(e.value) == (f"{tmp_path / 'a.mat'} has no 'rawDepths' dataset: not the NYU Depth v2 labeled file "
+                            f"(expected keys images, depths, rawDepths; found #refs#, depths, images, scenes).")
     write_labeled(tmp_path / "b.mat", n=2, bad_shape="depths")
     with pytest.raises(DepthbenchError, match=r"'depths' is float32 \(2, 639, 480\), expected float32 \(N, 640, 480\)"):
         read_labeled(tmp_path / "b.mat", [0])
@@ -96,9 +99,24 @@ def test_source_preprocesses_and_caches(labeled, tmp_path):
     part = src.load("train", np.array([0, 2]), (228, 304), (55, 74))
     assert part.rgb.shape == (2, 3, 228, 304) and part.filled.shape == (2, 1, 55, 74)
     assert part.filled[0, 0, 0, 0] < part.filled[0, 0, -1, -1]  # orientation survives resizing
-    assert (part.raw > 0).all()  # 1 hole in 7 pixels is averaged over, not propagated
     assert abs(float(part.filled[0].mean()) - float(filled_of(4).mean())) < 1e-3
     assert len(list(tmp_path.rglob("train_*.npz"))) == 2
+    # raw is raw: the hole block stays 0 (11 x 15 of the 55 x 74 cells: 96 rows of 8.7 per cell, 128 columns
+    # of 8.6, the 15th column 80 % hole), 1 hole in 7 pixels is averaged over, and measured cells read
+    # RAW_OFFSET above filled
+    assert (part.filled > 0).all() and (part.raw[:, :, :11, :15] == 0).all()
+    measured = part.raw > 0
+    assert measured.sum() == 2 * (55 * 74 - 11 * 15)
+    assert (part.raw - part.filled)[measured].sub(RAW_OFFSET).abs().max() < 0.02
+
+
+@pytest.mark.parametrize("depth", ["raw", "filled"])
+def test_the_full_resolution_ground_truth_is_the_depth_asked_for(labeled, tmp_path, depth):
+    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
+    src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0, 3])}
+    part = src.load("test", np.array([1, 0]), (228, 304), (55, 74), full=depth)
+    of = raw_of if depth == "raw" else filled_of
+    assert np.array_equal(part.full[:, 0].numpy(), np.stack([of(3), of(0)]))
 
 
 def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
@@ -116,3 +134,48 @@ def test_a_file_written_by_an_independent_matlab_v73_writer(tmp_path):
     out = read_labeled(path, [2, 0])
     assert np.array_equal(out["rgb"][0], rgb_of(2)) and np.array_equal(out["depth"][1], filled_of(0))
     assert np.array_equal(read_labeled(path, [1], depth="raw")["depth"][0], raw_of(1))
+
+
+def test_read_labeled_names_a_bad_depth_choice(labeled):
+    with pytest.raises(ValueError, match=r"^depth='holes': choose filled or raw$"):
+        read_labeled(labeled, [0], depth="holes")
+
+
+def test_out_of_range_names_the_first_five_bad_indices(labeled):
+    with pytest.raises(DepthbenchError) as e:
+        read_labeled(labeled, [0, 5, 6, 7, 8, 9, 10])
+    assert str(e.value) == f"{labeled} has 5 images (0-based indices 0..4); asked for [5, 6, 7, 8, 9]."
+
+
+def _rewrite(src, dst, key, value):
+    import shutil
+
+    import h5py
+
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        del f[key]
+        f.create_dataset(key, data=value)
+
+
+def test_a_wrong_dtype_or_frame_count_is_named(labeled, tmp_path):
+    import h5py
+
+    with h5py.File(labeled) as f:
+        depths, raw = f["depths"][:], f["rawDepths"][:]
+    _rewrite(labeled, tmp_path / "f64.mat", "depths", depths.astype(np.float64))
+    with pytest.raises(DepthbenchError, match=r"'depths' is float64 \(5, 640, 480\), expected float32"):
+        read_labeled(tmp_path / "f64.mat", [0])
+    _rewrite(labeled, tmp_path / "short.mat", "rawDepths", raw[:4])
+    with pytest.raises(DepthbenchError, match=r"'rawDepths' is float32 \(4, 640, 480\)"):
+        read_labeled(tmp_path / "short.mat", [0])
+
+
+def test_the_source_knows_the_official_split_and_reads_in_chunks(labeled, tmp_path):
+    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=1)
+    assert (src.size("train"), src.size("test")) == (795, 654)
+    src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}
+    part = src.load("train", np.array([0, 1, 2]), (228, 304), (55, 74))  # three chunks of one frame
+    assert part.filled.shape == (3, 1, 55, 74)
+    assert [float(part.filled[k].mean()) for k in range(3)] == pytest.approx(
+        [float(filled_of(i).mean()) for i in (4, 1, 2)], abs=1e-3)

@@ -1,7 +1,7 @@
 """``data=synthetic``: procedurally rendered rooms with exact metric depth, on every machine.
 
 Frames are rendered at the NYU frame size by ``render.py`` and go through the same per-frame
-cache and preprocessing as NYU (``frames.py``).
+cache and preprocessing as NYU (``frame_cache.py``).
 Frame ``i`` of a split depends only on (seed, split, i): subsets of any size share frames.
 """
 from __future__ import annotations

@@ -22,13 +22,13 @@ from depthbench.figures import prediction_grid
 from depthbench.report import paper
 from depthbench.report.tables import complete, epoch_curve, labelled, representatives
 
-__all__ = ["draw_all"]
+__all__ = ["draw_all", "palette_for", "draw_lines", "with_runs"]
 
 DPI = 110
 MAX_POINTS = 400  # per curve in a figure
 
 
-def _palette(groups) -> dict[str, tuple]:
+def palette_for(groups) -> dict[str, tuple]:
     groups = list(dict.fromkeys(groups))  # in the order labelled() sorted them
     return dict(zip(groups, sns.color_palette("tab10" if len(groups) <= 10 else "husl", len(groups))))
 
@@ -39,14 +39,20 @@ def _save(fig, path: Path, dpi: int = DPI) -> Path:
     return path
 
 
-def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
+def draw_lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, legend: bool = True) -> None:
     """Per configuration: the mean over its seeds, with a ±1 std band (aggregated here: seaborn's own
-    aggregation takes seconds per figure on 1750-epoch curves)."""
-    agg = data.groupby(["group", "epoch"])["value"].agg(["mean", "std"]).reset_index()
+    aggregation takes seconds per figure on 1750-epoch curves). An epoch where any seed logged NaN or
+    ±inf (a diverged run) is a gap in the line with a cross on the x-axis, never a value."""
+    bad = ~np.isfinite(data["value"].astype(float))
+    data = data.assign(value=data["value"].where(~bad), bad=bad)
+    agg = data.groupby(["group", "epoch"]).agg(mean=("value", "mean"), std=("value", "std"),
+                                               bad=("bad", "any")).reset_index()
+    agg.loc[agg["bad"], ["mean", "std"]] = np.nan
     epochs = np.sort(agg["epoch"].unique())
     if len(epochs) > MAX_POINTS:  # a 1750-epoch curve drawn at ~400 points looks the same, draws 4x faster
-        keep = set(epochs[:: int(np.ceil(len(epochs) / MAX_POINTS))]) | {epochs[-1]}
+        keep = set(epochs[:: int(np.ceil(len(epochs) / MAX_POINTS))]) | {epochs[-1]} | set(agg["epoch"][agg["bad"]])
         agg = agg[agg["epoch"].isin(keep)]
+    marked = False
     for group in (g for g in palette if g in set(agg["group"])):
         part = agg[agg["group"] == group]
         ax.plot(part["epoch"], part["mean"], color=palette[group], label=group, lw=1.5)
@@ -54,6 +60,11 @@ def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, leg
         if spread.any():
             ax.fill_between(part["epoch"], part["mean"] - spread, part["mean"] + spread, color=palette[group],
                             alpha=0.2, lw=0)
+        if part["bad"].any():  # on the axis, in axes height: a diverged value has no place on the y scale
+            ax.plot(part["epoch"][part["bad"]], np.full(int(part["bad"].sum()), 0.02), ls="none", marker="x",
+                    ms=7, mew=2, color=palette[group], transform=ax.get_xaxis_transform(), clip_on=False,
+                    label=None if marked else "NaN or inf logged")
+            marked = True
     ax.set(xlabel="epoch", ylabel=ylabel)
     if logy:
         ax.set_yscale("log")
@@ -63,13 +74,13 @@ def _lines(data: pd.DataFrame, palette, ax, ylabel: str, logy: bool = False, leg
         ax.legend(title="configuration", fontsize="small")
 
 
-def _with_runs(curve: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
+def with_runs(curve: pd.DataFrame, runs: pd.DataFrame) -> pd.DataFrame:
     return curve.merge(runs[["group", "model", "loss"]], left_on="run_id", right_index=True)
 
 
 def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) -> list[Path]:
     """Fig 7 (training error, Model 1 vs Model 2) and Figs 15–17 (Model 2's loss curves per loss, then together)."""
-    loss = _with_runs(epoch_curve(curves, "train/epoch_loss"), runs)
+    loss = with_runs(epoch_curve(curves, "train/epoch_loss"), runs)
     written = []
     if loss.empty:
         return written
@@ -77,7 +88,7 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
     if len(models) > 1:
         first = "rmse" if "rmse" in losses else losses[0]  # §7.1 compares the models with RMSE loss
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-        _lines(loss[loss["loss"] == first], palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
+        draw_lines(loss[loss["loss"] == first], palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
                logy=True)
         ax.set_title("Fig 7 — training error, Model 1 vs Model 2")
         written.append(_save(fig, out / "fig7_training_error.png"))
@@ -87,12 +98,12 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
         part = mine[mine["loss"] == name]
         if not part.empty:
             fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-            _lines(part, palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
+            draw_lines(part, palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
             ax.set_title(f"Fig {number} — {paper.MODEL_NAMES.get(model, model)}, {paper.LOSS_NAMES[name]} loss")
             written.append(_save(fig, out / f"fig{number}_{name}_loss.png"))
     if mine["loss"].nunique() > 1:
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-        _lines(mine, palette, ax, "training loss (each in its own units)", logy=True)
+        draw_lines(mine, palette, ax, "training loss (each in its own units)", logy=True)
         ax.set_title(f"Fig 17 — {paper.MODEL_NAMES.get(model, model)}, the losses together")
         written.append(_save(fig, out / "fig17_losses.png"))
     return written
@@ -102,13 +113,13 @@ def eval_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path) ->
     """Test Abs Rel and RMSE (normalised units and metres) over training."""
     panels = [("test_norm/abs_rel", "Abs Rel (normalised)"), ("test_norm/rmse", "RMSE (normalised)"),
               ("test_m/abs_rel", "Abs Rel (metres)"), ("test_m/rmse", "RMSE (m)")]
-    data = [(_with_runs(epoch_curve(curves, key), runs), label) for key, label in panels]
+    data = [(with_runs(epoch_curve(curves, key), runs), label) for key, label in panels]
     if all(d.empty for d, _ in data):
         return []
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
     for i, (ax, (d, label)) in enumerate(zip(axes.flat, data)):
         if not d.empty:
-            _lines(d, palette, ax, label, legend=i == 0)
+            draw_lines(d, palette, ax, label, legend=i == 0)
         ax.set_title(f"test {label}")
     return [_save(fig, out / "eval_curves.png")]
 
@@ -163,7 +174,7 @@ def draw_all(runs: pd.DataFrame, curves: pd.DataFrame, snapshots: dict, out: Pat
     spent rendering and encoding PNGs). The order of the returned paths does not depend on ``workers``."""
     out.mkdir(parents=True, exist_ok=True)
     runs = labelled(runs)
-    palette = _palette(runs["group"])
+    palette = palette_for(runs["group"])
     jobs = [(qualitative, runs, snapshots, out), (training_curves, runs, curves, palette, out),
             (eval_curves, runs, curves, palette, out), (subset_size, runs, palette, out)]
     if workers > 1 and "fork" in mp.get_all_start_methods():

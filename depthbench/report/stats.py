@@ -11,13 +11,13 @@ from depthbench.metrics import METRIC_NAMES
 from depthbench.report import paper
 from depthbench.report.tables import complete, factors, labelled
 
-__all__ = ["paired_bootstrap", "comparisons"]
+__all__ = ["paired_bootstrap", "comparisons", "resample_counts", "factor_name"]
 
 LOWER_IS_BETTER = {"abs_rel": True, "rmse": True}
 
 
 @lru_cache(maxsize=4)
-def _resample_counts(n: int, n_boot: int, seed: int) -> np.ndarray:
+def resample_counts(n: int, n_boot: int, seed: int) -> np.ndarray:
     """How often each of ``n`` images is drawn in each of ``n_boot`` resamples (rows sum to ``n``).
 
     Cached: every comparison over the same test images reuses the same resamples, which keeps their
@@ -35,14 +35,14 @@ def paired_bootstrap(diffs: np.ndarray, n_boot: int = 10_000, seed: int = 0, lev
     ``(mean, lo, hi)`` as floats, or as arrays of k.
     """
     diffs = np.asarray(diffs, dtype=np.float64)
-    means = _resample_counts(len(diffs), n_boot, seed) @ diffs.astype(np.float32) / len(diffs)
+    means = resample_counts(len(diffs), n_boot, seed) @ diffs.astype(np.float32) / len(diffs)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
     if diffs.ndim == 1:
         return float(diffs.mean()), float(lo), float(hi)
     return diffs.mean(axis=0), lo, hi
 
 
-def _name(factor: str, value) -> str:
+def factor_name(factor: str, value) -> str:
     if factor == "model":
         return paper.MODEL_NAMES.get(value, value)
     if factor == "loss":
@@ -65,12 +65,13 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
              for m in metrics if f"{m}_{unit}" in images}  # per configuration and test image, over seeds
     group_of = {values: done.at[ids[0], "group"] for values, ids in configs.items()}
     pairs = []  # (row without numbers, per-image differences)
-    for (va, ia), (vb, ib) in combinations(sorted(configs.items()), 2):
+    # in groupby's order: sorted by factor values, a missing one (NaN) last; sorted() would compare NaN with str
+    for (va, ia), (vb, ib) in combinations(configs.items(), 2):
         differ = [k for k, a, b in zip(keys, va, vb) if a != b]
         if len(differ) != 1:
             continue
         factor = differ[0]
-        same = ", ".join(_name(k, v) for k, v in zip(keys, va) if k != factor)
+        same = ", ".join(factor_name(k, v) for k, v in zip(keys, va) if k != factor)
         for m in means:
             ga, gb = group_of[va], group_of[vb]
             if ga not in means[m] or gb not in means[m]:
@@ -78,8 +79,8 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
             paired = means[m][[ga, gb]].set_axis(["a", "b"], axis=1).dropna()
             if len(paired) < 2:
                 continue
-            pairs.append(({"factor": factor, "a": _name(factor, va[keys.index(factor)]),
-                           "b": _name(factor, vb[keys.index(factor)]), "context": same, "metric": m, "unit": unit,
+            pairs.append(({"factor": factor, "a": factor_name(factor, va[keys.index(factor)]),
+                           "b": factor_name(factor, vb[keys.index(factor)]), "context": same, "metric": m, "unit": unit,
                            "n_images": len(paired), "runs_a": len(ia), "runs_b": len(ib)},
                           (paired["b"] - paired["a"]).to_numpy()))
     rows = []
