@@ -183,13 +183,15 @@ def fast_forward(forward, model: torch.nn.Module, s: TrainSettings):
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
           phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker: Tracker,
           resume: dict | None = None, save: Callable[[dict], None] | None = None,
-          stop: Callable[[], bool] = lambda: False) -> dict[str, float]:
+          stop: Callable[[], bool] = lambda: False,
+          snapshot: Callable[[int, int], None] | None = None) -> dict[str, float]:
     """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
 
     ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
     ``checkpoint_every`` epochs, and when ``stop()`` turns true, checked between steps; then the
     loop raises KeyboardInterrupt). Checkpoints are only taken at step boundaries, so they are
-    always a consistent state.
+    always a consistent state. ``snapshot(epoch, step)`` is called after each snapshot epoch's evaluation
+    (the runner keeps a copy of the weights there, to log as a model once training is over).
     """
     s = settings
     if s.precision not in ("fp32", "bf16") or s.channels_last is None:
@@ -246,6 +248,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                 state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, s)
                 line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
                          f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
+                if snapshot is not None and done in s.snapshot_epochs:
+                    snapshot(done, state.step)
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
             # the epoch is complete: the state now points at the next one

@@ -2,6 +2,7 @@
 ``run_job(cfg)`` is what the Hydra app calls (overrides as provenance, errors a user can read)."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import os
@@ -28,10 +29,11 @@ from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import check_protocol, protocol_tags
 from depthbench.schedule import parse_phases, snapshot_epochs
 
-__all__ = ["run", "run_job", "run_name", "build", "train_settings", "fast_path"]
+__all__ = ["run", "run_job", "run_name", "build", "train_settings", "fast_path", "describe", "LOG_MODELS"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
+LOG_MODELS = ("snapshots", "final", "none")  # tracking.log_models
 
 
 def run_name(cfg: DictConfig) -> str:
@@ -171,11 +173,49 @@ def _load_data(cfg: DictConfig, tracker, new_run: bool):
     return train_set, test_set
 
 
+def describe(cfg: DictConfig, backbone_weights: str) -> str:
+    """A run's description (the UI's "Description"): its configuration and what its numbers do not show."""
+    lines = [f"**{run_name(cfg)}**: model `{cfg.model.name}`, loss `{cfg.loss.name}`, schedule `{cfg.schedule.name}`, "
+             f"{cfg.subset} training images (subset_seed {cfg.subset_seed}), seed {cfg.trainer.seed}, data "
+             f"`{cfg.data.name}`, depth in `{cfg.data.depth_norm}` units, evaluation gt={cfg.data.eval.gt} "
+             f"crop={cfg.data.eval.crop} resolution={cfg.data.eval.resolution}.", ""]
+    if cfg.data.name == "synthetic":
+        lines.append("- Caveat: synthetic data (rendered rooms), not NYU Depth v2: the numbers test the harness, not "
+                     "the paper's claim (data=nyu for that).")
+    if backbone_weights == "random":
+        lines.append("- Caveat: random stems: Model 2's VGG19/ResNet-50 layers are not ImageNet-pretrained "
+                     "(put torchvision's weights in $TORCH_HOME/hub/checkpoints/).")
+    if cfg.data.depth_norm == "per_image_max":
+        lines.append("- The model predicts depth relative to each image's farthest point (per_image_max units); "
+                     "test_m/* uses each test image's ground-truth maximum as the scale (an oracle).")
+    lines.append("- Model: `runs:/<this run>/model` (`mlflow.pytorch.load_model`): RGB (B,3,228,304) in [0,1] → "
+                 "depth (B,1,55,74).")
+    return "\n".join(lines)
+
+
+def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
+    """The final model as ``model`` and (``tracking.log_models=snapshots``) each snapshot epoch's as
+    ``model-epoch-NNNNN``, each at its step, after training: never inside the loop."""
+    mode = cfg.tracking.get("log_models", "snapshots")
+    if mode == "none":
+        return
+    example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
+    for epoch, step, state in snapshots:
+        if epoch == total_epochs:
+            tracker.log_model(model, example, step)
+        elif mode == "snapshots":
+            snap = copy.deepcopy(model)
+            snap.load_state_dict(state)
+            tracker.log_model(snap, example, step, name=f"model-epoch-{epoch:05d}")
+    log.info("logged %s model(s) in %.1f s", len(snapshots) if mode == "snapshots" else 1, tracker.model_seconds)
+
+
 def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
     """The model (initial weights from ``trainer.seed`` alone) and the loss, with the stems' and counts' records."""
     torch.manual_seed(seed)
     model = check_model(build(cfg.model.net), cfg.model.net._target_)
-    tracker.set_tags({"backbone_weights": model.backbone_weights})
+    tracker.set_tags({"backbone_weights": model.backbone_weights,
+                      tracking.DESCRIPTION_TAG: describe(cfg, model.backbone_weights)})
     loss_fn = build(cfg.loss.fn)
     if new_run:
         tracker.log_params({"n_parameters": str(count_parameters(model)),
@@ -225,6 +265,9 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         # everything that can be wrong with the input is checked before the first training step
         phases = parse_phases(cfg.schedule, int(cfg.subset))
         settings = train_settings(cfg, phases[-1].end)
+        if cfg.tracking.get("log_models", "snapshots") not in LOG_MODELS:
+            raise DepthbenchError(f"tracking.log_models={cfg.tracking.log_models!r}: choose snapshots (the final model "
+                                  f"and each snapshot epoch's), final, or none.")
         ckpts.check_writable()
         tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         train_set, test_set = _load_data(cfg, tracker, new_run)
@@ -237,17 +280,21 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
+        snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
         try:
             final = train(model, loss_fn, train_set, test_set, phases=phases,
                           optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
                           resume=start.checkpoint, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
-                          stop=signals.requested)
+                          stop=signals.requested,
+                          snapshot=lambda epoch, step: snapshots.append(
+                              (epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()})))
         except KeyboardInterrupt:
             if ckpts.exists():
                 log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
                             "resume=true to continue it.", tracker.run_id, ckpts.path)
             raise
         signals.deferring = False
+        _log_models(cfg, tracker, model, snapshots, test_set, phases[-1].end)
         tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
                           "checkpoints/final.pt")
         final["run_id"] = tracker.run_id

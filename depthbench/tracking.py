@@ -8,6 +8,7 @@ epoch (at most every few seconds) and always before the run is closed, success o
 """
 from __future__ import annotations
 
+import copy
 import getpass
 import logging
 import os
@@ -15,17 +16,21 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 import warnings
 from pathlib import Path
 
 import matplotlib.pyplot as plt
+import mlflow
 import mlflow.data
+import mlflow.pytorch
 import numpy as np
 import torch
 import requests
 import sqlalchemy.exc
 from mlflow.entities import DatasetInput, InputTag, Metric, Param
 from mlflow.exceptions import MlflowException
+from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
@@ -35,7 +40,8 @@ from depthbench.files import probe_writable
 from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags",
-           "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs"]
+           "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
+           "register_model", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -46,6 +52,10 @@ STORE_ERRORS = (MlflowException, OSError, requests.RequestException, sqlalchemy.
 HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
                  "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
 RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
+# the experiment tag MLflow 3's UI reads to open an experiment in its model-training view instead of GenAI's
+# (the UI's values: genai_development, custom_model_development, ...)
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as a run's (or a model version's) description
 
 
 def sqlite_path(uri: str) -> Path | None:
@@ -54,12 +64,13 @@ def sqlite_path(uri: str) -> Path | None:
 
 
 def resolve_uri(tracking_cfg) -> str:
-    """``tracking.uri`` as given, or ``sqlite:///<abs launch dir>/<tracking.db_file>`` when null.
+    """``tracking.uri`` as given, else ``$MLFLOW_TRACKING_URI`` when set (what every MLflow user sets), else
+    ``sqlite:///<abs launch dir>/<tracking.db_file>``.
 
     A relative sqlite path would land in each job's working directory; an absolute one keeps every
     run of a sweep in one store that ``mlflow ui`` started in the launch directory finds.
     """
-    uri = tracking_cfg.get("uri")
+    uri = tracking_cfg.get("uri") or os.environ.get("MLFLOW_TRACKING_URI")
     if uri:
         if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
             uri = "sqlite:///" + str(sqlite_path(uri).resolve())
@@ -124,7 +135,7 @@ def ensure_experiment(uri: str, name: str) -> str:
             if sqlite_path(uri):  # artifacts beside the database, not in whatever cwd a job has
                 artifacts = (sqlite_path(uri).parent / "mlartifacts").as_uri()
             try:
-                return client.create_experiment(name, artifact_location=artifacts)
+                return client.create_experiment(name, artifact_location=artifacts, tags=dict([EXPERIMENT_KIND]))
             except MlflowException as e:
                 if e.error_code != "RESOURCE_ALREADY_EXISTS":  # else another launcher created it just now
                     raise
@@ -134,6 +145,8 @@ def ensure_experiment(uri: str, name: str) -> str:
     if exp.lifecycle_stage != "active":
         raise DepthbenchError(f"MLflow experiment {name!r} in {uri} is deleted: restore it (mlflow experiments restore "
                               f"--experiment-id {exp.experiment_id}) or choose another name with tracking.experiment=….")
+    if EXPERIMENT_KIND[0] not in exp.tags:  # made before the tag was set (or by hand): the UI would open GenAI's view
+        client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
     return exp.experiment_id
 
 
@@ -187,6 +200,28 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
     return client.get_run(parent_id).info.run_name
 
 
+def register_model(uri: str, run_id: str, name: str, description: str, alias: str = "best") -> int:
+    """Registers the run's logged model ``model`` as a new version of ``name`` and points ``alias`` at it
+    (aliases, not the deprecated stages); returns the version number."""
+    client = MlflowClient(uri)
+    try:
+        client.get_registered_model(name)
+    except MlflowException as e:
+        if e.error_code != "RESOURCE_DOES_NOT_EXIST":
+            raise
+        client.create_registered_model(name, description="depthbench depth models: RGB (B,3,228,304) in [0,1] "
+                                                          "→ depth (B,1,55,74) in the run's units")
+    models = client.search_logged_models([client.get_run(run_id).info.experiment_id],
+                                         filter_string=f"source_run_id = '{run_id}' AND name = 'model'")
+    if not models:
+        raise DepthbenchError(f"run {run_id} has no logged model named 'model' (runs before models were logged have "
+                              f"only checkpoints/final.pt): rerun its configuration, or pick another run.")
+    version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
+                                          model_id=models[0].model_id)
+    client.set_registered_model_alias(name, alias, version.version)
+    return int(version.version)
+
+
 def git_info() -> dict[str, str]:
     def git(*args: str) -> str:
         try:
@@ -233,10 +268,11 @@ class RunTracker:
         self._buffer: list[Metric] = []
         self._last_flush = time.monotonic()
         self.logging_seconds = 0.0  # time spent inside MLflow calls, reported at the end
+        self.model_seconds = 0.0  # logging models (after training, outside the loop; not in logging_seconds)
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
-        exp_id = ensure_experiment(self.uri, self.experiment)
+        self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
         tags = {MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags}
         parent = os.environ.get(PARENT_ENV)
         if parent:  # a resumed run moves to the sweep that continues it, so that parent lists every job
@@ -252,7 +288,8 @@ class RunTracker:
             raise _store_error(self.uri, e) from None
         if self.spool_dir is not None:
             self.spool = Spool(self.spool_dir, self.uri, self.run_id)
-        log.info("MLflow run %s (%s) in %s%s", self.run_name, self.run_id, self.uri, " (resumed)" if self.resumed else "")
+        log.info("MLflow run %s (%s) in store %s%s", self.run_name, self.run_id, self.uri,
+                 " (resumed)" if self.resumed else "")
         return self
 
     def _reopen(self) -> None:
@@ -275,12 +312,14 @@ class RunTracker:
             log.error("could not write the last metrics to %s: %s", self.uri, e)
             flush_error = e
         error = exc if exc_type is not None else flush_error
-        status, tags = "FINISHED", {"logging_seconds": f"{self.logging_seconds:.3f}"}
+        status, tags = "FINISHED", {"logging_seconds": f"{self.logging_seconds:.3f}",
+                                    "model_logging_seconds": f"{self.model_seconds:.3f}"}
         message = None
         if error is not None:
             status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
-            message = f"{type(error).__name__}: {error}"
-            tags["error"] = message[:5000]
+            tags["error"] = f"{type(error).__name__}: {error}"[:5000]
+            # the tag is the one-line reason; error.txt adds where it came from
+            message = tags["error"] + "\n\n" + "".join(traceback.format_exception(error))
         kept = self._end(status, tags, message)
         if exc_type is None and flush_error is not None:
             raise flush_error  # a run whose metrics were not all written must not look successful
@@ -366,6 +405,41 @@ class RunTracker:
             ds = mlflow.data.from_numpy(np.asarray(indices), source=source, name=name)
         tags = [InputTag(MLFLOW_DATASET_CONTEXT, context)]
         self._timed(self.client.log_inputs, self.run_id, [DatasetInput(ds._to_mlflow_entity(), tags)])
+
+    def log_model(self, model: torch.nn.Module, example: torch.Tensor, step: int, name: str = "model") -> str | None:
+        """``model`` as an MLflow LoggedModel of this run at ``step`` (its metrics at that step linked to it);
+        returns its ``models:/`` URI, or None when the store refused it (the run goes on: final.pt has the weights).
+
+        Saved with torch.export (``pt2``): a graph of aten operators and the weights, so loading it needs torch
+        and mlflow but not depthbench. A CPU, fp32, contiguous copy is exported, so it loads on any machine.
+        ``example`` (a batch of ≥ 2 inputs, so the batch size stays dynamic) is the input example and shapes the
+        signature. MLflow's own serving check is skipped: it reloads and reruns the model, doubling the cost,
+        and the tests load the model in a fresh process instead.
+        """
+        self.flush(force=True)  # the metrics at ``step`` must be in the store to be linked to the model
+        tic = time.perf_counter()
+        model = copy.deepcopy(model).to("cpu", torch.float32, memory_format=torch.contiguous_format).eval()
+        example = example.detach().to("cpu", torch.float32)
+        with torch.no_grad():
+            signature = infer_signature(example.numpy(), model(example).numpy())
+        previous = mlflow.get_tracking_uri()
+        mlflow.set_tracking_uri(self.uri)  # log_model writes through the global URI, not a client's
+        try:
+            # created here: log_model alone would file it under the global active experiment (Default), not the run's
+            params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
+            logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
+            info = mlflow.pytorch.log_model(
+                model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step), signature=signature,
+                input_example=example.numpy(), serialization_format="pt2", validate_serving_input=False,
+                pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+        except STORE_ERRORS as e:
+            log.warning("could not log model %s of run %s at step %d (%s: %s); its weights are in the run's "
+                        "checkpoints/final.pt", name, self.run_id, step, type(e).__name__, str(e)[:200])
+            return None
+        finally:
+            mlflow.set_tracking_uri(previous)
+            self.model_seconds += time.perf_counter() - tic
+        return info.model_uri
 
     def log_state(self, state: dict, path: str) -> None:
         """``torch.save`` to a temp file, then upload as an artifact at ``path`` (e.g. checkpoints/final.pt)."""

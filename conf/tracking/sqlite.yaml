@@ -1,4 +1,5 @@
 # A SQLite file; the default sits in the directory you launch from, so `mlflow ui` there finds it.
-uri: null                  # null = sqlite:///<absolute launch dir>/${tracking.db_file}
+uri: null                  # null = $MLFLOW_TRACKING_URI when set, else sqlite:///<absolute launch dir>/${tracking.db_file}
 db_file: mlflow.db
 experiment: depthbench
+log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none
