@@ -18,6 +18,7 @@ import tempfile
 import time
 import traceback
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -41,7 +42,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags",
            "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
-           "register_model", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
+           "register_model", "load_model", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -200,6 +201,18 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
     return client.get_run(parent_id).info.run_name
 
 
+@contextmanager
+def _global_uri(uri: str):
+    """MLflow's model calls (log_model, load_model, resolving ``models:/`` in the registry) read the global
+    tracking URI, not a client's: point it at ``uri`` for the call, then back."""
+    previous = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    try:
+        yield
+    finally:
+        mlflow.set_tracking_uri(previous)
+
+
 def register_model(uri: str, run_id: str, name: str, description: str, alias: str = "best") -> int:
     """Registers the run's logged model ``model`` as a new version of ``name`` and points ``alias`` at it
     (aliases, not the deprecated stages); returns the version number."""
@@ -216,10 +229,30 @@ def register_model(uri: str, run_id: str, name: str, description: str, alias: st
     if not models:
         raise DepthbenchError(f"run {run_id} has no logged model named 'model' (runs before models were logged have "
                               f"only checkpoints/final.pt): rerun its configuration, or pick another run.")
-    version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
-                                          model_id=models[0].model_id)
+    with _global_uri(uri):
+        version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
+                                              model_id=models[0].model_id)
     client.set_registered_model_alias(name, alias, version.version)
     return int(version.version)
+
+
+def load_model(model_uri: str, uri: str):
+    """``mlflow.pytorch.load_model(model_uri)`` against the store ``uri`` (a torch.export module, exported in eval
+    mode: BatchNorm uses its running statistics); a DepthbenchError naming the URI when it does not resolve."""
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():  # MLflow would create an empty store and then not find the model
+        raise DepthbenchError(f"no MLflow store at {uri} to resolve {model_uri} in: run from the directory the runs "
+                              f"were made in, or pass --tracking-uri sqlite:////abs/path/mlflow.db (or a server URL).")
+    try:
+        with _global_uri(uri):
+            return mlflow.pytorch.load_model(model_uri)
+    except Exception as e:  # MlflowException, OSError, a wrong flavor: all mean "not a model this store holds"
+        first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+        raise DepthbenchError(
+            f"cannot load the model {model_uri} from {uri} ({type(e).__name__}: {first}): pass runs:/<run id>/model "
+            f"of a FINISHED run (the UI's run page shows its id), models:/<name>@best after python -m "
+            f"depthbench.report --register <name>, and --tracking-uri when the store is not ./mlflow.db."
+        ) from None
 
 
 def git_info() -> dict[str, str]:
@@ -422,22 +455,21 @@ class RunTracker:
         example = example.detach().to("cpu", torch.float32)
         with torch.no_grad():
             signature = infer_signature(example.numpy(), model(example).numpy())
-        previous = mlflow.get_tracking_uri()
-        mlflow.set_tracking_uri(self.uri)  # log_model writes through the global URI, not a client's
         try:
             # created here: log_model alone would file it under the global active experiment (Default), not the run's
             params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
             logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
-            info = mlflow.pytorch.log_model(
-                model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step), signature=signature,
-                input_example=example.numpy(), serialization_format="pt2", validate_serving_input=False,
-                pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            with _global_uri(self.uri):
+                info = mlflow.pytorch.log_model(
+                    model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step),
+                    signature=signature, input_example=example.numpy(), serialization_format="pt2",
+                    validate_serving_input=False,
+                    pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
         except STORE_ERRORS as e:
             log.warning("could not log model %s of run %s at step %d (%s: %s); its weights are in the run's "
                         "checkpoints/final.pt", name, self.run_id, step, type(e).__name__, str(e)[:200])
             return None
         finally:
-            mlflow.set_tracking_uri(previous)
             self.model_seconds += time.perf_counter() - tic
         return info.model_uri
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
+from depthbench.report.register import DEFAULT_METRIC, register_best
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
                "numbers, Model 1 vs Model 2, paired-bootstrap comparisons, figures and failed runs, rebuilt from "
@@ -23,15 +24,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
     parser.add_argument("--out", help="output folder (default: reports/<sweep name or experiment>)")
     parser.add_argument("--title", help="the report's heading")
+    parser.add_argument("--register", metavar="NAME", help="register the best finished run as a new version of the "
+                                                          "model NAME and point its alias 'best' at it")
+    parser.add_argument("--register-metric", default=DEFAULT_METRIC,
+                        help=f"the final metric that picks the best run (default: {DEFAULT_METRIC})")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
         path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
+        print(f"report: {path}")
+        if args.register:
+            run_id, version = register_best(args.tracking_uri, path, args.register, args.register_metric)
+            print(f"registered run {run_id} as {args.register} version {version}: models:/{args.register}@best")
     except DepthbenchError as e:
         logging.error("%s", e)
         return 2
-    print(f"report: {path}")
     return 0
 
 

@@ -1,0 +1,90 @@
+"""``python -m depthbench.predict MODEL_URI IMAGE... [--out DIR]``: a logged model on your own photos.
+
+Each image (JPEG, PNG, any size) is resized whole to the models' 304x228 input with the training
+frames' resampling (``data.preprocess.resize_rgb``: no crop, so an image that is not 4:3 is stretched
+as a 640x480 frame would not be), the 74x55 prediction is upsampled bilinearly back to the image's
+size, and ``<out>/<stem>_depth.png`` (colour-mapped, near = bright) and ``<out>/<stem>_depth.npy``
+(float32, the run's depth units: relative to the farthest point under ``per_image_max``) are written.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image, UnidentifiedImageError
+from tqdm.auto import tqdm
+
+from depthbench.data.preprocess import resize_rgb
+from depthbench.errors import DepthbenchError
+from depthbench.figures import DEPTH_CMAP
+from depthbench.tracking import load_model, resolve_uri
+
+__all__ = ["main", "read_image", "predict_depth", "INPUT_SIZE"]
+
+INPUT_SIZE = (228, 304)  # what every depthbench model takes (data.input_size)
+
+
+def read_image(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB, or a DepthbenchError naming the file."""
+    try:
+        with Image.open(path) as img:
+            return np.array(img.convert("RGB"))
+    except (OSError, UnidentifiedImageError) as e:
+        raise DepthbenchError(f"cannot read {path} as an image ({type(e).__name__}: {e}): pass JPEG or PNG files "
+                              f"that exist and open in an image viewer.") from None
+
+
+@torch.no_grad()
+def predict_depth(model, rgb: np.ndarray) -> np.ndarray:
+    """(H, W) float32 depth for one (H, W, 3) uint8 image: resized as the training frames were, predicted,
+    upsampled back to (H, W)."""
+    x = resize_rgb(rgb[None], INPUT_SIZE).float() / 255
+    depth = model(x)
+    return F.interpolate(depth, size=rgb.shape[:2], mode="bilinear", align_corners=False)[0, 0].numpy()
+
+
+def _write(depth: np.ndarray, out: Path, stem: str) -> tuple[Path, Path]:
+    png, npy = out / f"{stem}_depth.png", out / f"{stem}_depth.npy"
+    np.save(npy, depth.astype(np.float32))
+    lo, hi = float(depth.min()), float(depth.max())
+    plt.imsave(png, (depth - lo) / max(hi - lo, 1e-12), cmap=DEPTH_CMAP, vmin=0, vmax=1)  # one pixel per image pixel
+    return png, npy
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m depthbench.predict", description=__doc__.split("\n\n")[0])
+    parser.add_argument("model_uri", help="runs:/<run id>/model, models:/<name>@best, or models:/<model id>")
+    parser.add_argument("images", nargs="+", type=Path, help="JPEG or PNG files, any size")
+    parser.add_argument("--out", type=Path, default=Path("predictions"), help="output folder (default: predictions/)")
+    parser.add_argument("--tracking-uri", help="MLflow store the URI refers to (default: $MLFLOW_TRACKING_URI, "
+                                               "else ./mlflow.db)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s", force=True)
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    try:
+        images = [(path, read_image(path)) for path in args.images]  # every file checked before the model loads
+        model = load_model(args.model_uri, resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"}))
+        args.out.mkdir(parents=True, exist_ok=True)
+        written = []
+        for path, rgb in tqdm(images, desc="predict", unit="image", disable=None):
+            written.append((path, *_write(predict_depth(model, rgb), args.out, path.stem)))
+    except DepthbenchError as e:
+        logging.error("%s", e)
+        return 2
+    for path, png, npy in written:
+        print(f"{path}: {png} {npy}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

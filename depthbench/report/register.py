@@ -1,0 +1,44 @@
+"""Registering a report's best run: a new version of a registered model, with the alias ``best`` moved to it.
+
+The candidates are the report's own ``runs.csv`` (every selected run with its status and final metrics),
+so the version registered is the one the report ranks; the write itself is ``tracking.register_model``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from depthbench import tracking
+from depthbench.errors import DepthbenchError
+
+__all__ = ["register_best", "DEFAULT_METRIC"]
+
+DEFAULT_METRIC = "test_norm/abs_rel"
+HIGHER_IS_BETTER = ("delta1", "delta2", "delta3")  # every other metric is an error
+
+
+def register_best(uri: str, report: Path, name: str, metric: str = DEFAULT_METRIC) -> tuple[str, int]:
+    """Registers the best FINISHED run of the report at ``report`` (its README.md) by ``metric`` as a new version
+    of ``name``, alias ``best``; returns (run id, version)."""
+    runs = pd.read_csv(Path(report).parent / "runs.csv", index_col="run_id")
+    column = f"metric.{metric}"
+    if column not in runs:
+        known = sorted(c.removeprefix("metric.") for c in runs if c.startswith("metric.test"))
+        raise DepthbenchError(f"--register-metric {metric}: the runs have no such metric; choose one of "
+                              f"{', '.join(known) or 'the test_norm/* or test_m/* metrics'}.")
+    complete = runs[(runs["status"] == "FINISHED") & runs[column].notna()]
+    if complete.empty:
+        raise DepthbenchError(f"no FINISHED run with {metric} in the selection, so nothing to register as {name!r}: "
+                              f"select runs that finished (the report lists the others under failed runs).")
+    higher = metric.rsplit("/", 1)[-1] in HIGHER_IS_BETTER
+    best = complete[column].idxmax() if higher else complete[column].idxmin()
+    row = complete.loc[best]
+    description = (
+        f"{row['name']} (run {best}): the best of {len(complete)} finished run(s) by {metric} = {row[column]:.4f} "
+        f"({'higher' if higher else 'lower'} is better). Configuration: model {row['model']}, loss {row['loss']}, "
+        f"schedule {row['schedule']}, subset {row['subset']}, seed {row['seed']}, precision {row['precision']}. "
+        f"Data: {row['data_source']}{' (synthetic rooms, not NYU)' if row['data_source'] == 'synthetic' else ''}. "
+        f"Stems: {row['backbone_weights']}{' (not ImageNet-pretrained)' if row['backbone_weights'] == 'random' else ''}. "
+        f"Depth units: {row['depth_norm']}. Report: {Path(report).resolve()}.")
+    return best, tracking.register_model(uri, best, name, description)
