@@ -9,7 +9,6 @@ size, and ``<out>/<stem>_depth.png`` (colour-mapped, near = bright) and ``<out>/
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import sys
 from pathlib import Path
@@ -69,7 +68,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", help="MLflow store the URI refers to (default: $MLFLOW_TRACKING_URI, "
                                                "else ./mlflow.db)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s", force=True)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     try:
         images = [(path, read_image(path)) for path in args.images]  # every file checked before the model loads
@@ -79,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         for path, rgb in tqdm(images, desc="predict", unit="image", disable=None):
             written.append((path, *_write(predict_depth(model, rgb), args.out, path.stem)))
     except DepthbenchError as e:
-        logging.error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
         return 2
     for path, png, npy in written:
         print(f"{path}: {png} {npy}")

@@ -1,0 +1,181 @@
+"""A run as an MLflow user meets it: logged models that load without depthbench, the registry, predict on a
+photo, and MLflow's conventions (MLFLOW_TRACKING_URI, the training view, descriptions, tracebacks)."""
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+from omegaconf import open_dict
+from PIL import Image
+
+from depthbench import predict, tracking
+from depthbench.config import compose_config
+from depthbench.data import load_splits
+from depthbench.evaluation import Evaluator
+from depthbench.report.__main__ import main as report_main
+from depthbench.runner import run, train_settings
+from depthbench.schedule import parse_phases
+from tests.conftest import TINY
+
+# a fresh interpreter that can import mlflow and torch but not depthbench (nor Hydra's config stack)
+LOADER = textwrap.dedent("""
+    import importlib.abc, sys
+    class Blocked(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("depthbench", "hydra", "omegaconf"):
+                raise ImportError(f"{name} is blocked: a logged model must load without it")
+    sys.meta_path.insert(0, Blocked())
+    import mlflow, torch
+    uri, run_id, out = sys.argv[1:4]
+    mlflow.set_tracking_uri(uri)
+    model = mlflow.pytorch.load_model(f"runs:/{run_id}/model")
+    inputs = torch.load(mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path="predictions/inputs.pt"))
+    with torch.no_grad():
+        pred = model(inputs["rgb"].float() / 255)
+    torch.save({"pred": pred, "index": inputs["index"], "modules": sorted(sys.modules)}, out)
+""")
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One tiny pure run whose snapshot inputs (predictions/inputs.pt) hold all of its 3 test frames."""
+    tmp = tmp_path_factory.mktemp("models")
+    cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3"])
+    with open_dict(cfg):
+        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.data.source.cache_dir = str(tmp / "frames")
+        cfg.trainer.cache_dir = str(tmp / "frames")
+    result = run(cfg)
+    uri = tracking.resolve_uri(cfg.tracking)
+    return cfg, uri, MlflowClient(uri).get_run(result["run_id"]), tmp
+
+
+def test_logged_model_loads_without_depthbench_and_reproduces_the_final_metrics(finished, tmp_path):
+    cfg, uri, r, _ = finished
+    out = tmp_path / "pred.pt"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    subprocess.run([sys.executable, "-c", LOADER, uri, r.info.run_id, str(out)], cwd=tmp_path, env=env, check=True,
+                   timeout=300)
+    loaded = torch.load(out)
+    assert not any(m.split(".")[0] in ("depthbench", "hydra") for m in loaded["modules"])
+    assert loaded["pred"].shape == (3, 1, 55, 74)
+    # the run's own evaluation of those predictions, on the test split rebuilt from the config
+    _, _, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    assert loaded["index"].tolist() == list(test_set.indices)
+    settings = train_settings(cfg, parse_phases(cfg.schedule, int(cfg.subset))[-1].end)
+    scores, _ = Evaluator(test_set, settings.protocol).summary(loaded["pred"], "test")
+    logged = r.data.metrics
+    for key in ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1", "test_m/abs_rel", "test_m/rmse"):
+        assert scores[key] == pytest.approx(logged[key], rel=1e-4, abs=1e-6), key
+
+
+def test_snapshot_models_carry_their_step_and_metrics(finished):
+    _, uri, r, _ = finished
+    client = MlflowClient(uri)
+    models = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}'",
+                                         order_by=[{"field_name": "metrics.test_norm/abs_rel", "ascending": True}])
+    assert sorted(m.name for m in models) == ["model", "model-epoch-00001"]
+    history = {m.step: m.value for m in client.get_metric_history(r.info.run_id, "test_norm/abs_rel")}
+    assert sorted(history) == [2, 4]  # linking metrics to the models wrote no second point
+    for m in models:
+        (linked,) = [x for x in m.metrics if x.key == "test_norm/abs_rel"]
+        assert linked.step == (4 if m.name == "model" else 2) and linked.value == history[linked.step]
+    values = [next(x.value for x in m.metrics if x.key == "test_norm/abs_rel") for m in models]
+    assert values == sorted(values)  # search_logged_models ranks them
+    assert float(r.data.tags["model_logging_seconds"]) > 0
+
+
+def test_register_twice_adds_a_version_and_moves_the_alias(finished, tmp_path, capsys):
+    _, uri, r, _ = finished
+    args = ["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--register", "depth"]
+    assert report_main(args) == 0 and report_main(args) == 0
+    client = MlflowClient(uri)
+    versions = client.search_model_versions("name = 'depth'")
+    assert sorted(int(v.version) for v in versions) == [1, 2]
+    best = client.get_model_version_by_alias("depth", "best")
+    assert int(best.version) == 2 and best.run_id == r.info.run_id
+    assert client.get_model_version("depth", "1").aliases == []  # the alias moved
+    for words in ("pure-rmse-constant-n4-seed0", "test_norm/abs_rel", "synthetic", "Stems: none",
+                  str((tmp_path / "report" / "README.md").resolve())):
+        assert words in best.description
+    assert "models:/depth@best" in capsys.readouterr().out
+    x = torch.rand(2, 3, 228, 304)
+    by_alias, by_run = (tracking.load_model(u, uri) for u in ("models:/depth@best", f"runs:/{r.info.run_id}/model"))
+    assert torch.equal(by_alias(x), by_run(x))
+    assert report_main([*args[:-1], "depth", "--register-metric", "test_norm/nope"]) == 2
+
+
+def test_predict_writes_a_depth_map_of_the_image_size(finished, tmp_path, capsys):
+    _, uri, r, _ = finished
+    photo = tmp_path / "my room.jpg"
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (301, 517, 3), dtype=np.uint8)).save(photo)
+    out = tmp_path / "out"
+    assert predict.main([f"runs:/{r.info.run_id}/model", str(photo), "--out", str(out), "--tracking-uri", uri]) == 0
+    with Image.open(out / "my room_depth.png") as png:
+        assert png.size == (517, 301)
+        assert len(np.unique(np.asarray(png)[..., 0])) > 10  # a colour-mapped map, not a constant image
+    depth = np.load(out / "my room_depth.npy")
+    assert depth.shape == (301, 517) and np.isfinite(depth).all() and (depth > 0).all()
+    assert str(out / "my room_depth.png") in capsys.readouterr().out
+
+
+def test_predict_names_an_unreadable_image_and_a_bad_uri(finished, tmp_path, capsys):
+    _, uri, r, _ = finished
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image")
+    assert predict.main([f"runs:/{r.info.run_id}/model", str(bad), "--tracking-uri", uri]) == 2
+    assert f"cannot read {bad} as an image" in capsys.readouterr().err
+    photo = tmp_path / "ok.png"
+    Image.fromarray(np.zeros((40, 60, 3), dtype=np.uint8)).save(photo)
+    assert predict.main(["runs:/0123456789abcdef/model", str(photo), "--tracking-uri", uri]) == 2
+    assert "cannot load the model runs:/0123456789abcdef/model" in capsys.readouterr().err
+    assert predict.main(["models:/x@best", str(photo), "--tracking-uri", f"sqlite:///{tmp_path / 'none.db'}"]) == 2
+    assert "no MLflow store at" in capsys.readouterr().err and not (tmp_path / "none.db").exists()
+
+
+def test_run_shows_in_the_training_view_with_a_description(finished):
+    _, uri, r, _ = finished
+    client = MlflowClient(uri)
+    assert client.get_experiment(r.info.experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
+    note = r.data.tags["mlflow.note.content"]
+    assert "pure-rmse-constant-n4-seed0" in note and "synthetic data" in note and "per_image_max" in note
+
+
+def test_mlflow_tracking_uri_wins_and_the_log_names_the_store(tmp_path, monkeypatch, caplog):
+    launch, elsewhere = tmp_path / "launch", tmp_path / "elsewhere"
+    launch.mkdir(), elsewhere.mkdir()
+    monkeypatch.chdir(launch)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{elsewhere / 'mlflow.db'}")
+    cfg = compose_config(["tracking=sqlite"])
+    uri = tracking.resolve_uri(cfg.tracking)
+    assert uri == f"sqlite:///{elsewhere / 'mlflow.db'}"
+    with caplog.at_level(logging.INFO, logger="depthbench.tracking"):
+        with tracking.RunTracker(uri, "depthbench", "probe"):
+            pass
+    assert f"in store {uri}" in caplog.text
+    assert (elsewhere / "mlflow.db").exists() and not (launch / "mlflow.db").exists()
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    assert tracking.resolve_uri(cfg.tracking) == f"sqlite:///{launch / 'mlflow.db'}"
+
+
+def test_a_failed_runs_error_txt_holds_the_traceback(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+    def fails():
+        raise ValueError("bad value")
+
+    with pytest.raises(ValueError):
+        with tracking.RunTracker(uri, "depthbench", "fails") as t:
+            fails()
+    client = MlflowClient(uri)
+    r = client.get_run(t.run_id)
+    assert r.info.status == "FAILED" and r.data.tags["error"] == "ValueError: bad value"
+    with open(client.download_artifacts(t.run_id, "error.txt", str(tmp_path))) as f:
+        text = f.read()
+    assert text.startswith("ValueError: bad value") and "Traceback (most recent call last)" in text
+    assert "in fails" in text
