@@ -36,6 +36,8 @@ data:                      # shared by every data source; each data/*.yaml adds 
 report:                    # after every -m sweep: <dir>/<experiment choice or sweep name>/README.md (python -m depthbench.report)
   auto: true
   dir: reports
+  register: null           # a model name: register the sweep's best finished run as its new version, alias best
+  register_metric: test_norm/abs_rel  # the final metric that picks it (delta*: higher is better, else lower)
 
 hydra:
   job:

@@ -10,6 +10,7 @@ import signal
 import socket
 import sys
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 from hydra.core.hydra_config import HydraConfig
@@ -313,7 +314,11 @@ def run_job(cfg: DictConfig) -> dict | None:
     hc = HydraConfig.get()
     multirun = hc.mode == RunMode.MULTIRUN
     try:
-        return run(cfg, overrides=list(hc.overrides.task))
+        result = run(cfg, overrides=list(hc.overrides.task))
+        out = Path(hc.runtime.output_dir)  # Hydra's job log (as far as it is written now) and its .hydra/ config
+        tracking.attach(tracking.resolve_uri(cfg.tracking), result["run_id"], [out / f"{hc.job.name}.log", out / ".hydra"],
+                        "hydra")
+        return result
     except DepthbenchError as e:
         log.error("%s", e)
         if not multirun:

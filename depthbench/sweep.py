@@ -20,6 +20,7 @@ from omegaconf import DictConfig
 
 from depthbench import report, tracking
 from depthbench.errors import DepthbenchError
+from depthbench.report.register import register_best
 
 __all__ = ["SweepCallback"]
 
@@ -70,6 +71,18 @@ class SweepCallback(Callback):
                       "%s --sweep %s", type(e).__name__, e, self.uri, parent_id)
             return
         print(f"report: {path}")
+        summary = (f"Sweep {name} (`python -m depthbench -m {' '.join(config.hydra.overrides.task)}`): its report is in "
+                   f"this run's artifacts (report/README.md, report/figures/, report/runs.csv) and at {path.resolve()}.")
+        tracking.attach(self.uri, parent_id, [path, path.parent / "runs.csv", path.parent / "figures"], "report",
+                        description=summary)
+        if config.report.get("register"):
+            try:
+                run_id, version = register_best(self.uri, path, config.report.register, config.report.register_metric)
+            except DepthbenchError as e:
+                log.error("%s", e)
+                return
+            print(f"registered run {run_id} as {config.report.register} version {version}: "
+                  f"models:/{config.report.register}@best")
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:

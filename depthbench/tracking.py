@@ -42,7 +42,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten", "source_tags",
            "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
-           "register_model", "load_model", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
+           "register_model", "load_model", "attach", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -253,6 +253,24 @@ def load_model(model_uri: str, uri: str):
             f"of a FINISHED run (the UI's run page shows its id), models:/<name>@best after python -m "
             f"depthbench.report --register <name>, and --tracking-uri when the store is not ./mlflow.db."
         ) from None
+
+
+def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> None:
+    """Files or folders uploaded under ``folder/`` of a run's artifacts, after it ended (a sweep's report, Hydra's
+    job log and ``.hydra/``); ``description`` replaces the run's. A store that refuses is warned about, not raised:
+    the files stay on disk."""
+    client = MlflowClient(uri)
+    try:
+        for path in paths:
+            if Path(path).is_dir():
+                client.log_artifacts(run_id, str(path), f"{folder}/{Path(path).name}")
+            elif Path(path).is_file():
+                client.log_artifact(run_id, str(path), folder)
+        if description is not None:
+            client.set_tag(run_id, DESCRIPTION_TAG, description)
+    except STORE_ERRORS as e:
+        log.warning("could not attach %s to run %s (%s: %s); they stay on disk", ", ".join(map(str, paths)), run_id,
+                    type(e).__name__, str(e)[:200])
 
 
 def git_info() -> dict[str, str]:

@@ -179,3 +179,29 @@ def test_a_failed_runs_error_txt_holds_the_traceback(tmp_path):
         text = f.read()
     assert text.startswith("ValueError: bad value") and "Traceback (most recent call last)" in text
     assert "in fails" in text
+
+
+@pytest.mark.slow
+def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_path, frame_cache):
+    env = {**os.environ, "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true"}
+    env.pop(tracking.PARENT_ENV, None)
+    env.pop("MLFLOW_TRACKING_URI", None)
+    out = subprocess.run([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.seed=0,1", "report.register=best-depth",
+                          f"data.source.cache_dir={frame_cache}", f"trainer.cache_dir={frame_cache}"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
+    children = [r for r in runs if r is not parent]
+    listed = {f.path for f in client.list_artifacts(parent.info.run_id, "report")}
+    assert {"report/README.md", "report/runs.csv", "report/figures"} <= listed
+    assert "its report is in this run's artifacts" in parent.data.tags["mlflow.note.content"]
+    for child in children:
+        hydra = {f.path for f in client.list_artifacts(child.info.run_id, "hydra")}
+        assert "hydra/.hydra" in hydra and any(p.endswith(".log") for p in hydra)
+        assert "hydra/.hydra/overrides.yaml" in {f.path for f in client.list_artifacts(child.info.run_id, "hydra/.hydra")}
+    best = client.get_model_version_by_alias("best-depth", "best")
+    assert best.run_id in {r.info.run_id for r in children}
+    assert "models:/best-depth@best" in out.stdout
