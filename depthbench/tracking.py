@@ -468,6 +468,10 @@ class RunTracker:
         and the tests load the model in a fresh process instead.
         """
         self.flush(force=True)  # the metrics at ``step`` must be in the store to be linked to the model
+        if self.spool is not None and time.monotonic() < self._down_until:  # a model is not spooled: too large
+            log.warning("the store is down: model %s of run %s is not logged (checkpoints/final.pt, spooled, keeps "
+                        "the final weights)", name, self.run_id)
+            return None
         tic = time.perf_counter()
         model = copy.deepcopy(model).to("cpu", torch.float32, memory_format=torch.contiguous_format).eval()
         example = example.detach().to("cpu", torch.float32)

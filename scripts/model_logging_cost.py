@@ -1,0 +1,24 @@
+"""Cost of logging the models of one quick-schedule run (final + snapshots at epochs 5, 15, 20), per model type,
+in one process as a sweep's jobs are: python scripts/model_logging_cost.py"""
+import os
+import tempfile
+import time
+
+import torch
+os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
+from depthbench import tracking
+from depthbench.models import PureCNN, TransferCNN
+uri = f"sqlite:///{tempfile.mkdtemp()}/mlflow.db"  # a fresh store, as a new sweep has
+example = (torch.rand(2, 3, 228, 304) * 255).round() / 255
+for which in ("pure", "transfer", "pure", "transfer"):
+    model = PureCNN() if which == "pure" else TransferCNN(pretrained="none")
+    with tracking.RunTracker(uri, "cost", which) as t:
+        t.log_params({"a": "1"})
+        for step in range(1, 400):
+            t.log_metrics({"train/loss": 1.0 / step}, step)
+        each = []
+        for epoch, step in ((5, 40), (15, 60), (20, 80), (35, 400)):
+            tic = time.perf_counter()
+            t.log_model(model, example, step, name="model" if epoch == 35 else f"model-epoch-{epoch:05d}")
+            each.append(time.perf_counter() - tic)
+    print(f"{which}: 4 models {t.model_seconds:.1f} s (each: {', '.join(f'{x:.1f}' for x in each)})", flush=True)
