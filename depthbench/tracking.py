@@ -487,9 +487,11 @@ class RunTracker:
                     signature=signature, input_example=example.numpy(), serialization_format="pt2",
                     validate_serving_input=False,
                     pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
-        except STORE_ERRORS as e:
+        except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
             log.warning("could not log model %s of run %s at step %d (%s: %s); its weights are in the run's "
                         "checkpoints/final.pt", name, self.run_id, step, type(e).__name__, str(e)[:200])
+            if not isinstance(e, STORE_ERRORS):  # the store answers: say on the run why it has no model
+                self.set_tags({f"model_error.{name}": f"{type(e).__name__}: {e}"[:5000]})
             return None
         finally:
             self.model_seconds += time.perf_counter() - tic

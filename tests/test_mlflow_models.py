@@ -20,7 +20,8 @@ from depthbench.evaluation import Evaluator
 from depthbench.report.__main__ import main as report_main
 from depthbench.runner import run, train_settings
 from depthbench.schedule import parse_phases
-from tests.conftest import TINY
+from depthbench.runner import build
+from tests.conftest import CONF, TINY
 
 # a fresh interpreter that can import mlflow and torch but not depthbench (nor Hydra's config stack)
 LOADER = textwrap.dedent("""
@@ -39,6 +40,18 @@ LOADER = textwrap.dedent("""
         pred = model(inputs["rgb"].float() / 255)
     torch.save({"pred": pred, "index": inputs["index"], "modules": sorted(sys.modules)}, out)
 """)
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONF / "model").glob("*.yaml")))
+def test_every_model_exports_with_a_dynamic_batch(name):
+    """What log_model's pt2 format needs of a model: torch.export with the batch size left free."""
+    torch.manual_seed(0)
+    model = build(compose_config([f"model={name}"]).model.net).eval()
+    example = torch.rand(2, 3, 228, 304)
+    exported = torch.export.export(model, (example,), dynamic_shapes=({0: torch.export.Dim.AUTO},)).module()
+    with torch.no_grad():
+        assert torch.allclose(exported(example[:1]), model(example[:1]), atol=1e-5)
+        assert exported(torch.rand(3, 3, 228, 304)).shape == (3, 1, 55, 74)
 
 
 @pytest.fixture(scope="module")
