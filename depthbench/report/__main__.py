@@ -4,11 +4,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
 from depthbench.report.register import DEFAULT_METRIC, register_best
+from depthbench.tracking import resolve_uri
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
                "numbers, Model 1 vs Model 2, paired-bootstrap comparisons, figures and failed runs, rebuilt from "
@@ -17,8 +17,8 @@ DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=DESCRIPTION)
-    parser.add_argument("--tracking-uri", default=f"sqlite:///{Path('mlflow.db').resolve()}",
-                        help="MLflow store: sqlite:////abs/mlflow.db or http://host:port (default: ./mlflow.db)")
+    parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "
+                                               "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
     parser.add_argument("--experiment", default="depthbench", help="MLflow experiment (tracking.experiment)")
     parser.add_argument("--sweep", help="a sweep's parent run id or name (sweep-YYYYmmdd-HHMMSS), or 'latest'")
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--register-metric", default=DEFAULT_METRIC,
                         help=f"the final metric that picks the best run (default: {DEFAULT_METRIC})")
     args = parser.parse_args(argv)
+    args.tracking_uri = resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"})
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
