@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
@@ -25,9 +26,14 @@ def run_job(cfg: DictConfig) -> dict | None:
     multirun = hc.mode == RunMode.MULTIRUN
     try:
         check(cfg)  # before importing torch and MLflow: a bad value is refused in about a second
+        from depthbench import tracking
         from depthbench.runner import run
 
-        return run(cfg, overrides=list(hc.overrides.task))
+        result = run(cfg, overrides=list(hc.overrides.task))
+        out = Path(hc.runtime.output_dir)  # Hydra's job log (as far as it is written now) and its .hydra/ config
+        tracking.attach(tracking.resolve_uri(cfg.tracking), result["run_id"], [out / f"{hc.job.name}.log", out / ".hydra"],
+                        "hydra")
+        return result
     except DepthbenchError as e:
         log.error("%s", e)
         if not multirun:

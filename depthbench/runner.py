@@ -1,6 +1,7 @@
 """One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import os
@@ -24,7 +25,7 @@ from depthbench.evaluation import protocol_tags
 from depthbench.rules import check
 from depthbench.schedule import parse_phases, snapshot_epochs
 
-__all__ = ["run", "run_name", "build", "train_settings", "fast_path"]
+__all__ = ["run", "run_name", "build", "train_settings", "fast_path", "describe"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
@@ -151,11 +152,49 @@ def _load_data(cfg: DictConfig, tracker, new_run: bool):
     return train_set, test_set
 
 
+def describe(cfg: DictConfig, backbone_weights: str) -> str:
+    """A run's description (the UI's "Description"): its configuration and what its numbers do not show."""
+    lines = [f"**{run_name(cfg)}**: model `{cfg.model.name}`, loss `{cfg.loss.name}`, schedule `{cfg.schedule.name}`, "
+             f"{cfg.subset} training images (subset_seed {cfg.subset_seed}), seed {cfg.trainer.seed}, data "
+             f"`{cfg.data.name}`, depth in `{cfg.data.depth_norm}` units, evaluation gt={cfg.data.eval.gt} "
+             f"crop={cfg.data.eval.crop} resolution={cfg.data.eval.resolution}.", ""]
+    if cfg.data.name == "synthetic":
+        lines.append("- Caveat: synthetic data (rendered rooms), not NYU Depth v2: the numbers test the harness, not "
+                     "the paper's claim (data=nyu for that).")
+    if backbone_weights == "random":
+        lines.append("- Caveat: random stems: Model 2's VGG19/ResNet-50 layers are not ImageNet-pretrained "
+                     "(put torchvision's weights in $TORCH_HOME/hub/checkpoints/).")
+    if cfg.data.depth_norm == "per_image_max":
+        lines.append("- The model predicts depth relative to each image's farthest point (per_image_max units); "
+                     "test_m/* uses each test image's ground-truth maximum as the scale (an oracle).")
+    lines.append("- Model: `runs:/<this run>/model` (`mlflow.pytorch.load_model`): RGB (B,3,228,304) in [0,1] → "
+                 "depth (B,1,55,74).")
+    return "\n".join(lines)
+
+
+def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
+    """The final model as ``model`` and (``tracking.log_models=snapshots``) each snapshot epoch's as
+    ``model-epoch-NNNNN``, each at its step, after training: never inside the loop."""
+    mode = cfg.tracking.get("log_models", "snapshots")
+    if mode == "none":
+        return
+    example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
+    for epoch, step, state in snapshots:
+        if epoch == total_epochs:
+            tracker.log_model(model, example, step)
+        elif mode == "snapshots":
+            snap = copy.deepcopy(model)
+            snap.load_state_dict(state)
+            tracker.log_model(snap, example, step, name=f"model-epoch-{epoch:05d}")
+    log.info("logged %s model(s) in %.1f s", len(snapshots) if mode == "snapshots" else 1, tracker.model_seconds)
+
+
 def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
     """The model (initial weights from ``trainer.seed`` alone) and the loss, with the stems' and counts' records."""
     torch.manual_seed(seed)
     model = check_model(build(cfg.model.net), cfg.model.net._target_)
-    tracker.set_tags({"backbone_weights": model.backbone_weights})
+    tracker.set_tags({"backbone_weights": model.backbone_weights,
+                      tracking.DESCRIPTION_TAG: describe(cfg, model.backbone_weights)})
     loss_fn = build(cfg.loss.fn)
     if new_run:
         tracker.log_params({"n_parameters": str(count_parameters(model)),
@@ -171,6 +210,16 @@ def fast_path(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_se
         settings, model, loss_fn, train_set.rgb[:b], train_set.depth(settings.train_depth)[:b],
         model_cfg=OmegaConf.to_container(cfg.model, resolve=True), bf16_checked=bool(cfg.model.get("bf16_checked", False)),
         probe_dir=os.path.join(cfg.trainer.cache_dir, "probes"))
+
+
+def _settings_for(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_set, batch_size: int,
+                  checkpoint: dict | None, tracker) -> TrainSettings:
+    """The fast path measured for this run (tagged), or, for a resumed run, the one its checkpoint was trained with."""
+    if checkpoint is not None and "fast_path" in checkpoint:
+        return dataclasses.replace(settings, **checkpoint["fast_path"])
+    settings, choice = fast_path(cfg, settings, model, loss_fn, train_set, batch_size)
+    tracker.set_tags(choice.tags())
+    return settings
 
 
 def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
@@ -209,25 +258,25 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         train_set, test_set = _load_data(cfg, tracker, new_run)
         model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
-        if new_run or "fast_path" not in start.checkpoint:
-            settings, choice = fast_path(cfg, settings, model, loss_fn, train_set, phases[0].batch_size)
-            tracker.set_tags(choice.tags())
-        else:  # a resumed run goes on as its checkpoint was trained, whatever a new probe would say
-            settings = dataclasses.replace(settings, **start.checkpoint["fast_path"])
+        settings = _settings_for(cfg, settings, model, loss_fn, train_set, phases[0].batch_size, start.checkpoint, tracker)
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
+        snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
         try:
             final = train(model, loss_fn, train_set, test_set, phases=phases,
                           optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
                           resume=start.checkpoint, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
-                          stop=signals.requested)
+                          stop=signals.requested,
+                          snapshot=lambda epoch, step: snapshots.append(
+                              (epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()})))
         except KeyboardInterrupt:
             if ckpts.exists():
                 log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
                             "resume=true to continue it.", tracker.run_id, ckpts.path)
             raise
         signals.deferring = False
+        _log_models(cfg, tracker, model, snapshots, test_set, phases[-1].end)
         tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
                           "checkpoints/final.pt")
         final["run_id"] = tracker.run_id

@@ -213,12 +213,14 @@ class SQLiteTracking:
     uri: Optional[str] = MISSING
     db_file: str = MISSING
     experiment: str = MISSING
+    log_models: str = _v(choices=("snapshots", "final", "none"))
 
 
 @dataclass
 class ServerTracking:
     uri: str = MISSING
     experiment: str = MISSING
+    log_models: str = _v(choices=("snapshots", "final", "none"))
 
 
 # -- the primary config -------------------------------------------------------------------------------
@@ -226,6 +228,8 @@ class ServerTracking:
 class Report:
     auto: bool = MISSING
     dir: str = MISSING
+    register: Optional[str] = MISSING  # a model name, or null
+    register_metric: str = MISSING  # a final metric the report's runs.csv holds (e.g. test_norm/abs_rel)
 
 
 @dataclass

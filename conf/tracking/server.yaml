@@ -4,3 +4,4 @@ defaults:
   - _self_
 uri: ${oc.env:MLFLOW_TRACKING_URI,http://127.0.0.1:5000}
 experiment: depthbench
+log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none

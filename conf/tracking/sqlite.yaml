@@ -2,6 +2,7 @@
 defaults:
   - /schema_tracking_sqlite   # types and ranges: depthbench/schema.py
   - _self_
-uri: null                  # null = sqlite:///<absolute launch dir>/${tracking.db_file}
+uri: null                  # null = $MLFLOW_TRACKING_URI when set, else sqlite:///<absolute launch dir>/${tracking.db_file}
 db_file: mlflow.db
 experiment: depthbench
+log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none

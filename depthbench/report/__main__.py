@@ -4,10 +4,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from pathlib import Path
 
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
+from depthbench.report.register import DEFAULT_METRIC, register_best
+from depthbench.tracking import resolve_uri
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
                "numbers, Model 1 vs Model 2, paired-bootstrap comparisons, figures and failed runs, rebuilt from "
@@ -16,22 +17,30 @@ DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=DESCRIPTION)
-    parser.add_argument("--tracking-uri", default=f"sqlite:///{Path('mlflow.db').resolve()}",
-                        help="MLflow store: sqlite:////abs/mlflow.db or http://host:port (default: ./mlflow.db)")
+    parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "
+                                               "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
     parser.add_argument("--experiment", default="depthbench", help="MLflow experiment (tracking.experiment)")
     parser.add_argument("--sweep", help="a sweep's parent run id or name (sweep-YYYYmmdd-HHMMSS), or 'latest'")
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
     parser.add_argument("--out", help="output folder (default: reports/<sweep name or experiment>)")
     parser.add_argument("--title", help="the report's heading")
+    parser.add_argument("--register", metavar="NAME", help="register the best finished run as a new version of the "
+                                                          "model NAME and point its alias 'best' at it")
+    parser.add_argument("--register-metric", default=DEFAULT_METRIC,
+                        help=f"the final metric that picks the best run (default: {DEFAULT_METRIC})")
     args = parser.parse_args(argv)
+    args.tracking_uri = resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"})
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
         path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
+        print(f"report: {path}")
+        if args.register:
+            run_id, version = register_best(args.tracking_uri, path, args.register, args.register_metric)
+            print(f"registered run {run_id} as {args.register} version {version}: models:/{args.register}@best")
     except DepthbenchError as e:
         logging.error("%s", e)
         return 2
-    print(f"report: {path}")
     return 0
 
 
