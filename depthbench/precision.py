@@ -91,11 +91,12 @@ def _kernels(device: torch.device, n: int = 768) -> dict[str, float]:
     return out
 
 
-def _step_seconds(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, device: torch.device,
-                  precision: str, channels_last: bool, cache_stems: bool) -> float:
-    """One training step (forward + backward) of a copy of ``model``; the run's model and RNG are untouched."""
+def _step_seconds(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, precision: str,
+                  channels_last: bool, cache_stems: bool) -> float:
+    """One training step (forward + backward) of a copy of ``model``; the run's model, loss and RNG are untouched
+    (a mean square stands in for the loss: a few elementwise operations on the 55x74 output either way)."""
     m = copy.deepcopy(model).to(device)
-    x, y = rgb.to(device).float().div_(255), target.to(device)
+    x = rgb.to(device).float().div_(255)
     forward = m
     if cache_stems:  # the run trains on cached stem features: that is the step to time
         with torch.no_grad():
@@ -111,21 +112,20 @@ def _step_seconds(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: to
     def step():
         with ctx:
             pred = forward(x)
-        loss_fn(pred.float(), y).backward()
+        pred.float().square().mean().backward()
         m.zero_grad(set_to_none=True)
 
     return best_seconds(step, device, reps=2)
 
 
-def choose(model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, device: torch.device,
-           cache_stems: bool, bf16_checked: bool, layouts: tuple[bool, ...] = (False, True)) -> Choice:
+def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool, bf16_checked: bool, layouts: tuple[bool, ...] = (False, True)) -> Choice:
     """Times the candidate paths (see the module docstring) and ``decide``s; ``layouts`` are the memory layouts
     to consider (one when the config fixes it)."""
     seconds = _kernels(device)
     bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
     for p in ("fp32", "bf16") if bf16 else ("fp32",):
         for nhwc in layouts:
-            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, loss_fn, rgb, target, device, p, nhwc,
+            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, rgb, device, p, nhwc,
                                                                    cache_stems)
     return decide(seconds, layouts, bf16_checked)
 
@@ -164,7 +164,7 @@ def slowdown(seconds: dict[str, float]) -> str | None:
             f"training will be slower too. trainer.precision=auto measures both and picks the faster.")
 
 
-def resolve(settings, model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target: torch.Tensor, *, model_cfg: dict,
+def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: dict,
             bf16_checked: bool, probe_dir: str):
     """(``settings`` with ``precision="auto"`` and ``channels_last=None`` replaced by the probe's choice, the
     ``Choice``). The probe's answer is cached per machine, model and input. An explicit ``bf16`` costs only the
@@ -190,7 +190,7 @@ def resolve(settings, model: torch.nn.Module, loss_fn, rgb: torch.Tensor, target
             log.warning("ignoring an unreadable probe cache %s", path)
     if choice is None:
         tic = time.perf_counter()
-        choice = choose(model, loss_fn, rgb, target, s.device, cache_stems, bf16_checked, layouts)
+        choice = choose(model, rgb, s.device, cache_stems, bf16_checked, layouts)
         log.info("precision probe (%.1f s, cached in %s): %s", time.perf_counter() - tic, path, choice.why)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")

@@ -202,22 +202,22 @@ def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
     return model, loss_fn
 
 
-def fast_path(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_set, batch_size: int):
+def fast_path(cfg: DictConfig, settings: TrainSettings, model, train_set, batch_size: int):
     """(``settings`` with ``trainer.precision=auto`` and ``model.channels_last=null`` measured on this machine for
     this model and a batch of its own images, the ``precision.Choice`` with the probe's timings)."""
     b = min(len(train_set), batch_size)
     return precision.resolve(
-        settings, model, loss_fn, train_set.rgb[:b], train_set.depth(settings.train_depth)[:b],
+        settings, model, train_set.rgb[:b],
         model_cfg=OmegaConf.to_container(cfg.model, resolve=True), bf16_checked=bool(cfg.model.get("bf16_checked", False)),
         probe_dir=os.path.join(cfg.trainer.cache_dir, "probes"))
 
 
-def _settings_for(cfg: DictConfig, settings: TrainSettings, model, loss_fn, train_set, batch_size: int,
+def _settings_for(cfg: DictConfig, settings: TrainSettings, model, train_set, batch_size: int,
                   checkpoint: dict | None, tracker) -> TrainSettings:
     """The fast path measured for this run (tagged), or, for a resumed run, the one its checkpoint was trained with."""
     if checkpoint is not None and "fast_path" in checkpoint:
         return dataclasses.replace(settings, **checkpoint["fast_path"])
-    settings, choice = fast_path(cfg, settings, model, loss_fn, train_set, batch_size)
+    settings, choice = fast_path(cfg, settings, model, train_set, batch_size)
     tracker.set_tags(choice.tags())
     return settings
 
@@ -258,7 +258,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
         tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
         train_set, test_set = _load_data(cfg, tracker, new_run)
         model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
-        settings = _settings_for(cfg, settings, model, loss_fn, train_set, phases[0].batch_size, start.checkpoint, tracker)
+        settings = _settings_for(cfg, settings, model, train_set, phases[0].batch_size, start.checkpoint, tracker)
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True

@@ -6,6 +6,7 @@ the rendered-frame cache is shared by the whole session so each frame is rendere
 from __future__ import annotations
 
 import os
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -17,6 +18,10 @@ from omegaconf import open_dict
 from depthbench.config import CONF_DIR, compose_config
 
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
+# One cache per test session for every run, in-process or a subprocess: rendered frames, and the precision
+# probe's answers, so that two runs a test compares are trained on the same fast path.
+SESSION_CACHE = Path(tempfile.mkdtemp(prefix="depthbench-tests-"))
+os.environ["DEPTHBENCH_CACHE"] = str(SESSION_CACHE)
 CONF = CONF_DIR  # the conf/ folder the tests glob
 TINY = [
     "schedule=constant",
@@ -26,6 +31,7 @@ TINY = [
     "data.source.test_size=3",
     "trainer.eval_every=1",
     "trainer.snapshot_images=2",
+    "tracking.log_models=none",  # exporting models costs seconds a run: tests/test_mlflow_models.py turns it on
 ]
 
 
@@ -53,8 +59,8 @@ def hydra_app():
 
 
 @pytest.fixture(scope="session")
-def frame_cache(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("frames")
+def frame_cache() -> Path:
+    return SESSION_CACHE
 
 
 @pytest.fixture
@@ -66,7 +72,6 @@ def make_cfg(tmp_path, frame_cache):
         with open_dict(cfg):
             cfg.tracking.uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
             cfg.data.source.cache_dir = str(frame_cache)
-            cfg.trainer.cache_dir = str(frame_cache)  # one precision probe per model and session
             cfg.report.dir = str(tmp_path / "reports")
         return cfg
 

@@ -40,7 +40,7 @@ def _losses(cfg) -> list[float]:
     torch.manual_seed(0)
     tracker = ListTracker()
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, 2)
+    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, 2)
     engine.train(model, loss_fn, train_set, test_set, phases=phases,
                  optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker)
     return [m["train/loss"] for _, m in tracker.metrics if "train/loss" in m]
@@ -48,7 +48,8 @@ def _losses(cfg) -> list[float]:
 
 # SGD: Adam's first steps move every weight by ~lr whatever the gradient's size, so float-rounding
 # differences between memory layouts would grow into visibly different losses within a few steps
-SGD = ["trainer.optimizer._target_=torch.optim.SGD", "~trainer.optimizer.betas"]
+SGD = ["trainer.optimizer._target_=torch.optim.SGD", "~trainer.optimizer.betas",
+       "trainer.precision=fp32"]  # fp32 on every machine: the layouts' rounding is what is compared
 
 
 def test_channels_last_gives_the_contiguous_losses(make_cfg):

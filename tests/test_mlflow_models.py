@@ -58,7 +58,10 @@ def test_every_model_exports_with_a_dynamic_batch(name):
 def finished(tmp_path_factory):
     """One tiny pure run whose snapshot inputs (predictions/inputs.pt) hold all of its 3 test frames."""
     tmp = tmp_path_factory.mktemp("models")
-    cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3"])
+    # fp32: the logged model is an fp32 export, so it reproduces an fp32 run's metrics to rounding (a bf16 run's
+    # evaluation rounds inside autocast, which the export does not)
+    cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3", "trainer.precision=fp32",
+                          "tracking.log_models=snapshots"])
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
         cfg.data.source.cache_dir = str(tmp / "frames")
@@ -200,6 +203,7 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
     env.pop(tracking.PARENT_ENV, None)
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.seed=0,1", "report.register=best-depth",
+                          "tracking.log_models=final",
                           f"data.source.cache_dir={frame_cache}", f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]

@@ -52,10 +52,10 @@ def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path
     cfg = make_cfg("model=pure", "model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4")
     cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
+    model = build(cfg.model.net)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     rng = torch.get_rng_state()
-    first, choice = fast_path(cfg, train_settings(cfg, 2), model, loss_fn, train_set, 2)
+    first, choice = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
     assert first.precision in ("fp32", "bf16") and isinstance(first.channels_last, bool)
     assert {"matmul_fp32", "matmul_bf16", "fp32", "fp32-nhwc"} <= set(choice.seconds)
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in state.items())  # timed on a copy
@@ -63,7 +63,7 @@ def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path
     files = list((tmp_path / "probes").glob("*.json"))
     assert len(files) == 1 and json.loads(files[0].read_text())["key"]["machine"] == precision.machine(first.device)
     files[0].write_text(files[0].read_text().replace(f'"precision": "{first.precision}"', '"precision": "bf16"'))
-    again, _ = fast_path(cfg, train_settings(cfg, 2), model, loss_fn, train_set, 2)
+    again, _ = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
     assert again.precision == "bf16"  # read back from the cache, not measured again
 
 
@@ -71,7 +71,7 @@ def test_explicit_values_skip_the_probe(make_cfg, tmp_path):
     cfg = make_cfg("model=pure", "trainer.precision=fp32", "model.channels_last=false")
     cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    s, choice = fast_path(cfg, train_settings(cfg, 2), PureCNN(), build(cfg.loss.fn), train_set, 2)
+    s, choice = fast_path(cfg, train_settings(cfg, 2), PureCNN(), train_set, 2)
     assert (s.precision, s.channels_last, choice.why) == ("fp32", False, "set in the config")
     assert not (tmp_path / "probes").exists()
 
@@ -89,7 +89,7 @@ def test_checkpoints_hold_the_path_they_were_trained_with(make_cfg):
     phases = parse_phases(cfg.schedule)
     _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, 2)
+    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, 2)
     saved = []
     from tests.test_fast import ListTracker
 

@@ -53,7 +53,6 @@ def reference(tmp_path_factory, frame_cache):
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
         cfg.data.source.cache_dir = str(frame_cache)
-        cfg.trainer.cache_dir = str(frame_cache)  # the precision probe make_cfg's runs read: the same fast path
     result = run(cfg)
     client = MlflowClient(resolve_uri(cfg.tracking))
     run_ = client.get_run(result["run_id"])

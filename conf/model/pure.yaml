@@ -10,4 +10,4 @@ net:
   mix_channels: 48
   dilations: [4, 8, 16]
 channels_last: null        # null: measured on this machine by the precision probe (trainer.precision) | true | false
-bf16_checked: false        # bf16 and fp32 final metrics agree within seed spread (reports/bench/precision.md): auto may pick bf16
+bf16_checked: true         # bf16 and fp32 final metrics agree within seed spread, 3 paired seeds (reports/bench/precision.md): auto may pick bf16

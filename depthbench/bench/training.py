@@ -33,7 +33,7 @@ import mlflow
 import torch
 from hydra.utils import instantiate
 from mlflow.tracking import MlflowClient
-from omegaconf import open_dict
+from omegaconf import OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
 
@@ -116,7 +116,7 @@ def harness(cfg, store: str, data) -> dict:
     phases = parse_phases(cfg.schedule)
     torch.manual_seed(0)
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    s, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, loss_fn, train_set, int(cfg.subset))
+    s, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, int(cfg.subset))
     tic = time.perf_counter()
     with tracking.RunTracker(store, "bench", "bench") as tracker:
         engine.train(model, loss_fn, train_set, test_set, phases=phases,
@@ -242,8 +242,7 @@ def speed(args) -> str:
             variants = [("fp32", True, None, False)]  # the model's config: cache on, its YAML layout
             config_layout = base.model.get("channels_last")
             if config_layout is None:  # the layout the precision probe picks for fp32 on this machine
-                s, _ = fast_path(base, train_settings(base, 1), build(base.model.net), build(base.loss.fn), data[1],
-                                 int(base.subset))
+                s, _ = fast_path(base, train_settings(base, 1), build(base.model.net), data[1], int(base.subset))
                 config_layout = s.channels_last
             if "fp32" in args.precisions:
                 variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence
@@ -360,8 +359,6 @@ def _targets(targets, bf16_rows, peaks, args) -> list[str]:
 
 
 # -- bf16 against fp32, final metrics over seeds ------------------------------------------------
-SHORT = ["schedule=constant", "schedule.phases=[{start:0,end:10,lr:1e-3,batch_size:4}]", "subset=8",
-         "data.test_limit=16", "trainer.eval_every=10"]
 METRICS = ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1")
 
 
@@ -382,47 +379,83 @@ def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, po
             "mdd": (t + stats.t.ppf(power, n - 1)) * se}
 
 
+def _finished(store: str, model: str, precision: str, seed: int, overrides: list[str]):
+    """The final test metrics of a FINISHED run of (model, precision, seed) and the overrides in ``store``, if any."""
+    client = MlflowClient(store)
+    exp = client.get_experiment_by_name("depthbench")
+    if exp is None:
+        return None
+    cfg = compose_config([*overrides, f"model={model}"])
+    where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'", f"params.`trainer.seed` = '{seed}'",
+             f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'", "attributes.status = 'FINISHED'"]
+    phases = tracking.flatten({"p": OmegaConf.to_container(cfg.schedule.phases)})["p"]  # as the runs logged them
+    runs = [r for r in client.search_runs([exp.experiment_id], " and ".join(where), order_by=["attributes.end_time DESC"])
+            if r.data.params.get("schedule.phases") == phases]
+    if not runs:
+        return None
+    r = runs[0]
+    return {**{k: tracking.logged_value(v) for k, v in r.data.metrics.items()}, "run_id": r.info.run_id,
+            "seconds": (r.info.end_time - r.info.start_time) / 1000,
+            "commit": r.data.tags.get("mlflow.source.git.commit", "unknown")[:10]}
+
+
 def precision_check(args) -> str:
-    """Trains every (precision, seed) with ``runner.run`` and compares the final test metrics, paired by seed."""
+    """For each model, every (seed, precision) trained with ``runner.run`` (or found FINISHED in ``--store``), and
+    bf16 − fp32 compared paired by seed: same init and batch order, only the rounding differs."""
     from depthbench.runner import run
 
-    overrides = args.overrides or ["model=pure", *SHORT]
-    results = {p: [] for p in ("fp32", "bf16")}
+    lines = ["# bf16 vs fp32: final test metrics over seeds", "",
+             *_header("python -m depthbench.bench " + " ".join(sys.argv[1:])),
+             f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
+             f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
+             f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in args.seeds:
-            for precision in results:  # interleaved, so load drift affects both alike
-                cfg = compose_config([*overrides, f"trainer.precision={precision}", f"trainer.seed={seed}"])
-                with open_dict(cfg):
-                    cfg.tracking.uri = f"sqlite:///{tmp}/mlflow.db"
-                tic = time.perf_counter()
-                final = run(cfg)
-                final["seconds"] = time.perf_counter() - tic
-                results[precision].append(final)
-                print(f"{precision} seed {seed}: " + ", ".join(f"{k} {final[k]:.4f}" for k in METRICS)
-                      + f" ({final['seconds']:.0f} s)", flush=True)
-    command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
-    lines = ["# bf16 vs fp32: final test metrics over seeds", "", *_header(command),
-             f"- runs: `python -m depthbench {' '.join(overrides)} trainer.precision=P trainer.seed=S` for "
-             f"P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}", "",
-             "| metric | fp32 mean ± sd | bf16 mean ± sd | Δ (bf16 − fp32, paired by seed) | sd of Δ | 95 % interval "
-             f"| detectable Δ (80 % power) | sees a Δ of {args.matters:g} |", "|---|---:|---:|---:|---:|---|---:|---|"]
-    for k in METRICS:
-        a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
-        p = paired_summary(a, b)
-        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {statistics.stdev(a):.4f} | {statistics.mean(b):.4f} ± "
-                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, {p['hi']:+.4f}] "
-                     f"| {p['mdd']:.4f} | {'yes' if p['mdd'] <= args.matters else 'no: add seeds'} |")
-    secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
-    lines += ["", f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s. Pairing by seed removes the "
-              "seed-to-seed spread (the sd columns), which dwarfs a rounding effect; \"detectable Δ\" is the true "
-              "difference a paired t-test at 5 % finds 80 % of the time with these seeds.", "",
-              "| seed | " + " | ".join(f"{k} fp32 | bf16" for k in METRICS) + " |",
-              "|---|" + "---:|" * (2 * len(METRICS)),
-              *(f"| {seed} | " + " | ".join(f"{results['fp32'][i][k]:.4f} | {results['bf16'][i][k]:.4f}" for k in METRICS)
-                + " |" for i, seed in enumerate(args.seeds)), ""]
+        store = args.store or f"sqlite:///{tmp}/mlflow.db"
+        for model in args.models:
+            results = {p: [] for p in ("fp32", "bf16")}
+            for seed in args.seeds:
+                for precision in results:  # interleaved, so load drift affects both alike
+                    final = _finished(store, model, precision, seed, args.overrides)
+                    if final is None:
+                        cfg = compose_config([*args.overrides, f"model={model}", f"trainer.precision={precision}",
+                                              f"trainer.seed={seed}"])
+                        cfg.tracking.uri = store
+                        tic = time.perf_counter()
+                        final = {**run(cfg), "seconds": time.perf_counter() - tic,
+                                 "commit": tracking.git_info()["mlflow.source.git.commit"][:10]}
+                    results[precision].append(final)
+                    print(f"{model} {precision} seed {seed}: " + ", ".join(f"{k} {final[k]:.4f}" for k in METRICS)
+                          + f" ({final['seconds']:.0f} s, run {final['run_id']})", flush=True)
+            lines += _precision_table(model, results, args)
     text = "\n".join(lines)
     print(text)
     return text
+
+
+def _precision_table(model: str, results: dict[str, list[dict]], args) -> list[str]:
+    """One model's comparison: "agrees within seed spread" when |mean Δ| ≤ the sd of fp32's metric over seeds."""
+    lines = [f"## {model}", "",
+             "| metric | fp32 mean ± sd over seeds | bf16 mean ± sd | Δ (bf16 − fp32, paired by seed) | sd of Δ "
+             f"| 95 % interval | detectable Δ (80 % power) | within seed spread | sees a Δ of {args.matters:g} |",
+             "|---|---:|---:|---:|---:|---|---:|---|---|"]
+    for k in METRICS:
+        a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
+        p, spread = paired_summary(a, b), statistics.stdev(a)
+        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {spread:.4f} | {statistics.mean(b):.4f} ± "
+                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, {p['hi']:+.4f}] "
+                     f"| {p['mdd']:.4f} | {'yes' if abs(p['delta']) <= spread else 'no'} "
+                     f"| {'yes' if p['mdd'] <= args.matters else 'no: add seeds'} |")
+    secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
+    commits = sorted({r["commit"] for rs in results.values() for r in rs})
+    return [*lines, "", f"Trained at commit {', '.join(f'`{c}`' for c in commits)}. "
+            f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s (as the runs ran: a busy "
+            "machine inflates both). Pairing by seed removes the seed-to-seed spread, which dwarfs a rounding effect; "
+            "\"detectable Δ\" is the true difference a paired t-test at 5 % finds 80 % of the time with these seeds.", "",
+            "| seed | " + " | ".join(f"{k} fp32 | bf16" for k in METRICS) + " | runs (fp32, bf16) |",
+            "|---|" + "---:|" * (2 * len(METRICS)) + "---|",
+            *(f"| {seed} | " + " | ".join(f"{results['fp32'][i][k]:.4f} | {results['bf16'][i][k]:.4f}" for k in METRICS)
+              + f" | `{results['fp32'][i]['run_id'][:8]}`, `{results['bf16'][i]['run_id'][:8]}` |"
+              for i, seed in enumerate(args.seeds)), ""]
 
 
 # -- command line ---------------------------------------------------------------------------------
@@ -454,9 +487,13 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
     pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")
-    pp.add_argument("overrides", nargs="*", help=f"Hydra overrides of each run (default: model=pure {' '.join(SHORT)})")
-    pp.add_argument("--seeds", type=_csv(int), default=list(range(8)),
-                    help="paired seeds; 8 detect a true |Δ| of 1.15 sd of the per-seed differences (80 %% power)")
+    pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
+                    help="Hydra overrides of each run (default: schedule=quick, the README's quick sweep)")
+    pp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
+    pp.add_argument("--store", default=None, help="MLflow store to train into and reuse FINISHED runs from "
+                    "(e.g. sqlite:////abs/path/mlflow.db of a -m sweep over trainer.precision and trainer.seed)")
+    pp.add_argument("--seeds", type=_csv(int), default=[0, 1, 2],
+                    help="paired seeds (the table says the smallest true |Δ| they detect at 80 %% power)")
     pp.add_argument("--matters", type=float, default=0.01,
                     help="the smallest difference that would matter (Abs Rel, normalised RMSE, δ1): is it detectable?")
     pp.add_argument("--out", type=Path, default=REPORT / "precision.md", help="markdown report ('-': print only)")
