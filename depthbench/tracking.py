@@ -42,7 +42,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
-           "register_model", "load_model", "attach", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
+           "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -211,15 +211,21 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
 
 
 @contextmanager
-def _global_uri(uri: str):
-    """MLflow's model calls (log_model, load_model, resolving ``models:/`` in the registry) read the global
-    tracking URI, not a client's: point it at ``uri`` for the call, then back."""
-    previous = mlflow.get_tracking_uri()
+def global_uri(uri: str):
+    """MLflow's fluent and model calls (log_model, load_model, resolving ``models:/`` in the registry) read the
+    global tracking URI, not a client's: point it at ``uri`` for the call, then back. ``set_tracking_uri`` also
+    writes $MLFLOW_TRACKING_URI (so that subprocesses inherit it); that is restored exactly too, or a later run
+    of the same process, or a child, would take it for the user's choice."""
+    previous, env = mlflow.get_tracking_uri(), os.environ.get("MLFLOW_TRACKING_URI")
     mlflow.set_tracking_uri(uri)
     try:
         yield
     finally:
         mlflow.set_tracking_uri(previous)
+        if env is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = env
 
 
 def register_model(uri: str, run_id: str, name: str, description: str, alias: str = "best") -> int:
@@ -238,7 +244,7 @@ def register_model(uri: str, run_id: str, name: str, description: str, alias: st
     if not models:
         raise DepthbenchError(f"run {run_id} has no logged model named 'model' (runs before models were logged have "
                               f"only checkpoints/final.pt): rerun its configuration, or pick another run.")
-    with _global_uri(uri):
+    with global_uri(uri):
         version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
                                               model_id=models[0].model_id)
     client.set_registered_model_alias(name, alias, version.version)
@@ -253,7 +259,7 @@ def load_model(model_uri: str, uri: str):
         raise DepthbenchError(f"no MLflow store at {uri} to resolve {model_uri} in: run from the directory the runs "
                               f"were made in, or pass --tracking-uri sqlite:////abs/path/mlflow.db (or a server URL).")
     try:
-        with _global_uri(uri):
+        with global_uri(uri):
             return mlflow.pytorch.load_model(model_uri)
     except Exception as e:  # MlflowException, OSError, a wrong flavor: all mean "not a model this store holds"
         first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
@@ -490,7 +496,7 @@ class RunTracker:
             # created here: log_model alone would file it under the global active experiment (Default), not the run's
             params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
             logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
-            with _global_uri(self.uri):
+            with global_uri(self.uri):
                 info = mlflow.pytorch.log_model(
                     model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step),
                     signature=signature, input_example=example.numpy(), serialization_format="pt2",

@@ -58,6 +58,12 @@ def hydra_app():
         yield
 
 
+@pytest.fixture(autouse=True)
+def no_inherited_tracking_uri(monkeypatch):
+    """$MLFLOW_TRACKING_URI wins over a test's store (as it should for a user): no test may inherit one."""
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+
+
 @pytest.fixture(scope="session")
 def frame_cache() -> Path:
     return SESSION_CACHE

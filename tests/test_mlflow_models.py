@@ -83,7 +83,7 @@ def test_logged_model_loads_without_depthbench_and_reproduces_the_final_metrics(
     # the run's own evaluation of those predictions, on the test split rebuilt from the config
     _, _, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     assert loaded["index"].tolist() == list(test_set.indices)
-    settings = train_settings(cfg, parse_phases(cfg.schedule, int(cfg.subset))[-1].end)
+    settings = train_settings(cfg, parse_phases(cfg.schedule)[-1].end)
     scores, _ = Evaluator(test_set, settings.protocol).summary(loaded["pred"], "test")
     logged = r.data.metrics
     for key in ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1", "test_m/abs_rel", "test_m/rmse"):

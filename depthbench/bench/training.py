@@ -20,6 +20,7 @@ frozen layers, and nothing for stems whose features are cached.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import platform
@@ -138,6 +139,14 @@ def harness(cfg, store: str, data) -> dict:
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
 
 
+@contextlib.contextmanager
+def _textbook_run():
+    """The tutorial's fluent run, in the store ``tracking.global_uri`` points MLflow at for the duration."""
+    mlflow.set_experiment("bench-textbook")
+    with mlflow.start_run():
+        yield
+
+
 def textbook(cfg, store: str, data) -> dict:
     """The loop a tutorial writes: fp32, a DataLoader over float tensors, log_metric every step."""
     _, train_set, test_set = data
@@ -149,10 +158,8 @@ def textbook(cfg, store: str, data) -> dict:
                               shuffle=True)
     test_loader = DataLoader(TensorDataset(test_set.rgb.float() / 255), batch_size=len(train_set) * 2)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
-    mlflow.set_tracking_uri(store)
-    mlflow.set_experiment("bench-textbook")
     times, step = [], 0
-    with mlflow.start_run():
+    with tracking.global_uri(store), _textbook_run():
         model.train()
         for _ in range(int(cfg.schedule.phases[0].end)):
             tic = time.perf_counter()
@@ -191,9 +198,7 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
                 tracker.flush(force=True)
         tracker.flush(force=True)
         harness = (time.perf_counter() - tic) / steps
-    mlflow.set_tracking_uri(store)
-    mlflow.set_experiment("bench-textbook")
-    with mlflow.start_run():
+    with tracking.global_uri(store), _textbook_run():
         tic = time.perf_counter()
         for step in range(steps):
             mlflow.log_metric("loss", 0.5, step=step)
