@@ -54,19 +54,22 @@ class TransferNet:
 
 
 @dataclass
-class PureModel:
+class Model:
+    """What every model option holds; an option's own schema types its ``net`` (the field keeps its place)."""
     name: str = MISSING
-    net: PureNet = MISSING
+    net: Any = MISSING
     channels_last: Optional[bool] = MISSING  # null: the precision probe measures it
     bf16_checked: bool = MISSING
 
 
 @dataclass
-class TransferModel:
-    name: str = MISSING
+class PureModel(Model):
+    net: PureNet = MISSING
+
+
+@dataclass
+class TransferModel(Model):
     net: TransferNet = MISSING
-    channels_last: Optional[bool] = MISSING  # null: the precision probe measures it
-    bf16_checked: bool = MISSING
 
 
 # -- loss ---------------------------------------------------------------------------------------------

@@ -137,7 +137,8 @@ def read_curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int
         with ThreadPoolExecutor(workers) as pool:
             rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]
     # a step written twice (a resumed run, a replayed spool) counts once: its latest value
-    frame = pd.DataFrame(rows, columns=columns).sort_values("timestamp", kind="stable")
+    frame = pd.DataFrame(rows, columns=columns).astype({"step": "int64", "value": "float64", "timestamp": "int64"})
+    frame = frame.sort_values("timestamp", kind="stable")  # typed even when empty: NaN tests need float values
     return frame.drop_duplicates(["run_id", "key", "step"], keep="last").drop(columns="timestamp")
 
 
