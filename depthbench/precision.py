@@ -5,13 +5,13 @@ helps one model and slows another. So a probe decides, once per (machine, torch,
 
 1. the kernels: one bf16 and one fp32 matmul. Where bf16 is not at least ``KERNEL_GATE`` × faster
    (no AMX, no tensor cores) bf16 cannot win, fp32 is kept and no bf16 step is ever timed: a CPU
-   without AMX pays well under a second, once;
+   without AMX pays one slow bf16 matmul (about a second), once;
 2. otherwise one training step (forward + backward, on a copy of the model and a batch of the
    run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept only
    when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
    fp32 final metrics agree within seed spread, ``reports/bench/precision.md``).
 
-The answer is cached as JSON under ``trainer.probe_dir`` and logged on every run as tags
+The answer is cached as JSON under ``<trainer.cache_dir>/probes`` and logged on every run as tags
 (``precision.chosen``, ``precision.probe``, ``channels_last.chosen``).
 """
 from __future__ import annotations
@@ -118,15 +118,15 @@ def _step_seconds(model: torch.nn.Module, rgb: torch.Tensor, device: torch.devic
     return best_seconds(step, device, reps=2)
 
 
-def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool, bf16_checked: bool, layouts: tuple[bool, ...] = (False, True)) -> Choice:
+def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool, bf16_checked: bool,
+           layouts: tuple[bool, ...] = (False, True)) -> Choice:
     """Times the candidate paths (see the module docstring) and ``decide``s; ``layouts`` are the memory layouts
     to consider (one when the config fixes it)."""
     seconds = _kernels(device)
     bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
     for p in ("fp32", "bf16") if bf16 else ("fp32",):
         for nhwc in layouts:
-            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, rgb, device, p, nhwc,
-                                                                   cache_stems)
+            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, rgb, device, p, nhwc, cache_stems)
     return decide(seconds, layouts, bf16_checked)
 
 
