@@ -81,9 +81,10 @@ class Evaluator:
 
     def __init__(self, test: DepthSplit, p: EvalProtocol) -> None:
         self.p, self.indices = p, test.indices
-        _, self.scale = normalize_depth(test.depth(p.gt), p.depth_norm, p.max_depth)
+        # ground truth on the prediction's grid in training units (also what the figures show), and its scale
+        self.gt_grid_n, self.scale = normalize_depth(test.depth(p.gt), p.depth_norm, p.max_depth)
         self.gt_m = test.full if p.full else test.depth(p.gt)
-        self.gt_n = self.gt_m / self.scale.view(-1, 1, 1, 1)
+        self.gt_n = self.gt_m / self.scale.view(-1, 1, 1, 1) if p.full else self.gt_grid_n
         self.mask = crop_mask(p.crop, tuple(self.gt_m.shape[-2:]))
         valid = torch.isfinite(self.gt_m) & (self.gt_m > p.min_depth) & (self.gt_m < p.max_depth) & self.mask
         if not valid.any():  # every metric would be NaN: the run measures nothing
@@ -93,7 +94,6 @@ class Evaluator:
                 f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={p.min_depth} and "
                 f"data.max_depth={p.max_depth} m inside data.eval.crop={p.crop} ({spans}), so nothing can be "
                 f"measured: widen the depth range to cover it (e.g. data.min_depth=0.001 data.max_depth=10.0).")
-        self.gt_grid_n = test.depth(p.gt) / self.scale.view(-1, 1, 1, 1)  # on the prediction's grid: for the figures
 
     def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Per-image metrics of ``pred_n`` (N,1,h,w, training units): (in metres, in training units)."""
