@@ -263,13 +263,17 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
         snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
+        mode = cfg.tracking.get("log_models", "snapshots")
+
+        def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
+            if mode == "snapshots" or (mode == "final" and epoch == phases[-1].end):
+                snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
         try:
             final = train(model, loss_fn, train_set, test_set, phases=phases,
                           optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
                           resume=start.checkpoint, save=lambda state: ckpts.save({**state, "run_id": tracker.run_id}),
                           stop=signals.requested,
-                          snapshot=lambda epoch, step: snapshots.append(
-                              (epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()})))
+                          snapshot=keep)
         except KeyboardInterrupt:
             if ckpts.exists():
                 log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
