@@ -477,6 +477,9 @@ class RunTracker:
                                   f"(deleted, or another store): run with resume=false to start a new run.")
         for key in run.data.metrics:  # what was logged after the checkpoint is already there
             self._last_step[key] = max(m.step for m in self.client.get_metric_history(self.run_id, key))
+        if "error" in run.data.tags:  # the stop that this resume repairs: kept, but no longer the run's error
+            self.client.set_tag(self.run_id, "error.before_resume", run.data.tags["error"])
+            self.client.delete_tag(self.run_id, "error")
         self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:

@@ -127,6 +127,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
 
     result, client, r = _resume(cfg)
     assert r.info.run_id == failed.info.run_id and r.info.status == "FINISHED"
+    assert "error" not in r.data.tags and "diverged" in r.data.tags["error.before_resume"]  # repaired, not hidden
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 
