@@ -80,9 +80,10 @@ def best_seconds(fn, device: torch.device, reps: int = 3) -> float:
 
 
 @torch.no_grad()
-def _kernels(device: torch.device, n: int = 768) -> dict[str, float]:
+def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     """Seconds of an n×n×n matmul in fp32 and bf16. A bf16 matmul slower than fp32's is not repeated: without
-    AMX it takes ~1 s here, and one call says enough."""
+    AMX it takes 1.5–2.5 s, and one call says enough. n = 1024, not smaller: on a 2-core AMX Xeon a 768³ bf16
+    matmul was only 1.7–2.1× fp32's (under the gate, depending on load) where 1024³ gave 4.2–4.5×."""
     a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device)  # the run's RNG untouched
     b = a.bfloat16()
     out = {"matmul_fp32": best_seconds(lambda: a @ a, device)}
@@ -179,7 +180,7 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
     cache_stems = s.cache_features and has_frozen_stems(model)
     layouts = (False, True) if s.channels_last is None else (bool(s.channels_last),)
     key = {"machine": machine(s.device), "model": model_cfg, "input": list(rgb.shape), "cache_stems": cache_stems,
-           "layouts": layouts, "bf16_checked": bf16_checked, "version": 1}
+           "layouts": layouts, "bf16_checked": bf16_checked, "version": 2}  # 2: the 1024³ gate
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = Path(os.path.expanduser(probe_dir)) / f"{digest}.json"
     choice = None

@@ -97,7 +97,7 @@ def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, floa
 
 # -- one configuration, the harness's way and the textbook way ----------------------------------
 def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, compiled: bool, args):
-    steps = args.steps if precision == "fp32" else args.bf16_steps
+    steps = args.bf16_steps if precision == "bf16" else args.steps  # auto picks bf16 only where it is fast
     overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}", f"trainer.cache_features={str(cache).lower()}",
                  f"trainer.compile={str(compiled).lower()}", "schedule=constant",
                  f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]",
@@ -244,7 +244,8 @@ def speed(args) -> str:
         for model in args.models:
             base = _bench_cfg(model, "fp32", True, None, False, args)
             data = load_splits(base.data, int(base.subset), int(base.subset_seed))
-            variants = [("fp32", True, None, False)]  # the model's config: cache on, its YAML layout
+            # the default (precision and layout chosen by the probe on this machine), then the paths it chooses among
+            variants = [("auto", True, None, False), ("fp32", True, None, False)]
             config_layout = base.model.get("channels_last")
             if config_layout is None:  # the layout the precision probe picks for fp32 on this machine
                 s, _ = fast_path(base, train_settings(base, 1), build(base.model.net), data[1], int(base.subset))
@@ -256,7 +257,7 @@ def speed(args) -> str:
                 if args.compile:
                     variants.append(("fp32", True, None, True))
             else:
-                variants = []
+                variants = variants[:1]
             if model in args.bf16_models:
                 variants += [(p, True, None, False) for p in args.precisions if p != "fp32"]
             runs = {"textbook": [], **{v: [] for v in variants}}
@@ -272,13 +273,13 @@ def speed(args) -> str:
             rows.append(_row(model, "textbook loop", "fp32", "every step", False, False, tb, tb, peaks))
             for (precision, cache, layout, compiled) in variants:
                 h = _median(runs[(precision, cache, layout, compiled)])
-                layout = config_layout if layout is None else layout
                 uses_cache = h["cache_s"] is not None
-                rows.append(_row(model, "harness", precision, "cached" if uses_cache else "every step", layout,
+                shown = f"auto → {h['precision']}" if precision == "auto" else precision
+                rows.append(_row(model, "harness", shown, "cached" if uses_cache else "every step", h["channels_last"],
                                  compiled, h, tb, peaks))
-                if (precision, cache, compiled) == ("fp32", True, False) and layout == config_layout:
+                if (precision, cache, compiled, layout) == ("auto", True, False, None):  # what a user's run gets
                     targets.append((model, h, tb, uses_cache, logging))
-                if (precision, cache, compiled) == ("bf16", True, False) and layout == config_layout:
+                if (precision, cache, compiled, layout) == ("bf16", True, False, None):
                     bf16_rows[model] = h
     lines += ["", "## Machine peak (measured)", "",
               "| kernel | fp32 GFLOP/s | bf16 GFLOP/s |", "|---|---:|---:|",
@@ -351,7 +352,8 @@ def _targets(targets, bf16_rows, peaks, args) -> list[str]:
         ratio, want = h["train"] / tb["train"], 6 if cached else 3
         # with both loops equally efficient, the speed-up cannot exceed the FLOP ratio of their steps
         bound = tb["step_flops"] / h["step_flops"]
-        out.append(f"- {model}: harness {ratio:.2f}× the textbook loop's train images/s (target ≥ {want}×: "
+        out.append(f"- {model}: harness (default `trainer.precision=auto`, which chose {h['precision']}) {ratio:.2f}× the "
+                   f"textbook fp32 loop's train images/s (target ≥ {want}×: "
                    f"{'reached' if ratio >= want else 'missed'}); the textbook step costs {bound:.2f}× the harness "
                    f"step's FLOPs, so at equal FLOP/s the speed-up is bounded near {bound:.2f}×.")
         out.append(peak_target(model, {"fp32": gflops(h), "bf16": gflops(bf16_rows.get(model))}, peaks))
