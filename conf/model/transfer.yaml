@@ -15,4 +15,4 @@ net:
   pretrained: auto         # auto: ImageNet if found/fetchable, else random + warning | imagenet: required | none
   checkpoint_dir: null     # folder with vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth; null = $TORCH_HOME/hub/checkpoints
 channels_last: null        # null: measured on this machine by the precision probe (trainer.precision) | true | false
-bf16_checked: false        # bf16 and fp32 final metrics agree within seed spread (reports/bench/precision.md): auto may pick bf16
+bf16_checked: true         # bf16 and fp32 final metrics agree within seed spread, 3 paired seeds (reports/bench/precision.md): auto may pick bf16
