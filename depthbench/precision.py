@@ -4,8 +4,8 @@ The same code is 3.5× faster in bf16 on a CPU with AMX and 11× slower on one w
 helps one model and slows another. So a probe decides, once per (machine, torch, model, input):
 
 1. the kernels: one bf16 and one fp32 matmul. Where bf16 is not at least ``KERNEL_GATE`` × faster
-   (no AMX, no tensor cores) bf16 cannot win, fp32 is kept and no bf16 step is ever timed: a CPU
-   without AMX pays one slow bf16 matmul (about a second), once;
+   (no AMX or AVX-512 bf16, no tensor cores) bf16 cannot win, fp32 is kept and no bf16 step is ever
+   timed: such a CPU pays one slow bf16 matmul (1–3 s), once;
 2. otherwise one training step (forward + backward, on a copy of the model and a batch of the
    run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept only
    when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
@@ -33,7 +33,10 @@ from depthbench.models import has_frozen_stems
 __all__ = ["Choice", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds"]
 
 log = logging.getLogger(__name__)
-KERNEL_GATE = 2.0  # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing
+# bf16 matmul must beat fp32 by this much before a bf16 step is worth timing. Low on purpose: it only spares CPUs
+# without bf16 hardware (0.01× here) the slow bf16 steps; on a busy AMX VM the matmul ratio swung from 4.5× to 1.5×
+# while a pure bf16 step stayed 3.9× faster than fp32's, so the step timing decides
+KERNEL_GATE = 1.2
 CLEARLY_FASTER = 1.3  # a bf16 step must beat fp32 by this much to be chosen (rounding costs something)
 LAYOUT_GAIN = 1.05  # NHWC must beat NCHW by this much (a tie keeps the plain layout)
 SLOWDOWN_WARNING = 1.5  # an explicit choice this much slower than the other precision gets a warning

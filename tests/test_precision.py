@@ -20,7 +20,7 @@ BOTH = (False, True)
 
 def test_without_fast_bf16_kernels_fp32_is_kept_and_bf16_never_timed():
     c = precision.decide(NO_AMX, BOTH, bf16_checked=True)
-    assert (c.precision, c.channels_last) == ("fp32", True) and "under 2.0x" in c.why
+    assert (c.precision, c.channels_last) == ("fp32", True) and f"under {precision.KERNEL_GATE}x" in c.why
 
 
 def test_a_clearly_faster_checked_bf16_step_is_chosen_with_its_layout():

@@ -127,7 +127,8 @@ def harness(cfg, store: str, data) -> dict:
     tic = time.perf_counter()
     plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
     setup = time.perf_counter() - tic
-    fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device))  # hooks on the eager forward
+    # hooks on the eager fp32 forward (bf16 runs cache their stem features in bf16)
+    fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device).float())
     forward = engine.fast_forward(plain, model, s)
     engine.predict(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
     tic = time.perf_counter()
@@ -237,7 +238,7 @@ def speed(args) -> str:
     lines = ["# Benchmark: harness vs textbook loop", "", *_header(command)]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
-    rows, targets, bf16_rows = [], [], {}
+    rows, targets, fp32_rows, bf16_rows = [], [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         store = f"sqlite:///{tmp}/mlflow.db"
         logging = logging_cost(store, args.logging_steps)
@@ -279,6 +280,8 @@ def speed(args) -> str:
                                  compiled, h, tb, peaks))
                 if (precision, cache, compiled, layout) == ("auto", True, False, None):  # what a user's run gets
                     targets.append((model, h, tb, uses_cache, logging))
+                if (precision, cache, compiled, layout) == ("fp32", True, False, None):
+                    fp32_rows[model] = h
                 if (precision, cache, compiled, layout) == ("bf16", True, False, None):
                     bf16_rows[model] = h
     lines += ["", "## Machine peak (measured)", "",
@@ -301,7 +304,7 @@ def speed(args) -> str:
               "their one-off cost is the last column. MLflow share: the tracker's logging_seconds / wall of the "
               "whole short run (its fixed costs — run creation, final metrics, a prediction grid — weigh more "
               "here than in a real run of thousands of steps).", "", "## Targets", "",
-              *_targets(targets, bf16_rows, peaks, args), ""]
+              *_targets(targets, fp32_rows, bf16_rows, peaks, args), ""]
     lines.insert(6, f"- load average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     text = "\n".join(lines)
     print(text)
@@ -342,7 +345,7 @@ def peak_target(model: str, gflops: dict[str, float | None], peaks: dict[str, fl
             f"{'reached' if frac >= want else 'missed'}; {fp32_part}.")
 
 
-def _targets(targets, bf16_rows, peaks, args) -> list[str]:
+def _targets(targets, fp32_rows, bf16_rows, peaks, args) -> list[str]:
     """Each target against the measured numbers of the model's default configuration (its layout, cache on)."""
     def gflops(r):
         return r["step_flops"] * r["train"] / 1e9 if r is not None else None
@@ -352,11 +355,14 @@ def _targets(targets, bf16_rows, peaks, args) -> list[str]:
         ratio, want = h["train"] / tb["train"], 6 if cached else 3
         # with both loops equally efficient, the speed-up cannot exceed the FLOP ratio of their steps
         bound = tb["step_flops"] / h["step_flops"]
+        gain = peaks["matmul_bf16"] / peaks["matmul_fp32"]
         out.append(f"- {model}: harness (default `trainer.precision=auto`, which chose {h['precision']}) {ratio:.2f}× the "
                    f"textbook fp32 loop's train images/s (target ≥ {want}×: "
                    f"{'reached' if ratio >= want else 'missed'}); the textbook step costs {bound:.2f}× the harness "
-                   f"step's FLOPs, so at equal FLOP/s the speed-up is bounded near {bound:.2f}×.")
-        out.append(peak_target(model, {"fp32": gflops(h), "bf16": gflops(bf16_rows.get(model))}, peaks))
+                   f"step's FLOPs, the rest must come from FLOP/s: this machine's bf16 matmul peak is {gain:.1f}× its "
+                   f"fp32 peak ({'≥' if gain >= 4 else 'under'} the 4× the target assumes of an AMX CPU).")
+        out.append(peak_target(model, {"fp32": gflops(fp32_rows.get(model)), "bf16": gflops(bf16_rows.get(model))},
+                               peaks))
         per_step = logging["harness"] * h["train"] / args.batch  # logging seconds / train seconds of one step
         out.append(f"- {model}: MLflow logging {100 * per_step:.2f} % of a train step's time (target ≤ 2 %: "
                    f"{'reached' if per_step <= 0.02 else 'missed'}); of this short run's whole wall time "
