@@ -202,4 +202,9 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
         os.replace(tmp, path)  # parallel jobs probing at once: the last complete answer wins, none is half-read
     precision = choice.precision if s.precision == "auto" else s.precision
     channels_last = choice.channels_last if s.channels_last is None else bool(s.channels_last)
+    if s.precision != "auto":  # the probe chose the layout only: the tags say what the run trains with
+        if s.precision == "bf16" and (warning := slowdown(choice.seconds)):
+            log.warning("%s (%s)", warning, machine(s.device))
+        choice = replace(choice, precision=precision, channels_last=channels_last,
+                         why=f"precision {precision} set in the config; the probe alone would pick: {choice.why}")
     return replace(s, precision=precision, channels_last=channels_last), choice

@@ -1,6 +1,7 @@
 """trainer.precision=auto / model.channels_last=null: the decision from timings, the real probe and its cache,
 what a run records, and that a resumed run keeps the path its checkpoint was trained with."""
 import json
+import re
 
 import pytest
 import torch
@@ -74,6 +75,21 @@ def test_explicit_values_skip_the_probe(make_cfg, tmp_path):
     s, choice = fast_path(cfg, train_settings(cfg, 2), PureCNN(), train_set, 2)
     assert (s.precision, s.channels_last, choice.why) == ("fp32", False, "set in the config")
     assert not (tmp_path / "probes").exists()
+
+
+def test_an_explicit_precision_with_a_probed_layout_is_what_the_tags_say(make_cfg, tmp_path):
+    """The probe picks the layout; its own precision preference (cached bf16 here) must not reach the tags."""
+    cfg = make_cfg("model=pure", "model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4")
+    cfg.trainer.cache_dir = str(tmp_path)
+    _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    model = build(cfg.model.net)
+    fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    (cached,) = (tmp_path / "probes").glob("*.json")
+    cached.write_text(re.sub(r'"precision": "\w+"', '"precision": "bf16"', cached.read_text()))
+    cfg.trainer.precision = "fp32"
+    s, choice = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    assert s.precision == choice.tags()["precision.chosen"] == "fp32"
+    assert choice.why.startswith("precision fp32 set in the config")
 
 
 def test_a_run_records_the_choice(make_cfg):
