@@ -30,7 +30,8 @@ def sweep(tmp_path_factory, frame_cache):
     env.pop(tracking.PARENT_ENV, None)
     env.pop("MLFLOW_TRACKING_URI", None)
     out = subprocess.run([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.seed=0,1", "trainer.threads=1",
-                          "tracking.log_models=final", f"data.source.cache_dir={frame_cache}",
+                          "tracking.log_models=final", "report.auto=false",  # the UI, not the report
+                          f"data.source.cache_dir={frame_cache}",
                           f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
