@@ -19,7 +19,7 @@ from mlflow.tracking import MlflowClient
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the repo root: tests/ holds the server and browser helpers
 from tests.mlflow_ui import (browser, expand_run, open_training_view, playwright_missing,  # noqa: E402
-                             show_metric_columns)
+                             show_metric_columns, table_cell)
 from tests.servers import mlflow_server  # noqa: E402
 
 SWEEP = ["-m", "model=pure,transfer", "loss=rmse,rmsle", "schedule=constant",
@@ -45,6 +45,11 @@ def shoot(url: str, experiment_id: str, parent, children, out: Path) -> None:
         open_training_view(page, url, experiment_id)
         expand_run(page, parent.info.run_id, [r.info.run_id for r in children])
         show_metric_columns(page, *COLUMNS, hide=("Dataset", "Source"))  # room for the metrics in 1280 px
+        # the table greys out while it refetches for the new columns; a reload draws it at once from the choices
+        # the UI keeps in the browser (columns, the unfolded sweep)
+        page.reload()
+        for r in children:
+            table_cell(page, r.info.run_id, f"metrics.`{COLUMNS[0]}`").wait_for()
         # widen the name column (drag its header's edge) so that the run names show whole
         edge = page.locator('.ag-header-cell[col-id="attributes.`Run Name`"] .ag-header-cell-resize').bounding_box()
         page.mouse.move(edge["x"] + edge["width"] / 2, edge["y"] + edge["height"] / 2)
