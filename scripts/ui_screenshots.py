@@ -50,12 +50,6 @@ def shoot(url: str, experiment_id: str, parent, children, out: Path) -> None:
         page.reload()
         for r in children:
             table_cell(page, r.info.run_id, f"metrics.`{COLUMNS[0]}`").wait_for()
-        # widen the name column (drag its header's edge) so that the run names show whole
-        edge = page.locator('.ag-header-cell[col-id="attributes.`Run Name`"] .ag-header-cell-resize').bounding_box()
-        page.mouse.move(edge["x"] + edge["width"] / 2, edge["y"] + edge["height"] / 2)
-        page.mouse.down()
-        page.mouse.move(edge["x"] + 110, edge["y"] + edge["height"] / 2, steps=5)
-        page.mouse.up()
         page.screenshot(path=out / "ui-runs-table.png", clip={"x": 0, "y": 0, "width": 1280, "height": 480})
         page.goto(f"{url}/#/experiments/{experiment_id}/runs/{best.info.run_id}/model-metrics")
         page.get_by_placeholder("Search metric charts").fill("test_norm")
