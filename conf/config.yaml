@@ -41,8 +41,11 @@ report:                    # after every -m sweep: <dir>/<experiment choice or s
   register: null           # a model name: register the sweep's best finished run as its new version, alias best
   register_metric: test_norm/abs_rel  # the final metric that picks it (delta*: higher is better, else lower)
 
-search:                    # hydra/sweeper=optuna (sweeps/search_schedule.yaml): what each job returns for it to optimise
-  metric: test_norm/abs_rel  # a final metric; delta* is maximised, the rest minimised (${depthbench.direction:...})
+search:                    # hydra/sweeper=search (sweeps/search_schedule.yaml, docs/search-optuna.md): Optuna's ask/tell
+  metric: test_norm/abs_rel  # what each job returns; delta* is maximised, the rest minimised (${depthbench.direction:...})
+  pruner: null             # an optuna.pruners class ({_target_: optuna.pruners.MedianPruner, ...}) fed search.metric at
+                           # every evaluation (trainer.eval_every, Optuna's step = the epoch); null: no pruning
+  trial: {storage: null, study: null, number: null}  # set by the sweeper for each trial job; null outside a search
 
 hydra:
   job:

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 from depthbench.data.preprocess import normalize_depth
 from depthbench.data.split import DepthSplit
-from depthbench.errors import DepthbenchError
+from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.evaluation import EvalProtocol, Evaluator
 from depthbench.feature_cache import SpilledFeatures
 from depthbench.figures import prediction_grid
@@ -182,7 +182,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
           phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker: Tracker,
           resume: dict | None = None, save: Callable[[dict], None] | None = None,
           stop: Callable[[], bool] = lambda: False,
-          snapshot: Callable[[int, int], None] | None = None) -> dict[str, float]:
+          snapshot: Callable[[int, int], None] | None = None,
+          after_eval: Callable[[dict, int, int], bool] | None = None) -> dict[str, float]:
     """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
 
     ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
@@ -190,6 +191,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     loop raises KeyboardInterrupt). Checkpoints are only taken at step boundaries, so they are
     always a consistent state. ``snapshot(epoch, step)`` is called after each snapshot epoch's evaluation
     (the runner keeps a copy of the weights there, to log as a model once training is over).
+    ``after_eval(metrics, epoch, step)`` is asked after each evaluation before the last (a search's pruner:
+    ``search.trial``); true stops training there with ``TrialPruned``.
     """
     s = settings
     if s.precision not in ("fp32", "bf16") or s.channels_last is None:
@@ -253,6 +256,9 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                          f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
                 if snapshot is not None and done in s.snapshot_epochs:
                     snapshot(done, state.step)
+                if after_eval is not None and done < total_epochs and after_eval(state.final, done, state.step):
+                    log.info(line + " | pruned")
+                    raise TrialPruned(done, state.step)
             log.info(line)
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
             # the epoch is complete: the state now points at the next one

@@ -10,7 +10,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 import depthbench.config  # noqa: F401  its resolvers, in a launcher's worker process too (joblib's loky)
-from depthbench.errors import DepthbenchError
+from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.redaction import redact, redact_files
 from depthbench.rules import check
 
@@ -38,6 +38,8 @@ def run_job(cfg: DictConfig) -> dict | None:
         tracking.attach(tracking.resolve_uri(cfg.tracking), result["run_id"], [out / f"{hc.job.name}.log", out / ".hydra"],
                         "hydra")
         return result
+    except TrialPruned as e:  # its run is KILLED and tagged search.pruned; the sweeper tells Optuna PRUNED
+        log.info("job %s: %s", hc.job.get("num", ""), e)
     except DepthbenchError as e:
         log.error("%s", redact(str(e)))
         if not multirun:

@@ -41,7 +41,7 @@ def problems(cfg: DictConfig) -> list[str]:
     if out:  # the rules between keys assume each key is in its own range
         return out
     for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _eigen_stage, _optimizer, _device,
-                 _search_metric):
+                 _search_metric, _search_pruner):
         out += rule(cfg)
     return out
 
@@ -247,3 +247,13 @@ def _search_metric(cfg) -> list[str]:
     """The metric a search's jobs return must be one the run logs at its end (else every trial would fail)."""
     found = final_metric_problem(cfg.search.metric, "search.metric")
     return [found] if found else []
+
+
+def _search_pruner(cfg) -> list[str]:
+    """An Optuna pruner or null: named before a search starts, not by every trial failing to build it."""
+    pruner = cfg.search.get("pruner")
+    if pruner is None or (isinstance(pruner, DictConfig) and str(pruner.get("_target_", "")).startswith("optuna.pruners.")):
+        return []
+    return [f"search.pruner={OmegaConf.to_container(pruner) if isinstance(pruner, DictConfig) else pruner!r}: not an "
+            f"Optuna pruner. Give null (no pruning) or one of optuna.pruners with its arguments, e.g. "
+            f"search.pruner='{{_target_:optuna.pruners.MedianPruner,n_startup_trials:4,n_warmup_steps:10}}'."]

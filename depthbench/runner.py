@@ -18,12 +18,13 @@ from depthbench import precision, slurm, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
 from depthbench.engine import TrainSettings, resolve_device, train
-from depthbench.errors import DepthbenchError
+from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import protocol_tags
 from depthbench.rules import check
 from depthbench.schedule import parse_phases, snapshot_epochs
+from depthbench.search.trial import pruning_hook
 
 __all__ = ["run", "run_name", "build", "train_settings", "fast_path", "describe"]
 
@@ -294,7 +295,10 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
                           resume=start.checkpoint,
                           save=lambda state: ckpts.save({**state, "run_id": tracker.run_id, **slurm.job_stamp()}),
                           stop=signals.requested,
-                          snapshot=keep)
+                          snapshot=keep, after_eval=pruning_hook(cfg))
+        except TrialPruned:
+            ckpts.remove()  # a pruned trial is not continued
+            raise
         except KeyboardInterrupt:
             if ckpts.exists():
                 log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "

@@ -262,8 +262,19 @@ class Report:
 
 
 @dataclass
+class SearchTrial:
+    """Which Optuna trial a job is: set by hydra/sweeper=search for each trial it launches, all null outside a search
+    (a struct of nulls rather than a null: Hydra merges the sweeper's dict override into it)."""
+    storage: Optional[str] = MISSING  # the study's JournalStorage file (in the sweep dir)
+    study: Optional[str] = MISSING
+    number: Optional[int] = _v(min=0)
+
+
+@dataclass
 class Search:
     metric: str = MISSING  # a final metric (test_norm/<metric> or test_m/<metric>): a rule checks the name
+    pruner: Optional[Any] = None  # an Optuna pruner ({_target_: optuna.pruners.MedianPruner, ...}); null: none
+    trial: SearchTrial = MISSING
 
 
 @dataclass

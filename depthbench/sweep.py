@@ -23,7 +23,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from depthbench import rules, slurm
 from depthbench.errors import DepthbenchError
@@ -31,7 +31,8 @@ from depthbench.errors import DepthbenchError
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
-__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "search_tags"]
+__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "search_space", "search_tags",
+           "search_trials"]
 
 log = logging.getLogger("depthbench.sweep")
 
@@ -48,16 +49,44 @@ def is_basic(config: DictConfig) -> bool:
     return str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
 
 
+def search_space(config: DictConfig) -> list[str]:
+    """A search's space as its sweeper reads it: ``hydra.sweeper.params``, then the command line (per key)."""
+    return [*(f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()), *config.hydra.overrides.task]
+
+
+def search_trials(config: DictConfig) -> int:
+    """How many trials a search asks: ``n_trials`` per study (one, or one per ``hydra.sweeper.per`` value)."""
+    from hydra_plugins.depthbench_search.search_sweeper import studies
+
+    sweeper = config.hydra.sweeper
+    return int(sweeper.get("n_trials") or 0) * len(studies(str(sweeper.get("study_name")), sweeper.get("per")))
+
+
 def search_tags(config: DictConfig) -> dict[str, str]:
-    """The parent's tags of a search (a sweeper other than Hydra's basic one, e.g. hydra/sweeper=optuna): what it
-    optimises and its space as the sweeper reads it (its params, then the command line), for the report."""
+    """The parent's tags of a search (hydra/sweeper=search): what it optimises, its space, its pruner and where
+    Optuna's study is (the sweeper's journal file), for the report."""
     if is_basic(config):
         return {}
-    space = [f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()]
+    pruner = config.search.get("pruner")
     return {"search": str(config.hydra.sweeper._target_).rsplit(".", 1)[-1], "search_metric": str(config.search.metric),
             "search_direction": str(config.hydra.sweeper.get("direction", "minimize")),
-            "search_trials": str(config.hydra.sweeper.get("n_trials", "")),
-            "search_space": json.dumps([*space, *config.hydra.overrides.task])}
+            "search_trials": str(search_trials(config)),
+            "search_pruner": json.dumps(None if pruner is None else OmegaConf.to_container(pruner)),
+            "search_enqueue_defaults": str(bool(config.hydra.sweeper.get("enqueue_defaults"))).lower(),
+            "search_storage": str((Path(config.hydra.sweep.dir) / "optuna.journal").resolve()),
+            "search_space": json.dumps(search_space(config))}
+
+
+def _check_search(config: DictConfig) -> None:
+    """A search's jobs are drawn as it runs (the rules check each as it starts); its space must parse before."""
+    from depthbench.search.space import read
+
+    try:
+        read(search_space(config))
+    except HydraException as e:
+        raise DepthbenchError(f"the search space (hydra.sweeper.params, then the command line) does not parse: {e}. "
+                              f"Write each searched key as interval(a, b), tag(log, interval(a, b)), choice(x, y, ...) "
+                              f"or range(a, b).") from None
 
 
 def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
@@ -65,7 +94,8 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
     DepthbenchError naming each bad job, so that a sweep with one starts nothing. A search's jobs are not known
     before it runs: without ``jobs`` given, each is checked as it starts."""
     if jobs is None and not is_basic(config):
-        log.warning("sweeper %s: its jobs are checked one by one as they start", config.hydra.sweeper._target_)
+        log.info("sweeper %s: each trial's values are checked as it starts", config.hydra.sweeper._target_)
+        _check_search(config)
         return
     loader, jobs, bad = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), []
     hydra_config, saved = HydraConfig.instance(), HydraConfig.instance().cfg
@@ -168,19 +198,20 @@ class SweepCallback(Callback):
         parent_id, self.parent_id = self.parent_id, None
         os.environ.pop(tracking.PARENT_ENV, None)
         runs = tracking.child_runs(self.uri, parent_id)
-        failed = [r for r in runs if r.info.status != "FINISHED"]
+        failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]
         # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
-        refused = 0 if is_basic(config) else max(0, int(config.hydra.sweeper.get("n_trials") or 0) - len(runs))
+        refused = 0 if is_basic(config) else max(0, search_trials(config) - len(runs))
         seconds = time.perf_counter() - self.started
         name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed or refused else "FINISHED",
-                                       {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs))})
+                                       {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs)),
+                                        "n_pruned": str(sum(tracking.is_pruned(r) for r in runs))})
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
         if config.report.auto:
             self._report(config, parent_id, name)
         if refused:
             log.error("%d of the search's %d trials were refused before a run opened (each job's error above says why; "
-                      "Optuna recorded them FAILED): narrow the search space or the fixed values that clash.", refused,
-                      config.hydra.sweeper.n_trials)
+                      "Optuna was told FAIL): narrow the search space or the fixed values that clash.", refused,
+                      search_trials(config))
         if failed:
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)

@@ -38,7 +38,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
                                      MLFLOW_SOURCE_NAME, MLFLOW_USER)
 
-from depthbench.errors import DepthbenchError
+from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.files import probe_writable
 from depthbench.redaction import redact, redact_files
 from depthbench.spool import BATCH_LIMIT, Spool, replay
@@ -46,10 +46,11 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
-           "redact_files", "auth_error", "CREDENTIAL_ENV"]
+           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
+PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
 STORE_ERRORS = (MlflowException, OSError, requests.RequestException, sqlalchemy.exc.SQLAlchemyError)
@@ -417,6 +418,11 @@ def source_tags() -> dict[str, str]:
             "torch_version": torch.__version__}
 
 
+def is_pruned(run) -> bool:
+    """A run a search's pruner stopped early (KILLED by design, counted apart from failures)."""
+    return run.data.tags.get(PRUNED_TAG) == "true"
+
+
 class RunTracker:
     """One MLflow run for one job, as a context manager.
 
@@ -490,7 +496,10 @@ class RunTracker:
         status, tags = "FINISHED", {"logging_seconds": f"{self.logging_seconds:.3f}",
                                     "model_logging_seconds": f"{self.model_seconds:.3f}"}
         message = None
-        if error is not None:
+        if isinstance(error, TrialPruned):  # stopped by the search, not broken: KILLED (not a result), tagged why
+            status = "KILLED"
+            tags.update({PRUNED_TAG: "true", "search.pruned_epoch": str(error.epoch), "search.pruned_step": str(error.step)})
+        elif error is not None:
             status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
             tags["error"] = redact(f"{type(error).__name__}: {error}")[:5000]
             # the tag is the one-line reason; error.txt adds where it came from

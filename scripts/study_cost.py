@@ -22,6 +22,7 @@ from hydra.utils import instantiate
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
 from depthbench.config import CONF_DIR
 from depthbench.sweep import is_basic, job_overrides
+from hydra_plugins.depthbench_search.search_sweeper import studies
 
 # Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time, their
 # evaluations taken out at EVAL_RATIO (fixed costs stay in); fine-tuned there was not measured: the
@@ -63,8 +64,12 @@ def study_images(study: str) -> tuple[int, dict[str, tuple[int, int]]]:
     """(jobs, {model variant: (training images, test images)}) of the whole study."""
     sweep = compose("config", overrides=[f"experiment={study}"], return_hydra_config=True)
     loader, by = GlobalHydra.instance().config_loader(), {}
-    jobs = job_overrides(sweep) if is_basic(sweep) else [  # a search: each trial trains subset × epochs images
-        list(sweep.hydra.overrides.task)] * sweep.hydra.sweeper.n_trials  # whatever values it draws
+    # a search: each trial of each study trains subset × epochs images whatever values it draws (an upper bound: a
+    # pruned trial stops early)
+    jobs = job_overrides(sweep) if is_basic(sweep) else [
+        [*sweep.hydra.overrides.task, *(f"{k}={v}" for k, v in apart.items())]
+        for _, apart in studies(sweep.hydra.sweeper.study_name, sweep.hydra.sweeper.get("per"))
+        for _ in range(sweep.hydra.sweeper.n_trials)]
     for job in jobs:
         cfg = loader.load_sweep_config(sweep, list(job))
         train, test = job_images(cfg)

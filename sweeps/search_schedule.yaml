@@ -1,31 +1,32 @@
 # @package _global_
-# Beyond the paper (issue 14): search Table 1's schedule instead of hand-picking it. Optuna's TPE (seeded, study
-# in memory) picks each trial's phase lengths inside a fixed 35-epoch budget, learning rates and batch sizes; each
-# trial is one job, nested under the sweep's parent run, returning its final search.metric (lower Abs Rel here;
-# search.metric=test_norm/delta1 maximises). Model 1 by default; model=transfer searches Model 2's schedule.
+# Beyond the paper (issue 14): search Table 1's schedule instead of hand-picking it. Optuna's TPE (seeded) picks each
+# trial's phase lengths inside a fixed 35-epoch budget, learning rates and batch sizes; each trial is one job, nested
+# under the sweep's parent run, returning its final search.metric (lower Abs Rel here; search.metric=test_norm/delta1
+# maximises). Model 1 by default; model=transfer searches Model 2's schedule (sweeps/search_models.yaml: both).
 #   python -m depthbench -m experiment=search_schedule
-# No pruning: hydra-optuna-sweeper tells Optuna only each job's return value and the job never sees its trial, so
-# the periodic evaluations cannot report to it (docs/search-optuna.md). The study lives in memory: the plugin's
-# SQL storage needs SQLAlchemy < 2 (optuna < 3), which MLflow's cannot share; the trials stay in MLflow.
+# The sweeper is ours (hydra/sweeper=search: Optuna's ask/tell, the study in <sweep dir>/optuna.journal); the median
+# pruner stops a trial whose Abs Rel at an evaluation (every trainer.eval_every epochs) is worse than the median of
+# the trials before it at that epoch, from the 5th trial on and after epoch 10 (docs/search-optuna.md).
 defaults:
   - override /schedule: searched      # three contiguous phases from two shares of schedule.epochs
-  - override /hydra/sweeper: optuna   # hydra-optuna-sweeper: pip install -e ".[search]"
+  - override /hydra/sweeper: search   # conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
 
 search:
   metric: test_norm/abs_rel
+  pruner:
+    _target_: optuna.pruners.MedianPruner
+    n_startup_trials: 5    # trials that run to the end before any is pruned
+    n_warmup_steps: 10     # epochs before a trial can be pruned (Optuna's step is the epoch)
 
 hydra:
   sweeper:
+    study_name: search_schedule
+    n_trials: 20
+    n_jobs: 1                # trials asked per batch: 1 lets every trial learn from all before it
     sampler:
       _target_: optuna.samplers.TPESampler
       seed: 0
       n_startup_trials: 5    # random trials before TPE models the results
-    direction: ${depthbench.direction:${search.metric}}   # delta*: maximize, else minimize
-    storage: null
-    study_name: search_schedule
-    n_trials: 20
-    n_jobs: 1                # trials asked per batch: 1 lets every trial learn from all before it
-    max_failure_rate: 1.0    # a failed trial (its job returns None) is recorded FAILED and the search goes on
     params:
       schedule.first: interval(0.05, 0.6)           # phase 1's share of the 35 epochs
       schedule.second: interval(0.05, 0.95)         # phase 2's share of the rest

@@ -104,32 +104,97 @@ def _models(mc: pd.DataFrame) -> str:
                    "loss threshold", "epochs to threshold", "wall min"], rows)
 
 
-def _search(s, runs: pd.DataFrame) -> list[str]:
-    """A search's section: its best trial, that trial's schedule beside the paper's, the history, the importances."""
-    done = s.trials[s.trials["status"] == "COMPLETE"]
-    parts = ["## Search — the schedule Optuna found", "",
-             f"{len(s.trials)} trials ({len(done)} complete, {len(s.trials) - len(done)} failed), each one run of "
-             f"this sweep, {s.direction} final `{s.metric}` (what each job returned). Trials in start order; no "
-             f"pruning (hydra-optuna-sweeper cannot report the periodic evaluations to Optuna).", ""]
-    if s.asked and s.asked > len(s.trials):
-        parts += [f"**{s.asked - len(s.trials)} of the {s.asked} trials asked left no run**: the rules refused their "
-                  f"values before a run opened (the sweep's log gives each reason); they are not counted above.", ""]
-    if s.best is None:
-        return parts + ["No trial completed, so there is no best trial.", ""]
-    b = s.trials.loc[s.best]
-    parts += [f"**Best trial: #{b.trial}, run {b['name']} (`{s.best}`), {s.metric} = {_num(b.objective)}.** "
-              f"Its schedule beside the paper's Table 1:", "", _table1(tables.table1(runs.loc[[s.best]])), ""]
-    keys = [c for c in s.trials.columns if c not in ("trial", "name", "status", "objective", "best_so_far")]
-    shown = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
-    parts += ["### Trials", "", _table(["trial", "run", "status", s.metric, "best so far", *keys],
-                                       [[t.trial, f"`{i}`", t.status, _num(t.objective), _num(t.best_so_far),
-                                         *(shown(t[k]) for k in keys)] for i, t in s.trials.iterrows()]), ""]
-    parts += ["### Parameter importances", "", "Optuna's mean decrease in impurity over the complete trials (a random "
-              "forest fitted to them; few trials make it rough).", ""]
-    parts += [_table(["parameter", "importance"], [[f"`{k}`", f"{v:.3f}"] for k, v in s.importances.items()])
-              if s.importances else "Not estimated: fewer than two complete trials (or no spread in the objective).", ""]
-    parts += [f"![{p.stem}](figures/{p.name})\n" for p in s.figures]
+def _study(s, study, runs: pd.DataFrame, heading: str) -> list[str]:
+    """One study's best trial beside Table 1, its trials (pruned ones marked) and its importances."""
+    t = study.trials
+    parts = [f"### {heading}", ""] if heading else []
+    if study.best is None:
+        parts += ["No trial completed, so there is no best trial.", ""]
+    else:
+        b = t.loc[study.best]
+        parts += [f"**Best trial: #{b.trial}, run {b['name']} (`{study.best}`), {s.metric} = {_num(b.objective)}.** "
+                  f"Its schedule beside the paper's Table 1:", "", _table1(tables.table1(runs.loc[[study.best]])), ""]
+    keys = list(s.space)
+    shown = lambda v: f"{v:.4g}" if isinstance(v, float) else "–" if v is None else str(v)  # noqa: E731
+    status = lambda r: f"PRUNED after epoch {int(r.pruned_epoch)}" if r.status == "PRUNED" else r.status  # noqa: E731
+    parts += [_table(["trial", "run", "status", s.metric, "best so far", *keys],
+                     [[f"**{r.trial}**" if i == study.best else r.trial, f"`{i}`", status(r), _num(r.objective),
+                       _num(r.best_so_far), *(shown(r[k]) for k in keys)] for i, r in t.iterrows()]), ""]
+    parts += ["Parameter importances (Optuna's default evaluator, fANOVA, seed 0, over the complete trials; few "
+              "trials make it rough): " + (", ".join(f"`{k}` {v:.3f}" for k, v in study.importances.items())
+                                            if study.importances else "not estimated (fewer than two complete trials, "
+                                                                      "or no spread in the objective)") + ".", ""]
     return parts
+
+
+def _verdict(s) -> list[str]:
+    """Model 1 vs Model 2 under each model's best searched schedule, beside the hand-picked schedule (each study's
+    trial 0 when the sweeper enqueued the defaults), with what the evidence is and the command for more."""
+    from depthbench.report.search import seeds_command
+
+    by_model = {st.trials["model"].iloc[0]: st for st in s.studies if st.trials["model"].nunique() == 1}
+    if not {"pure", "transfer"} <= set(by_model):
+        return []
+    better = (lambda a, b: a > b) if s.direction == "maximize" else (lambda a, b: a < b)
+    rows, values = [], {}
+    for model in ("pure", "transfer"):
+        st = by_model[model]
+        t = st.trials
+        first = t[(t["trial"] == 0) & (t["status"] == "COMPLETE")]
+        hand = float(first["objective"].iloc[0]) if s.enqueued and len(first) else math.nan
+        best = float(t.loc[st.best, "objective"]) if st.best is not None else math.nan
+        values[model] = (hand, best)
+        rows.append([paper.MODEL_NAMES[model], f"`{st.name}`", _num(hand),
+                     f"#{t.loc[st.best, 'trial']} (`{st.best}`)" if st.best is not None else "–", _num(best),
+                     f"{(t['status'] == 'COMPLETE').sum()} / {(t['status'] == 'PRUNED').sum()} / "
+                     f"{(t['status'] == 'FAIL').sum()}"])
+    parts = ["### Model 1 vs Model 2 under each model's best schedule", "",
+             _table(["model", "study", f"{s.metric}, hand-picked schedule (trial 0)", "best trial",
+                     f"{s.metric}, best searched schedule", "complete / pruned / failed"], rows), ""]
+
+    def order(i: int) -> str | None:
+        a, b = values["pure"][i], values["transfer"][i]
+        if math.isnan(a) or math.isnan(b):
+            return None
+        return "Model 1" if better(a, b) else "Model 2" if better(b, a) else "neither"
+
+    hand, best = order(0), order(1)
+    if best is None:
+        parts += ["A model's search has no complete trial: no comparison.", ""]
+    else:
+        line = f"Under each model's best searched schedule **{best}** is better ({s.metric})"
+        if hand is not None:
+            line += (f"; under the hand-picked schedule {hand} is: the order "
+                     f"**{'holds' if hand == best else 'changes'}**")
+        parts += [line + ".", ""]
+    parts += ["**This is not yet a verdict.** Each value is one training run (one seed), and each best value is "
+              "the best of its search's trials, which favours the model whose search was luckier or noisier; no "
+              "bootstrap or seed spread backs it. To decide, train each best schedule over seeds (then "
+              "`python -m depthbench.report` on those runs compares them with the paired bootstrap):", "", "```bash",
+              *(seeds_command(s, by_model[m]) for m in ("pure", "transfer") if by_model[m].best is not None),
+              "```", ""]
+    return parts
+
+
+def _search(s, runs: pd.DataFrame) -> list[str]:
+    """A search's section: per study its best trial beside Table 1, its trials and importances; the figures; the
+    Model 1 vs Model 2 comparison under each model's best schedule when the search ran one study per model."""
+    t = s.trials
+    counts = {k: int((t["status"] == k).sum()) for k in ("COMPLETE", "PRUNED", "FAIL")}
+    parts = ["## Search — the schedules Optuna found", "",
+             f"{len(t)} trials in {len(s.studies)} stud{'y' if len(s.studies) == 1 else 'ies'} ({counts['COMPLETE']} "
+             f"complete, {counts['PRUNED']} pruned, {counts['FAIL']} failed), each one run of this sweep, "
+             f"{s.direction} final `{s.metric}` (what each job returned). Pruner: {s.pruner}. A pruned trial was "
+             f"stopped at an evaluation because its `{s.metric}` there was worse than the pruner allows: its run is "
+             f"KILLED and tagged `search.pruned=true` (with the epoch), its value is the one when stopped, not a final "
+             f"one, and it is never the best trial.", ""]
+    if s.asked and s.asked > len(t):
+        parts += [f"**{s.asked - len(t)} of the {s.asked} trials asked left no run**: the rules refused their "
+                  f"values before a run opened (the sweep's log gives each reason); they are not counted above.", ""]
+    for study in s.studies:
+        parts += _study(s, study, runs, f"Study `{study.name}`" if len(s.studies) > 1 else "")
+    parts += [f"![{p.stem}](figures/{p.name})\n" for p in s.figures]
+    return parts + _verdict(s)
 
 
 def render(sel: Selection, t1, t2_norm, t2_m, mc, comparisons, incomplete, figures: list[Path], out: Path,

@@ -34,10 +34,12 @@ CURVE_KEYS = ("train/epoch_loss", "test/epoch", "test_norm/abs_rel", "test_norm/
 PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "subset", "data": "data",
           "seed": "trainer.seed", "precision": "trainer.precision", "phases": "schedule.phases",
           "n_parameters": "n_parameters", "depth_norm": "data.depth_norm",
-          "freeze_backbone": "model.net.freeze_backbone"}
+          "freeze_backbone": "model.net.freeze_backbone", "trial": "search.trial.number",
+          "study": "search.trial.study"}
 TAGS = {"backbone_weights": "backbone_weights", "data_source": "data_source", "error": "error",
         "command": "command", "commit": "mlflow.source.git.commit", "git_dirty": "git_dirty",
-        "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides"}
+        "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides",
+        "pruned": "search.pruned", "pruned_epoch": "search.pruned_epoch"}
 
 
 @dataclass

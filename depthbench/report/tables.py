@@ -143,6 +143,8 @@ def incomplete(runs: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
     for run_id, r in bad.iterrows():
         if r["status"] == "RUNNING":
             reason.append("still RUNNING: in progress, or its process was killed (kill -9) before it could close")
+        elif r.get("pruned") == "true":
+            reason.append(f"pruned by the search after epoch {r['pruned_epoch']} (not a failure: a worse trial stopped early)")
         elif r["status"] == "FINISHED":
             reason.append("finished without final test metrics")
         else:
