@@ -4,9 +4,10 @@
 # under the sweep's parent run, returning its final search.metric (lower Abs Rel here; search.metric=test_norm/delta1
 # maximises). Model 1 by default; model=transfer searches Model 2's schedule (sweeps/search_models.yaml: both).
 #   python -m depthbench -m experiment=search_schedule
-# The sweeper is ours (hydra/sweeper=search: Optuna's ask/tell, the study in <sweep dir>/optuna.journal); the median
-# pruner stops a trial whose Abs Rel at an evaluation (every trainer.eval_every epochs) is worse than the median of
-# the trials before it at that epoch, from the 5th trial on and after epoch 10 (docs/search-optuna.md).
+# The sweeper is ours (hydra/sweeper=search: Optuna's ask/tell, the study in <sweep dir>/optuna.journal). Trial 0 is
+# the hand-picked schedule, for comparison. The median pruner stops a trial whose Abs Rel at an evaluation (every
+# trainer.eval_every epochs) is worse than the median of the earlier trials at that epoch, from the 6th trial on and
+# after epoch 10 (docs/search-optuna.md).
 defaults:
   - override /schedule: searched      # three contiguous phases from two shares of schedule.epochs
   - override /hydra/sweeper: search   # conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
@@ -23,6 +24,7 @@ hydra:
     study_name: search_schedule
     n_trials: 20
     n_jobs: 1                # trials asked per batch: 1 lets every trial learn from all before it
+    enqueue_defaults: true   # trial 0 trains schedule=searched's own values (quick's hand-picked 5/10/20 phases)
     sampler:
       _target_: optuna.samplers.TPESampler
       seed: 0

@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf, open_dict
 
 from depthbench.config import CONF_DIR
-from depthbench.sweep import check_jobs, is_basic, job_overrides, search_tags
+from depthbench.sweep import check_jobs, is_basic, job_overrides, search_space
 from tests.conftest import TINY, hydra_app
 from tests.test_cli import depthbench, runs
 from tests.test_pretrained import resnet50_state, vgg19_state
@@ -64,19 +64,21 @@ def _smoke_job(jobs: list[list[str]]) -> list[str]:
 
 
 def search_trials(sweep) -> list[list[str]]:
-    """A search's jobs are drawn as it runs: here its n_trials are drawn by Optuna's RandomSampler (seed 0) over the
-    space the sweeper reads (the parent's tags, read back as the report reads them), each written as the sweeper
-    writes a trial's overrides (its values, then the fixed ones)."""
+    """A search's jobs are drawn as it runs: here each study's n_trials are drawn by Optuna's RandomSampler (seed 0)
+    over the space the sweeper reads (its params, then the command line, with the sweeper's own parser), each written
+    as the sweeper writes a trial's overrides (its values, then the fixed ones and its study's ``per`` values)."""
     import optuna
-    from depthbench.report.search import space
+    from depthbench.search.space import job_overrides as trial_overrides, read
+    from hydra_plugins.depthbench_search.search_sweeper import studies
 
-    distributions, fixed = space(search_tags(sweep))
-    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    distributions, fixed = read(search_space(sweep))
     jobs = []
-    for _ in range(sweep.hydra.sweeper.n_trials):
-        trial = study.ask(distributions)
-        jobs.append([f"{k}={v}" for k, v in {**trial.params, **fixed}.items()])
-        study.tell(trial, 0.0)
+    for _, apart in studies(sweep.hydra.sweeper.study_name, sweep.hydra.sweeper.get("per")):
+        study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+        for _ in range(sweep.hydra.sweeper.n_trials):
+            trial = study.ask(distributions)
+            jobs.append(trial_overrides(trial.params, {**fixed, **apart}))
+            study.tell(trial, 0.0)
     return jobs
 
 
