@@ -250,10 +250,24 @@ def _search_metric(cfg) -> list[str]:
 
 
 def _search_pruner(cfg) -> list[str]:
-    """An Optuna pruner or null: named before a search starts, not by every trial failing to build it."""
+    """``search.pruner``: null, or an ``optuna.pruners`` class and its arguments (numbers ≥ 0, flags, null), named
+    before a search starts rather than by every trial failing to build it."""
     pruner = cfg.search.get("pruner")
-    if pruner is None or (isinstance(pruner, DictConfig) and str(pruner.get("_target_", "")).startswith("optuna.pruners.")):
+    if pruner is None:
         return []
-    return [f"search.pruner={OmegaConf.to_container(pruner) if isinstance(pruner, DictConfig) else pruner!r}: not an "
-            f"Optuna pruner. Give null (no pruning) or one of optuna.pruners with its arguments, e.g. "
-            f"search.pruner='{{_target_:optuna.pruners.MedianPruner,n_startup_trials:4,n_warmup_steps:10}}'."]
+    example = "search.pruner='{_target_:optuna.pruners.MedianPruner,n_startup_trials:5,n_warmup_steps:10}'"
+    if not isinstance(pruner, DictConfig):
+        return [f"search.pruner={_show(pruner)}: not an Optuna pruner. Give null (no pruning) or one of optuna.pruners "
+                f"with its arguments, e.g. {example}."]
+    out = []
+    if not str(pruner.get("_target_")).startswith("optuna.pruners."):
+        out.append(f"search.pruner._target_={_show(pruner.get('_target_'))}: name a class of optuna.pruners, e.g. {example}.")
+    for name, value in pruner.items():
+        key = f"search.pruner.{name}"
+        if name == "_target_" or value is None or isinstance(value, bool):
+            continue
+        if not isinstance(value, (int, float)):
+            out.append(f"{key}={_show(value)}: a pruner argument is a number, true/false or null (e.g. {key}=5).")
+        elif (problem := _in_range(value, {"min": 0})) is not None:
+            out.append(f"{key}={_show(value)}: {problem} (e.g. {key}=5).")
+    return out

@@ -273,7 +273,8 @@ class SearchTrial:
 @dataclass
 class Search:
     metric: str = MISSING  # a final metric (test_norm/<metric> or test_m/<metric>): a rule checks the name
-    pruner: Optional[Any] = None  # an Optuna pruner ({_target_: optuna.pruners.MedianPruner, ...}); null: none
+    # Open, not typed: an optuna.pruners class and its keyword arguments, or null (no pruning); rules checks them
+    pruner: Optional[Any] = field(default=None, metadata={"open": True})
     trial: SearchTrial = MISSING
 
 

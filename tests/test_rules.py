@@ -45,9 +45,9 @@ def _leaves(node: DictConfig, prefix: str = ""):
     kind = OmegaConf.get_type(node)
     for f in dataclasses.fields(kind):
         key, child = f"{prefix}{f.name}", node._get_node(f.name)
-        if f.metadata.get("open"):  # a class's keyword arguments: untyped, each checked by the rules
+        if f.metadata.get("open"):  # a class's keyword arguments (or null): untyped, each checked by the rules
             yield key, f.metadata, child
-            for name in child:
+            for name in child if isinstance(child, DictConfig) else ():
                 yield f"{key}.{name}", {"kwarg": name}, child._get_node(name)
         elif isinstance(child, DictConfig) and not child._is_none():
             yield key, f.metadata, child

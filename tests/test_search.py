@@ -60,8 +60,10 @@ def test_the_space_reads_hydra_sweep_syntax_and_the_command_line_wins_per_key():
         1e-4, 1e-2, log=True), "subset": IntDistribution(8, 32, step=8), "schedule.second": CategoricalDistribution(
         [0.2, 0.4])}  # range's stop is Hydra's: excluded
     assert fixed == {"experiment": "search_schedule", "schedule.phases.0.batch_size": "2"}
-    with pytest.raises(DepthbenchError, match=r"search.pruner='median': not an Optuna pruner"):
+    with pytest.raises(DepthbenchError, match=r"search.pruner=median: not an Optuna pruner"):
         check(compose_config(["search.pruner=median"]))
+    with pytest.raises(DepthbenchError, match=r"search.pruner.n_warmup_steps=-1: must be ≥ 0"):
+        check(compose_config(["experiment=search_schedule", "search.pruner.n_warmup_steps=-1"]))
     cfg = compose_config(["experiment=search_schedule"])
     assert cfg.search.pruner._target_ == "optuna.pruners.MedianPruner" and cfg.search.trial.number is None
     check(cfg)
