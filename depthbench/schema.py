@@ -262,8 +262,20 @@ class Report:
 
 
 @dataclass
+class SearchTrial:
+    """Which Optuna trial a job is: set by hydra/sweeper=search for each trial it launches, all null outside a search
+    (a struct of nulls rather than a null: Hydra merges the sweeper's dict override into it)."""
+    storage: Optional[str] = MISSING  # the study's JournalStorage file (in the sweep dir)
+    study: Optional[str] = MISSING
+    number: Optional[int] = _v(min=0)
+
+
+@dataclass
 class Search:
     metric: str = MISSING  # a final metric (test_norm/<metric> or test_m/<metric>): a rule checks the name
+    # Open, not typed: an optuna.pruners class and its keyword arguments, or null (no pruning); rules checks them
+    pruner: Optional[Any] = field(default=None, metadata={"open": True})
+    trial: SearchTrial = MISSING
 
 
 @dataclass
