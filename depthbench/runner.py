@@ -199,14 +199,14 @@ def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, tota
     if mode == "none":
         return
     example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
-    for epoch, step, state in snapshots:
-        if epoch == total_epochs:
-            tracker.log_model(model, example, step)
-        elif mode == "snapshots":
-            snap = copy.deepcopy(model)
-            snap.load_state_dict(state)
-            tracker.log_model(snap, example, step, name=f"model-epoch-{epoch:05d}")
-    log.info("logged %s model(s) in %.1f s", len(snapshots) if mode == "snapshots" else 1, tracker.model_seconds)
+    final_step = next((step for epoch, step, _ in snapshots if epoch == total_epochs), None)
+    if final_step is None:  # a resume whose checkpoint was written after the last epoch: those weights are in final.pt
+        log.warning("no weights of the last epoch were kept: no model logged (checkpoints/final.pt has them)")
+        return
+    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots
+              if epoch != total_epochs and mode == "snapshots"]
+    tracker.log_models(model, example, final_step, others)
+    log.info("logged %d model(s) in %.1f s", 1 + len(others), tracker.model_seconds)
 
 
 def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):

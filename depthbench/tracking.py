@@ -13,6 +13,7 @@ import getpass
 import logging
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -25,7 +26,9 @@ from urllib.parse import unquote, urlsplit
 
 import matplotlib.pyplot as plt
 import mlflow
+import mlflow.artifacts
 import mlflow.data
+import mlflow.models
 import mlflow.pytorch
 import numpy as np
 import torch
@@ -417,6 +420,36 @@ def source_tags() -> dict[str, str]:
             "torch_version": torch.__version__}
 
 
+class _Reweighted:
+    """The ``flavor`` ``Model.log`` saves a snapshot model with: the run's final model as MLflow saved it
+    (``saved``: its folder, downloaded), with ``weights`` put into ``program``, the final model's torch.export
+    graph, as ``data/model.pt2``, and without the final model's input example. The graph of an exported program
+    does not depend on its weights (parameters and buffers are its inputs), so this is what exporting the
+    snapshot would write, at the cost of a file write."""
+
+    __name__ = "mlflow.pytorch"  # the flavor the MLmodel names; Model.log reads it
+
+    def __init__(self, saved: str, program, weights: dict[str, torch.Tensor]) -> None:
+        self.saved, self.program, self.weights = Path(saved), program, weights
+        if set(weights) != set(program.state_dict):  # e.g. tied weights: refused rather than half swapped
+            raise ValueError(f"the snapshot's weights ({len(weights)}) are not the exported program's "
+                             f"({len(program.state_dict)})")
+
+    def save_model(self, path: str, mlflow_model: mlflow.models.Model) -> None:
+        template = mlflow.models.Model.load(self.saved / "MLmodel")
+        example = (template.saved_input_example_info or {}).get("artifact_path")
+        skip = {"MLmodel", "model.pt2", example, "serving_input_example.json"}
+        shutil.copytree(self.saved, path, ignore=lambda _, names: [n for n in names if n in skip])
+        state = self.program.state_dict
+        for k, v in self.weights.items():
+            v = v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype).contiguous()
+            state[k] = torch.nn.Parameter(v, requires_grad=False) if isinstance(state[k], torch.nn.Parameter) else v
+        torch.export.save(self.program, os.path.join(path, "data", "model.pt2"))
+        mlflow_model.flavors, mlflow_model.signature = template.flavors, template.signature
+        mlflow_model.model_size_bytes = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+        mlflow_model.save(os.path.join(path, "MLmodel"))
+
+
 class RunTracker:
     """One MLflow run for one job, as a context manager.
 
@@ -594,47 +627,66 @@ class RunTracker:
                 raise
             self._timed(self.client.log_inputs, self.run_id, inputs)
 
-    def log_model(self, model: torch.nn.Module, example: torch.Tensor, step: int, name: str = "model") -> str | None:
-        """``model`` as an MLflow LoggedModel of this run at ``step`` (its metrics at that step linked to it);
-        returns its ``models:/`` URI, or None when the store refused it (the run goes on: final.pt has the weights).
+    def log_models(self, model: torch.nn.Module, example: torch.Tensor, step: int,
+                   snapshots: list[tuple[str, int, dict]] = ()) -> str | None:
+        """``model`` as the run's MLflow LoggedModel ``model`` at ``step``, and each ``(name, step, weights)`` of
+        ``snapshots`` as one more at its step (the run's metrics at a model's step are linked to it, so
+        ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
+        refused it (the run goes on: final.pt has the weights).
 
-        Saved with torch.export (``pt2``): a graph of aten operators and the weights, so loading it needs torch
-        and mlflow but not depthbench. A CPU, fp32, contiguous copy is exported, so it loads on any machine.
-        ``example`` (a batch of ≥ 2 inputs, so the batch size stays dynamic) is the input example and shapes the
-        signature. MLflow's own serving check is skipped: it reloads and reruns the model, doubling the cost,
-        and the tests load the model in a fresh process instead.
+        The final model goes through ``mlflow.pytorch.log_model`` with torch.export (``pt2``: a graph of aten
+        operators and the weights, so loading it needs torch and mlflow but not depthbench), its signature and
+        ``example`` (≥ 2 frames, so the batch size stays dynamic) as its input example. A snapshot is the same
+        exported graph holding the snapshot's weights, in a copy of the final model's folder (same flavors,
+        signature and requirements) without the input example: one export per run instead of one per model, and no
+        multi-MB JSON example per snapshot (scripts/model_logging_cost.py measures it). Each is a CPU, fp32 copy, so
+        it loads on any machine. MLflow's serving check is skipped: it reloads and reruns the model, doubling the
+        cost, and the tests load the models in a fresh process instead.
         """
-        self.flush(force=True)  # the metrics at ``step`` must be in the store to be linked to the model
+        self.flush(force=True)  # the metrics at each step must be in the store to be linked to its model
         if self.spool is not None and time.monotonic() < self._down_until:  # a model is not spooled: too large
-            log.warning("the store is down: model %s of run %s is not logged (checkpoints/final.pt, spooled, keeps "
-                        "the final weights)", name, self.run_id)
+            log.warning("the store is down: the models of run %s are not logged (checkpoints/final.pt, spooled, keeps "
+                        "the final weights)", self.run_id)
             return None
         tic = time.perf_counter()
         model = copy.deepcopy(model).to("cpu", torch.float32, memory_format=torch.contiguous_format).eval()
         example = example.detach().to("cpu", torch.float32)
-        with torch.no_grad():
-            signature = infer_signature(example.numpy(), model(example).numpy())
+        name = "model"
         try:
-            # created here: log_model alone would file it under the global active experiment (Default), not the run's
-            params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
-            logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
-            with global_uri(self.uri):
-                info = mlflow.pytorch.log_model(
-                    model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step),
-                    signature=signature, input_example=example.numpy(), serialization_format="pt2",
-                    validate_serving_input=False,
-                    pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
+                out = copy.deepcopy(model).to("meta")(example.to("meta"))
+            signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
+            final = self._log_model(name, step, mlflow.pytorch.log_model, pytorch_model=model, signature=signature,
+                                    input_example=example.numpy(), serialization_format="pt2",
+                                    validate_serving_input=False, pip_requirements=[
+                                        f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            if snapshots:
+                program = torch.export.export(model, (example,), dynamic_shapes=({0: torch.export.Dim.AUTO},))
+                with tempfile.TemporaryDirectory() as tmp, global_uri(self.uri):
+                    saved = mlflow.artifacts.download_artifacts(artifact_uri=final.artifact_path, dst_path=tmp)
+                    for name, snap_step, weights in snapshots:
+                        self._log_model(name, snap_step, mlflow.models.Model.log, artifact_path=None,
+                                        flavor=_Reweighted(saved, program, weights))
         except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:
                 raise refused from None
-            log.warning("could not log model %s of run %s at step %d (%s: %s); its weights are in the run's "
-                        "checkpoints/final.pt", name, self.run_id, step, type(e).__name__, str(e)[:200])
+            log.warning("could not log model %s of run %s (%s: %s); its weights are in the run's checkpoints/final.pt",
+                        name, self.run_id, type(e).__name__, str(e)[:200])
             if not isinstance(e, STORE_ERRORS):  # the store answers: say on the run why it has no model
                 self.set_tags({f"model_error.{name}": f"{type(e).__name__}: {e}"[:5000]})
             return None
         finally:
             self.model_seconds += time.perf_counter() - tic
-        return info.model_uri
+        return final.model_uri
+
+    def _log_model(self, name: str, step: int, log_model, **kwargs):
+        """``log_model`` (``mlflow.pytorch.log_model``, or the ``Model.log`` it calls) of one LoggedModel of this run
+        at ``step``."""
+        # created here: Model.log alone would file it under the global active experiment (Default), not the run's
+        params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
+        logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
+        with global_uri(self.uri):
+            return log_model(name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step), **kwargs)
 
     def log_state(self, state: dict, path: str) -> None:
         """``torch.save`` to a temp file, then upload as an artifact at ``path`` (e.g. checkpoints/final.pt)."""

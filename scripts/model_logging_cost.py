@@ -16,9 +16,6 @@ for which in ("pure", "transfer", "pure", "transfer"):
         t.log_params({"a": "1"})
         for step in range(1, 400):
             t.log_metrics({"train/loss": 1.0 / step}, step)
-        each = []
-        for epoch, step in ((5, 40), (15, 60), (20, 80), (35, 400)):
-            tic = time.perf_counter()
-            t.log_model(model, example, step, name="model" if epoch == 35 else f"model-epoch-{epoch:05d}")
-            each.append(time.perf_counter() - tic)
-    print(f"{which}: 4 models {t.model_seconds:.1f} s (each: {', '.join(f'{x:.1f}' for x in each)})", flush=True)
+        snapshots = [(f"model-epoch-{epoch:05d}", step, model.state_dict()) for epoch, step in ((5, 40), (15, 60), (20, 80))]
+        t.log_models(model, example, 400, snapshots)
+    print(f"{which}: 4 models {t.model_seconds:.1f} s", flush=True)

@@ -9,6 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 import torch
+from mlflow.models import Model
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 from PIL import Image
@@ -104,6 +105,29 @@ def test_snapshot_models_carry_their_step_and_metrics(finished):
     values = [next(x.value for x in m.metrics if x.key == "test_norm/abs_rel") for m in models]
     assert values == sorted(values)  # search_logged_models ranks them
     assert float(r.data.tags["model_logging_seconds"]) > 0
+
+
+def test_a_snapshot_model_reproduces_its_epochs_metrics(finished, tmp_path):
+    """A snapshot model is the final model's exported graph with the snapshot's weights: loaded on its own, it scores
+    what the run logged at its step; it has the final's signature and flavors but no input example of its own."""
+    cfg, uri, r, _ = finished
+    client = MlflowClient(uri)
+    (snap,) = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}' "
+                                                                              f"AND name = 'model-epoch-00001'")
+    inputs = torch.load(client.download_artifacts(r.info.run_id, "predictions/inputs.pt", str(tmp_path)))
+    with torch.no_grad():
+        pred = tracking.load_model(f"models:/{snap.model_id}", uri)(inputs["rgb"].float() / 255)
+    _, _, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    settings = train_settings(cfg, parse_phases(cfg.schedule)[-1].end)
+    scores, _ = Evaluator(test_set, settings.protocol).summary(pred, "test")
+    logged = {m.step: m.value for m in client.get_metric_history(r.info.run_id, "test_norm/abs_rel")}
+    assert scores["test_norm/abs_rel"] == pytest.approx(logged[2], rel=1e-4) and logged[2] != logged[4]
+    (final,) = client.search_logged_models([r.info.experiment_id],
+                                           filter_string=f"source_run_id = '{r.info.run_id}' AND name = 'model'")
+    with tracking.global_uri(uri):
+        final, info = Model.load(f"models:/{final.model_id}"), Model.load(f"models:/{snap.model_id}")
+    assert info.signature == final.signature and set(info.flavors) == set(final.flavors) == {"pytorch", "python_function"}
+    assert final.saved_input_example_info is not None and info.saved_input_example_info is None
 
 
 def test_register_twice_adds_a_version_and_moves_the_alias(finished, tmp_path, capsys):
