@@ -18,7 +18,8 @@ log = logging.getLogger("depthbench")
 
 
 def run_job(cfg: DictConfig) -> dict | None:
-    """Runs one job. A failure is already recorded as a FAILED run by then; here it is reported.
+    """Runs one job. A failure is already recorded as a FAILED run by then; here it is reported, and the run (FINISHED,
+    FAILED or KILLED) gets Hydra's job log and ``.hydra/`` folder.
 
     In a sweep the error is logged and the next job goes on (Hydra would otherwise stop the sweep
     and skip ``on_multirun_end``, leaving the parent run open); the sweep callback turns failed
@@ -28,15 +29,13 @@ def run_job(cfg: DictConfig) -> dict | None:
     multirun = hc.mode == RunMode.MULTIRUN
     out = Path(hc.runtime.output_dir)  # Hydra wrote the overrides (a tracking.uri with a password?) there already
     redact_files([out / ".hydra", *([out.parent / "multirun.yaml"] if multirun else [])])
+    runs: list[str] = []  # the job's run, once it exists: FINISHED or not, it gets Hydra's job log
     try:
         check(cfg)  # before importing torch and MLflow: a bad value is refused in about a second
-        from depthbench import tracking
         from depthbench.runner import run
 
-        result = run(cfg, overrides=list(hc.overrides.task))
-        # Hydra's job log (as far as it is written now) and its .hydra/ config
-        tracking.attach(tracking.resolve_uri(cfg.tracking), result["run_id"], [out / f"{hc.job.name}.log", out / ".hydra"],
-                        "hydra")
+        result = run(cfg, overrides=list(hc.overrides.task), opened=runs.append)
+        runs.append(result["run_id"])  # resume=true that found the run FINISHED opens none
         return result
     except DepthbenchError as e:
         log.error("%s", redact(str(e)))
@@ -46,4 +45,11 @@ def run_job(cfg: DictConfig) -> dict | None:
         if not multirun:
             raise
         log.exception("job %s failed", hc.job.get("num", ""))
+    finally:  # after the error is logged, so that the attached log has it (error.txt has the traceback)
+        if runs:
+            from depthbench import tracking
+
+            # Hydra's job log (as far as it is written now) and its .hydra/ config
+            tracking.attach(tracking.resolve_uri(cfg.tracking), runs[-1], [out / f"{hc.job.name}.log", out / ".hydra"],
+                            "hydra")
     return None

@@ -5,6 +5,11 @@ frames' resampling (``data.preprocess.resize_rgb``: no crop, so an image that is
 as a 640x480 frame would not be), the 74x55 prediction is upsampled bilinearly back to the image's
 size, and ``<out>/<stem>_depth.png`` (colour-mapped, near = bright) and ``<out>/<stem>_depth.npy``
 (float32, the run's depth units: relative to the farthest point under ``per_image_max``) are written.
+
+Names never collide (``output_names``): images from several folders keep their folders below the inputs' common
+folder (``a/room.jpg`` and ``b/room.jpg`` → ``<out>/a/room_depth.png`` and ``<out>/b/room_depth.png``), two images of
+one folder with the same stem keep their suffix (``room.jpg``, ``room.png`` → ``room_jpg_depth.png``,
+``room_png_depth.png``), and a file given twice is predicted once.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
 from depthbench.tracking import load_model, resolve_uri
 
-__all__ = ["main", "read_image", "predict_depth", "INPUT_SIZE"]
+__all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
 
 INPUT_SIZE = (228, 304)  # what every depthbench model takes (data.input_size)
 
@@ -52,8 +57,21 @@ def predict_depth(model, rgb: np.ndarray) -> np.ndarray:
     return F.interpolate(depth, size=rgb.shape[:2], mode="bilinear", align_corners=False)[0, 0].numpy()
 
 
-def _write(depth: np.ndarray, out: Path, stem: str) -> tuple[Path, Path]:
+def output_names(paths: list[Path]) -> dict[Path, Path]:
+    """Each image (once, as first given) → its outputs' name without ``_depth.png``, relative to ``--out``: its path
+    below the images' common folder, without its suffix unless another image of that folder has the same stem."""
+    files = {}  # resolved → as given: a file named twice (room.jpg, ./room.jpg) is one image
+    for p in paths:
+        files.setdefault(Path(p).resolve(), Path(p))
+    root = Path(os.path.commonpath([f.parent for f in files]))
+    stems = [f.relative_to(root).with_suffix("") for f in files]
+    return {given: stem.with_name(f"{stem.name}_{f.suffix.lstrip('.')}") if stems.count(stem) > 1 else stem
+            for (f, given), stem in zip(files.items(), stems)}
+
+
+def _write(depth: np.ndarray, out: Path, stem: Path) -> tuple[Path, Path]:
     png, npy = out / f"{stem}_depth.png", out / f"{stem}_depth.npy"
+    png.parent.mkdir(parents=True, exist_ok=True)
     np.save(npy, depth.astype(np.float32))
     lo, hi = float(depth.min()), float(depth.max())
     plt.imsave(png, (depth - lo) / max(hi - lo, 1e-12), cmap=DEPTH_CMAP, vmin=0, vmax=1)  # one pixel per image pixel
@@ -70,12 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     try:
-        images = [(path, read_image(path)) for path in args.images]  # every file checked before the model loads
+        names = output_names(args.images)
+        images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
         model = load_model(args.model_uri, resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"}))
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
         for path, rgb in tqdm(images, desc="predict", unit="image", disable=None):
-            written.append((path, *_write(predict_depth(model, rgb), args.out, path.stem)))
+            written.append((path, *_write(predict_depth(model, rgb), args.out, names[path])))
     except DepthbenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -242,11 +242,12 @@ def _settings_for(cfg: DictConfig, settings: TrainSettings, model, train_set, ba
     return settings
 
 
-def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
+def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
-    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run.
+    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
+    called once the run exists (a job attaches its log to it even when it fails).
     """
     check(cfg)  # every value and the rules between them, before any store or run exists
     if cfg.trainer.get("threads"):
@@ -262,8 +263,12 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     tags = {"overrides": " ".join(overrides or []), "data_source": cfg.data.name, "host": socket.gethostname(),
             "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
     new_run = start.checkpoint is None
+    system = float(cfg.tracking.system_metrics_interval) if cfg.tracking.get("system_metrics") else None
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
-                                                            run_id=start.run_id, spool_dir=ckpts.folder) as tracker:
+                                                            run_id=start.run_id, spool_dir=ckpts.folder,
+                                                            system_metrics=system) as tracker:
+        if opened is not None:
+            opened(tracker.run_id)
         if new_run:  # a resumed run has its params already (and MLflow params cannot change)
             tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")

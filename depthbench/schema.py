@@ -243,6 +243,8 @@ class SQLiteTracking:
     db_file: str = MISSING
     experiment: str = MISSING
     log_models: str = _v(choices=("snapshots", "final", "none"))
+    system_metrics: bool = MISSING
+    system_metrics_interval: float = _v(gt=0)
 
 
 @dataclass
@@ -250,6 +252,8 @@ class ServerTracking:
     uri: str = MISSING
     experiment: str = MISSING
     log_models: str = _v(choices=("snapshots", "final", "none"))
+    system_metrics: bool = MISSING
+    system_metrics_interval: float = _v(gt=0)
 
 
 # -- the primary config -------------------------------------------------------------------------------

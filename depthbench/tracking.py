@@ -9,7 +9,6 @@ epoch (at most every few seconds) and always before the run is closed, success o
 from __future__ import annotations
 
 import copy
-import getpass
 import logging
 import os
 import re
@@ -38,8 +37,9 @@ from mlflow.entities import DatasetInput, InputTag, Metric, Param
 from mlflow.exceptions import MlflowException, RestException
 from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
-                                     MLFLOW_SOURCE_NAME, MLFLOW_USER)
+from mlflow.tracking.context.registry import resolve_tags
+from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_REPO_URL,
+                                     MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME)
 
 from depthbench.errors import DepthbenchError
 from depthbench.files import probe_writable
@@ -410,14 +410,26 @@ def git_info() -> dict[str, str]:
 
     commit = git("rev-parse", "HEAD") or "unknown"
     dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-    return {"mlflow.source.git.commit": commit, "git_dirty": str(dirty).lower()}
+    return {MLFLOW_GIT_COMMIT: commit, "git_dirty": str(dirty).lower()}
 
 
 def source_tags() -> dict[str, str]:
-    """Who ran what from which commit: the tags MLflow's fluent API would set, set by hand."""
-    return {MLFLOW_USER: getpass.getuser(), MLFLOW_SOURCE_NAME: "python -m depthbench", **git_info(),
-            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])),
-            "torch_version": torch.__version__}
+    """Who ran what from which commit. MLflow's own context providers (``resolve_tags``: what ``mlflow.start_run``
+    sets) give ``mlflow.user`` ($MLFLOW_TRACKING_USERNAME, else the login), ``mlflow.source.type``, the git commit,
+    branch and remote of the checkout holding ``sys.argv[0]``, and $MLFLOW_RUN_CONTEXT's tags.
+
+    Ours only where MLflow's fall short: ``mlflow.source.name`` (MLflow's is ``sys.argv[0]``, i.e.
+    ``depthbench/__main__.py``, or in a joblib or submitit worker the launcher's own module); the commit of this
+    package's checkout, which the report prints, where MLflow found none or another repository's (a worker's or
+    pytest's ``sys.argv[0]`` lies outside it), dropping that repository's branch and remote; ``git_dirty``, the
+    command and torch's version, which MLflow has no tag for."""
+    tags = resolve_tags()
+    ours = git_info()
+    if tags.get(MLFLOW_GIT_COMMIT) != ours[MLFLOW_GIT_COMMIT]:
+        for key in (MLFLOW_GIT_BRANCH, MLFLOW_GIT_REPO_URL):
+            tags.pop(key, None)
+    return {**tags, MLFLOW_SOURCE_NAME: "python -m depthbench", **ours,
+            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])), "torch_version": torch.__version__}
 
 
 class _Reweighted:
@@ -462,7 +474,8 @@ class RunTracker:
     """
 
     def __init__(self, uri: str, experiment: str, run_name: str, tags: dict[str, str] | None = None,
-                 flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None) -> None:
+                 flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None,
+                 system_metrics: float | None = None) -> None:
         self.uri, self.experiment, self.run_name = uri, experiment, run_name
         self.extra_tags = dict(tags or {})
         self.flush_seconds = flush_seconds
@@ -477,6 +490,8 @@ class RunTracker:
         self._last_flush = time.monotonic()
         self.logging_seconds = 0.0  # time spent inside MLflow calls, reported at the end
         self.model_seconds = 0.0  # logging models (after training, outside the loop; not in logging_seconds)
+        self.system_metrics = system_metrics  # seconds between MLflow's system/* samples; None: none
+        self._monitor = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
@@ -498,7 +513,24 @@ class RunTracker:
             self.spool = Spool(self.spool_dir, self.uri, self.run_id)
         log.info("MLflow run %s (%s) in store %s%s", self.run_name, self.run_id, self.uri,
                  " (resumed)" if self.resumed else "")
+        if self.system_metrics:
+            self._start_system_metrics()
         return self
+
+    def _start_system_metrics(self) -> None:
+        """MLflow's own system-metrics monitor (what ``mlflow.start_run(log_system_metrics=True)`` starts; this class
+        writes through a client, not the fluent run): a thread that samples CPU, memory, disk, network and, with
+        nvidia-ml-py, NVIDIA GPUs every ``system_metrics`` seconds into ``system/*`` metrics, continuing a resumed
+        run's steps. It stops by itself when the store stops answering, so a spooled run goes on without it."""
+        try:
+            from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+        except ImportError as e:  # psutil: a dependency of depthbench, not of mlflow
+            log.warning("no system metrics for run %s (%s): pip install psutil, or tracking.system_metrics=false",
+                        self.run_id, e)
+            return
+        self._monitor = SystemMetricsMonitor(self.run_id, sampling_interval=float(self.system_metrics),
+                                             resume_logging=self.resumed, tracking_uri=self.uri)
+        self._monitor.start()
 
     def _reopen(self) -> None:
         try:
@@ -513,6 +545,8 @@ class RunTracker:
         self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        if self._monitor is not None and (self.spool is None or time.monotonic() >= self._down_until):
+            self._monitor.finish()  # its last samples, while the run is RUNNING; with the store down it ends alone
         flush_error = None
         try:
             self.flush(force=True)

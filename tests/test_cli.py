@@ -40,6 +40,12 @@ def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
     assert "Traceback" not in text
     (r,) = runs(tmp_path)
     assert r.info.status == "FAILED" and r.data.tags["data_source"] == "nyu"
+    # the failed run has Hydra's job log, with the error in it, and its .hydra/ config
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/__main__.log"}
+    assert "hydra/.hydra/overrides.yaml" in {f.path for f in client.list_artifacts(r.info.run_id, "hydra/.hydra")}
+    with open(client.download_artifacts(r.info.run_id, "hydra/__main__.log", str(tmp_path))) as f:
+        assert "NYU Depth v2 labeled file not found at" in f.read()
 
 
 @pytest.mark.slow
@@ -78,5 +84,8 @@ def test_a_failed_job_does_not_stop_the_sweep(tmp_path, frame_cache):
     by_mode = {r.data.params.get("model.net.pretrained"): r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags}
     assert by_mode["imagenet"].info.status == "FAILED" and "not found in" in by_mode["imagenet"].data.tags["error"]
     assert by_mode["none"].info.status == "FINISHED"
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    for r in by_mode.values():  # failed or not, each job's run has its Hydra job log and .hydra/
+        assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/__main__.log"}
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     assert parent.info.status == "FAILED"

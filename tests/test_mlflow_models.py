@@ -1,12 +1,15 @@
 """A run as an MLflow user meets it: logged models that load without depthbench, the registry, predict on a
 photo, and MLflow's conventions (MLFLOW_TRACKING_URI, the training view, descriptions, tracebacks)."""
+import importlib.util
 import logging
 import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from mlflow.models import Model
@@ -19,6 +22,7 @@ from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.evaluation import Evaluator
 from depthbench.report.__main__ import main as report_main
+from depthbench.report.register import register_best
 from depthbench.runner import run, train_settings
 from depthbench.schedule import parse_phases
 from depthbench.runner import build
@@ -62,7 +66,7 @@ def finished(tmp_path_factory):
     # fp32: the logged model is an fp32 export, so it reproduces an fp32 run's metrics to rounding (a bf16 run's
     # evaluation rounds inside autocast, which the export does not)
     cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3", "trainer.precision=fp32",
-                          "tracking.log_models=snapshots"])
+                          "tracking.log_models=snapshots", "tracking.system_metrics_interval=0.5"])
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
         cfg.data.source.cache_dir = str(tmp / "frames")
@@ -130,6 +134,18 @@ def test_a_snapshot_model_reproduces_its_epochs_metrics(finished, tmp_path):
     assert final.saved_input_example_info is not None and info.saved_input_example_info is None
 
 
+def test_a_run_logs_mlflows_system_metrics(finished):
+    """MLflow's own monitor (tracking.system_metrics, on by default) sampled the run every 0.5 s: CPU and memory."""
+    if importlib.util.find_spec("psutil") is None:  # a dependency: pip install -e . brings it
+        (pytest.fail if os.environ.get("CI") else pytest.skip)("psutil is not installed: pip install psutil")
+    _, uri, r, _ = finished
+    client = MlflowClient(uri)
+    for key in ("system/cpu_utilization_percentage", "system/system_memory_usage_megabytes"):
+        steps = [m.step for m in client.get_metric_history(r.info.run_id, key)]
+        assert steps and sorted(steps) == list(range(len(steps))), key  # one sample a step, none doubled
+    assert 0 < r.data.metrics["system/system_memory_usage_megabytes"]
+
+
 def test_register_twice_adds_a_version_and_moves_the_alias(finished, tmp_path, capsys):
     _, uri, r, _ = finished
     args = ["--tracking-uri", uri, "--out", str(tmp_path / "report"), "--register", "depth"]
@@ -148,6 +164,15 @@ def test_register_twice_adds_a_version_and_moves_the_alias(finished, tmp_path, c
     by_alias, by_run = (tracking.load_model(u, uri) for u in ("models:/depth@best", f"runs:/{r.info.run_id}/model"))
     assert torch.equal(by_alias(x), by_run(x))
     assert report_main([*args[:-1], "depth", "--register-metric", "test_norm/nope"]) == 2
+    assert "precision fp32." in best.description
+    # a run trained with trainer.precision=auto: the description names what auto chose (the run's precision.chosen)
+    csv = tmp_path / "report" / "runs.csv"
+    runs = pd.read_csv(csv, index_col="run_id")
+    assert runs.loc[r.info.run_id, "precision_chosen"] == "fp32"
+    runs.loc[r.info.run_id, ["precision", "precision_chosen"]] = ["auto", "bf16"]
+    runs.to_csv(csv)
+    _, version = register_best(uri, tmp_path / "report" / "README.md", "depth")
+    assert "precision bf16 (trainer.precision=auto chose it)." in client.get_model_version("depth", str(version)).description
 
 
 def test_predict_writes_a_depth_map_of_the_image_size(finished, tmp_path, capsys):
@@ -162,6 +187,26 @@ def test_predict_writes_a_depth_map_of_the_image_size(finished, tmp_path, capsys
     depth = np.load(out / "my room_depth.npy")
     assert depth.shape == (301, 517) and np.isfinite(depth).all() and (depth > 0).all()
     assert str(out / "my room_depth.png") in capsys.readouterr().out
+
+
+def test_predict_never_overwrites_one_images_outputs_with_anothers(finished, tmp_path, capsys):
+    _, uri, r, _ = finished
+    rng = np.random.default_rng(1)
+    photos = [tmp_path / "a" / "room.jpg", tmp_path / "b" / "room.jpg", tmp_path / "b" / "room.png"]
+    for photo in photos:
+        photo.parent.mkdir(exist_ok=True)
+        Image.fromarray(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)).save(photo)
+    out = tmp_path / "out"
+    twice = tmp_path / "a" / ".." / "a" / "room.jpg"  # the same file again: predicted once
+    assert predict.main([f"runs:/{r.info.run_id}/model", *map(str, photos), str(twice), "--out", str(out),
+                         "--tracking-uri", uri]) == 0
+    names = ["a/room_depth", "b/room_jpg_depth", "b/room_png_depth"]
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*.npy")) == [f"{n}.npy" for n in names]
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 3 and all(str(out / f"{n}.png") in line for n, line in zip(names, printed))
+    depths = [np.load(out / f"{n}.npy") for n in names]
+    assert not np.array_equal(depths[0], depths[1])  # each from its own image
+    assert predict.output_names([Path("x/room.jpg")]) == {Path("x/room.jpg"): Path("room")}  # one image: its stem
 
 
 def test_predict_names_an_unreadable_image_and_a_bad_uri(finished, tmp_path, capsys):

@@ -47,7 +47,7 @@ def _history(client, run_id, key):
 
 def uninterrupted(folder, frame_cache, overrides: list[str]):
     """``overrides`` run to the end in a store of its own in ``folder``: its result, and each metric's
-    (step, value) history (timings left out): what an interrupted and resumed run must end with."""
+    (step, value) history (timings and system metrics left out): what an interrupted and resumed run must end with."""
     cfg = compose_config(overrides)
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{folder / 'mlflow.db'}"
@@ -55,7 +55,8 @@ def uninterrupted(folder, frame_cache, overrides: list[str]):
     result = run(cfg)
     client = MlflowClient(resolve_uri(cfg.tracking))
     run_ = client.get_run(result["run_id"])
-    return result, {k: _history(client, result["run_id"], k) for k in run_.data.metrics if not k.endswith("seconds")}
+    return result, {k: _history(client, result["run_id"], k) for k in run_.data.metrics
+                    if not k.endswith("seconds") and not k.startswith("system/")}  # timings and machine load differ
 
 
 @pytest.fixture(scope="module")

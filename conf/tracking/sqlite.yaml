@@ -6,3 +6,5 @@ uri: null                  # null = $MLFLOW_TRACKING_URI when set, else sqlite:/
 db_file: mlflow.db
 experiment: depthbench
 log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none
+system_metrics: true      # MLflow's system/* metrics per run (CPU, memory, disk, network; NVIDIA GPU with nvidia-ml-py)
+system_metrics_interval: 10  # seconds between two samples

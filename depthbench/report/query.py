@@ -37,7 +37,8 @@ PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "s
           "freeze_backbone": "model.net.freeze_backbone"}
 TAGS = {"backbone_weights": "backbone_weights", "data_source": "data_source", "error": "error",
         "command": "command", "commit": "mlflow.source.git.commit", "git_dirty": "git_dirty",
-        "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides"}
+        "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides",
+        "precision_chosen": "precision.chosen"}  # what trainer.precision=auto trained in
 
 
 @dataclass

@@ -34,10 +34,13 @@ def register_best(uri: str, report: Path, name: str, metric: str = DEFAULT_METRI
     higher = higher_is_better(metric)
     best = complete[column].idxmax() if higher else complete[column].idxmin()
     row = complete.loc[best]
+    precision = row["precision"]
+    if isinstance(row.get("precision_chosen"), str) and row["precision_chosen"] != precision:  # what auto chose
+        precision = f"{row['precision_chosen']} (trainer.precision={row['precision']} chose it)"
     description = (
         f"{row['name']} (run {best}): the best of {len(complete)} finished run(s) by {metric} = {row[column]:.4f} "
         f"({'higher' if higher else 'lower'} is better). Configuration: model {row['model']}, loss {row['loss']}, "
-        f"schedule {row['schedule']}, subset {row['subset']}, seed {row['seed']}, precision {row['precision']}. "
+        f"schedule {row['schedule']}, subset {row['subset']}, seed {row['seed']}, precision {precision}. "
         f"Data: {row['data_source']}{' (synthetic rooms, not NYU)' if row['data_source'] == 'synthetic' else ''}. "
         f"Stems: {row['backbone_weights']}{' (not ImageNet-pretrained)' if row['backbone_weights'] == 'random' else ''}. "
         f"Depth units: {row['depth_norm']}. Report: {Path(report).resolve()}.")
