@@ -1,7 +1,6 @@
 """One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import os

@@ -49,7 +49,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
-           "redact_files", "auth_error", "CREDENTIAL_ENV"]
+           "redact_files", "auth_error", "CREDENTIAL_ENV", "PROJECT_ROOT"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job

@@ -284,6 +284,10 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
     listed = {f.path for f in client.list_artifacts(parent.info.run_id, "report")}
     assert {"report/README.md", "report/runs.csv", "report/figures"} <= listed
     assert "its report is in this run's artifacts" in parent.data.tags["mlflow.note.content"]
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tracking.PROJECT_ROOT, capture_output=True,
+                          text=True).stdout.strip() or "unknown"
+    for run_ in runs:  # MLflow's context providers: a Hydra job's sys.argv[0] is depthbench/__main__.py, in this checkout
+        assert run_.data.tags["mlflow.source.type"] == "LOCAL" and run_.data.tags["mlflow.source.git.commit"] == head
     for child in children:
         hydra = {f.path for f in client.list_artifacts(child.info.run_id, "hydra")}
         assert "hydra/.hydra" in hydra and any(p.endswith(".log") for p in hydra)

@@ -1,5 +1,6 @@
 """A short end-to-end run into a temp SQLite store, read back through MLflow."""
 import math
+import subprocess
 
 import mlflow
 import pandas as pd
@@ -10,7 +11,7 @@ from omegaconf import open_dict
 
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run
-from depthbench.tracking import resolve_uri
+from depthbench.tracking import PROJECT_ROOT, resolve_uri
 from depthbench.config import compose_config
 from tests.conftest import TINY, diverge_at_call
 
@@ -48,7 +49,11 @@ def test_run_finishes_with_group_params_and_flat_config(finished):
 def test_provenance_tags(finished):
     _, _, _, r = finished
     t = r.data.tags
-    assert len(t["mlflow.source.git.commit"]) in (40, len("unknown"))
+    # MLflow's context providers (user, source type); the commit is this checkout's (MLflow's own git provider finds
+    # none here: pytest's sys.argv[0] lies outside the repository)
+    assert t["mlflow.source.type"] == "LOCAL" and t["mlflow.user"] and t["mlflow.source.name"] == "python -m depthbench"
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, capture_output=True, text=True).stdout.strip()
+    assert t["mlflow.source.git.commit"] == (head or "unknown") and t["git_dirty"] in ("true", "false")
     assert t["overrides"] == "model=pure loss=rmsle"
     assert t["device"] == "cpu" and t["torch_version"] == torch.__version__
     assert t["backbone_weights"] == "none" and t["data_source"] == "synthetic"
