@@ -1,7 +1,6 @@
 """One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import os
@@ -200,14 +199,14 @@ def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, tota
     if mode == "none":
         return
     example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
-    for epoch, step, state in snapshots:
-        if epoch == total_epochs:
-            tracker.log_model(model, example, step)
-        elif mode == "snapshots":
-            snap = copy.deepcopy(model)
-            snap.load_state_dict(state)
-            tracker.log_model(snap, example, step, name=f"model-epoch-{epoch:05d}")
-    log.info("logged %s model(s) in %.1f s", len(snapshots) if mode == "snapshots" else 1, tracker.model_seconds)
+    final_step = next((step for epoch, step, _ in snapshots if epoch == total_epochs), None)
+    if final_step is None:  # a resume whose checkpoint was written after the last epoch: those weights are in final.pt
+        log.warning("no weights of the last epoch were kept: no model logged (checkpoints/final.pt has them)")
+        return
+    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots
+              if epoch != total_epochs and mode == "snapshots"]
+    tracker.log_models(model, example, final_step, others)
+    log.info("logged %d model(s) in %.1f s", 1 + len(others), tracker.model_seconds)
 
 
 def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
@@ -243,11 +242,12 @@ def _settings_for(cfg: DictConfig, settings: TrainSettings, model, train_set, ba
     return settings
 
 
-def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]:
+def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
-    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run.
+    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
+    called once the run exists (a job attaches its log to it even when it fails).
     """
     check(cfg)  # every value and the rules between them, before any store or run exists
     if cfg.trainer.get("threads"):
@@ -263,8 +263,12 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict[str, float]
     tags = {"overrides": " ".join(overrides or []), "data_source": cfg.data.name, "host": socket.gethostname(),
             "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
     new_run = start.checkpoint is None
+    system = float(cfg.tracking.system_metrics_interval) if cfg.tracking.get("system_metrics") else None
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
-                                                            run_id=start.run_id, spool_dir=ckpts.folder) as tracker:
+                                                            run_id=start.run_id, spool_dir=ckpts.folder,
+                                                            system_metrics=system) as tracker:
+        if opened is not None:
+            opened(tracker.run_id)
         if new_run:  # a resumed run has its params already (and MLflow params cannot change)
             tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")

@@ -9,10 +9,10 @@ epoch (at most every few seconds) and always before the run is closed, success o
 from __future__ import annotations
 
 import copy
-import getpass
 import logging
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -25,7 +25,9 @@ from urllib.parse import unquote, urlsplit
 
 import matplotlib.pyplot as plt
 import mlflow
+import mlflow.artifacts
 import mlflow.data
+import mlflow.models
 import mlflow.pytorch
 import numpy as np
 import torch
@@ -35,8 +37,9 @@ from mlflow.entities import DatasetInput, InputTag, Metric, Param
 from mlflow.exceptions import MlflowException, RestException
 from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME,
-                                     MLFLOW_SOURCE_NAME, MLFLOW_USER)
+from mlflow.tracking.context.registry import resolve_tags
+from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_REPO_URL,
+                                     MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME)
 
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.files import probe_writable
@@ -46,7 +49,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
-           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned"]
+           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -408,14 +411,56 @@ def git_info() -> dict[str, str]:
 
     commit = git("rev-parse", "HEAD") or "unknown"
     dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
-    return {"mlflow.source.git.commit": commit, "git_dirty": str(dirty).lower()}
+    return {MLFLOW_GIT_COMMIT: commit, "git_dirty": str(dirty).lower()}
 
 
 def source_tags() -> dict[str, str]:
-    """Who ran what from which commit: the tags MLflow's fluent API would set, set by hand."""
-    return {MLFLOW_USER: getpass.getuser(), MLFLOW_SOURCE_NAME: "python -m depthbench", **git_info(),
-            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])),
-            "torch_version": torch.__version__}
+    """Who ran what from which commit. MLflow's own context providers (``resolve_tags``: what ``mlflow.start_run``
+    sets) give ``mlflow.user`` ($MLFLOW_TRACKING_USERNAME, else the login), ``mlflow.source.type``, the git commit,
+    branch and remote of the checkout holding ``sys.argv[0]``, and $MLFLOW_RUN_CONTEXT's tags.
+
+    Ours only where MLflow's fall short: ``mlflow.source.name`` (MLflow's is ``sys.argv[0]``, i.e.
+    ``depthbench/__main__.py``, or in a joblib or submitit worker the launcher's own module); the commit of this
+    package's checkout, which the report prints, where MLflow found none or another repository's (a worker's or
+    pytest's ``sys.argv[0]`` lies outside it), dropping that repository's branch and remote; ``git_dirty``, the
+    command and torch's version, which MLflow has no tag for."""
+    tags = resolve_tags()
+    ours = git_info()
+    if tags.get(MLFLOW_GIT_COMMIT) != ours[MLFLOW_GIT_COMMIT]:
+        for key in (MLFLOW_GIT_BRANCH, MLFLOW_GIT_REPO_URL):
+            tags.pop(key, None)
+    return {**tags, MLFLOW_SOURCE_NAME: "python -m depthbench", **ours,
+            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])), "torch_version": torch.__version__}
+
+
+class _Reweighted:
+    """The ``flavor`` ``Model.log`` saves a snapshot model with: the run's final model as MLflow saved it
+    (``saved``: its folder, downloaded), with ``weights`` put into ``program``, the final model's torch.export
+    graph, as ``data/model.pt2``, and without the final model's input example. The graph of an exported program
+    does not depend on its weights (parameters and buffers are its inputs), so this is what exporting the
+    snapshot would write, at the cost of a file write."""
+
+    __name__ = "mlflow.pytorch"  # the flavor the MLmodel names; Model.log reads it
+
+    def __init__(self, saved: str, program, weights: dict[str, torch.Tensor]) -> None:
+        self.saved, self.program, self.weights = Path(saved), program, weights
+        if set(weights) != set(program.state_dict):  # e.g. tied weights: refused rather than half swapped
+            raise ValueError(f"the snapshot's weights ({len(weights)}) are not the exported program's "
+                             f"({len(program.state_dict)})")
+
+    def save_model(self, path: str, mlflow_model: mlflow.models.Model) -> None:
+        template = mlflow.models.Model.load(self.saved / "MLmodel")
+        example = (template.saved_input_example_info or {}).get("artifact_path")
+        skip = {"MLmodel", "model.pt2", example, "serving_input_example.json"}
+        shutil.copytree(self.saved, path, ignore=lambda _, names: [n for n in names if n in skip])
+        state = self.program.state_dict
+        for k, v in self.weights.items():
+            v = v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype).contiguous()
+            state[k] = torch.nn.Parameter(v, requires_grad=False) if isinstance(state[k], torch.nn.Parameter) else v
+        torch.export.save(self.program, os.path.join(path, "data", "model.pt2"))
+        mlflow_model.flavors, mlflow_model.signature = template.flavors, template.signature
+        mlflow_model.model_size_bytes = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+        mlflow_model.save(os.path.join(path, "MLmodel"))
 
 
 def is_pruned(run) -> bool:
@@ -435,7 +480,8 @@ class RunTracker:
     """
 
     def __init__(self, uri: str, experiment: str, run_name: str, tags: dict[str, str] | None = None,
-                 flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None) -> None:
+                 flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None,
+                 system_metrics: float | None = None) -> None:
         self.uri, self.experiment, self.run_name = uri, experiment, run_name
         self.extra_tags = dict(tags or {})
         self.flush_seconds = flush_seconds
@@ -450,6 +496,8 @@ class RunTracker:
         self._last_flush = time.monotonic()
         self.logging_seconds = 0.0  # time spent inside MLflow calls, reported at the end
         self.model_seconds = 0.0  # logging models (after training, outside the loop; not in logging_seconds)
+        self.system_metrics = system_metrics  # seconds between MLflow's system/* samples; None: none
+        self._monitor = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
@@ -471,7 +519,24 @@ class RunTracker:
             self.spool = Spool(self.spool_dir, self.uri, self.run_id)
         log.info("MLflow run %s (%s) in store %s%s", self.run_name, self.run_id, self.uri,
                  " (resumed)" if self.resumed else "")
+        if self.system_metrics:
+            self._start_system_metrics()
         return self
+
+    def _start_system_metrics(self) -> None:
+        """MLflow's own system-metrics monitor (what ``mlflow.start_run(log_system_metrics=True)`` starts; this class
+        writes through a client, not the fluent run): a thread that samples CPU, memory, disk, network and, with
+        nvidia-ml-py, NVIDIA GPUs every ``system_metrics`` seconds into ``system/*`` metrics, continuing a resumed
+        run's steps. It stops by itself when the store stops answering, so a spooled run goes on without it."""
+        try:
+            from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+        except ImportError as e:  # psutil: a dependency of depthbench, not of mlflow
+            log.warning("no system metrics for run %s (%s): pip install psutil, or tracking.system_metrics=false",
+                        self.run_id, e)
+            return
+        self._monitor = SystemMetricsMonitor(self.run_id, sampling_interval=float(self.system_metrics),
+                                             resume_logging=self.resumed, tracking_uri=self.uri)
+        self._monitor.start()
 
     def _reopen(self) -> None:
         try:
@@ -489,6 +554,8 @@ class RunTracker:
         self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        if self._monitor is not None and (self.spool is None or time.monotonic() >= self._down_until):
+            self._monitor.finish()  # its last samples, while the run is RUNNING; with the store down it ends alone
         flush_error = None
         try:
             self.flush(force=True)
@@ -606,47 +673,66 @@ class RunTracker:
                 raise
             self._timed(self.client.log_inputs, self.run_id, inputs)
 
-    def log_model(self, model: torch.nn.Module, example: torch.Tensor, step: int, name: str = "model") -> str | None:
-        """``model`` as an MLflow LoggedModel of this run at ``step`` (its metrics at that step linked to it);
-        returns its ``models:/`` URI, or None when the store refused it (the run goes on: final.pt has the weights).
+    def log_models(self, model: torch.nn.Module, example: torch.Tensor, step: int,
+                   snapshots: list[tuple[str, int, dict]] = ()) -> str | None:
+        """``model`` as the run's MLflow LoggedModel ``model`` at ``step``, and each ``(name, step, weights)`` of
+        ``snapshots`` as one more at its step (the run's metrics at a model's step are linked to it, so
+        ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
+        refused it (the run goes on: final.pt has the weights).
 
-        Saved with torch.export (``pt2``): a graph of aten operators and the weights, so loading it needs torch
-        and mlflow but not depthbench. A CPU, fp32, contiguous copy is exported, so it loads on any machine.
-        ``example`` (a batch of ≥ 2 inputs, so the batch size stays dynamic) is the input example and shapes the
-        signature. MLflow's own serving check is skipped: it reloads and reruns the model, doubling the cost,
-        and the tests load the model in a fresh process instead.
+        The final model goes through ``mlflow.pytorch.log_model`` with torch.export (``pt2``: a graph of aten
+        operators and the weights, so loading it needs torch and mlflow but not depthbench), its signature and
+        ``example`` (≥ 2 frames, so the batch size stays dynamic) as its input example. A snapshot is the same
+        exported graph holding the snapshot's weights, in a copy of the final model's folder (same flavors,
+        signature and requirements) without the input example: one export per run instead of one per model, and no
+        multi-MB JSON example per snapshot (scripts/model_logging_cost.py measures it). Each is a CPU, fp32 copy, so
+        it loads on any machine. MLflow's serving check is skipped: it reloads and reruns the model, doubling the
+        cost, and the tests load the models in a fresh process instead.
         """
-        self.flush(force=True)  # the metrics at ``step`` must be in the store to be linked to the model
+        self.flush(force=True)  # the metrics at each step must be in the store to be linked to its model
         if self.spool is not None and time.monotonic() < self._down_until:  # a model is not spooled: too large
-            log.warning("the store is down: model %s of run %s is not logged (checkpoints/final.pt, spooled, keeps "
-                        "the final weights)", name, self.run_id)
+            log.warning("the store is down: the models of run %s are not logged (checkpoints/final.pt, spooled, keeps "
+                        "the final weights)", self.run_id)
             return None
         tic = time.perf_counter()
         model = copy.deepcopy(model).to("cpu", torch.float32, memory_format=torch.contiguous_format).eval()
         example = example.detach().to("cpu", torch.float32)
-        with torch.no_grad():
-            signature = infer_signature(example.numpy(), model(example).numpy())
+        name = "model"
         try:
-            # created here: log_model alone would file it under the global active experiment (Default), not the run's
-            params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
-            logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
-            with global_uri(self.uri):
-                info = mlflow.pytorch.log_model(
-                    model, name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step),
-                    signature=signature, input_example=example.numpy(), serialization_format="pt2",
-                    validate_serving_input=False,
-                    pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
+                out = copy.deepcopy(model).to("meta")(example.to("meta"))
+            signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
+            final = self._log_model(name, step, mlflow.pytorch.log_model, pytorch_model=model, signature=signature,
+                                    input_example=example.numpy(), serialization_format="pt2",
+                                    validate_serving_input=False, pip_requirements=[
+                                        f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            if snapshots:
+                program = torch.export.export(model, (example,), dynamic_shapes=({0: torch.export.Dim.AUTO},))
+                with tempfile.TemporaryDirectory() as tmp, global_uri(self.uri):
+                    saved = mlflow.artifacts.download_artifacts(artifact_uri=final.artifact_path, dst_path=tmp)
+                    for name, snap_step, weights in snapshots:
+                        self._log_model(name, snap_step, mlflow.models.Model.log, artifact_path=None,
+                                        flavor=_Reweighted(saved, program, weights))
         except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:
                 raise refused from None
-            log.warning("could not log model %s of run %s at step %d (%s: %s); its weights are in the run's "
-                        "checkpoints/final.pt", name, self.run_id, step, type(e).__name__, str(e)[:200])
+            log.warning("could not log model %s of run %s (%s: %s); its weights are in the run's checkpoints/final.pt",
+                        name, self.run_id, type(e).__name__, str(e)[:200])
             if not isinstance(e, STORE_ERRORS):  # the store answers: say on the run why it has no model
                 self.set_tags({f"model_error.{name}": f"{type(e).__name__}: {e}"[:5000]})
             return None
         finally:
             self.model_seconds += time.perf_counter() - tic
-        return info.model_uri
+        return final.model_uri
+
+    def _log_model(self, name: str, step: int, log_model, **kwargs):
+        """``log_model`` (``mlflow.pytorch.log_model``, or the ``Model.log`` it calls) of one LoggedModel of this run
+        at ``step``."""
+        # created here: Model.log alone would file it under the global active experiment (Default), not the run's
+        params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
+        logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
+        with global_uri(self.uri):
+            return log_model(name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step), **kwargs)
 
     def log_state(self, state: dict, path: str) -> None:
         """``torch.save`` to a temp file, then upload as an artifact at ``path`` (e.g. checkpoints/final.pt)."""

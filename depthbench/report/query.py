@@ -39,7 +39,8 @@ PARAMS = {"model": "model", "loss": "loss", "schedule": "schedule", "subset": "s
 TAGS = {"backbone_weights": "backbone_weights", "data_source": "data_source", "error": "error",
         "command": "command", "commit": "mlflow.source.git.commit", "git_dirty": "git_dirty",
         "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides",
-        "pruned": "search.pruned", "pruned_epoch": "search.pruned_epoch"}
+        "pruned": "search.pruned", "pruned_epoch": "search.pruned_epoch",
+        "precision_chosen": "precision.chosen"}  # what trainer.precision=auto trained in
 
 
 @dataclass
