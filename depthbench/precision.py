@@ -69,29 +69,35 @@ def machine(device: torch.device) -> str:
     return f"{name} · {os.cpu_count()} cores · {torch.get_num_threads()} threads · torch {torch.__version__}"
 
 
-def best_seconds(fn, device: torch.device, reps: int = 3) -> float:
-    """The fastest of ``reps`` calls of ``fn`` after one warm-up (kernel selection, allocation)."""
-    fn()
-    times = []
-    for _ in range(reps):
+def best_seconds(fn, device: torch.device, reps: int = 3, slow: float = 0.5) -> float:
+    """The fastest of ``reps`` calls of ``fn`` after one warm-up (kernel selection, allocation); one call only when
+    the warm-up took ``slow`` seconds or more (a long call varies little, and the probe must stay short on a slow
+    CPU: without AMX a pure fp32 step is ~1 s)."""
+    def timed() -> float:
         tic = time.perf_counter()
         fn()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        times.append(time.perf_counter() - tic)
-    return min(times)
+        return time.perf_counter() - tic
+
+    warm = timed()
+    if reps == 0:  # the warm-up's own time is the answer (a first call: it includes kernel selection)
+        return warm
+    return min(timed() for _ in range(1 if warm >= slow else reps))
 
 
 @torch.no_grad()
 def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
-    """Seconds of an n×n×n matmul in fp32 and bf16. A bf16 matmul slower than fp32's is not repeated: without
+    """Seconds of an n×n×n matmul in fp32 and bf16. A bf16 matmul 10× slower than fp32's is not repeated: without
     AMX it takes 1.5–2.5 s, and one call says enough. n = 1024, not smaller: on a 2-core AMX Xeon a 768³ bf16
     matmul was only 1.7–2.1× fp32's (under the gate, depending on load) where 1024³ gave 4.2–4.5×."""
     a = torch.rand(n, n, generator=torch.Generator().manual_seed(0)).to(device)  # the run's RNG untouched
     b = a.bfloat16()
     out = {"matmul_fp32": best_seconds(lambda: a @ a, device)}
-    once = best_seconds(lambda: b @ b, device, reps=1)
-    out["matmul_bf16"] = once if once > out["matmul_fp32"] else min(once, best_seconds(lambda: b @ b, device))
+    # the first call alone where it is ≥ 10× fp32's (no bf16 hardware: 100–350× here); a first call with AMX can be
+    # slower than fp32's too (kernel creation), so below that bf16 is timed like fp32
+    once = best_seconds(lambda: b @ b, device, reps=0)
+    out["matmul_bf16"] = once if once > 10 * out["matmul_fp32"] else min(once, best_seconds(lambda: b @ b, device))
     return out
 
 

@@ -157,8 +157,10 @@ def test_a_trial_the_rules_refuse_fails_alone_and_the_search_goes_on(tmp_path, f
     """Its job returns None: the sweeper tells Optuna FAIL, the next trial runs, and the sweep exits 1 naming the
     refused trial."""
     tiny = [o for o in SEARCH_TINY if not o.startswith("schedule.phases.2.batch_size")]
+    # no enqueued trial 0: both trials come from the seeded sampler, whose second draws 8 (> subset 4)
     out = depthbench(tmp_path, "-m", "experiment=search_schedule", "hydra.sweeper.n_trials=2", *tiny,
-                     "schedule.phases.2.batch_size=choice(4,8)", cache=frame_cache)  # 8 > subset 4: trial 1 draws it
+                     "hydra.sweeper.enqueue_defaults=false", "schedule.phases.2.batch_size=choice(4,8)",
+                     cache=frame_cache)
     text = out.stdout + out.stderr
     assert out.returncode == 1, text[-3000:]
     assert text.count("has batch_size=8 but the training subset has 4 images") == 1
