@@ -14,12 +14,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from mlflow.tracking import MlflowClient
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the repo root: tests/ holds the server and browser helpers
 from tests.mlflow_ui import (browser, expand_run, open_training_view, playwright_missing,  # noqa: E402
-                             show_metric_columns, table_cell)
+                             show_metric_columns, sweep_runs, table_cell)
 from tests.servers import mlflow_server  # noqa: E402
 
 SWEEP = ["-m", "model=pure,transfer", "loss=rmse,rmsle", "schedule=constant",
@@ -68,11 +67,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     train(work)
     uri = f"sqlite:///{work.resolve() / 'mlflow.db'}"
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name("depthbench")
-    runs = client.search_runs([exp.experiment_id])
-    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
-    children = [r for r in runs if r is not parent]
+    _, exp, parent, children = sweep_runs(uri)
     args.out.mkdir(parents=True, exist_ok=True)
     with mlflow_server(uri, work / "served-artifacts") as server:
         shoot(server.url, exp.experiment_id, parent, children, args.out)

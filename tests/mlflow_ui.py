@@ -10,13 +10,24 @@ import re
 import shutil
 from contextlib import contextmanager
 
-__all__ = ["chromium_path", "playwright_missing", "browser", "open_training_view", "expand_run", "show_metric_columns",
+__all__ = ["sweep_runs", "chromium_path", "playwright_missing", "browser", "open_training_view", "expand_run", "show_metric_columns",
            "run_row", "table_cell"]
 
 # the assistant panel opens itself on a first visit and would cover a third of every screenshot
 _QUIET = ("localStorage.setItem('mlflow.assistant.panelOpen_v1', 'false');"
           "localStorage.setItem('mlflow.assistant.fab.autoOpenedOnFirstLoad_v1', 'true');")
 _LOOPBACK = re.compile(r"^https?://127\.0\.0\.1[:/]")
+
+
+def sweep_runs(uri: str):
+    """(client, experiment, parent run, child runs) of the one sweep in the store ``uri``."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("depthbench")
+    runs = client.search_runs([exp.experiment_id])
+    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
+    return client, exp, parent, [r for r in runs if r is not parent]
 
 
 def chromium_path() -> str | None:

@@ -5,11 +5,11 @@ import subprocess
 import sys
 
 import pytest
-from mlflow.tracking import MlflowClient
 
 from depthbench import tracking
 from tests.conftest import TINY
-from tests.mlflow_ui import browser, expand_run, open_training_view, playwright_missing, show_metric_columns, table_cell
+from tests.mlflow_ui import (browser, expand_run, open_training_view, playwright_missing, show_metric_columns,
+                             sweep_runs, table_cell)
 from tests.servers import engine_missing, mlflow_server
 
 METRIC = "test_norm/abs_rel"
@@ -36,11 +36,7 @@ def sweep(tmp_path_factory, frame_cache):
                          cwd=tmp, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    client = MlflowClient(uri)
-    exp = client.get_experiment_by_name("depthbench")
-    runs = client.search_runs([exp.experiment_id])
-    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
-    children = [r for r in runs if r is not parent]
+    client, exp, parent, children = sweep_runs(uri)
     assert len(children) == 2 and all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in children)
     models = {m.source_run_id: m for m in client.search_logged_models([exp.experiment_id])}
     assert sorted(models) == sorted(r.info.run_id for r in children)
