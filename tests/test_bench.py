@@ -25,8 +25,9 @@ def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):
     text = out.read_text()
     assert "| matmul 64³ |" in text and "load average" in text and "torch " + torch.__version__ in text
     rows = [line for line in text.splitlines() if line.startswith("| pure |")]
-    assert [r.split("|")[2].strip() for r in rows] == ["textbook loop", "harness", "harness"]
-    assert {r.split("|")[5].strip() for r in rows[1:]} == {"contiguous", "channels_last"}
+    assert [r.split("|")[2].strip() for r in rows] == ["textbook loop", "harness", "harness", "harness"]
+    assert rows[1].split("|")[3].strip() in ("auto → fp32", "auto → bf16")  # the default path first: what auto chose
+    assert {r.split("|")[5].strip() for r in rows[2:]} == {"contiguous", "channels_last"}  # fp32 in both layouts
     assert "pure: harness" in text and "MLflow logging" in text
 
 

@@ -68,11 +68,13 @@ def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_
     expected = flatten(OmegaConf.to_container(compose_config([*job, "trainer.threads=1"]), resolve=True)).keys()
     assert all(expected <= r.data.params.keys() for r in children)
     assert len({frozenset(r.data.params) for r in children}) == 1 and len({frozenset(r.data.tags) for r in children}) == 1
-    assert len({frozenset(r.data.metrics) for r in children}) == 1
+    # MLflow's system/* metrics are sampled by time (every tracking.system_metrics_interval s), not by step
+    trained = [sorted(k for k in r.data.metrics if not k.startswith("system/")) for r in children]
+    assert len({tuple(keys) for keys in trained}) == 1
     threads = str(threads_per_job(4))  # this machine's cores // 4 jobs, at least 1
     for r in children:
         assert r.info.status == "FINISHED" and r.data.params["trainer.threads"] == threads
-        for key in r.data.metrics:  # every step exactly once: none missing, none twice
+        for key in trained[0]:  # every step exactly once: none missing, none twice
             steps = [m.step for m in client.get_metric_history(r.info.run_id, key)]
             assert sorted(steps) == expected_steps(key), f"{r.info.run_name} {key}: {steps}"
     report = tmp_path / "reports" / parent.info.run_name

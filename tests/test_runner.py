@@ -182,7 +182,8 @@ def test_cached_stem_features_give_the_same_losses(make_cfg):
     curves = []
     for cached in ("true", "false"):
         cfg = make_cfg("model=transfer", "model.net.pretrained=none", f"trainer.cache_features={cached}",
-                       "model.channels_last=false")  # one layout for both: the probe may pick per path
+                       "model.channels_last=false",  # one layout for both: the probe may pick per path
+                       "trainer.precision=fp32")  # and one precision (bf16's cached features: test_feature_cache)
         result = run(cfg)
         history = MlflowClient(resolve_uri(cfg.tracking)).get_metric_history(result["run_id"], "train/loss")
         curves.append([m.value for m in history])
