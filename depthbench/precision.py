@@ -101,17 +101,13 @@ def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     return out
 
 
-def _step_seconds(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, precision: str,
+def _step_seconds(model: torch.nn.Module, x: torch.Tensor, device: torch.device, precision: str,
                   channels_last: bool, cache_stems: bool) -> float:
-    """One training step (forward + backward) of a copy of ``model``; the run's model, loss and RNG are untouched
-    (a mean square stands in for the loss: a few elementwise operations on the 55x74 output either way)."""
+    """One training step (forward + backward) of a copy of ``model`` on ``x`` (``_probe_input``); the run's model,
+    loss and RNG are untouched (a mean square stands in for the loss: a few elementwise operations on the 55x74
+    output either way)."""
     m = copy.deepcopy(model).to(device)
-    x = rgb.to(device).float().div_(255)
-    forward = m
-    if cache_stems:  # the run trains on cached stem features: that is the step to time
-        with torch.no_grad():
-            x = m.eval().forward_stems(x)
-        forward = m.forward_from_stems
+    forward = m.forward_from_stems if cache_stems else m  # the run trains on cached stem features: time that step
     m.train()
     if channels_last:
         m.to(memory_format=torch.channels_last)
@@ -128,15 +124,24 @@ def _step_seconds(model: torch.nn.Module, rgb: torch.Tensor, device: torch.devic
     return best_seconds(step, device, reps=2)
 
 
+@torch.no_grad()
+def _probe_input(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool) -> torch.Tensor:
+    """The probe batch as the timed step reads it: RGB in [0, 1], or the frozen stems' features, computed once for
+    every path (on a copy: the run's model stays in train mode)."""
+    x = rgb.to(device).float().div_(255)
+    return copy.deepcopy(model).to(device).eval().forward_stems(x) if cache_stems else x
+
+
 def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool, bf16_checked: bool,
            layouts: tuple[bool, ...] = (False, True)) -> Choice:
     """Times the candidate paths (see the module docstring) and ``decide``s; ``layouts`` are the memory layouts
     to consider (one when the config fixes it)."""
     seconds = _kernels(device)
     bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
+    x = _probe_input(model, rgb, device, cache_stems)
     for p in ("fp32", "bf16") if bf16 else ("fp32",):
         for nhwc in layouts:
-            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, rgb, device, p, nhwc, cache_stems)
+            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, x, device, p, nhwc, cache_stems)
     return decide(seconds, layouts, bf16_checked)
 
 
