@@ -30,7 +30,7 @@ import torch
 
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds"]
+__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds"]
 
 log = logging.getLogger(__name__)
 # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing. Low on purpose: it only spares CPUs
@@ -55,17 +55,20 @@ class Choice:
                 "precision.probe": ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in sorted(self.seconds.items()))}
 
 
+def cpu_name() -> str:
+    """The processor's model name (/proc/cpuinfo), else what ``platform`` knows: printed beside every timing."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine(device: torch.device) -> str:
     """What a probe's answer holds for: the processor, its core count and torch's version."""
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = platform.processor() or platform.machine()
-        try:
-            name = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                        if line.startswith("model name"))
-        except (OSError, StopIteration):
-            pass
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     return f"{name} · {os.cpu_count()} cores · {torch.get_num_threads()} threads · torch {torch.__version__}"
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -19,12 +18,7 @@ import time
 
 from mlflow.tracking import MlflowClient
 
-
-def cpu_model() -> str:
-    for line in open("/proc/cpuinfo"):
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
+from depthbench.precision import cpu_name
 
 
 def one_epoch(model: str, subset: int, budget: float | None, store: str, out: str, extra: tuple[str, ...] = (),
@@ -72,7 +66,7 @@ def main() -> None:
             r = one_epoch(model, subset, budget, store, tmp)
             rows.append(r)
             print(f"{model} subset={subset} budget={budget}: peak RSS {r['rss_gb']:.2f} GB, {r['wall']:.0f} s", flush=True)
-    print(f"\nCPU: {cpu_model()}, {os.cpu_count()} cores; load average at end: "
+    print(f"\nCPU: {cpu_name()}, {os.cpu_count()} cores; load average at end: "
           f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}\n")
     print("| model | subset | precision | cache budget | stem cache | peak RSS | wall |\n|---|---:|---|---|---|---:|---:|")
     for r in rows:

@@ -14,7 +14,9 @@ import os
 import re
 import tempfile
 
-from cache_rss import cpu_model, one_epoch
+from cache_rss import one_epoch
+
+from depthbench.precision import cpu_name
 
 
 def main() -> None:
@@ -35,7 +37,7 @@ def main() -> None:
                 rows.append((isa, model, probe.group(1) if probe else "?", r["tags"].get("precision.chosen"),
                              r["tags"].get("channels_last.chosen"), r["tags"].get("precision.why", ""), timings))
                 print(rows[-1][:5], flush=True)
-    print(f"\nCPU: {cpu_model()}, {os.cpu_count()} cores; load average at end: "
+    print(f"\nCPU: {cpu_name()}, {os.cpu_count()} cores; load average at end: "
           f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}\n")
     print("| ONEDNN_MAX_CPU_ISA | model | probe s | chosen | channels_last | bf16 ÷ fp32 matmul s | why |\n"
           "|---|---|---:|---|---|---:|---|")

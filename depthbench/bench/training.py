@@ -23,7 +23,6 @@ import argparse
 import contextlib
 import datetime
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -43,7 +42,7 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
 from depthbench.config import compose_config
 from depthbench.models import has_frozen_stems
-from depthbench.precision import best_seconds
+from depthbench.precision import best_seconds, cpu_name
 from depthbench.runner import build, fast_path, train_settings
 from depthbench.schedule import parse_phases
 
@@ -208,21 +207,11 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
 
 
 # -- the report ----------------------------------------------------------------------------------
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _header(command: str) -> list[str]:
     return [f"- command: `{command}`",
             f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; git commit "
             f"`{tracking.git_info()['mlflow.source.git.commit'][:10]}` (dirty: {tracking.git_info()['git_dirty']})",
-            f"- torch {torch.__version__}, {torch.get_num_threads()} threads; CPU: {_cpu_name()}, "
+            f"- torch {torch.__version__}, {torch.get_num_threads()} threads; CPU: {cpu_name()}, "
             f"{os.cpu_count()} logical cores",
             f"- load average (1, 5, 15 min) at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}"]
 
