@@ -702,8 +702,10 @@ class RunTracker:
             with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
                 out = copy.deepcopy(model).to("meta")(example.to("meta"))
             signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
-            final = self._log_model(name, step, mlflow.pytorch.log_model, pytorch_model=model, signature=signature,
-                                    input_example=example.numpy(), serialization_format="pt2",
+            # every model of the run carries its params (MLflow caps one at 6000 chars)
+            params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
+            final = self._log_model(name, step, params, mlflow.pytorch.log_model, pytorch_model=model,
+                                    signature=signature, input_example=example.numpy(), serialization_format="pt2",
                                     validate_serving_input=False, pip_requirements=[
                                         f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
             if snapshots:
@@ -711,7 +713,7 @@ class RunTracker:
                 with tempfile.TemporaryDirectory() as tmp, global_uri(self.uri):
                     saved = mlflow.artifacts.download_artifacts(artifact_uri=final.artifact_path, dst_path=tmp)
                     for name, snap_step, weights in snapshots:
-                        self._log_model(name, snap_step, mlflow.models.Model.log, artifact_path=None,
+                        self._log_model(name, snap_step, params, mlflow.models.Model.log, artifact_path=None,
                                         flavor=_Reweighted(saved, program, weights))
         except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:
@@ -725,11 +727,10 @@ class RunTracker:
             self.model_seconds += time.perf_counter() - tic
         return final.model_uri
 
-    def _log_model(self, name: str, step: int, log_model, **kwargs):
+    def _log_model(self, name: str, step: int, params: dict[str, str], log_model, **kwargs):
         """``log_model`` (``mlflow.pytorch.log_model``, or the ``Model.log`` it calls) of one LoggedModel of this run
-        at ``step``."""
+        at ``step``, with the run's ``params``."""
         # created here: Model.log alone would file it under the global active experiment (Default), not the run's
-        params = {k: v[:6000] for k, v in self.client.get_run(self.run_id).data.params.items()}
         logged = self.client.create_logged_model(self.experiment_id, name, source_run_id=self.run_id, params=params)
         with global_uri(self.uri):
             return log_model(name=name, model_id=logged.model_id, run_id=self.run_id, step=int(step), **kwargs)
