@@ -6,7 +6,10 @@ helps one model and slows another. So a probe decides, once per (machine, torch,
 1. the kernels: one bf16 and one fp32 matmul. Where bf16 is not at least ``KERNEL_GATE`` × faster
    (no AMX or AVX-512 bf16, no tensor cores) bf16 cannot win, fp32 is kept and no bf16 step is ever
    timed: such a CPU pays one slow bf16 matmul (1–3 s), once;
-2. otherwise one training step (forward + backward, on a copy of the model and a batch of the
+2. each candidate path's gradients, in a child process, against plain fp32's (``check_paths``): a path
+   whose gradients are not finite, disagree, or crash the child is never timed nor trained (on an AMD EPYC
+   with AVX-512 bf16, torch 2.13's bf16 channels_last backward of a dilated conv gave NaN or a segfault);
+3. one training step (forward + backward, on a copy of the model and a batch of the
    run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept only
    when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
    fp32 final metrics agree within seed spread, ``reports/bench/precision.md``).
@@ -21,16 +24,20 @@ import hashlib
 import json
 import logging
 import os
+import pickle
 import platform
+import subprocess
+import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 
+from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds"]
+__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds", "check_paths"]
 
 log = logging.getLogger(__name__)
 # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing. Low on purpose: it only spares CPUs
@@ -40,6 +47,9 @@ KERNEL_GATE = 1.2
 CLEARLY_FASTER = 1.3  # a bf16 step must beat fp32 by this much to be chosen (rounding costs something)
 LAYOUT_GAIN = 1.05  # NHWC must beat NCHW by this much (a tie keeps the plain layout)
 SLOWDOWN_WARNING = 1.5  # an explicit choice this much slower than the other precision gets a warning
+# a path's gradient must point where plain fp32's does: bf16 autocast gives 0.976–0.998 on Model 1 (tiny to full inputs), a broken
+# kernel NaN or noise
+AGREEMENT = 0.9
 
 
 @dataclass
@@ -48,11 +58,15 @@ class Choice:
     channels_last: bool
     why: str
     seconds: dict[str, float]  # per probed path ("fp32", "bf16-nhwc", "matmul_bf16", ...): seconds per step or call
+    broken: dict[str, str] = field(default_factory=dict)  # path -> why it is never used here (``check_paths``)
 
     def tags(self) -> dict[str, str]:
-        return {"precision.chosen": self.precision, "channels_last.chosen": str(self.channels_last).lower(),
+        tags = {"precision.chosen": self.precision, "channels_last.chosen": str(self.channels_last).lower(),
                 "precision.why": self.why,
                 "precision.probe": ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in sorted(self.seconds.items()))}
+        if self.broken:
+            tags["precision.broken"] = "; ".join(f"{k}: {v}" for k, v in sorted(self.broken.items()))
+        return tags
 
 
 def cpu_name() -> str:
@@ -127,6 +141,82 @@ def _step_seconds(model: torch.nn.Module, x: torch.Tensor, device: torch.device,
     return best_seconds(step, device, reps=2)
 
 
+def path_name(precision: str, channels_last: bool) -> str:
+    return precision + ("-nhwc" if channels_last else "")
+
+
+def _gradient(model: torch.nn.Module, x: torch.Tensor, device: torch.device, path: str,
+              cache_stems: bool) -> torch.Tensor:
+    """All parameter gradients of one step of ``path`` on a copy of ``model``, flattened, in fp32."""
+    m = copy.deepcopy(model).to(device).train()
+    forward = m.forward_from_stems if cache_stems else m
+    if path.endswith("-nhwc"):
+        m.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=path.startswith("bf16")):
+        pred = forward(x)
+    pred.float().square().mean().backward()
+    return torch.cat([p.grad.flatten().float() for p in m.parameters() if p.grad is not None])
+
+
+def check_child() -> None:
+    """The child of ``check_paths``: reads (model, x, device, paths, cache_stems, threads) pickled on stdin, prints
+    one JSON line before each path ({"start": path}) and one after ({"path": path, "why": null or why})."""
+    model, x, device, paths, cache_stems, threads = pickle.loads(sys.stdin.buffer.read())
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model, x = model.to(device), x.to(device)
+    reference = _gradient(model, x, device, "fp32", cache_stems)
+    for path in paths:
+        print(json.dumps({"start": path}), flush=True)
+        why = None
+        for _ in range(2):  # a broken kernel is not always broken on the first call
+            g = _gradient(model, x, device, path, cache_stems)
+            if not torch.isfinite(g).all():
+                why = "non-finite gradients"
+                break
+            cos = torch.nn.functional.cosine_similarity(g, reference, dim=0).item()
+            if cos < AGREEMENT:
+                why = f"gradients disagree with fp32's (cosine {cos:.3f} < {AGREEMENT})"
+                break
+        print(json.dumps({"path": path, "why": why}), flush=True)
+
+
+def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, paths: list[str],
+                cache_stems: bool) -> dict[str, str]:
+    """The paths among ``paths`` (``fp32-nhwc``, ``bf16``, ``bf16-nhwc``) whose gradients on ``x`` are not finite,
+    disagree with plain fp32's, or crash the process, each with why. Run in a child process so that a kernel that
+    segfaults costs the child, not the run; a child that dies is restarted on the paths it had not reached."""
+    broken: dict[str, str] = {}
+    todo = list(paths)
+    while todo:
+        payload = pickle.dumps((copy.deepcopy(model).cpu(), x.cpu(), device, todo, cache_stems, torch.get_num_threads()))
+        child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; check_child()"],
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        out, err = child.communicate(payload, timeout=600)
+        current, done = None, set()
+        for line in out.decode(errors="replace").splitlines():
+            msg = json.loads(line) if line.startswith("{") else {}
+            if "start" in msg:
+                current = msg["start"]
+            elif "path" in msg:
+                current = None
+                done.add(msg["path"])
+                if msg["why"]:
+                    broken[msg["path"]] = msg["why"]
+        todo = [p for p in todo if p not in done]
+        if current is not None:  # the child died inside this path's step
+            broken[current] = f"crashed the process (exit code {child.returncode})"
+            todo.remove(current)
+        elif todo:  # it died before reaching any path: nothing can be trusted
+            tail = err.decode(errors="replace").strip().splitlines()[-1:] or [""]
+            broken.update({p: f"the check's process failed (exit code {child.returncode}: {tail[0]})" for p in todo})
+            todo = []
+    for path, why in broken.items():
+        log.warning("precision probe: %s is not used on this machine: %s", path, why)
+    return broken
+
+
 @torch.no_grad()
 def _probe_input(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool) -> torch.Tensor:
     """The probe batch as the timed step reads it: RGB in [0, 1], or the frozen stems' features, computed once for
@@ -142,35 +232,57 @@ def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cach
     seconds = _kernels(device)
     bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
     x = _probe_input(model, rgb, device, cache_stems)
-    for p in ("fp32", "bf16") if bf16 else ("fp32",):
-        for nhwc in layouts:
-            seconds[p + ("-nhwc" if nhwc else "")] = _step_seconds(model, x, device, p, nhwc, cache_stems)
-    return decide(seconds, layouts, bf16_checked)
+    paths = [path_name(p, nhwc) for p in (("fp32", "bf16") if bf16 else ("fp32",)) for nhwc in layouts]
+    broken = check_paths(model, x, device, [p for p in paths if p != "fp32"], cache_stems)
+    for p in paths:
+        if p not in broken:
+            seconds[p] = _step_seconds(model, x, device, p.split("-")[0], p.endswith("-nhwc"), cache_stems)
+    return decide(seconds, layouts, bf16_checked, broken)
 
 
-def decide(seconds: dict[str, float], layouts: tuple[bool, ...], bf16_checked: bool) -> Choice:
+def best_layout(seconds: dict[str, float], precision: str, layouts: tuple[bool, ...]) -> bool | None:
+    """channels_last for ``precision`` among the ``layouts`` it was timed in (NHWC only where it is clearly faster),
+    None when neither was (both broken)."""
+    timed = [nhwc for nhwc in layouts if path_name(precision, nhwc) in seconds]
+    if len(timed) < 2:
+        return timed[0] if timed else None
+    return seconds[precision] / seconds[precision + "-nhwc"] >= LAYOUT_GAIN
+
+
+def decide(seconds: dict[str, float], layouts: tuple[bool, ...], bf16_checked: bool,
+           broken: dict[str, str] | None = None) -> Choice:
     """The choice from the probe's timings: ``matmul_fp32``/``matmul_bf16`` per call, and per step ``fp32``,
-    ``fp32-nhwc``, ``bf16``, ``bf16-nhwc`` (the ones timed)."""
-    def layout(p: str) -> bool:
-        if len(layouts) == 1:
-            return layouts[0]
-        return seconds[p] / seconds[p + "-nhwc"] >= LAYOUT_GAIN
+    ``fp32-nhwc``, ``bf16``, ``bf16-nhwc`` (the ones timed: a ``broken`` path is not)."""
+    broken = dict(broken or {})
 
-    def step(p: str) -> float:
-        return seconds[p + ("-nhwc" if layout(p) else "")]
+    def choice(p: str, why: str) -> Choice:
+        return Choice(p, best_layout(seconds, p, layouts), why, seconds, broken)
 
     kernel_gain = seconds["matmul_fp32"] / seconds["matmul_bf16"]
     if kernel_gain < KERNEL_GATE:
-        why = f"a bf16 matmul is {kernel_gain:.2f}x an fp32 one's speed here (under {KERNEL_GATE}x): fp32"
-        return Choice("fp32", layout("fp32"), why, seconds)
-    gain = step("fp32") / step("bf16")
+        return choice("fp32", f"a bf16 matmul is {kernel_gain:.2f}x an fp32 one's speed here (under {KERNEL_GATE}x): fp32")
+    bf16_layout = best_layout(seconds, "bf16", layouts)
+    if bf16_layout is None:
+        return choice("fp32", "no bf16 path computes this model's gradients correctly here: fp32")
+    gain = seconds[path_name("fp32", best_layout(seconds, "fp32", layouts))] / seconds[path_name("bf16", bf16_layout)]
     if gain < CLEARLY_FASTER:
-        return Choice("fp32", layout("fp32"), f"a bf16 step is {gain:.2f}x fp32's speed (under {CLEARLY_FASTER}x): fp32",
-                      seconds)
+        return choice("fp32", f"a bf16 step is {gain:.2f}x fp32's speed (under {CLEARLY_FASTER}x): fp32")
     if not bf16_checked:
-        return Choice("fp32", layout("fp32"), f"a bf16 step is {gain:.2f}x fp32's speed, but this model's bf16 check "
-                      f"has not passed (model.bf16_checked=false): fp32", seconds)
-    return Choice("bf16", layout("bf16"), f"a bf16 step is {gain:.2f}x fp32's speed: bf16", seconds)
+        return choice("fp32", f"a bf16 step is {gain:.2f}x fp32's speed, but this model's bf16 check "
+                      f"has not passed (model.bf16_checked=false): fp32")
+    return choice("bf16", f"a bf16 step is {gain:.2f}x fp32's speed: bf16")
+
+
+def _refuse_broken(broken: dict[str, str], precision: str, channels_last: bool | None) -> None:
+    """A DepthbenchError when the configured precision (and layout) computes wrong gradients on this machine."""
+    paths = [path_name(precision, nhwc) for nhwc in ((False, True) if channels_last is None else (channels_last,))]
+    if all(p in broken for p in paths):
+        raise DepthbenchError(
+            f"trainer.precision={precision}"
+            + ("" if channels_last is None else f" with model.channels_last={str(channels_last).lower()}")
+            + f" computes this model's gradients wrongly on this machine ({'; '.join(f'{p}: {broken[p]}' for p in paths)}): "
+            f"training would diverge or crash. Use trainer.precision=auto (it measures which paths work) or "
+            f"trainer.precision=fp32" + ("" if channels_last is None else ", or model.channels_last=null") + ".")
 
 
 def slowdown(seconds: dict[str, float]) -> str | None:
@@ -189,15 +301,20 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
     kernel probe, and is warned about where bf16 matmuls are slower than fp32's; an explicit fp32 with an explicit
     layout costs nothing."""
     s = settings
-    if s.precision != "auto" and s.channels_last is not None:
-        seconds = _kernels(s.device) if s.precision == "bf16" else {}
-        if seconds and (warning := slowdown(seconds)):
-            log.warning("%s (%s)", warning, machine(s.device))
-        return s, Choice(s.precision, bool(s.channels_last), "set in the config", seconds)
     cache_stems = s.cache_features and has_frozen_stems(model)
+    if s.precision != "auto" and s.channels_last is not None:
+        seconds, broken = ({}, {})
+        if s.precision == "bf16":  # a bf16 kernel may be wrong here: checked before the run trusts it
+            seconds = _kernels(s.device)
+            if warning := slowdown(seconds):
+                log.warning("%s (%s)", warning, machine(s.device))
+            x = _probe_input(model, rgb, s.device, cache_stems)
+            broken = check_paths(model, x, s.device, [path_name("bf16", bool(s.channels_last))], cache_stems)
+            _refuse_broken(broken, "bf16", bool(s.channels_last))
+        return s, Choice(s.precision, bool(s.channels_last), "set in the config", seconds, broken)
     layouts = (False, True) if s.channels_last is None else (bool(s.channels_last),)
     key = {"machine": machine(s.device), "model": model_cfg, "input": list(rgb.shape), "cache_stems": cache_stems,
-           "layouts": layouts, "bf16_checked": bf16_checked, "version": 2}  # 2: the 1024³ gate
+           "layouts": layouts, "bf16_checked": bf16_checked, "version": 3}  # 2: the 1024³ gate, 3: check_paths
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = Path(os.path.expanduser(probe_dir)) / f"{digest}.json"
     choice = None
@@ -215,7 +332,12 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
         tmp.write_text(json.dumps({"key": key, "choice": asdict(choice)}, indent=1))
         os.replace(tmp, path)  # parallel jobs probing at once: the last complete answer wins, none is half-read
     precision = choice.precision if s.precision == "auto" else s.precision
-    channels_last = choice.channels_last if s.channels_last is None else bool(s.channels_last)
+    # an explicit precision takes its own best layout (bf16's NHWC may be broken where fp32's is fine); untimed
+    # (bf16 without bf16 hardware): fp32's
+    channels_last = choice.channels_last if s.precision == "auto" else best_layout(choice.seconds, precision, layouts)
+    if channels_last is None:
+        _refuse_broken(choice.broken, precision, layouts[0] if len(layouts) == 1 else None)
+        channels_last = bool(choice.channels_last)
     if s.precision != "auto":  # the probe chose the layout only: the tags say what the run trains with
         if s.precision == "bf16" and (warning := slowdown(choice.seconds)):
             log.warning("%s (%s)", warning, machine(s.device))

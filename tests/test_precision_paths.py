@@ -1,0 +1,57 @@
+"""The probe checks each candidate path's gradients in a child process before timing or training it: a path whose
+kernels give NaN, noise or a crash is never used (torch 2.13's bf16 channels_last backward of a dilated conv did all
+of this on an AMD EPYC with AVX-512 bf16)."""
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from depthbench import precision
+from depthbench.errors import DepthbenchError
+from tests.broken_kernels import BrokenPath
+
+CPU = torch.device("cpu")
+X = torch.rand(2, 3, 8, 8)
+AMX = {"matmul_fp32": 5.0, "matmul_bf16": 1.0, "fp32": 0.40, "fp32-nhwc": 0.30, "bf16-nhwc": 0.09}
+
+
+@pytest.mark.parametrize("how", ["nan", "noise", "segfault"])
+def test_a_broken_path_is_found_and_the_others_still_checked(how):
+    broken = precision.check_paths(BrokenPath(how, "bf16-nhwc"), X, CPU, ["fp32-nhwc", "bf16-nhwc", "bf16"], False)
+    assert list(broken) == ["bf16-nhwc"]  # bf16 comes after the crash: a new child checked it
+    assert {"nan": "non-finite", "noise": "disagree", "segfault": "crashed the process (exit code -11)"}[how] in broken["bf16-nhwc"]
+
+
+def test_healthy_paths_pass():
+    assert precision.check_paths(BrokenPath("nan", "nhwc"), X, CPU, ["bf16"], False) == {}
+
+
+def test_a_broken_path_is_never_chosen_and_the_tags_say_why():
+    c = precision.decide(AMX, (False, True), bf16_checked=True, broken={"bf16": "non-finite gradients"})
+    assert (c.precision, c.channels_last) == ("bf16", True)  # bf16-nhwc was timed and is fine
+    broken = {"bf16": "x", "bf16-nhwc": "crashed the process (exit code -11)"}
+    c = precision.decide({k: v for k, v in AMX.items() if not k.startswith("bf16")}, (False, True), True, broken)
+    assert c.precision == "fp32" and "no bf16 path" in c.why
+    assert c.tags()["precision.broken"] == "bf16: x; bf16-nhwc: crashed the process (exit code -11)"
+
+
+def test_the_probe_never_times_a_crashing_path_in_the_run_process():
+    # a segfault in the run's own process would end it: the probe must survive and pick a working path
+    c = precision.choose(BrokenPath("segfault", "bf16-nhwc"), (X * 255).to(torch.uint8), CPU, False, True)
+    assert "bf16-nhwc" in c.broken and "bf16-nhwc" not in c.seconds
+    assert (c.precision, c.channels_last) != ("bf16", True)
+
+
+@dataclass
+class Settings:  # the fields of the engine's settings that the probe reads
+    precision: str = "bf16"
+    channels_last: bool | None = True
+    device: torch.device = CPU
+    cache_features: bool = False
+
+
+def test_an_explicit_broken_path_is_refused_with_what_to_use():
+    with pytest.raises(DepthbenchError, match="trainer.precision=bf16 with model.channels_last=true computes this "
+                                              "model's gradients wrongly.*trainer.precision=auto"):
+        precision.resolve(Settings(), BrokenPath("nan", "bf16-nhwc"), (X * 255).to(torch.uint8), model_cfg={},
+                          bf16_checked=True, probe_dir="/nonexistent")
