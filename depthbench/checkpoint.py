@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import probe_writable
+from depthbench.files import load_tensors, probe_writable
 from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
@@ -85,11 +85,7 @@ class Checkpoints:
 
     def load(self) -> dict:
         fix = f"delete it (rm {self.path}) to start again, or run with resume=false (which replaces it)"
-        try:
-            state = torch.load(self.path, map_location="cpu", weights_only=False)
-        except Exception as e:  # truncated, zeroed or not a torch file: torch raises several types
-            raise DepthbenchError(f"the checkpoint {self.path} cannot be read ({type(e).__name__}: {e}); "
-                                  f"it is damaged: {fix}.") from None
+        state = load_tensors(self.path, f"the checkpoint {self.path}", fix)
         if not isinstance(state, dict) or state.get("digest") != self.digest or "loop" not in state:
             raise DepthbenchError(f"the checkpoint {self.path} is not one of this configuration's: {fix}.")
         return state

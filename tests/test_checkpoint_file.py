@@ -88,7 +88,7 @@ def test_loads_that_refuse_name_the_file_and_the_fix(tmp_path):
     with pytest.raises(DepthbenchError) as e:
         ck.load()
     assert str(e.value).startswith(f"the checkpoint {ck.path} cannot be read (") and str(e.value).endswith(
-        f"it is damaged: {fix}")
+        f"it is damaged or not a torch file: {fix}")
     assert re.search(r"cannot be read \((?!NoneType)\w+: ", str(e.value))  # the error's own type
     for other in ({**STATE, "digest": "d2"}, {"digest": "d1", "model": {}}, [1, 2]):
         torch.save(other, ck.path)

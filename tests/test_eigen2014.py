@@ -164,9 +164,9 @@ def test_the_published_two_step_training_is_two_jobs(make_cfg, tmp_path):
     assert params[first]["n_trainable"] == str(published_count() - n_fine)  # the coarse network alone
     assert params[second]["n_trainable"] == str(n_fine) == "119437"        # the fine network alone
     assert params[second]["model.net.coarse_from"] == weights
-    coarse = torch.load(weights, weights_only=False)["model"]
+    coarse = torch.load(weights, weights_only=True)["model"]
     (tmp_path / "second").mkdir()
     fine = torch.load(client.download_artifacts(second, "checkpoints/final.pt", str(tmp_path / "second")),
-                      weights_only=False)["model"]
+                      weights_only=True)["model"]
     for k, v in fine.items():
         assert torch.equal(v, coarse[k]) == k.startswith("coarse."), k  # coarse unchanged, fine trained

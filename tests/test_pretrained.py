@@ -106,7 +106,7 @@ def test_mismatched_checkpoint_fails_loudly(tmp_path):
 
 def test_corrupt_checkpoint_says_so(tmp_path):
     (tmp_path / "vgg19-dcbb9e9d.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(DepthbenchError, match="cannot be read as a PyTorch checkpoint"):
+    with pytest.raises(DepthbenchError, match=r"vgg19-dcbb9e9d.pth cannot be read \(.*download it again from https://download.pytorch.org/models/vgg19"):
         apply_pretrained({"vgg": VGG19Stem()}, "imagenet", str(tmp_path))
 
 

@@ -97,7 +97,7 @@ def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_ru
     with pytest.raises(KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()
-    ckpt = torch.load(_checkpoints(cfg).path, weights_only=False)
+    ckpt = torch.load(_checkpoints(cfg).path, weights_only=True)
     assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 1, "step": 3}
     client, (killed,) = _runs(cfg)
     assert killed.info.status == "KILLED" and ckpt["run_id"] == killed.info.run_id
@@ -119,7 +119,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
         run(cfg)
     monkeypatch.undo()
     ckpts = _checkpoints(cfg)
-    ckpt = torch.load(ckpts.path, weights_only=False)
+    ckpt = torch.load(ckpts.path, weights_only=True)
     assert ckpt["loop"]["step"] == 4 and ckpt["loop"]["epoch"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
     client, (failed,) = _runs(cfg)

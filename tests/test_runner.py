@@ -101,7 +101,7 @@ def test_artifacts(finished, tmp_path):
     assert table["abs_rel_norm"].mean() == pytest.approx(r.data.metrics["test_norm/abs_rel"], rel=1e-6)
     ckpt = torch.load(mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="checkpoints/final.pt",
                                                           dst_path=str(tmp_path), tracking_uri=client.tracking_uri),
-                      weights_only=False)
+                      weights_only=True)
     assert "context.0.0.weight" in ckpt["model"] and ckpt["epochs"] == 2
     png = mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="predictions/epoch_00002.png",
                                               dst_path=str(tmp_path), tracking_uri=client.tracking_uri)

@@ -107,7 +107,7 @@ def reference(tmp_path_factory, frame_cache):
 def _checkpoint_step(folder) -> int:
     """The step of the configuration's checkpoint (written atomically: always a whole file), 0 when there is none."""
     files = checkpoint_files(folder)
-    return torch.load(files[0], weights_only=False)["loop"]["step"] if files else 0
+    return torch.load(files[0], weights_only=True)["loop"]["step"] if files else 0
 
 
 @pytest.mark.slow

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
+from depthbench.files import load_tensors
 from depthbench.models.layers import ImageNetNormalize
 
 __all__ = ["EigenCoarseFine", "STAGES", "coarse_shapes"]
@@ -57,10 +58,7 @@ def _load_coarse(path: str) -> dict[str, torch.Tensor]:
            "`mlflow artifacts download -r <run id> -a checkpoints/final.pt`), or train jointly (model.net.stage=joint)")
     if not Path(path).expanduser().is_file():
         raise DepthbenchError(f"model.net.coarse_from={path} is not a file: {fix}.")
-    try:
-        state = torch.load(Path(path).expanduser(), map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated or not a torch file
-        raise DepthbenchError(f"model.net.coarse_from={path} cannot be read ({type(e).__name__}: {e}): {fix}.") from None
+    state = load_tensors(Path(path).expanduser(), f"model.net.coarse_from={path}", fix)
     state = state.get("model", state) if isinstance(state, dict) else {}
     coarse = {k[len("coarse."):]: v for k, v in state.items() if isinstance(k, str) and k.startswith("coarse.")}
     if not coarse:

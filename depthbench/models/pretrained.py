@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
+from depthbench.files import load_tensors
 
 __all__ = ["CHECKPOINTS", "load_stem", "apply_pretrained"]
 
@@ -51,16 +52,12 @@ def _state_for(attr: str, directory: Path, may_fetch: bool) -> tuple[dict | None
     for name in CHECKPOINTS[attr]:
         path = directory / name
         if path.exists():
-            try:
-                return torch.load(path, map_location="cpu", weights_only=True), str(path)
-            except Exception as e:  # truncated or not a state dict
-                raise DepthbenchError(f"{path} cannot be read as a PyTorch checkpoint ({e}): delete it and "
-                                      f"download it again from {_URL}{name}.") from e
+            return load_tensors(path, str(path), f"delete it and download it again from {_URL}{name}"), str(path)
     if may_fetch:
         name = CHECKPOINTS[attr][0]
         try:
             return torch.hub.load_state_dict_from_url(_URL + name, model_dir=str(directory), map_location="cpu",
-                                                      check_hash=True, progress=False), _URL + name
+                                                      check_hash=True, progress=False, weights_only=True), _URL + name
         except Exception as e:
             log.debug("fetching %s failed: %s", name, e)
     return None, ""
