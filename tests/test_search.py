@@ -69,6 +69,39 @@ def test_the_space_reads_hydra_sweep_syntax_and_the_command_line_wins_per_key():
     check(cfg)
 
 
+def test_tpe_gets_the_constant_liar_when_trials_are_in_flight_together():
+    """Trials asked in one batch are RUNNING while the next is asked: the constant liar counts them as bad results,
+    so TPE does not draw the batch around one region; an explicit constant_liar and other samplers are left alone."""
+    import optuna
+    from hydra.utils import instantiate
+    from hydra_plugins.depthbench_search.search_sweeper import in_flight, sampler_config
+
+    tpe = {"_target_": "optuna.samplers.TPESampler", "seed": 0}
+    assert sampler_config(tpe, 1) == tpe and sampler_config(None, 1) is None  # one at a time: as configured
+    assert sampler_config(tpe, 2) == {**tpe, "constant_liar": True}
+    assert sampler_config(None, 2) == {"_target_": "optuna.samplers.TPESampler", "constant_liar": True}  # Optuna's default
+    assert sampler_config({**tpe, "constant_liar": False}, 4)["constant_liar"] is False
+    assert sampler_config({"_target_": "optuna.samplers.RandomSampler"}, 4) == {"_target_": "optuna.samplers.RandomSampler"}
+    assert (in_flight(2, None), in_flight(4, 3), in_flight(1, 8)) == (2, 3, 1)
+    # what that changes: from one seed, the second ask while the first is RUNNING, with the liar and without (optuna 5
+    # makes it TPE's default, optuna 4 does not: the sweeper sets it either way)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    space = {"x": optuna.distributions.FloatDistribution(0, 1)}
+
+    def two_asks(config: dict) -> list[float]:
+        sampler = instantiate(config)
+        assert isinstance(sampler, optuna.samplers.TPESampler)
+        study = optuna.create_study(sampler=sampler)
+        for x in (0.125, 0.375, 0.625, 0.875):  # four told trials, the best near x = 0.3
+            study.enqueue_trial({"x": x})
+            study.tell(study.ask(space), (x - 0.3) ** 2)
+        return [study.ask(space).params["x"] for _ in range(2)]
+
+    liar = two_asks(sampler_config({**tpe, "n_startup_trials": 4}, 2))
+    plain = two_asks({**tpe, "n_startup_trials": 4, "constant_liar": False})
+    assert liar[0] == plain[0] and liar[1] != plain[1]  # the same first draw; the running one changed the second
+
+
 @pytest.mark.slow
 def test_a_four_trial_search_nests_its_trials_under_one_parent_and_names_the_best(tmp_path, frame_cache):
     """Two batches of two trials on the joblib launcher (each job a worker process reporting to the one journal)."""

@@ -1,7 +1,8 @@
 """hydra/sweeper=search (conf/hydra/sweeper/search.yaml): Optuna's ask/tell, each trial one Hydra job.
 
 Hydra instantiates sweepers only from the ``hydra_plugins`` package, hence this module's place. It imports nothing
-heavy at module level: Hydra scans every plugin module at each start. Per batch of ``n_jobs`` trials it asks Optuna,
+heavy at module level: Hydra scans every plugin module at each start. Per batch of ``n_jobs`` trials (capped by
+``max_batch_size`` when a launcher profile sets it; TPE then runs with the constant liar) it asks Optuna,
 launches them through the configured launcher (basic, joblib, SLURM), and tells Optuna each job's outcome: COMPLETE
 with the job's finite return value, PRUNED when the job's pruner stopped it (``depthbench.search.trial``), FAIL
 otherwise, and the search goes on. The study lives in ``<sweep dir>/optuna.journal`` (Optuna's JournalStorage: a file
@@ -38,12 +39,38 @@ def studies(study_name: str, per: dict | None) -> list[tuple[str, dict[str, str]
             for combo in itertools.product(*per.values())]
 
 
+def in_flight(n_jobs: int, max_batch_size: int | None) -> int:
+    """Trials asked at once: ``n_jobs``, capped by ``max_batch_size`` when that is set (Hydra's basic-sweeper key,
+    which launcher profiles set: sweeps/launcher/slurm.yaml's null means no cap)."""
+    return min(int(n_jobs), int(max_batch_size)) if max_batch_size is not None else int(n_jobs)
+
+
+def sampler_config(sampler: Any, in_flight: int) -> dict | None:
+    """The sampler's config for one study. TPE with more than one trial in flight gets the constant liar
+    (``constant_liar=True``: the trials asked but not yet told count as bad results, so one batch's asks spread out
+    instead of piling onto the same good region) unless the config says otherwise; Optuna's default (null) is TPE.
+    optuna 5 turns the liar on by default, optuna 4 (which the ``search`` extra allows) does not: set here, both get it."""
+    from hydra.utils import get_class
+    from optuna.samplers import TPESampler
+
+    config = dict(OmegaConf.to_container(sampler, resolve=True)) if isinstance(sampler, DictConfig) else \
+        dict(sampler) if sampler else None
+    if in_flight <= 1:
+        return config
+    if config is None:
+        config = {"_target_": "optuna.samplers.TPESampler"}
+    if issubclass(get_class(config["_target_"]), TPESampler):
+        config.setdefault("constant_liar", True)
+    return config
+
+
 class SearchSweeper(Sweeper):
-    def __init__(self, study_name: str, direction: str, n_trials: int, n_jobs: int, sampler: Any = None,
-                 params: Any = None, per: Any = None, enqueue_defaults: bool = False) -> None:
-        self.study_name, self.direction, self.n_trials, self.n_jobs = study_name, direction, int(n_trials), int(n_jobs)
-        self.sampler, self.params = sampler, dict(params or {})  # the sampler's config: one sampler per study
-        self.per, self.enqueue_defaults = per, bool(enqueue_defaults)
+    def __init__(self, study_name: str, direction: str, n_trials: int, n_jobs: int = 1,
+                 max_batch_size: int | None = None, sampler: Any = None, params: Any = None, per: Any = None, enqueue_defaults: bool = False) -> None:
+        self.study_name, self.direction, self.n_trials = study_name, direction, int(n_trials)
+        self.n_jobs = in_flight(n_jobs, max_batch_size)
+        self.sampler = sampler_config(sampler, self.n_jobs)  # the sampler's config: one sampler per study
+        self.params, self.per, self.enqueue_defaults = dict(params or {}), per, bool(enqueue_defaults)
 
     def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig) -> None:
         self.config, self.hydra_context = config, hydra_context
@@ -68,7 +95,8 @@ class SearchSweeper(Sweeper):
                                         load_if_exists=True)
             if self.enqueue_defaults:
                 study.enqueue_trial(self._defaults(searched))
-            log.info("search %s: %d trials, %d at a time, over %s; study in %s", name, self.n_trials, self.n_jobs,
+            log.info("search %s: %d trials, %d at a time%s, over %s; study in %s", name, self.n_trials, self.n_jobs,
+                     " (TPE's constant liar)" if (self.sampler or {}).get("constant_liar") else "",
                      ", ".join(searched), path)
             job = self._run(study, searched, {**fixed, **apart}, path, job, returns)
             results[name] = self._summary(study)

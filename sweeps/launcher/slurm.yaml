@@ -23,7 +23,8 @@ hydra:
     array_parallelism: 64    # jobs of the array running at once
     partition: null          # the cluster's default partition
   sweeper:
-    max_batch_size: null     # one array for the whole sweep: SLURM queues it, array_parallelism caps it
+    max_batch_size: null     # one array for the whole sweep: SLURM queues it, array_parallelism caps it (a search,
+                             # hydra/sweeper=search: one array per batch of hydra.sweeper.n_jobs trials)
 
 trainer:
   threads: 4                 # torch threads per job, and the CPUs it asks SLURM for: jobs never oversubscribe

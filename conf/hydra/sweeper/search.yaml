@@ -6,7 +6,9 @@ study_name: search
 direction: ${depthbench.direction:${search.metric}}   # delta*: maximize, else minimize
 n_trials: 20               # per study
 n_jobs: 1                  # trials asked per batch and launched at once (launcher=joblib trains them in parallel)
-sampler:                   # an optuna.samplers class with its arguments; null: Optuna's default (TPE, unseeded)
+max_batch_size: null       # a cap on n_jobs (Hydra's basic-sweeper key, which launcher profiles set); null: none
+sampler:                   # an optuna.samplers class with its arguments; null: Optuna's default (TPE, unseeded);
+                           # TPE with n_jobs > 1 gets constant_liar: true unless set here
   _target_: optuna.samplers.TPESampler
   seed: 0
 params: {}                 # key: interval(a, b) | tag(log, interval(a, b)) | choice(x, y) | range(a, b) | a fixed value
