@@ -14,6 +14,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.runner import run
 from tests.conftest import TINY
+from tests.pairings import SMOKED, pairing_server, smoke_sweep  # noqa: F401  (pairing_server: a fixture)
 from tests.slurm_cluster import SlurmCluster, slurm_cluster  # noqa: F401  (the session fixture)
 from tests.test_faults import LONG, checkpoint_files, wait_for
 from tests.test_resume import _history, uninterrupted
@@ -96,6 +97,19 @@ def test_a_sweep_on_slurm_nests_its_jobs_under_the_parent_and_writes_its_report(
     started = [(r.info.start_time - parent.info.start_time) / 1000 for r in children]
     print(f"jobs' runs opened {', '.join(f'{s:.1f}' for s in sorted(started))} s after the sweep's parent; "
           f"sweep {parent.data.tags['sweep_seconds']} s")
+
+
+ON_SLURM = [p for p in SMOKED if p[0] == "slurm"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher,sweeper,tracking", ON_SLURM, ids=["-".join(p) for p in ON_SLURM])
+def test_a_smoke_sweep_of_a_pairing_on_slurm(tmp_path, frame_cache, slurm_cluster, request, launcher, sweeper,
+                                             tracking):
+    """The SLURM pairings no test above sweeps (docs/pairings.md): experiment=search_schedule on SLURM, one FINISHED
+    child per trial (two trials asked at once: one array of two tasks), and both sweepers into the server."""
+    server = request.getfixturevalue("pairing_server") if tracking == "server" else None
+    smoke_sweep(tmp_path, frame_cache, launcher, sweeper, server)
 
 
 @pytest.fixture(scope="module")
