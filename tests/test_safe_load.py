@@ -6,13 +6,29 @@ import re
 
 import pytest
 import torch
+from mlflow.tracking import MlflowClient
+from omegaconf import OmegaConf
 
+from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.errors import DepthbenchError
-from depthbench.runner import run
+from depthbench.runner import run, run_name
+from depthbench.tracking import resolve_uri
 from tests.conftest import TINY
 from tests.test_cli import depthbench, runs
 from tests.test_eigen2014 import FAST
-from tests.test_resume import _checkpoints, _runs
+
+
+def checkpoints_of(cfg) -> Checkpoints:
+    """Where ``resume=true`` looks for this config's checkpoint (as the runner names it)."""
+    uri = resolve_uri(cfg.tracking)
+    return Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg),
+                       config_digest(OmegaConf.to_container(cfg, resolve=True), uri))
+
+
+def only_run(cfg):
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    (r,) = client.search_runs([client.get_experiment_by_name(cfg.tracking.experiment).experiment_id])
+    return r
 
 
 class Payload:
@@ -50,7 +66,7 @@ def assert_payload_is_live(path, marker, how: str):
 @pytest.mark.parametrize("how", ["torch.save", "pickle"])
 def test_a_crafted_checkpoint_is_refused_on_resume_and_nothing_in_it_runs(make_cfg, tmp_path, how):
     cfg = make_cfg("resume=true")
-    ckpts = _checkpoints(cfg)
+    ckpts = checkpoints_of(cfg)
     marker = tmp_path / "marker"
     write_crafted(ckpts.path, marker, {"digest": ckpts.digest, "loop": {"epoch": 1, "batch": 0, "step": 2},
                                        "run_id": "0" * 32}, how)
@@ -61,7 +77,7 @@ def test_a_crafted_checkpoint_is_refused_on_resume_and_nothing_in_it_runs(make_c
     assert re.search(r"its pickle calls [\w.]+, so it was refused unread and nothing in it ran", message), message
     assert f"rm {ckpts.path}" in message and "resume=false" in message
     assert not marker.exists()
-    _, (failed,) = _runs(cfg)  # the job's one run: FAILED, with the message as its error
+    failed = only_run(cfg)  # the job's one run: FAILED, with the message as its error
     assert failed.info.status == "FAILED" and failed.data.tags["error"] == f"DepthbenchError: {message}"
     assert ckpts.path.exists()  # left for the user to look at or delete
     assert_payload_is_live(ckpts.path, marker, how)
@@ -80,7 +96,7 @@ def test_a_crafted_coarse_from_is_refused_with_a_failed_run(make_cfg, tmp_path, 
     assert re.search(r"its pickle calls [\w.]+, so it was refused unread and nothing in it ran", message), message
     assert "checkpoints/final.pt of a finished model=eigen2014 run" in message  # what to give instead
     assert not marker.exists()
-    _, (failed,) = _runs(cfg)
+    failed = only_run(cfg)
     assert failed.info.status == "FAILED" and failed.data.tags["error"] == f"DepthbenchError: {message}"
     assert_payload_is_live(weights, marker, how)
 
