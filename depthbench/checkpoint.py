@@ -3,7 +3,8 @@
 The file is keyed by a digest of the resolved config without the keys that do not change what
 is trained (``resume``, where checkpoints and caches live, thread count), so re-running the same
 command finds it. It is a plain dict: model and optimizer state, the loop position (epoch, batch,
-step), the batch-order generator and torch RNG states, and the MLflow run it belongs to.
+step), the batch-order generator and torch RNG states, and the MLflow run it belongs to: tensors and plain values
+only, which is all ``files.load_tensors`` (weights only) reads back, so a file planted in its place runs nothing.
 """
 from __future__ import annotations
 
