@@ -15,7 +15,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 
-from depthbench.data.preprocess import normalize_depth
+from depthbench.data.preprocess import normalize_depth, resize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
 from depthbench.metrics import average, per_image_metrics
@@ -69,6 +69,16 @@ class EvalProtocol:
     crop: str  # none | eigen | bts
     full: bool  # upsample predictions to the frame size instead of scoring at the output grid
     median_scaling: bool
+    alignment: str = "none"  # metrics.ALIGNMENTS; median_scaling=True means "median"
+    cap: float | None = None  # the depth cap of valid ground truth and clipping, when not max_depth (the units' range)
+
+    @property
+    def upper(self) -> float:
+        return self.max_depth if self.cap is None else self.cap
+
+    @property
+    def aligned(self) -> str:
+        return "median" if self.median_scaling else self.alignment
 
 
 class Evaluator:
@@ -86,24 +96,29 @@ class Evaluator:
         self.gt_m = test.full if p.full else test.depth(p.gt)
         self.gt_n = self.gt_m / self.scale.view(-1, 1, 1, 1) if p.full else self.gt_grid_n
         self.mask = crop_mask(p.crop, tuple(self.gt_m.shape[-2:]))
-        valid = torch.isfinite(self.gt_m) & (self.gt_m > p.min_depth) & (self.gt_m < p.max_depth) & self.mask
+        valid = torch.isfinite(self.gt_m) & (self.gt_m > p.min_depth) & (self.gt_m < p.upper) & self.mask
         if not valid.any():  # every metric would be NaN: the run measures nothing
             known = self.gt_m[torch.isfinite(self.gt_m) & (self.gt_m > 0)]
             spans = f"it spans {float(known.min()):.3g}-{float(known.max()):.3g} m" if known.numel() else "it has none"
             raise DepthbenchError(
                 f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={p.min_depth} and "
-                f"data.max_depth={p.max_depth} m inside data.eval.crop={p.crop} ({spans}), so nothing can be "
+                f"data.max_depth={p.upper} m inside data.eval.crop={p.crop} ({spans}), so nothing can be "
                 f"measured: widen the depth range to cover it (e.g. data.min_depth=0.001 data.max_depth=10.0).")
 
     def scores(self, pred_n: torch.Tensor) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """Per-image metrics of ``pred_n`` (N,1,h,w, training units): (in metres, in training units)."""
+        """Per-image metrics of ``pred_n`` (N,1,h,w, training units; on the output grid, or already at the frame's
+        size): (in metres, in training units)."""
         p, scale = self.p, self.scale.double().numpy()
-        if p.full:  # the field's way: the 55x74 prediction upsampled onto the 480x640 ground truth
-            pred_n = F.interpolate(pred_n, size=self.gt_m.shape[-2:], mode="bilinear", align_corners=False)
+        grid, frame = tuple(self.gt_grid_n.shape[-2:]), tuple(self.gt_m.shape[-2:])
+        if tuple(pred_n.shape[-2:]) != (frame if p.full else grid):
+            if p.full:  # the field's way: the 55x74 prediction upsampled onto the 480x640 ground truth
+                pred_n = F.interpolate(pred_n, size=frame, mode="bilinear", align_corners=False)
+            else:  # a frame-sized prediction onto the grid, averaged as the ground truth was (preprocess.resize_depth)
+                pred_n = resize_depth(pred_n[:, 0].numpy(), grid)
         pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
-        metres = per_image_metrics(pred_m, self.gt_m, p.min_depth, p.max_depth, self.mask, p.median_scaling)
-        norm = per_image_metrics(pred_n, self.gt_n, p.min_depth / scale, p.max_depth / scale, self.mask,
-                                 p.median_scaling)
+        metres = per_image_metrics(pred_m, self.gt_m, p.min_depth, p.upper, self.mask, alignment=p.aligned)
+        norm = per_image_metrics(pred_n, self.gt_n, p.min_depth / scale, p.upper / scale, self.mask,
+                                 alignment=p.aligned)
         return metres, norm
 
     def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:

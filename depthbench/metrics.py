@@ -5,6 +5,11 @@ One implementation, in torch; numpy inputs are converted. A pixel counts when
 ``min_depth < g < max_depth`` (and g is finite); predictions are clipped to ``[min_depth, max_depth]``.
 Bounds may be scalars or one value per image (normalised units with a per-image scale).
 Images with no valid pixel are left out of the mean (their per-image rows are NaN).
+
+Alignment (``ALIGNMENTS``) fits each prediction to its ground truth over that image's valid pixels before clipping,
+for models that predict depth only up to a scale (and shift): ``median`` (monodepth2), ``lsq_scale`` (least squares
+in depth, s·p), ``lsq_scale_shift`` (least squares in depth, s·p + t) and ``lsq_disp_scale_shift`` (least squares in
+disparity, 1 / (s/p + t): MiDaS's, for models whose output is inverse depth up to an affine map).
 """
 from __future__ import annotations
 
@@ -15,7 +20,10 @@ import torch
 
 from depthbench.metric_names import METRIC_NAMES, METRICS
 
-__all__ = ["METRICS", "METRIC_NAMES", "per_image_metrics", "average", "compute_metrics"]
+__all__ = ["METRICS", "METRIC_NAMES", "ALIGNMENTS", "per_image_metrics", "average", "compute_metrics", "align",
+           "median_scale", "lsq_scale", "lsq_scale_shift", "lsq_disp_scale_shift"]
+
+ALIGNMENTS = ("none", "median", "lsq_scale", "lsq_scale_shift", "lsq_disp_scale_shift")
 
 
 def _as_batch(x) -> torch.Tensor:
@@ -36,12 +44,16 @@ def _bound(b, n: int) -> torch.Tensor:
 
 
 def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
-                      median_scaling: bool = False) -> dict[str, np.ndarray]:
+                      median_scaling: bool = False, alignment: str = "none") -> dict[str, np.ndarray]:
     """Each metric as an array of one value per image. ``mask`` (optional) further restricts valid pixels.
 
-    ``median_scaling`` multiplies each prediction by median(g) / median(p) over its valid pixels
-    (monodepth2's protocol for relative depth) before clipping.
+    ``alignment`` (one of ``ALIGNMENTS``) fits each prediction to its ground truth over its valid pixels before
+    clipping; ``median_scaling=True`` is ``alignment="median"``: median(g) / median(p) (monodepth2's protocol).
     """
+    if alignment not in ALIGNMENTS:
+        raise ValueError(f"alignment {alignment!r}: choose one of {', '.join(ALIGNMENTS)}")
+    if median_scaling:
+        alignment = "median"
     p, g = _as_batch(pred), _as_batch(target)
     if p.shape != g.shape:
         raise ValueError(f"prediction {tuple(p.shape)} and target {tuple(g.shape)} differ in shape")
@@ -50,8 +62,8 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
     if mask is not None:
         valid &= _as_batch(mask).bool()
     p = torch.nan_to_num(p, nan=0.0)  # NaN → clipped to min_depth below: a bad prediction, not a skip
-    if median_scaling:
-        p = p * torch.stack([_median_ratio(g[i][valid[i]], p[i][valid[i]]) for i in range(len(g))]).view(-1, 1, 1)
+    if alignment != "none":
+        p = torch.stack([align(p[i], g[i], valid[i], alignment, float(lo[i]), float(hi[i])) for i in range(len(g))])
     p = p.clamp(min=lo, max=hi)
     g = torch.where(valid, g, torch.ones_like(g))
     n = valid.sum((1, 2)).to(torch.float64)
@@ -75,10 +87,54 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
     return {k: v.numpy() for k, v in out.items()}  # n == 0 → NaN rows
 
 
-def _median_ratio(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+def median_scale(p: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """s = median(g) / median(p) (torch's median: the lower middle value of an even count); 1 with no pixel."""
     if g.numel() == 0:
         return torch.ones((), dtype=torch.float64)
     return g.median() / p.median().clamp(min=1e-12)
+
+
+def lsq_scale(p: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """s minimising Σ (s·p − g)²: Σpg / Σp²; 1 with no pixel or an all-zero prediction."""
+    den = (p * p).sum()
+    return (p * g).sum() / den if g.numel() and den > 0 else torch.ones((), dtype=torch.float64)
+
+
+def lsq_scale_shift(p: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(s, t) minimising Σ (s·p + t − g)²: s = cov(p, g) / var(p), t = mean(g) − s·mean(p); a constant prediction
+    (var 0) gets s = 0, t = mean(g), its best constant; no pixel gets (1, 0)."""
+    if g.numel() == 0:
+        return torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64)
+    pm, gm = p.mean(), g.mean()
+    var = ((p - pm) ** 2).sum()
+    s = ((p - pm) * (g - gm)).sum() / var if var > 0 else torch.zeros((), dtype=torch.float64)
+    return s, gm - s * pm
+
+
+def lsq_disp_scale_shift(p: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(s, t) minimising Σ (s/p + t − 1/g)²: ``lsq_scale_shift`` in disparity (inverse depth)."""
+    return lsq_scale_shift(1 / p.clamp(min=1e-12), 1 / g)
+
+
+def align(p: torch.Tensor, g: torch.Tensor, valid: torch.Tensor, how: str, lo: float = 1e-3,
+          hi: float = 10.0) -> torch.Tensor:
+    """Prediction ``p`` (one image) fitted to ``g`` over ``valid`` pixels by ``how`` (``ALIGNMENTS``), before
+    clipping to [lo, hi]. In disparity the fitted inverse depth is kept within [1/hi, 1/lo] before inverting, so a
+    fit that crosses zero gives the far limit, not a negative depth."""
+    pv, gv = p[valid], g[valid]
+    if how == "none":
+        return p
+    if how == "median":
+        return p * median_scale(pv, gv)
+    if how == "lsq_scale":
+        return p * lsq_scale(pv, gv)
+    if how == "lsq_scale_shift":
+        s, t = lsq_scale_shift(pv, gv)
+        return s * p + t
+    if how == "lsq_disp_scale_shift":
+        s, t = lsq_disp_scale_shift(pv, gv)
+        return 1 / (s / p.clamp(min=1e-12) + t).clamp(min=1 / hi, max=1 / lo)
+    raise ValueError(f"alignment {how!r}: choose one of {', '.join(ALIGNMENTS)}")
 
 
 def average(rows: dict[str, np.ndarray]) -> dict[str, float]:
@@ -87,6 +143,6 @@ def average(rows: dict[str, np.ndarray]) -> dict[str, float]:
 
 
 def compute_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
-                    median_scaling: bool = False) -> dict[str, float]:
+                    median_scaling: bool = False, alignment: str = "none") -> dict[str, float]:
     """Mean over images of :func:`per_image_metrics`."""
-    return average(per_image_metrics(pred, target, min_depth, max_depth, mask, median_scaling))
+    return average(per_image_metrics(pred, target, min_depth, max_depth, mask, median_scaling, alignment))
