@@ -64,25 +64,30 @@ def per_image_metrics(pred, target, min_depth=1e-3, max_depth=10.0, mask=None,
     p = torch.nan_to_num(p, nan=0.0)  # NaN → clipped to min_depth below: a bad prediction, not a skip
     if alignment != "none":
         p = torch.stack([align(p[i], g[i], valid[i], alignment, float(lo[i]), float(hi[i])) for i in range(len(g))])
-    p = p.clamp(min=lo, max=hi)
-    g = torch.where(valid, g, torch.ones_like(g))
-    n = valid.sum((1, 2)).to(torch.float64)
+    # the valid pixels only, image after image: every term below is computed once per pixel that counts
+    counts = valid.sum((1, 2))
+    img = torch.repeat_interleave(torch.arange(len(g)), counts)
+    g = g[valid]
+    p = p[valid].clamp(min=lo.view(-1)[img], max=hi.view(-1)[img])
+    n = counts.to(torch.float64)
 
     def mean(x: torch.Tensor) -> torch.Tensor:
-        return torch.where(valid, x, torch.zeros_like(x)).sum((1, 2)) / n
+        return torch.zeros(len(n), dtype=torch.float64).index_add_(0, img, x) / n
 
     ratio = torch.maximum(g / p, p / g)
     e = torch.log(p) - torch.log(g)
+    d2 = (g - p) ** 2
+    e2 = mean(e**2)
     out = {
         "abs_rel": mean((g - p).abs() / g),
-        "sq_rel": mean((g - p) ** 2 / g),
-        "rmse": mean((g - p) ** 2).sqrt(),
-        "rmse_log": mean(e**2).sqrt(),
-        "log10": mean((torch.log10(g) - torch.log10(p)).abs()),
+        "sq_rel": mean(d2 / g),
+        "rmse": mean(d2).sqrt(),
+        "rmse_log": e2.sqrt(),
+        "log10": mean(e.abs()) / math.log(10),  # |log10 g − log10 p| = |ln p − ln g| / ln 10
         "delta1": mean((ratio < 1.25).double()),
         "delta2": mean((ratio < 1.25**2).double()),
         "delta3": mean((ratio < 1.25**3).double()),
-        "silog": 100 * (mean(e**2) - mean(e) ** 2).clamp(min=0).sqrt(),
+        "silog": 100 * (e2 - mean(e) ** 2).clamp(min=0).sqrt(),
     }
     return {k: v.numpy() for k, v in out.items()}  # n == 0 → NaN rows
 

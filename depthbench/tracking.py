@@ -9,6 +9,7 @@ epoch (at most every few seconds) and always before the run is closed, success o
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import os
 import re
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 import requests
 import sqlalchemy.exc
-from mlflow.entities import DatasetInput, InputTag, Metric, Param
+from mlflow.entities import Dataset, DatasetInput, InputTag, LoggedModelInput, Metric, Param
 from mlflow.exceptions import MlflowException, RestException
 from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
@@ -49,10 +50,12 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
-           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT"]
+           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin",
+           "KIND_TAG"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
+KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
 PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
@@ -379,6 +382,38 @@ def load_model(model_uri: str, uri: str):
         ) from None
 
 
+def model_origin(model_uri: str, uri: str) -> dict:
+    """Where a model URI that ``load_model`` resolved comes from: ``model_id`` (its LoggedModel), ``run_id`` (the run
+    that logged it), and that run's ``params`` and ``tags`` (empty when unknown). ``runs:/<id>/<name>``,
+    ``models:/<model id>``, ``models:/<name>@<alias>`` and ``models:/<name>/<version>`` are understood."""
+    client = MlflowClient(uri)
+    model_id = run_id = None
+    try:
+        if model_uri.startswith("runs:/"):
+            run_id, _, name = model_uri[len("runs:/"):].partition("/")
+            found = client.search_logged_models([client.get_run(run_id).info.experiment_id],
+                                                filter_string=f"source_run_id = '{run_id}' AND name = '{name}'")
+            model_id = found[0].model_id if found else None
+        elif model_uri.startswith("models:/"):
+            ref = model_uri[len("models:/"):]
+            if "@" in ref:
+                version = client.get_model_version_by_alias(*ref.split("@", 1))
+            elif "/" in ref:
+                version = client.get_model_version(*ref.split("/", 1))
+            else:
+                version = None
+                logged = client.get_logged_model(ref)
+                model_id, run_id = logged.model_id, logged.source_run_id
+            if version is not None:
+                model_id, run_id = getattr(version, "model_id", None), version.run_id
+        run = client.get_run(run_id) if run_id else None
+    except STORE_ERRORS as e:  # the model loaded, so its origin is a record, not a reason to stop
+        log.warning("cannot trace %s to the run that logged it (%s: %s)", model_uri, type(e).__name__, str(e)[:200])
+        return {"model_id": model_id, "run_id": run_id, "params": {}, "tags": {}}
+    return {"model_id": model_id, "run_id": run_id, "params": dict(run.data.params) if run else {},
+            "tags": dict(run.data.tags) if run else {}}
+
+
 def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> None:
     """Files or folders uploaded under ``folder/`` of a run's artifacts, after it ended (a sweep's report, Hydra's
     job log and ``.hydra/``); ``description`` replaces the run's. A store that refuses is warned about, not raised:
@@ -672,6 +707,18 @@ class RunTracker:
             if "unique" not in str(e).lower():
                 raise
             self._timed(self.client.log_inputs, self.run_id, inputs)
+
+    def log_origin(self, model_id: str | None = None, folder: tuple[str, str, str] | None = None) -> None:
+        """What an evaluation scored, in the run's inputs: the LoggedModel ``model_id`` (the UI links the two), or a
+        folder of predictions as a dataset ``(name, digest of its files, path)``."""
+        models = [LoggedModelInput(model_id)] if model_id else None
+        datasets = None
+        if folder is not None:
+            name, digest, path = folder
+            entity = Dataset(name=name, digest=digest, source_type="local", source=json.dumps({"uri": path}))
+            datasets = [DatasetInput(entity, [InputTag(MLFLOW_DATASET_CONTEXT, "predictions")])]
+        if models or datasets:
+            self._timed(self.client.log_inputs, self.run_id, datasets=datasets, models=models)
 
     def log_models(self, model: torch.nn.Module, example: torch.Tensor, step: int,
                    snapshots: list[tuple[str, int, dict]] = ()) -> str | None:

@@ -14,7 +14,7 @@ from hydra.utils import instantiate
 from depthbench.data.split import DepthSplit, draw_subset
 from depthbench.errors import DepthbenchError
 
-__all__ = ["DataSource", "DepthSplit", "draw_subset", "load_splits"]
+__all__ = ["DataSource", "DepthSplit", "draw_subset", "load_splits", "n_test_frames"]
 
 
 class DataSource(Protocol):
@@ -33,6 +33,12 @@ class DataSource(Protocol):
         ("raw" or "filled") also keeps that depth map at the frame's own size."""
 
 
+def n_test_frames(data_cfg, source: DataSource) -> int:
+    """How many test frames a run scores: the split's, or its first ``data.test_limit``."""
+    limit = data_cfg.get("test_limit")  # ≥ 1 or null (rules.check)
+    return source.size("test") if limit is None else min(source.size("test"), int(limit))
+
+
 def load_splits(data_cfg, size: int, seed: int) -> tuple[DataSource, DepthSplit, DepthSplit]:
     """(source, train subset, test split) as the config asks."""
     source: DataSource = instantiate(data_cfg.source)
@@ -42,10 +48,7 @@ def load_splits(data_cfg, size: int, seed: int) -> tuple[DataSource, DepthSplit,
             f"subset={size} but the {data_cfg.name} train split has {pool} images: "
             f"choose a subset between 1 and {pool} (e.g. subset=32), or a larger train split."
         )
-    n_test = source.size("test")
-    limit = data_cfg.get("test_limit")  # ≥ 1 or null (rules.check)
-    if limit is not None:
-        n_test = min(n_test, int(limit))
+    n_test = n_test_frames(data_cfg, source)
     sizes = (tuple(data_cfg.input_size), tuple(data_cfg.output_size))
     train = source.load("train", draw_subset(pool, size, seed), *sizes)
     full = data_cfg.eval.gt if data_cfg.eval.resolution == "full" else None

@@ -1,0 +1,137 @@
+"""``python -m depthbench.evaluate SOURCE [overrides]``: score any model or folder of predictions on the test split,
+under every protocol variant at once, in one MLflow run of its own (``depthbench.kind=evaluation``).
+
+The data and the default protocol come from the same Hydra overrides as training (``data=...``, ``data.eval.*``,
+``data.max_depth``, ``data.test_limit``), composed with the project's config; the run goes into
+``tracking.experiment`` of ``tracking.uri``, beside the training runs. ``evaluate(cfg, source)`` is what the command
+and the tests call. docs/evaluate.md says what each key means and how a number is measured.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from omegaconf import OmegaConf, open_dict
+
+from depthbench import tracking
+from depthbench.data import n_test_frames
+from depthbench.errors import DepthbenchError
+from depthbench.evaluate import folder
+from depthbench.evaluate.sources import Source, open_source, predict
+from depthbench.evaluate.variants import (GTS, KEY_GRAMMAR, default_keys, default_variant, grid, metres_scale,
+                                          score)
+from depthbench.evaluation import protocol_tags
+from depthbench.rules import check
+
+__all__ = ["evaluate", "run_name", "KIND"]
+
+log = logging.getLogger(__name__)
+KIND = "evaluation"  # the value of tracking.KIND_TAG on every evaluation run
+
+
+def run_name(src: Source) -> str:
+    if src.kind == "folder":
+        return f"eval-folder-{Path(src.text).name}"
+    if src.kind == "checkpoint":
+        return f"eval-file-{Path(src.text).stem}"
+    return "eval-" + src.text.replace(":/", "-").replace("/", "-").replace("@", "-")
+
+
+def _description(src: Source, cfg, default, n: int) -> str:
+    lines = [f"**Evaluation** of `{src.text}` ({src.kind.replace('_', ' ')}) on {n} test frames of data "
+             f"`{cfg.data.name}`. `test_m/*` and `test_norm/*`: the default protocol `{default.name}` (as a training "
+             f"run logs them); every variant under `eval_m/<variant>/*` and `eval_norm/<variant>/*`.", ""]
+    if src.kind == "folder":
+        lines.append("- The predictions' own metres: no scale is taken from the ground truth (unless a variant aligns).")
+    elif cfg.data.depth_norm == "per_image_max":
+        lines.append("- The model predicts depth relative to each image's farthest point: metres use each test "
+                     "image's ground-truth maximum as the scale (an oracle), as the training run's test_m/* did.")
+    if cfg.data.name == "synthetic":
+        lines.append("- Caveat: synthetic data (rendered rooms), not NYU Depth v2.")
+    return "\n".join(lines)
+
+
+def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = None, caps=(),
+             relative: bool = False) -> dict[str, float]:
+    """Scores ``source`` under every variant and logs one evaluation run; returns its metrics and ``run_id``.
+
+    Every input is checked (the source, the folder's files, the caps) and every number computed before the run
+    opens, so a bad input leaves nothing half-logged; a failure after it opens marks the run FAILED.
+    """
+    check(cfg)
+    if cfg.trainer.get("threads"):
+        torch.set_num_threads(int(cfg.trainer.threads))
+    uri = tracking.resolve_uri(cfg.tracking)
+    tracking.check_store(uri)
+    src = open_source(source, uri, cfg)
+    if write_predictions is not None and src.kind == "folder":
+        raise DepthbenchError(f"--write-predictions writes a model's predictions; {source} is already a folder of "
+                              f"them: drop --write-predictions, or pass a model.")
+    variants = grid(cfg.data, caps)
+    with open_dict(cfg):  # a model's units are those it was trained in, whatever this command's default
+        cfg.data.depth_norm = src.depth_norm or cfg.data.depth_norm
+    units_max = float(src.units_max or cfg.data.max_depth)
+    default = default_variant(cfg.data)
+    from depthbench.runner import build  # the one instantiate with our errors unwrapped; imported late: runner is heavy
+
+    data = build(cfg.data.source)
+    n = n_test_frames(cfg.data, data)
+    sizes = (tuple(cfg.data.input_size), tuple(cfg.data.output_size))
+    splits = {gt: data.load("test", np.arange(n), *sizes, full=gt) for gt in GTS}
+    test = splits[default.gt]
+    out_grid, frame = tuple(cfg.data.output_size), tuple(test.full.shape[-2:])
+    if src.model is not None:
+        pred_n = predict(src.model, test.rgb, int(cfg.trainer.eval_batch_size), out_grid)
+        pred_m = pred_n * metres_scale(test, cfg.data.depth_norm, units_max, default.gt).view(-1, 1, 1, 1)
+    else:
+        known = test.filled[torch.isfinite(test.filled) & (test.filled > 0)]
+        pred_m = folder.read(Path(src.text), test.indices, out_grid, frame, float(known.median()), relative)
+    means, per_image = score(pred_m, splits, variants, cfg.data, cfg.data.depth_norm, units_max)
+    final = default_keys(means, default)
+    not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
+    if not_finite:
+        raise DepthbenchError(f"the default protocol {default.name} gave non-finite {', '.join(not_finite)}: no test "
+                              f"image has a valid pixel under it; check data.min_depth, data.max_depth and "
+                              f"data.eval.crop against the test split's depth.")
+    if write_predictions is not None:
+        written = folder.write(Path(write_predictions), pred_m, test.indices)
+        log.info("wrote %d predictions (float32 metres, %dx%d) to %s", len(written), *out_grid, write_predictions)
+    if src.tags.get("data_identity") and src.tags["data_identity"] != data.identity:
+        log.warning("%s was trained and scored on %s; this evaluation scores %s", source, src.tags["data_identity"],
+                    data.identity)
+    tags = {tracking.KIND_TAG: KIND, "eval.source": src.text, "eval.source_kind": src.kind,
+            "data_source": cfg.data.name, "data_identity": data.identity, "n_test": n,
+            "data.test_limit": str(cfg.data.test_limit), "overrides": " ".join(overrides),
+            **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size),
+            "eval.default_variant": default.name, "eval.variant_keys": KEY_GRAMMAR,
+            "eval.caps": ", ".join(sorted({f"{v.cap:g}" for v in variants})),
+            tracking.DESCRIPTION_TAG: _description(src, cfg, default, n)}
+    if src.kind == "folder":
+        tags["eval.metres_scale"] = "the predictions' own metres"
+        tags["eval.folder_digest"] = digest = folder.digest(Path(src.text), test.indices)
+        tags["eval.relative"] = str(relative).lower()
+    for key, value in (("eval.source_run", src.run_id), ("eval.source_model", src.model_id),
+                       ("eval.source_data_identity", src.tags.get("data_identity"))):
+        if value:
+            tags[key] = value
+    resolved = OmegaConf.to_container(cfg.data, resolve=True)
+    with tracking.RunTracker(uri, cfg.tracking.experiment, run_name(src), tags) as tracker:
+        tracker.log_params({**tracking.flatten(resolved, "data."), "data": cfg.data.name, "source": src.text,
+                            **({"model": src.model_name} if src.model_name else {})})
+        tracker.log_metrics({**final, **means}, step=0)
+        tracker.log_dict({"default": default.name, "keys": KEY_GRAMMAR,
+                          "variants": {v.name: v.as_dict() for v in variants}}, "eval/protocols.json")
+        rows = pd.DataFrame({"index": test.indices, **per_image[default.name]})
+        tracker.log_text(rows.to_csv(index=False), "eval/per_image_default.csv")
+        tracker.log_dataset(test.indices, f"{data.identity}/test-n{n}", data.location, "test")
+        tracker.log_origin(model_id=src.model_id,
+                           folder=(f"predictions-{Path(src.text).name}", digest, src.text) if src.kind == "folder"
+                           else None)
+        run_id = tracker.run_id
+    log.info("evaluation run %s: %s abs_rel %.4f rmse %.4f (metres)", run_id, default.name, final["test_m/abs_rel"],
+             final["test_m/rmse"])
+    return {**final, **means, "run_id": run_id}
