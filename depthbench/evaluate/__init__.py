@@ -56,7 +56,7 @@ def _description(src: Source, cfg, default, n: int) -> str:
 
 
 def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = None, caps=(),
-             relative: bool = False) -> dict[str, float]:
+             relative: bool = False, variants=()) -> dict[str, float]:
     """Scores ``source`` under every variant and logs one evaluation run; returns its metrics and ``run_id``.
 
     Every input is checked (the source, the folder's files, the caps) and every number computed before the run
@@ -71,7 +71,7 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     if write_predictions is not None and src.kind == "folder":
         raise DepthbenchError(f"--write-predictions writes a model's predictions; {source} is already a folder of "
                               f"them: drop --write-predictions, or pass a model.")
-    variants = grid(cfg.data, caps)
+    variants = grid(cfg.data, caps, variants)
     with open_dict(cfg):  # a model's units are those it was trained in, whatever this command's default
         cfg.data.depth_norm = src.depth_norm or cfg.data.depth_norm
     units_max = float(src.units_max or cfg.data.max_depth)

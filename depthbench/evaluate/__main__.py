@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write-predictions", type=Path, metavar="DIR",
                         help="also write the model's test predictions to DIR as test_NNNNN.npy (float32 metres)")
     parser.add_argument("--caps", default="", help="depth caps in metres scored beside data.max_depth (e.g. 8,10)")
+    parser.add_argument("--variants", default="", help="only the variants matching these comma-separated globs, "
+                                                       "and the default (e.g. 'gt_raw-res_full-*'; 'default' for it alone); all 60 by "
+                                                       "default")
     parser.add_argument("--relative", action="store_true",
                         help="a folder of depth known only up to scale: skip the units check (read the aligned "
                              "variants)")
@@ -49,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         except (HydraException, OmegaConfBaseException) as e:
             raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
                                   f"): use the keys and options python -m depthbench --help lists.") from None
-        result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative)
+        result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
+                          [v for v in args.variants.split(",") if v.strip()])
     except DepthbenchError as e:
         logging.error("%s", e)
         return 2

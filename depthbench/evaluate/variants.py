@@ -11,6 +11,7 @@ Garg's crop is KITTI's (a fraction of a 375x1242 frame), not NYU's: it is not of
 """
 from __future__ import annotations
 
+import fnmatch
 import itertools
 from dataclasses import asdict, dataclass
 
@@ -62,14 +63,23 @@ def default_variant(data_cfg) -> Variant:
     return Variant(e.gt, e.resolution, e.crop, float(data_cfg.max_depth), "median" if e.median_scaling else "none")
 
 
-def grid(data_cfg, caps=()) -> list[Variant]:
-    """Every variant: each ground truth, resolution, crop and alignment, at ``data.max_depth`` and each of ``caps``."""
+def grid(data_cfg, caps=(), patterns=()) -> list[Variant]:
+    """Every variant: each ground truth, resolution, crop and alignment, at ``data.max_depth`` and each of ``caps``;
+    with ``patterns`` (shell globs of variant names, e.g. ``gt_raw-res_full-*``; ``default``: none) only those, and the
+    default."""
     caps = sorted({float(data_cfg.max_depth), *map(float, caps)})
     for cap in caps:
         if not float(data_cfg.min_depth) < cap or "e" in f"{cap:g}":
             raise DepthbenchError(f"--caps {cap:g}: a depth cap is in metres, above data.min_depth="
                                   f"{data_cfg.min_depth} (e.g. --caps 8,10).")
-    return [Variant(*v) for v in itertools.product(GTS, RESOLUTIONS, CROPS, caps, ALIGNMENTS)]
+    every = [Variant(*v) for v in itertools.product(GTS, RESOLUTIONS, CROPS, caps, ALIGNMENTS)]
+    if not patterns:
+        return every
+    chosen = [v for v in every if v == default_variant(data_cfg) or any(fnmatch.fnmatchcase(v.name, p) for p in patterns)]
+    if len(chosen) == 1 and "default" not in patterns and not any(fnmatch.fnmatchcase(chosen[0].name, p) for p in patterns):
+        raise DepthbenchError(f"--variants {','.join(patterns)} matches no variant: names read like "
+                              f"{every[-1].name} (globs such as 'gt_raw-res_full-*' or '*-align_median').")
+    return chosen
 
 
 def metres_scale(split: DepthSplit, depth_norm: str, units_max: float, gt: str) -> torch.Tensor:

@@ -11,7 +11,7 @@ import shlex
 import time
 from pathlib import Path
 
-from depthbench.report import markdown, plots, search, stats, tables
+from depthbench.report import markdown, plots, published, search, stats, tables
 from depthbench.report.query import select
 
 __all__ = ["build"]
@@ -28,10 +28,20 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
     out = Path(out) if out else Path("reports") / (sel.sweep.get("name") or experiment)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     sel.runs.drop(columns=["phases"]).assign(phases=sel.runs["phases"].map(repr)).to_csv(out / "runs.csv")
-    runs = sel.runs
+    every = sel.runs  # trained and evaluated: the by-protocol section shows both
+    trained = published.training_runs(every)
+    sel.runs = runs = every[trained]  # the paper's tables, curves and comparisons are of training runs only
+    sel.curves = sel.curves[sel.curves["run_id"].isin(runs.index)]
+    sel.per_image = sel.per_image[sel.per_image["run_id"].isin(runs.index)]
     command = " ".join(["python -m depthbench.report", f"--tracking-uri {uri}", f"--experiment {experiment}",
                         *([f"--sweep {sel.sweep['run_id']}"] if sweep else []),
                         *([f"--filter {shlex.quote(filter_string)}"] if filter_string else []), f"--out {out}"])
+    by_protocol = published.section(every)
+    if runs.empty:  # evaluations alone: their section is the report
+        heading = title or f"Report: {sel.sweep.get('name') or experiment}"
+        (out / "README.md").write_text(f"# {heading}\n\n{len(every)} evaluation runs selected ({sel.description}); "
+                                       f"rebuild: `{command}`.\n\n{by_protocol}")
+        return out / "README.md"
     selected = time.perf_counter()
     searched = search.analyse(runs, sel.sweep, out / "figures")  # None unless the sweep was a search (its parent's tag)
     if searched is not None:
@@ -42,6 +52,8 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
                     tables.model_comparison(runs, sel.curves),
                     stats.comparisons(runs, sel.per_image, n_boot=n_boot), tables.incomplete(runs, sel.curves),
                     figures, out, command, title or f"Report: {sel.sweep.get('name') or experiment}", searched)
+    with open(out / "README.md", "a") as f:  # after the paper's sections: the evaluated runs and published rows
+        f.write("\n" + by_protocol)
     done = time.perf_counter()
     log.info("report of %d runs in %.1f s (query %.1f, figures %.1f, tables and statistics %.1f): %s", len(runs),
              done - tic, selected - tic, drawn - selected, done - drawn, out / "README.md")

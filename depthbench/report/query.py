@@ -40,7 +40,8 @@ TAGS = {"backbone_weights": "backbone_weights", "data_source": "data_source", "e
         "command": "command", "commit": "mlflow.source.git.commit", "git_dirty": "git_dirty",
         "parent": "mlflow.parentRunId", "n_train": "n_train", "n_test": "n_test", "overrides": "overrides",
         "pruned": "search.pruned", "pruned_epoch": "search.pruned_epoch",
-        "precision_chosen": "precision.chosen"}  # what trainer.precision=auto trained in
+        "precision_chosen": "precision.chosen",  # what trainer.precision=auto trained in
+        "kind": "depthbench.kind"}  # "evaluation": a python -m depthbench.evaluate run (report/published.py)
 
 
 @dataclass

@@ -1,0 +1,141 @@
+"""Evaluated models beside trained ones, and published NYU results beside the numbers measured the same way.
+
+A *measurement* is one run's metres metrics under one protocol: a training run's ``test_m/*`` (its protocol read
+from its ``eval.*`` tags) or an evaluation run's ``eval_m/<variant>/*`` (the protocol is the variant's name). A
+protocol is the test set (data source, number of frames) and ``PROTOCOL``; two numbers share a table only when
+every field matches, so no column mixes protocols. ``published_nyu.csv`` holds the published rows (values and
+protocols from ../shared/SPEC.md, cited per row); a row is shown only beside measurements under its own protocol on
+NYU's 654 test frames, and every row left out is listed with the reason.
+"""
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import pandas as pd
+
+from depthbench.evaluate.variants import parse
+from depthbench.metric_names import METRIC_NAMES
+
+__all__ = ["PUBLISHED_CSV", "PROTOCOL", "load_published", "measurements", "section", "training_runs"]
+
+PUBLISHED_CSV = Path(__file__).with_name("published_nyu.csv")
+PROTOCOL = ("gt", "crop", "resolution", "cap", "alignment", "averaging", "metres")
+TEST_SET = ("data_source", "n_test")
+SHOWN = ("abs_rel", "rmse", "log10", "delta1", "delta2", "delta3")
+NYU_TEST = ("nyu", 654)  # what every published row was measured on
+
+
+def load_published(path: Path = PUBLISHED_CSV) -> pd.DataFrame:
+    rows = pd.read_csv(path, dtype=str, keep_default_na=False)
+    for k in SHOWN:
+        rows[k] = pd.to_numeric(rows[k], errors="coerce")
+    return rows
+
+
+def training_runs(runs: pd.DataFrame) -> pd.Series:
+    """True for a training run, False for an evaluation (``depthbench.kind=evaluation``)."""
+    return runs.get("kind", pd.Series(index=runs.index, dtype=object)).fillna("") != "evaluation"
+
+
+def _cap(depth_range) -> str:
+    found = re.findall(r"[-+\d.e]+", str(depth_range or ""))
+    return f"{float(found[1]):g}" if len(found) >= 2 else "unknown"
+
+
+def _metres(tag) -> str:
+    """'oracle' when metres came from each image's ground-truth maximum (depth_norm=per_image_max), else 'predicted'."""
+    return "oracle" if str(tag or "").startswith("each test image") else "predicted"
+
+
+def measurements(runs: pd.DataFrame) -> pd.DataFrame:
+    """One row per (run, protocol): ``run_id``, ``name``, ``kind``, the test set, ``PROTOCOL``, and metres metrics."""
+    out = []
+    for run_id, r in runs[runs["status"] == "FINISHED"].iterrows():
+        base = {"run_id": run_id, "name": r["name"], "data_source": r.get("data_source"),
+                "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"), "metres": _metres(r.get("eval.metres_scale")),
+                "averaging": "per image"}
+        if r.get("kind") == "evaluation":
+            prefixes = sorted({c.split("/")[1] for c in r.index if c.startswith("metric.eval_m/")})
+            for variant in prefixes:
+                v = parse(variant)
+                out.append({**base, "kind": "evaluated", "key": f"eval_m/{variant}/*", "gt": v.gt, "crop": v.crop,
+                            "resolution": v.resolution, "cap": f"{v.cap:g}", "alignment": v.alignment,
+                            **{k: r.get(f"metric.eval_m/{variant}/{k}") for k in SHOWN}})
+        else:
+            res = "full" if str(r.get("eval.resolution", "")).startswith("480x640") else "output"
+            out.append({**base, "kind": "trained", "key": "test_m/*", "gt": r.get("eval.gt"), "crop": r.get("eval.crop"),
+                        "resolution": res, "cap": _cap(r.get("eval.depth_range")),
+                        "alignment": "median" if r.get("eval.median_scaling") == "true" else "none",
+                        **{k: r.get(f"metric.test_m/{k}") for k in SHOWN}})
+    return pd.DataFrame(out, columns=["run_id", "name", "kind", "key", *TEST_SET, *PROTOCOL, *SHOWN])
+
+
+def _num(v) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+
+
+def _table(header, rows) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
+            *("| " + " | ".join(str(c) for c in row) + " |" for row in rows)]
+
+
+def _protocol_text(values: dict) -> str:
+    return ", ".join(f"{k} `{values[k]}`" for k in (*TEST_SET, *PROTOCOL))
+
+
+def _why_not(row, measured: pd.DataFrame) -> str:
+    unknown = [k for k in PROTOCOL if row[k] == "unknown"]
+    if unknown:
+        return f"its {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not stated in SPEC.md ({row['source']})"
+    if row["averaging"] != "per image":
+        return "it pools pixels over all test images; depthbench averages per image (SPEC.md §4)"
+    nyu = measured[(measured["data_source"] == NYU_TEST[0]) & (measured["n_test"] == NYU_TEST[1])]
+    if nyu.empty:
+        return "no run here was measured on NYU Depth v2's 654 official test frames (data=nyu, no data.test_limit)"
+    return "no run here was measured under its protocol (" + ", ".join(f"{k} `{row[k]}`" for k in PROTOCOL) + ")"
+
+
+def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
+    """The report's markdown section: trained and evaluated runs by protocol, then the published rows."""
+    published = load_published() if published is None else published
+    measured = measurements(runs)
+    header = ["run", "kind", "keys", *(METRIC_NAMES[k] for k in SHOWN)]
+    parts = ["## Trained and evaluated models, by protocol", "",
+             "Metres. Each table holds the numbers measured under one protocol (test set, ground truth, crop, "
+             "resolution, depth cap, alignment, averaging, where the metres come from): a training run's `test_m/*` "
+             "under its `eval.*` tags, an evaluation run's default `test_m/*` (python -m depthbench.evaluate; its "
+             "other variants under `eval_m/<variant>/*`, in `runs.csv`). `metres oracle`: the model predicts relative "
+             "depth (`depth_norm=per_image_max`) and its metres use each test image's ground-truth maximum.", ""]
+    defaults = measured[(measured["kind"] == "trained") | measured["key"].isin(
+        [f"eval_m/{runs.at[r, 'eval.default_variant']}/*" for r in measured["run_id"].unique()
+         if "eval.default_variant" in runs.columns and isinstance(runs.at[r, "eval.default_variant"], str)])]
+    has_evaluated = (measured["kind"] == "evaluated").any()
+    if not has_evaluated:
+        parts += ["No evaluation run in this selection (python -m depthbench.evaluate adds them).", ""]
+    else:
+        for key, group in defaults.groupby([*TEST_SET, *PROTOCOL], dropna=False, sort=True):
+            parts += [f"**Protocol**: {_protocol_text(dict(zip((*TEST_SET, *PROTOCOL), key)))}", ""]
+            parts += _table(header, [[g.name, g.kind, f"`{g.key}`", *(_num(getattr(g, k)) for k in SHOWN)]
+                                     for g in group.itertuples()]) + [""]
+    parts += ["## Published NYU Depth v2 results, beside the numbers measured the same way", "",
+              f"From `depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them). "
+              f"A row is shown only beside measurements on NYU's 654 test frames under every one of its protocol's "
+              f"fields.", ""]
+    left_out = []
+    for row in published.to_dict("records"):
+        same = measured[(measured["data_source"] == NYU_TEST[0]) & (measured["n_test"] == NYU_TEST[1])]
+        for k in PROTOCOL:
+            same = same[same[k].astype(str) == str(row[k])]
+        if row["averaging"] != "per image" or any(row[k] == "unknown" for k in PROTOCOL) or same.empty:
+            left_out.append(f"- {row['method']}: {_why_not(row, measured)}.")
+            continue
+        parts += [f"**{row['method']}** ({_protocol_text({**row, 'data_source': 'nyu', 'n_test': 654})}; "
+                  f"{row['source']})", ""]
+        parts += _table(header, [[row["method"], "published", "–", *(_num(row[k]) for k in SHOWN)]] +
+                        [[g.name, g.kind, f"`{g.key}`", *(_num(getattr(g, k)) for k in SHOWN)]
+                         for g in same.itertuples()]) + [""]
+    if left_out:
+        parts += ["Published rows left out:", "", *left_out, ""]
+    return "\n".join(parts) + "\n"
