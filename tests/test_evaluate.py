@@ -1,5 +1,6 @@
-"""python -m depthbench.evaluate end to end on a tiny synthetic run: a logged model reproduces its run's metrics, a
-folder round trip is exact, the alignments remove what they fit, and every bad input is refused before a run opens.
+"""python -m depthbench.evaluate on folders of predictions made from tiny synthetic frames (no training): the run it
+logs, the alignments removing what they fit, PNG millimetres at full resolution, and every bad input refused before
+a run opens. Models (a logged model, a weights file, the exact round trip) are in test_evaluate_models.py (slow).
 
 Frames are rendered at 120x160 (the crops scale onto any frame: evaluation.crop_mask) so that the 60 variants of the
 full-resolution protocol cost seconds."""
@@ -21,7 +22,6 @@ from depthbench.evaluate import evaluate
 from depthbench.evaluate.__main__ import main
 from depthbench.evaluate.variants import GTS, parse
 from depthbench.metrics import ALIGNMENTS, METRICS
-from depthbench.runner import run
 from tests.conftest import TINY
 
 # one torch thread: many small tensors on a shared 2-core machine are slower with two (they wait for each other)
@@ -38,13 +38,20 @@ def _cfg(tmp, *overrides):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny fp32 pure run with its final model logged, then evaluated with its predictions written out."""
+def case(tmp_path_factory):
+    """A store, the test frames, and a folder of predictions made from their ground truth (no training): the filled
+    depth on the output grid, off by a smooth per-pixel factor between 0.8 and 1.2."""
     tmp = tmp_path_factory.mktemp("evaluate")
-    result = run(_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=final"))
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    evaluated = evaluate(_cfg(tmp), f"runs:/{result['run_id']}/model", write_predictions=tmp / "preds")
-    return {"tmp": tmp, "uri": uri, "run": MlflowClient(uri).get_run(result["run_id"]), "evaluated": evaluated}
+    cfg = _cfg(tmp)
+    _, _, test = load_splits(cfg.data, 1, 0)
+    h, w = test.filled.shape[-2:]
+    wobble = 1 + 0.2 * np.sin(np.linspace(0, 7, h * w)).reshape(h, w)
+    (tmp / "preds").mkdir()
+    for k, i in enumerate(test.indices):
+        gt = test.filled[k, 0].numpy()
+        np.save(tmp / "preds" / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
+    return {"tmp": tmp, "uri": f"sqlite:///{tmp / 'mlflow.db'}", "test": test,
+            "evaluated": evaluate(_cfg(tmp), str(tmp / "preds"))}
 
 
 def _same(a: dict, b: dict, keys, rel=0.0, abs_=0.0, pixel=0.0):
@@ -63,43 +70,28 @@ def _scaled_folder(src, dst, fn):
     return dst
 
 
-def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
-    r, ev = trained["run"], trained["evaluated"]
-    finals = [k for k in r.data.metrics if k.split("/")[0] in ("test_m", "test_norm")]
-    assert len(finals) == 18
-    _same(r.data.metrics, ev, finals, rel=1e-5, abs_=1e-7)
-    client = MlflowClient(trained["uri"])
-    e = client.get_run(ev["run_id"])
-    assert e.info.status == "FINISHED" and e.info.experiment_id == r.info.experiment_id
-    assert e.data.tags[tracking.KIND_TAG] == "evaluation" and e.data.tags["eval.source_run"] == r.info.run_id
-    (model,) = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}'")
-    assert e.data.tags["eval.source_model"] == model.model_id
-    assert [m.model_id for m in e.inputs.model_inputs] == [model.model_id]  # the UI links the evaluation to it
+def test_a_folder_is_scored_under_every_variant_in_a_run_of_its_own(case):
+    ev = case["evaluated"]
+    e = MlflowClient(case["uri"]).get_run(ev["run_id"])
+    assert e.info.status == "FINISHED" and e.data.tags[tracking.KIND_TAG] == "evaluation"
+    assert e.data.tags["eval.source_kind"] == "folder" and e.data.tags["eval.metres_scale"] == "the predictions' own metres"
     assert e.data.tags["eval.default_variant"] == "gt_filled-res_output-crop_none-cap_10-align_none"
-    assert e.data.tags["eval.crop"] == r.data.tags["eval.crop"] and e.data.tags["eval.gt"] == r.data.tags["eval.gt"]
     variants = {k.split("/")[1] for k in e.data.metrics if k.startswith("eval_m/")}
     assert len(variants) == 2 * 2 * 3 * len(ALIGNMENTS)  # gt × resolution × crop × alignment at one cap
-    assert len(e.data.metrics) == 18 + 2 * 9 * len(variants)
+    assert len(e.data.metrics) == 18 + 2 * 9 * len(variants)  # and test_m/*, test_norm/*: the default's
     assert {parse(v).gt for v in variants} == set(GTS) and {parse(v).cap for v in variants} == {10.0}
+    for k in METRICS:
+        assert ev[f"test_m/{k}"] == ev[f"eval_m/{e.data.tags['eval.default_variant']}/{k}"]
+    (ds,) = [d.dataset for d in e.inputs.dataset_inputs if d.dataset.name == "predictions-preds"]
+    assert ds.digest == e.data.tags["eval.folder_digest"] and len(ds.digest) == 16
+    assert 0.05 < ev["test_m/abs_rel"] < 0.2  # the ±20 % wobble
+    assert ev["eval_m/gt_filled-res_output-crop_none-cap_10-align_none/abs_rel"] == ev["test_m/abs_rel"]
 
 
-def test_round_trip_through_a_folder_is_exact(trained):
-    ev, folder = trained["evaluated"], trained["tmp"] / "preds"
-    assert sorted(p.name for p in folder.iterdir()) == ["test_00000.npy", "test_00001.npy", "test_00002.npy"]
-    assert np.load(folder / "test_00000.npy").dtype == np.float32 and np.load(folder / "test_00000.npy").shape == (55, 74)
-    again = evaluate(_cfg(trained["tmp"]), str(folder))
-    keys = [k for k in ev if k != "run_id"]
-    _same(ev, again, keys)  # bit for bit: the folder holds the very metres the model path scored
-    e = MlflowClient(trained["uri"]).get_run(again["run_id"])
-    (ds,) = e.inputs.dataset_inputs[1:] or [d for d in e.inputs.dataset_inputs if d.dataset.name.startswith("pred")]
-    assert ds.dataset.digest == e.data.tags["eval.folder_digest"] and len(ds.dataset.digest) == 16
-    assert e.data.tags["eval.metres_scale"] == "the predictions' own metres"
-
-
-def test_scale_and_shift_are_what_the_alignments_remove(trained, tmp_path):
-    ev, folder = trained["evaluated"], trained["tmp"] / "preds"
-    scaled = evaluate(_cfg(trained["tmp"]), str(_scaled_folder(folder, tmp_path / "scaled", lambda a: 1.25 * a)))
-    affine = evaluate(_cfg(trained["tmp"]), str(_scaled_folder(folder, tmp_path / "affine", lambda a: 0.8 * a + 0.3)))
+def test_scale_and_shift_are_what_the_alignments_remove(case, tmp_path):
+    ev, folder = case["evaluated"], case["tmp"] / "preds"
+    scaled = evaluate(_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "scaled", lambda a: 1.25 * a)))
+    affine = evaluate(_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "affine", lambda a: 0.8 * a + 0.3)))
     assert scaled["test_m/abs_rel"] > ev["test_m/abs_rel"]  # unaligned, the scale costs
     for key in (k for k in ev if k.startswith("eval_m/")):
         how = parse(key.split("/")[1]).alignment
@@ -111,19 +103,9 @@ def test_scale_and_shift_are_what_the_alignments_remove(trained, tmp_path):
     assert affine[none] != pytest.approx(ev[none], rel=1e-3)
 
 
-def test_a_final_weights_file_scores_as_its_logged_model(trained, tmp_path):
-    r = trained["run"]
-    path = MlflowClient(trained["uri"]).download_artifacts(r.info.run_id, "checkpoints/final.pt", str(tmp_path))
-    got = evaluate(_cfg(trained["tmp"]), path, variants=["default"])  # the default variant alone
-    assert sum(k.startswith("eval_m/") for k in got) == 9
-    _same(trained["evaluated"], got, [k for k in got if k.startswith(("test_", "eval_"))], rel=1e-5, abs_=1e-7)
-    tags = MlflowClient(trained["uri"]).get_run(got["run_id"]).data.tags
-    assert tags["eval.source_kind"] == "checkpoint"
-
-
-def test_a_folder_of_millimetre_pngs_at_full_resolution(trained, tmp_path):
+def test_a_folder_of_millimetre_pngs_at_full_resolution(case, tmp_path):
     """The ground truth itself, as 16-bit millimetre PNGs at the frame's size: off by the millimetre rounding only."""
-    cfg = _cfg(trained["tmp"], "data.eval.resolution=full")
+    cfg = _cfg(case["tmp"], "data.eval.resolution=full")
     _, _, test = load_splits(cfg.data, 1, 0)
     (tmp_path / "png").mkdir()
     for k, i in enumerate(test.indices):
@@ -138,9 +120,9 @@ class Opaque:  # a pickled object: weights_only=True refuses to run its code
     pass
 
 
-def _runs(trained) -> int:
-    client = MlflowClient(trained["uri"])
-    return len(client.search_runs([trained["run"].info.experiment_id]))
+def _runs(case) -> int:
+    client = MlflowClient(case["uri"])
+    return len(client.search_runs([client.get_experiment_by_name("depthbench").experiment_id]))
 
 
 BAD = {
@@ -158,37 +140,37 @@ BAD = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(BAD))
-def test_a_bad_folder_is_refused_before_any_run(trained, tmp_path, case):
-    damage, named = BAD[case]
-    folder = shutil.copytree(trained["tmp"] / "preds", tmp_path / "preds")
+@pytest.mark.parametrize("bad", sorted(BAD))
+def test_a_bad_folder_is_refused_before_any_run(case, tmp_path, bad):
+    damage, named = BAD[bad]
+    folder = shutil.copytree(case["tmp"] / "preds", tmp_path / "preds")
     damage(folder)
-    before = _runs(trained)
+    before = _runs(case)
     with pytest.raises(DepthbenchError, match="predictions|test_0|PNG|npy") as e:
-        evaluate(_cfg(trained["tmp"]), str(folder))
+        evaluate(_cfg(case["tmp"]), str(folder))
     assert named in str(e.value)
-    assert _runs(trained) == before  # nothing half-logged
+    assert _runs(case) == before  # nothing half-logged
 
 
-def test_an_unknown_source_and_a_non_depthbench_file_are_refused(trained, tmp_path):
+def test_an_unknown_source_and_a_non_depthbench_file_are_refused(case, tmp_path):
     with pytest.raises(DepthbenchError, match="no such file or folder.*runs:/<run id>/model"):
-        evaluate(_cfg(trained["tmp"]), str(tmp_path / "nowhere"))
+        evaluate(_cfg(case["tmp"]), str(tmp_path / "nowhere"))
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(DepthbenchError, match="none of what"):
-        evaluate(_cfg(trained["tmp"]), str(tmp_path / "notes.txt"))
+        evaluate(_cfg(case["tmp"]), str(tmp_path / "notes.txt"))
     torch.save({"weights": torch.ones(3)}, tmp_path / "other.pt")
     with pytest.raises(DepthbenchError, match="not depthbench weights"):
-        evaluate(_cfg(trained["tmp"]), str(tmp_path / "other.pt"))
+        evaluate(_cfg(case["tmp"]), str(tmp_path / "other.pt"))
     torch.save({"model": Opaque()}, tmp_path / "pickled.pt")
     with pytest.raises(DepthbenchError, match="weights_only=True"):
-        evaluate(_cfg(trained["tmp"]), str(tmp_path / "pickled.pt"))
+        evaluate(_cfg(case["tmp"]), str(tmp_path / "pickled.pt"))
 
 
-def test_the_command_line(trained, capsys):
-    uri = f"tracking.uri={trained['uri']}"
-    frames = f"data.source.cache_dir={trained['tmp'] / 'frames'}"
-    assert main([str(trained["tmp"] / "preds"), *SMALL, uri, frames, "--caps", "8", "--variants", "*-cap_8-*"]) == 0
+def test_the_command_line(case, capsys):
+    uri = f"tracking.uri={case['uri']}"
+    frames = f"data.source.cache_dir={case['tmp'] / 'frames'}"
+    assert main([str(case["tmp"] / "preds"), *SMALL, uri, frames, "--caps", "8", "--variants", "*-cap_8-*"]) == 0
     out = capsys.readouterr().out
     assert "evaluation run" in out and "61 variants" in out  # 60 at 8 m, and the default at 10 m
     assert main(["runs:/0123456789abcdef/model", uri]) == 2
-    assert main([str(trained["tmp"] / "preds"), uri, "data.eval.crop=garg"]) == 2  # Garg's is KITTI's crop
+    assert main([str(case["tmp"] / "preds"), uri, "data.eval.crop=garg"]) == 2  # Garg's is KITTI's crop
