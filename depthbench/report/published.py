@@ -117,8 +117,8 @@ def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
     else:
         for key, group in defaults.groupby([*TEST_SET, *PROTOCOL], dropna=False, sort=True):
             parts += [f"**Protocol**: {_protocol_text(dict(zip((*TEST_SET, *PROTOCOL), key)))}", ""]
-            parts += _table(header, [[g.name, g.kind, f"`{g.key}`", *(_num(getattr(g, k)) for k in SHOWN)]
-                                     for g in group.itertuples()]) + [""]
+            parts += _table(header, [[g.name, g.kind, "`test_m/*`", *(_num(getattr(g, k)) for k in SHOWN)]
+                                     for g in group.itertuples()]) + [""]  # an evaluation's default: test_m/* too
     parts += ["## Published NYU Depth v2 results, beside the numbers measured the same way", "",
               f"From `depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them). "
               f"A row is shown only beside measurements on NYU's 654 test frames under every one of its protocol's "
