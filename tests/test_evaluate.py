@@ -28,7 +28,7 @@ from tests.conftest import TINY
 SMALL = ["data.source.frame_size=[120,160]", "data.source.test_size=3", "trainer.threads=1"]
 
 
-def _cfg(tmp, *overrides):
+def small_cfg(tmp, *overrides):
     cfg = compose_config([*TINY, *SMALL, *overrides])
     with open_dict(cfg):
         cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
@@ -42,7 +42,7 @@ def case(tmp_path_factory):
     """A store, the test frames, and a folder of predictions made from their ground truth (no training): the filled
     depth on the output grid, off by a smooth per-pixel factor between 0.8 and 1.2."""
     tmp = tmp_path_factory.mktemp("evaluate")
-    cfg = _cfg(tmp)
+    cfg = small_cfg(tmp)
     _, _, test = load_splits(cfg.data, 1, 0)
     h, w = test.filled.shape[-2:]
     wobble = 1 + 0.2 * np.sin(np.linspace(0, 7, h * w)).reshape(h, w)
@@ -51,10 +51,10 @@ def case(tmp_path_factory):
         gt = test.filled[k, 0].numpy()
         np.save(tmp / "preds" / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
     return {"tmp": tmp, "uri": f"sqlite:///{tmp / 'mlflow.db'}", "test": test,
-            "evaluated": evaluate(_cfg(tmp), str(tmp / "preds"))}
+            "evaluated": evaluate(small_cfg(tmp), str(tmp / "preds"))}
 
 
-def _same(a: dict, b: dict, keys, rel=0.0, abs_=0.0, pixel=0.0):
+def same_metrics(a: dict, b: dict, keys, rel=0.0, abs_=0.0, pixel=0.0):
     """Equal to ``rel``/``abs_``; a δ to ``pixel`` (a pixel whose ratio lies on 1.25^k within rounding may flip)."""
     for k in keys:
         if math.isnan(a[k]):
@@ -90,22 +90,22 @@ def test_a_folder_is_scored_under_every_variant_in_a_run_of_its_own(case):
 
 def test_scale_and_shift_are_what_the_alignments_remove(case, tmp_path):
     ev, folder = case["evaluated"], case["tmp"] / "preds"
-    scaled = evaluate(_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "scaled", lambda a: 1.25 * a)))
-    affine = evaluate(_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "affine", lambda a: 0.8 * a + 0.3)))
+    scaled = evaluate(small_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "scaled", lambda a: 1.25 * a)))
+    affine = evaluate(small_cfg(case["tmp"]), str(_scaled_folder(folder, tmp_path / "affine", lambda a: 0.8 * a + 0.3)))
     assert scaled["test_m/abs_rel"] > ev["test_m/abs_rel"]  # unaligned, the scale costs
     for key in (k for k in ev if k.startswith("eval_m/")):
         how = parse(key.split("/")[1]).alignment
         if how in ("median", "lsq_scale"):
-            _same(ev, scaled, [key], rel=1e-5, abs_=1e-6, pixel=1e-3)
+            same_metrics(ev, scaled, [key], rel=1e-5, abs_=1e-6, pixel=1e-3)
         if how == "lsq_scale_shift":
-            _same(ev, affine, [key], rel=1e-5, abs_=1e-6, pixel=1e-3)
+            same_metrics(ev, affine, [key], rel=1e-5, abs_=1e-6, pixel=1e-3)
     none = "eval_m/gt_filled-res_output-crop_none-cap_10-align_none/abs_rel"
     assert affine[none] != pytest.approx(ev[none], rel=1e-3)
 
 
 def test_a_folder_of_millimetre_pngs_at_full_resolution(case, tmp_path):
     """The ground truth itself, as 16-bit millimetre PNGs at the frame's size: off by the millimetre rounding only."""
-    cfg = _cfg(case["tmp"], "data.eval.resolution=full")
+    cfg = small_cfg(case["tmp"], "data.eval.resolution=full")
     _, _, test = load_splits(cfg.data, 1, 0)
     (tmp_path / "png").mkdir()
     for k, i in enumerate(test.indices):
@@ -147,23 +147,23 @@ def test_a_bad_folder_is_refused_before_any_run(case, tmp_path, bad):
     damage(folder)
     before = _runs(case)
     with pytest.raises(DepthbenchError, match="predictions|test_0|PNG|npy") as e:
-        evaluate(_cfg(case["tmp"]), str(folder))
+        evaluate(small_cfg(case["tmp"]), str(folder))
     assert named in str(e.value)
     assert _runs(case) == before  # nothing half-logged
 
 
 def test_an_unknown_source_and_a_non_depthbench_file_are_refused(case, tmp_path):
     with pytest.raises(DepthbenchError, match="no such file or folder.*runs:/<run id>/model"):
-        evaluate(_cfg(case["tmp"]), str(tmp_path / "nowhere"))
+        evaluate(small_cfg(case["tmp"]), str(tmp_path / "nowhere"))
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(DepthbenchError, match="none of what"):
-        evaluate(_cfg(case["tmp"]), str(tmp_path / "notes.txt"))
+        evaluate(small_cfg(case["tmp"]), str(tmp_path / "notes.txt"))
     torch.save({"weights": torch.ones(3)}, tmp_path / "other.pt")
     with pytest.raises(DepthbenchError, match="not depthbench weights"):
-        evaluate(_cfg(case["tmp"]), str(tmp_path / "other.pt"))
+        evaluate(small_cfg(case["tmp"]), str(tmp_path / "other.pt"))
     torch.save({"model": Opaque()}, tmp_path / "pickled.pt")
     with pytest.raises(DepthbenchError, match="weights_only=True"):
-        evaluate(_cfg(case["tmp"]), str(tmp_path / "pickled.pt"))
+        evaluate(small_cfg(case["tmp"]), str(tmp_path / "pickled.pt"))
 
 
 def test_the_command_line(case, capsys):
@@ -174,3 +174,14 @@ def test_the_command_line(case, capsys):
     assert "evaluation run" in out and "61 variants" in out  # 60 at 8 m, and the default at 10 m
     assert main(["runs:/0123456789abcdef/model", uri]) == 2
     assert main([str(case["tmp"] / "preds"), uri, "data.eval.crop=garg"]) == 2  # Garg's is KITTI's crop
+
+
+def test_a_report_of_evaluations_alone(case, tmp_path):
+    """A store holding only evaluation runs: the report is their by-protocol section, and no published row (synthetic
+    frames are not NYU's 654) — each one listed with the reason."""
+    from depthbench.report import build
+
+    text = build(case["uri"], tmp_path / "report").read_text()
+    assert "evaluation runs selected" in text and "## Trained and evaluated models, by protocol" in text
+    assert "| trained |" not in text and "| evaluated |" in text and "| published |" not in text
+    assert text.count("- ") >= 6 and "Published rows left out:" in text

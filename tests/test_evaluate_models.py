@@ -11,7 +11,7 @@ from depthbench.evaluate import evaluate
 from depthbench.report import build, published
 from depthbench.report.query import select
 from depthbench.runner import run
-from tests.test_evaluate import _cfg, _same
+from tests.test_evaluate import same_metrics, small_cfg
 
 pytestmark = pytest.mark.slow
 
@@ -20,9 +20,9 @@ pytestmark = pytest.mark.slow
 def trained(tmp_path_factory):
     """A tiny fp32 pure run with its final model logged, then evaluated with its predictions written out."""
     tmp = tmp_path_factory.mktemp("evaluate-models")
-    result = run(_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=final"))
+    result = run(small_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=final"))
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    evaluated = evaluate(_cfg(tmp), f"runs:/{result['run_id']}/model", write_predictions=tmp / "preds")
+    evaluated = evaluate(small_cfg(tmp), f"runs:/{result['run_id']}/model", write_predictions=tmp / "preds")
     return {"tmp": tmp, "uri": uri, "run": MlflowClient(uri).get_run(result["run_id"]), "evaluated": evaluated}
 
 
@@ -30,7 +30,7 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
     r, ev = trained["run"], trained["evaluated"]
     finals = [k for k in r.data.metrics if k.split("/")[0] in ("test_m", "test_norm")]
     assert len(finals) == 18
-    _same(r.data.metrics, ev, finals, rel=1e-5, abs_=1e-7)
+    same_metrics(r.data.metrics, ev, finals, rel=1e-5, abs_=1e-7)
     client = MlflowClient(trained["uri"])
     e = client.get_run(ev["run_id"])
     assert e.info.status == "FINISHED" and e.info.experiment_id == r.info.experiment_id
@@ -45,18 +45,18 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
 def test_round_trip_through_a_folder_is_exact(trained):
     ev, folder = trained["evaluated"], trained["tmp"] / "preds"
     assert sorted(p.name for p in folder.iterdir()) == ["test_00000.npy", "test_00001.npy", "test_00002.npy"]
-    again = evaluate(_cfg(trained["tmp"]), str(folder))
+    again = evaluate(small_cfg(trained["tmp"]), str(folder))
     keys = [k for k in ev if k != "run_id"]
     assert len(keys) == 18 + 60 * 18
-    _same(ev, again, keys)  # bit for bit: the folder holds the very metres the model path scored
+    same_metrics(ev, again, keys)  # bit for bit: the folder holds the very metres the model path scored
 
 
 def test_a_final_weights_file_scores_as_its_logged_model(trained, tmp_path):
     r = trained["run"]
     path = MlflowClient(trained["uri"]).download_artifacts(r.info.run_id, "checkpoints/final.pt", str(tmp_path))
-    got = evaluate(_cfg(trained["tmp"]), path, variants=["default"])  # the default variant alone
+    got = evaluate(small_cfg(trained["tmp"]), path, variants=["default"])  # the default variant alone
     assert sum(k.startswith("eval_m/") for k in got) == 9
-    _same(trained["evaluated"], got, [k for k in got if k.startswith(("test_", "eval_"))], rel=1e-5, abs_=1e-7)
+    same_metrics(trained["evaluated"], got, [k for k in got if k.startswith(("test_", "eval_"))], rel=1e-5, abs_=1e-7)
     tags = MlflowClient(trained["uri"]).get_run(got["run_id"]).data.tags
     assert tags["eval.source_kind"] == "checkpoint"
 
@@ -64,7 +64,7 @@ def test_a_final_weights_file_scores_as_its_logged_model(trained, tmp_path):
 def test_the_report_shows_evaluations_beside_the_run_by_protocol(trained, tmp_path):
     """A training run, its model's evaluation and its folder's: one table per protocol, the paper's tables of the
     training run alone, and no published row (synthetic frames are not NYU's 654), each left-out row said why."""
-    evaluate(_cfg(trained["tmp"]), str(trained["tmp"] / "preds"))
+    evaluate(small_cfg(trained["tmp"]), str(trained["tmp"] / "preds"))
     text = build(trained["uri"], tmp_path / "report").read_text()
     head, section = text.split("## Trained and evaluated models, by protocol")
     assert "1 runs selected" in head  # the paper's tables: the training run only

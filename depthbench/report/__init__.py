@@ -30,7 +30,8 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
     sel.runs.drop(columns=["phases"]).assign(phases=sel.runs["phases"].map(repr)).to_csv(out / "runs.csv")
     every = sel.runs  # trained and evaluated: the by-protocol section shows both
     trained = published.training_runs(every)
-    sel.runs = runs = every[trained]  # the paper's tables, curves and comparisons are of training runs only
+    runs = every[trained]  # the paper's tables, curves and comparisons are of training runs only
+    sel.runs = runs = runs.drop(columns=[c for c in runs.columns if c.startswith("eval.") and runs[c].isna().all()])
     sel.curves = sel.curves[sel.curves["run_id"].isin(runs.index)]
     sel.per_image = sel.per_image[sel.per_image["run_id"].isin(runs.index)]
     command = " ".join(["python -m depthbench.report", f"--tracking-uri {uri}", f"--experiment {experiment}",
