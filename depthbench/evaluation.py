@@ -30,6 +30,7 @@ CROPS = {
     "bts": (45, 470, 41, 600),  # BTS / AdaBins: [45:471, 41:601]
 }
 RESOLUTIONS = ("output", "full")
+SCALED = ("rmse", "sq_rel")  # the metrics in depth units; the other seven are ratios and logs of ratios
 
 
 def crop_mask(name: str, shape: tuple[int, int]) -> torch.Tensor:
@@ -117,8 +118,10 @@ class Evaluator:
                 pred_n = resize_depth(pred_n[:, 0].numpy(), grid)
         pred_m = pred_n * self.scale.view(-1, 1, 1, 1)
         metres = per_image_metrics(pred_m, self.gt_m, p.min_depth, p.upper, self.mask, alignment=p.aligned)
-        norm = per_image_metrics(pred_n, self.gt_n, p.min_depth / scale, p.upper / scale, self.mask,
-                                 alignment=p.aligned)
+        # In training units every map and bound is the metres one divided by the image's scale, and each alignment
+        # commutes with that division: the scale-free metrics are the same numbers, RMSE and Sq Rel scale with it.
+        # Derived, not recomputed: the per-pixel pass is what an evaluation costs (half of it at 480x640).
+        norm = {k: v / scale if k in SCALED else v.copy() for k, v in metres.items()}
         return metres, norm
 
     def summary(self, pred_n: torch.Tensor, prefix: str) -> tuple[dict[str, float], pd.DataFrame]:

@@ -83,3 +83,30 @@ def test_an_unknown_alignment_is_refused():
     with pytest.raises(ValueError, match="lsq_scale"):
         compute_metrics(P, G, alignment="affine")
     assert ALIGNMENTS[0] == "none"
+
+
+@pytest.mark.parametrize("alignment", ALIGNMENTS)
+@pytest.mark.parametrize("full", [False, True])
+def test_training_units_are_the_metres_metrics_rescaled(alignment, full):
+    """Evaluator derives the normalised metrics from the metres ones (one per-pixel pass): they equal a direct
+    computation in normalised units (to the float32 rounding of the maps), under every alignment, on the grid and at
+    the frame's size."""
+    from depthbench.data.split import DepthSplit
+    from depthbench.evaluation import EvalProtocol, Evaluator
+    from depthbench.metrics import per_image_metrics
+
+    gen = torch.Generator().manual_seed(0)
+    grid = torch.rand(3, 1, 6, 8, generator=gen) * 8 + 0.5
+    grid[0, 0, 0, :3] = 0  # holes
+    frame = torch.rand(3, 1, 24, 32, generator=gen) * 8 + 0.5
+    split = DepthSplit(torch.zeros(3, 3, 6, 8, dtype=torch.uint8), grid, grid, np.arange(3), frame if full else None)
+    p = EvalProtocol("per_image_max", 1e-3, 10.0, "filled", "eigen", full, False, alignment, 7.0)
+    ev = Evaluator(split, p)
+    pred_n = torch.rand(3, 1, 6, 8, generator=gen) + 0.2
+    _, norm = ev.scores(pred_n)
+    if full:
+        pred_n = torch.nn.functional.interpolate(pred_n, size=(24, 32), mode="bilinear", align_corners=False)
+    scale = ev.scale.double().numpy()
+    direct = per_image_metrics(pred_n, ev.gt_n, 1e-3 / scale, 7.0 / scale, ev.mask, alignment=alignment)
+    for k in direct:
+        np.testing.assert_allclose(norm[k], direct[k], rtol=1e-6, atol=1e-9, err_msg=k)  # float32 maps
