@@ -72,6 +72,8 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
         raise DepthbenchError(f"--write-predictions writes a model's predictions; {source} is already a folder of "
                               f"them: drop --write-predictions, or pass a model.")
     variants = grid(cfg.data, caps, variants)
+    if src.depth_norm and src.depth_norm != cfg.data.depth_norm:
+        log.info("%s predicts in data.depth_norm=%s units (its run's): scoring it in those", source, src.depth_norm)
     with open_dict(cfg):  # a model's units are those it was trained in, whatever this command's default
         cfg.data.depth_norm = src.depth_norm or cfg.data.depth_norm
     units_max = float(src.units_max or cfg.data.max_depth)
@@ -100,8 +102,10 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     if write_predictions is not None:
         written = folder.write(Path(write_predictions), pred_m, test.indices)
         log.info("wrote %d predictions (float32 metres, %dx%d) to %s", len(written), *out_grid, write_predictions)
-    if src.tags.get("data_identity") and src.tags["data_identity"] != data.identity:
-        log.warning("%s was trained and scored on %s; this evaluation scores %s", source, src.tags["data_identity"],
+    trained_on = (src.tags.get("data_identity"), src.tags.get("n_test"))
+    if trained_on[0] and trained_on != (data.identity, str(n)):
+        log.warning("%s was scored by its run on %s test frames of %s; this evaluation scores %d of %s (pass the "
+                    "run's data overrides to compare key by key)", source, trained_on[1], trained_on[0], n,
                     data.identity)
     tags = {tracking.KIND_TAG: KIND, "eval.source": src.text, "eval.source_kind": src.kind,
             "data_source": cfg.data.name, "data_identity": data.identity, "n_test": n,
