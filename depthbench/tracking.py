@@ -404,8 +404,11 @@ def model_origin(model_uri: str, uri: str) -> dict:
                 version = None
                 logged = client.get_logged_model(ref)
                 model_id, run_id = logged.model_id, logged.source_run_id
-            if version is not None:
-                model_id, run_id = getattr(version, "model_id", None), version.run_id
+            if version is not None:  # a version made from a LoggedModel has source models:/<model id> (model_id may be unset)
+                source = str(version.source or "")
+                model_id = getattr(version, "model_id", None) or (source[len("models:/"):] if source.startswith(
+                    "models:/m-") else None)
+                run_id = version.run_id
         run = client.get_run(run_id) if run_id else None
     except STORE_ERRORS as e:  # the model loaded, so its origin is a record, not a reason to stop
         log.warning("cannot trace %s to the run that logged it (%s: %s)", model_uri, type(e).__name__, str(e)[:200])

@@ -58,7 +58,7 @@ def test_a_final_weights_file_scores_as_its_logged_model(trained, tmp_path):
     assert sum(k.startswith("eval_m/") for k in got) == 9
     same_metrics(trained["evaluated"], got, [k for k in got if k.startswith(("test_", "eval_"))], rel=1e-5, abs_=1e-7)
     tags = MlflowClient(trained["uri"]).get_run(got["run_id"]).data.tags
-    assert tags["eval.source_kind"] == "checkpoint"
+    assert tags["eval.source_kind"] == "checkpoint" and len(tags["eval.source_digest"]) == 16
 
 
 def test_the_report_shows_evaluations_beside_the_run_by_protocol(trained, tmp_path):
@@ -94,3 +94,12 @@ def test_a_published_row_is_shown_only_beside_its_own_protocol(trained):
         assert method in shown[1] and f"**{method}" not in shown[0]
     measured = published.measurements(runs)
     assert not math.isnan(measured[measured["key"] == "test_m/*"]["abs_rel"].iloc[0])
+
+
+def test_a_registered_alias_is_traced_to_its_run(trained):
+    r = trained["run"]
+    tracking.register_model(trained["uri"], r.info.run_id, "depth", "the tiny run")
+    got = evaluate(small_cfg(trained["tmp"]), "models:/depth@best", variants=["default"])
+    same_metrics(trained["evaluated"], got, [k for k in got if k.startswith("test_")])
+    e = MlflowClient(trained["uri"]).get_run(got["run_id"])
+    assert e.data.tags["eval.source_run"] == r.info.run_id and len(e.inputs.model_inputs) == 1

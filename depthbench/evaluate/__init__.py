@@ -8,6 +8,7 @@ and the tests call. docs/evaluate.md says what each key means and how a number i
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from pathlib import Path
@@ -114,6 +115,8 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
             "eval.default_variant": default.name, "eval.variant_keys": KEY_GRAMMAR,
             "eval.caps": ", ".join(sorted({f"{v.cap:g}" for v in variants})),
             tracking.DESCRIPTION_TAG: _description(src, cfg, default, n)}
+    if src.kind == "checkpoint":  # a file has no store to link: its bytes say which weights were scored
+        tags["eval.source_digest"] = hashlib.sha256(Path(src.text).read_bytes()).hexdigest()[:16]
     if src.kind == "folder":
         tags["eval.metres_scale"] = "the predictions' own metres"
         tags["eval.folder_digest"] = digest = folder.digest(Path(src.text), test.indices)
