@@ -40,14 +40,18 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
     assert [m.model_id for m in e.inputs.model_inputs] == [model.model_id]  # the UI links the evaluation to it
     for tag in ("eval.gt", "eval.crop", "eval.resolution", "eval.depth_range", "eval.metres_scale"):
         assert e.data.tags[tag] == r.data.tags[tag], tag  # the same protocol, said the same way
+    # inference speed beside accuracy: measured at batch 1 and at every batch up to the 3 test frames
+    assert ev["speed/ms_per_image_batch1"] > 0 and ev["speed/images_per_s"] >= 1000 / ev["speed/ms_per_image_batch1"]
+    assert ev["speed/best_batch"] in (1.0, 2.0) and e.data.tags["speed.device"].startswith("cpu: ")
+    assert e.data.tags["speed.batches"].startswith("1: ") and float(e.data.tags["speed.load_average"]) >= 0
 
 
 def test_round_trip_through_a_folder_is_exact(trained):
     ev, folder = trained["evaluated"], trained["tmp"] / "preds"
     assert sorted(p.name for p in folder.iterdir()) == ["test_00000.npy", "test_00001.npy", "test_00002.npy"]
     again = evaluate(small_cfg(trained["tmp"]), str(folder))
-    keys = [k for k in ev if k != "run_id"]
-    assert len(keys) == 18 + 60 * 18
+    keys = [k for k in ev if k.startswith(("test_", "eval_"))]
+    assert len(keys) == 18 + 60 * 18 and "speed/images_per_s" not in again  # a folder has no model to time
     same_metrics(ev, again, keys)  # bit for bit: the folder holds the very metres the model path scored
 
 
@@ -75,6 +79,7 @@ def test_the_report_shows_evaluations_beside_the_run_by_protocol(trained, tmp_pa
     for method in ("BTS", "AdaBins", "DenseDepth", "FCRN", "Eigen et al. 2014"):
         assert method in left_out
     assert "| published |" not in section
+    assert "ms/image (batch 1)" in section
     assert "654 official test frames" in left_out and "pools pixels" in left_out and "not stated" in left_out
 
 

@@ -21,7 +21,7 @@ from omegaconf import OmegaConf, open_dict
 from depthbench import tracking
 from depthbench.data import n_test_frames
 from depthbench.errors import DepthbenchError
-from depthbench.evaluate import folder
+from depthbench.evaluate import folder, speed
 from depthbench.evaluate.sources import Source, open_source, predict
 from depthbench.evaluate.variants import (GTS, KEY_GRAMMAR, default_keys, default_variant, grid, metres_scale,
                                           score)
@@ -57,11 +57,12 @@ def _description(src: Source, cfg, default, n: int) -> str:
 
 
 def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = None, caps=(),
-             relative: bool = False, variants=()) -> dict[str, float]:
+             relative: bool = False, variants=(), timing: bool = True) -> dict[str, float]:
     """Scores ``source`` under every variant and logs one evaluation run; returns its metrics and ``run_id``.
 
     Every input is checked (the source, the folder's files, the caps) and every number computed before the run
-    opens, so a bad input leaves nothing half-logged; a failure after it opens marks the run FAILED.
+    opens, so a bad input leaves nothing half-logged; a failure after it opens marks the run FAILED. A model's
+    inference speed is measured too (``speed/*``), unless ``timing`` is false.
     """
     check(cfg)
     if cfg.trainer.get("threads"):
@@ -93,6 +94,7 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     else:
         known = test.filled[torch.isfinite(test.filled) & (test.filled > 0)]
         pred_m = folder.read(Path(src.text), test.indices, out_grid, frame, float(known.median()), relative)
+    timed, speed_tags = speed.measure(src.model, test.rgb) if src.model is not None and timing else ({}, {})
     means, per_image = score(pred_m, splits, variants, cfg.data, cfg.data.depth_norm, units_max)
     final = default_keys(means, default)
     not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
@@ -114,7 +116,7 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
             **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size),
             "eval.default_variant": default.name, "eval.variant_keys": KEY_GRAMMAR,
             "eval.caps": ", ".join(sorted({f"{v.cap:g}" for v in variants})),
-            tracking.DESCRIPTION_TAG: _description(src, cfg, default, n)}
+            tracking.DESCRIPTION_TAG: _description(src, cfg, default, n), **speed_tags}
     if src.kind == "checkpoint":  # a file has no store to link: its bytes say which weights were scored
         tags["eval.source_digest"] = hashlib.sha256(Path(src.text).read_bytes()).hexdigest()[:16]
     if src.kind == "folder":
@@ -129,7 +131,7 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     with tracking.RunTracker(uri, cfg.tracking.experiment, run_name(src), tags) as tracker:
         tracker.log_params({**tracking.flatten(resolved, "data."), "data": cfg.data.name, "source": src.text,
                             **({"model": src.model_name} if src.model_name else {})})
-        tracker.log_metrics({**final, **means}, step=0)
+        tracker.log_metrics({**final, **means, **timed}, step=0)
         tracker.log_dict({"default": default.name, "keys": KEY_GRAMMAR,
                           "variants": {v.name: v.as_dict() for v in variants}}, "eval/protocols.json")
         rows = pd.DataFrame({"index": test.indices, **per_image[default.name]})
@@ -141,4 +143,4 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
         run_id = tracker.run_id
     log.info("evaluation run %s: %s abs_rel %.4f rmse %.4f (metres)", run_id, default.name, final["test_m/abs_rel"],
              final["test_m/rmse"])
-    return {**final, **means, "run_id": run_id}
+    return {**final, **means, **timed, "run_id": run_id}

@@ -39,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default="", help="only the variants matching these comma-separated globs, "
                                                        "and the default (e.g. 'gt_raw-res_full-*'; 'default' for it alone); all 60 by "
                                                        "default")
+    parser.add_argument("--no-timing", action="store_true", help="do not time the model's inference (speed/*)")
     parser.add_argument("--relative", action="store_true",
                         help="a folder of depth known only up to scale: skip the units check (read the aligned "
                              "variants)")
@@ -53,13 +54,14 @@ def main(argv: list[str] | None = None) -> int:
             raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
                                   f"): use the keys and options python -m depthbench --help lists.") from None
         result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
-                          [v for v in args.variants.split(",") if v.strip()])
+                          [v for v in args.variants.split(",") if v.strip()], not args.no_timing)
     except DepthbenchError as e:
         logging.error("%s", e)
         return 2
     keys = ("abs_rel", "rmse", "delta1")
+    speed = f", {result['speed/ms_per_image_batch1']:.1f} ms/image at batch 1" if "speed/images_per_s" in result else ""
     print(f"evaluation run {result['run_id']}: " + ", ".join(f"test_m/{k} {result[f'test_m/{k}']:.4f}" for k in keys)
-          + f" ({sum(k.startswith('eval_m/') for k in result) // 9} variants under eval_m/*, eval_norm/*)")
+          + f" ({sum(k.startswith('eval_m/') for k in result) // 9} variants under eval_m/*, eval_norm/*){speed}")
     return 0
 
 

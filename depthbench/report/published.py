@@ -24,6 +24,7 @@ PUBLISHED_CSV = Path(__file__).with_name("published_nyu.csv")
 PROTOCOL = ("gt", "crop", "resolution", "cap", "alignment", "averaging", "metres")
 TEST_SET = ("data_source", "n_test")
 SHOWN = ("abs_rel", "rmse", "log10", "delta1", "delta2", "delta3")
+SPEED = {"speed/ms_per_image_batch1": "ms/image (batch 1)", "speed/images_per_s": "images/s (best batch)"}
 NYU_TEST = ("nyu", 654)  # what every published row was measured on
 
 
@@ -55,7 +56,7 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
     for run_id, r in runs[runs["status"] == "FINISHED"].iterrows():
         base = {"run_id": run_id, "name": r["name"], "data_source": r.get("data_source"),
                 "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"), "metres": _metres(r.get("eval.metres_scale")),
-                "averaging": "per image"}
+                "averaging": "per image", **{k: r.get(f"metric.{k}") for k in SPEED}}
         if r.get("kind") == "evaluation":
             prefixes = sorted({c.split("/")[1] for c in r.index if c.startswith("metric.eval_m/")})
             for variant in prefixes:
@@ -69,11 +70,11 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
                         "resolution": res, "cap": _cap(r.get("eval.depth_range")),
                         "alignment": "median" if r.get("eval.median_scaling") == "true" else "none",
                         **{k: r.get(f"metric.test_m/{k}") for k in SHOWN}})
-    return pd.DataFrame(out, columns=["run_id", "name", "kind", "key", *TEST_SET, *PROTOCOL, *SHOWN])
+    return pd.DataFrame(out, columns=["run_id", "name", "kind", "key", *TEST_SET, *PROTOCOL, *SHOWN, *SPEED])
 
 
-def _num(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"
+def _num(v, digits: int = 4) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
 def _table(header, rows) -> list[str]:
@@ -103,8 +104,9 @@ def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
     measured = measurements(runs)
     header = ["run", "kind", "keys", *(METRIC_NAMES[k] for k in SHOWN)]
     parts = ["## Trained and evaluated models, by protocol", "",
-             "Metres. Each table holds the numbers measured under one protocol (test set, ground truth, crop, "
-             "resolution, depth cap, alignment, averaging, where the metres come from): a training run's `test_m/*` "
+             "Metres; inference speed of evaluated models (fp32 on the CPU named in each run's `speed.device`, with the "
+             "machine's load in `speed.load_average`: compare speeds measured on one machine only). Each table holds "
+             "the numbers measured under one protocol (test set, ground truth, crop, resolution, depth cap, alignment, averaging, where the metres come from): a training run's `test_m/*` "
              "under its `eval.*` tags, an evaluation run's default `test_m/*` (python -m depthbench.evaluate; its "
              "other variants under `eval_m/<variant>/*`, in `runs.csv`). `metres oracle`: the model predicts relative "
              "depth (`depth_norm=per_image_max`) and its metres use each test image's ground-truth maximum.", ""]
@@ -117,8 +119,9 @@ def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
     else:
         for key, group in defaults.groupby([*TEST_SET, *PROTOCOL], dropna=False, sort=True):
             parts += [f"**Protocol**: {_protocol_text(dict(zip((*TEST_SET, *PROTOCOL), key)))}", ""]
-            parts += _table(header, [[g.name, g.kind, "`test_m/*`", *(_num(getattr(g, k)) for k in SHOWN)]
-                                     for g in group.itertuples()]) + [""]  # an evaluation's default: test_m/* too
+            parts += _table([*header, *SPEED.values()],  # an evaluation's default is under test_m/* too
+                            [[g["name"], g["kind"], "`test_m/*`", *(_num(g[k]) for k in SHOWN),
+                              *(_num(g[k], 1) for k in SPEED)] for g in group.to_dict("records")]) + [""]
     parts += ["## Published NYU Depth v2 results, beside the numbers measured the same way", "",
               f"From `depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them). "
               f"A row is shown only beside measurements on NYU's 654 test frames under every one of its protocol's "
