@@ -185,3 +185,13 @@ def test_a_report_of_evaluations_alone(case, tmp_path):
     assert "evaluation runs selected" in text and "## Trained and evaluated models, by protocol" in text
     assert "| trained |" not in text and "| evaluated |" in text and "| published |" not in text
     assert text.count("- ") >= 6 and "Published rows left out:" in text
+
+
+def test_relative_depth_skips_the_units_check_and_aligns(case, tmp_path):
+    """Depth known only up to scale (here: millimetres in a .npy) is scored with --relative; its median-aligned
+    variants equal the metric folder's."""
+    folder = _scaled_folder(case["tmp"] / "preds", tmp_path / "relative", lambda a: 1000 * a)
+    got = evaluate(small_cfg(case["tmp"]), str(folder), relative=True, variants=["*-align_median"])
+    key = "eval_m/gt_raw-res_full-crop_bts-cap_10-align_median/abs_rel"
+    assert got[key] == pytest.approx(case["evaluated"][key], rel=1e-5)
+    assert MlflowClient(case["uri"]).get_run(got["run_id"]).data.tags["eval.relative"] == "true"
