@@ -18,9 +18,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A tiny fp32 pure run with its final model logged, then evaluated with its predictions written out."""
+    """A tiny fp32 pure run with its final and epoch-1 models logged, then evaluated with its predictions written."""
     tmp = tmp_path_factory.mktemp("evaluate-models")
-    result = run(small_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=final"))
+    result = run(small_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=snapshots"))
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
     evaluated = evaluate(small_cfg(tmp), f"runs:/{result['run_id']}/model", write_predictions=tmp / "preds")
     return {"tmp": tmp, "uri": uri, "run": MlflowClient(uri).get_run(result["run_id"]), "evaluated": evaluated}
@@ -35,7 +35,8 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
     e = client.get_run(ev["run_id"])
     assert e.info.status == "FINISHED" and e.info.experiment_id == r.info.experiment_id
     assert e.data.tags[tracking.KIND_TAG] == "evaluation" and e.data.tags["eval.source_run"] == r.info.run_id
-    (model,) = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}'")
+    (model,) = client.search_logged_models([r.info.experiment_id],
+                                           filter_string=f"source_run_id = '{r.info.run_id}' AND name = 'model'")
     assert e.data.tags["eval.source_model"] == model.model_id
     assert [m.model_id for m in e.inputs.model_inputs] == [model.model_id]  # the UI links the evaluation to it
     for tag in ("eval.gt", "eval.crop", "eval.resolution", "eval.depth_range", "eval.metres_scale"):
@@ -108,3 +109,17 @@ def test_a_registered_alias_is_traced_to_its_run(trained):
     same_metrics(trained["evaluated"], got, [k for k in got if k.startswith("test_")])
     e = MlflowClient(trained["uri"]).get_run(got["run_id"])
     assert e.data.tags["eval.source_run"] == r.info.run_id and len(e.inputs.model_inputs) == 1
+
+
+def test_a_snapshot_model_reproduces_its_epochs_metrics(trained):
+    r = trained["run"]
+    client = MlflowClient(trained["uri"])
+    (snap,) = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}' "
+                                                                              f"AND name = 'model-epoch-00001'")
+    got = evaluate(small_cfg(trained["tmp"]), f"models:/{snap.model_id}", variants=["default"], timing=False)
+    for key in ("test_m/abs_rel", "test_m/rmse", "test_norm/abs_rel", "test_norm/delta1"):
+        at_epoch_1 = {m.step: m.value for m in client.get_metric_history(r.info.run_id, key)}[2]
+        assert got[key] == pytest.approx(at_epoch_1, rel=1e-5, abs=1e-7), key
+    tags = client.get_run(got["run_id"]).data.tags
+    assert tags["eval.source_model"] == snap.model_id and tags["eval.source_run"] == r.info.run_id
+    assert "speed/images_per_s" not in got
