@@ -97,7 +97,7 @@ def _credentials_to_env(uri: str) -> str:
         if value is None:
             continue
         value = unquote(value)
-        if os.environ.get(name, value) != value:
+        if (os.environ.get(name) or value) != value:  # an empty variable is unset, as MLflow's client takes it
             raise DepthbenchError(
                 f"the tracking URI {clean} carries a user name or password in it that differs from ${name}: give the "
                 f"credentials once, in MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD, and the URI without "

@@ -131,6 +131,20 @@ def test_redact_cuts_user_info_and_moves_credentials_to_the_environment(monkeypa
     assert (hydra / "overrides.yaml").read_text() == "- tracking.uri=http://127.0.0.1:5000\n"
 
 
+def test_empty_credential_variables_count_as_unset(monkeypatch):
+    """``MLFLOW_TRACKING_USERNAME=`` (a job script's template left blank) beside a URI with credentials: MLflow's client
+    takes an empty variable as unset, so the URI's credentials are used, not refused as a conflicting user."""
+    for k in CREDENTIALS:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "")
+    monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "")
+    assert tracking.resolve_uri({"uri": "http://u:s3cr%40t@127.0.0.1:5000"}) == "http://127.0.0.1:5000"
+    assert os.environ["MLFLOW_TRACKING_USERNAME"] == "u" and os.environ["MLFLOW_TRACKING_PASSWORD"] == "s3cr@t"
+    monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "another")  # a non-empty one that differs is still refused
+    with pytest.raises(DepthbenchError, match="differs from"):
+        tracking.resolve_uri({"uri": "http://u:s3cr%40t@127.0.0.1:5000"})
+
+
 def test_the_recipe_refuses_an_open_address_without_auth(tmp_path, caplog):
     assert recipe.main(_recipe_args(tmp_path, host="0.0.0.0") + ["--no-auth"]) == 2
     assert "not a loopback address and --no-auth" in caplog.text
