@@ -41,7 +41,7 @@ def problems(cfg: DictConfig) -> list[str]:
     if out:  # the rules between keys assume each key is in its own range
         return out
     for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _eigen_stage, _optimizer, _device,
-                 _search_metric, _search_pruner):
+                 _search_metric, _search_pruner, _heartbeat):
         out += rule(cfg)
     return out
 
@@ -241,6 +241,16 @@ def _device(cfg) -> list[str]:
     if torch.cuda.is_available():
         return []
     return ["trainer.device=cuda but torch sees no CUDA GPU: use trainer.device=cpu or auto."]
+
+
+def _heartbeat(cfg) -> list[str]:
+    """A limit within a few heartbeats would end live runs of other hosts after one late or missed beat."""
+    t = cfg.tracking
+    if t.stale_after >= 3 * t.heartbeat_interval:
+        return []
+    return [f"tracking.stale_after={t.stale_after} is under 3 heartbeats (tracking.heartbeat_interval="
+            f"{t.heartbeat_interval}): a live run on another host would be ended as stale after a missed beat; set "
+            f"tracking.stale_after={max(900, 3 * t.heartbeat_interval):g} or more."]
 
 
 def _search_metric(cfg) -> list[str]:

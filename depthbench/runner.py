@@ -13,7 +13,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from depthbench import precision, slurm, tracking
+from depthbench import precision, slurm, stale, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
 from depthbench.engine import TrainSettings, resolve_device, train
@@ -257,6 +257,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
     resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))  # params, config.yaml, final.pt: no password
     digest = config_digest(resolved, uri)
     ckpts = Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg), digest)
+    # runs a killed process left RUNNING end KILLED first: a rerun of one of them never shows beside it as a 2nd live run
+    stale.end_stale(uri, cfg.tracking.experiment, float(cfg.tracking.stale_after))
     start = _start(cfg, uri, digest, ckpts)
     if start.finished is not None:
         return start.finished
@@ -266,9 +268,13 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
     system = float(cfg.tracking.system_metrics_interval) if cfg.tracking.get("system_metrics") else None
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
                                                             run_id=start.run_id, spool_dir=ckpts.folder,
-                                                            system_metrics=system) as tracker:
+                                                            system_metrics=system,
+                                                            heartbeat=float(cfg.tracking.heartbeat_interval)) as tracker:
         if opened is not None:
             opened(tracker.run_id)
+        for old in tracking.mark_replaced(uri, tracker.experiment_id, "config_digest", digest, tracker.run_id):
+            log.info("run %s continues the configuration of the stale run %s (tagged %s)", tracker.run_id, old,
+                     tracking.REPLACED_BY)
         if new_run:  # a resumed run has its params already (and MLflow params cannot change)
             tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")

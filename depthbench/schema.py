@@ -245,6 +245,8 @@ class SQLiteTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
+    heartbeat_interval: float = _v(gt=0)
+    stale_after: float = _v(gt=0)
 
 
 @dataclass
@@ -254,6 +256,8 @@ class ServerTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
+    heartbeat_interval: float = _v(gt=0)
+    stale_after: float = _v(gt=0)
 
 
 # -- the primary config -------------------------------------------------------------------------------

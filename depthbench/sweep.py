@@ -10,6 +10,7 @@ non-zero after listing the failures if there were any.
 from __future__ import annotations
 
 import atexit
+import hashlib
 import json
 import logging
 import os
@@ -32,7 +33,7 @@ from depthbench.errors import DepthbenchError
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
 __all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "search_space", "search_tags",
-           "search_trials"]
+           "search_trials", "sweep_digest"]
 
 log = logging.getLogger("depthbench.sweep")
 
@@ -75,6 +76,13 @@ def search_tags(config: DictConfig) -> dict[str, str]:
             "search_enqueue_defaults": str(bool(config.hydra.sweeper.get("enqueue_defaults"))).lower(),
             "search_storage": str((Path(config.hydra.sweep.dir) / "optuna.journal").resolve()),
             "search_space": json.dumps(search_space(config))}
+
+
+def sweep_digest(config: DictConfig) -> str:
+    """12 hex digits of the sweep's command line without ``resume=``: a rerun of a killed sweep has the same, so its
+    parent names the killed parent's replacement (``stale.replaced_by``)."""
+    kept = sorted(o for o in config.hydra.overrides.task if not o.lstrip("+~").startswith("resume="))
+    return hashlib.sha256(json.dumps([str(config.tracking.experiment), kept]).encode()).hexdigest()[:12]
 
 
 def _check_search(config: DictConfig) -> None:
@@ -121,6 +129,7 @@ class SweepCallback(Callback):
         self.uri: str | None = None
         self.parent_id: str | None = None
         self.started = 0.0
+        self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
@@ -132,19 +141,24 @@ class SweepCallback(Callback):
         except Exception:  # a warning would let the jobs start with no parent and no store made for them
             log.exception("the sweep's jobs could not be composed and checked, so none was started")
             raise SystemExit(2) from None
-        from depthbench import tracking
+        from depthbench import stale, tracking
 
         self.uri = tracking.resolve_uri(config.tracking)
         try:
             tracking.check_store(self.uri)
             exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
+            stale.end_stale(self.uri, config.tracking.experiment, float(config.tracking.stale_after))
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
+            digest = sweep_digest(config)
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
-                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true", **search_tags(config)},
-                config.tracking.experiment)
+                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true", "sweep_digest": digest,
+                **search_tags(config)}, config.tracking.experiment)
+            for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
+                log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
             log.error("%s", e)
             raise SystemExit(2) from None
+        self.heartbeat = tracking.Heartbeat(self.uri, self.parent_id, float(config.tracking.heartbeat_interval)).start()
         os.environ[tracking.PARENT_ENV] = self.parent_id
         self.started = time.perf_counter()
         atexit.register(self._close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
@@ -157,6 +171,7 @@ class SweepCallback(Callback):
             return
         from depthbench import tracking
 
+        self.heartbeat.stop()
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         error = "the sweep stopped before all its jobs ended" + (
             " (interrupted)" if interrupted else " (see the launching process' output)")
@@ -196,6 +211,7 @@ class SweepCallback(Callback):
         from depthbench import tracking
 
         parent_id, self.parent_id = self.parent_id, None
+        self.heartbeat.stop()
         os.environ.pop(tracking.PARENT_ENV, None)
         runs = tracking.child_runs(self.uri, parent_id)
         failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]

@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 import warnings
@@ -41,6 +42,7 @@ from mlflow.tracking.context.registry import resolve_tags
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_REPO_URL,
                                      MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME)
 
+from depthbench import process
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.files import probe_writable
 from depthbench.redaction import redact, redact_files
@@ -49,10 +51,13 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
-           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT"]
+           "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "Heartbeat",
+           "running_runs", "end_stale_run", "mark_replaced", "STALE_REASON", "REPLACED_BY", "STORE_ERRORS"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
+STALE_REASON = "stale.reason"  # on a run ended KILLED because its process was gone: why (depthbench.stale)
+REPLACED_BY = "stale.replaced_by"  # ... and the run of the same configuration (or sweep) that came after it
 PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
@@ -296,7 +301,8 @@ def set_parent(uri: str, run_id: str, parent_id: str) -> None:
 def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, str],
                      experiment: str | None = None) -> str:
     """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags)."""
-    tags = redact({**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags})
+    tags = redact({**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags,
+                   **process.identity_tags()})  # who runs it: depthbench.stale ends it once that process is gone
     try:
         return MlflowClient(uri).create_run(experiment_id, run_name=name, tags=tags).info.run_id
     except STORE_ERRORS as e:  # a READ user's sweep stops here, before any run exists
@@ -317,6 +323,80 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
         client.set_tag(parent_id, k, v)
     client.set_terminated(parent_id, status)
     return client.get_run(parent_id).info.run_name
+
+
+class Heartbeat:
+    """A daemon thread that rewrites a run's ``process.heartbeat`` tag (epoch ms) every ``interval`` seconds while its
+    process lives: how a process on another host tells that this run is still being run (``depthbench.process``).
+    One tag write a beat (milliseconds); a store that does not answer costs a missed beat, never the run."""
+
+    def __init__(self, uri: str, run_id: str, interval: float) -> None:
+        self.uri, self.run_id, self.interval = uri, run_id, float(interval)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name=f"heartbeat-{run_id[:8]}", daemon=True)
+
+    def start(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        client = MlflowClient(self.uri)
+        while not self._stop.wait(self.interval):
+            try:
+                client.set_tag(self.run_id, process.HEARTBEAT, str(int(time.time() * 1000)))
+            except Exception as e:  # the store is down or refuses: the run's own writes say so; keep beating
+                log.debug("heartbeat of run %s not written: %s", self.run_id, e)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=15)  # a beat in flight: a store that hangs is left to its own timeout
+
+
+def running_runs(uri: str, experiment: str | None = None) -> list:
+    """The RUNNING runs of ``experiment`` (every experiment when None) in the store; none when the store or the
+    experiment does not exist yet (a SQLite file is never created here)."""
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():
+        return []
+    client = MlflowClient(uri)
+    if experiment is None:
+        ids = [e.experiment_id for e in client.search_experiments()]
+    else:
+        exp = client.get_experiment_by_name(experiment)
+        ids = [exp.experiment_id] if exp is not None and exp.lifecycle_stage == "active" else []
+    runs, token = [], None
+    while ids:
+        page = client.search_runs(ids, "attributes.status = 'RUNNING'", max_results=1000, page_token=token)
+        runs += page
+        token = page.token
+        if not token:
+            break
+    return runs
+
+
+def end_stale_run(uri: str, run_id: str, reason: str, end_ms: int, by: str) -> None:
+    """Ends a RUNNING run whose process is gone as KILLED, at ``end_ms`` (its last sign of life), tagged why
+    (``stale.reason``, and ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``)."""
+    client = MlflowClient(uri)
+    tags = {STALE_REASON: reason, "stale.ended_by": by}
+    if "error" not in client.get_run(run_id).data.tags:
+        tags["error"] = f"stale: {reason}"
+    for k, v in redact(tags).items():
+        client.set_tag(run_id, k, v)
+    client.set_terminated(run_id, "KILLED", end_time=int(end_ms))
+
+
+def mark_replaced(uri: str, experiment_id: str, key: str, value: str, run_id: str) -> list[str]:
+    """Tags ``stale.replaced_by=run_id`` on the runs with tag ``key == value`` that were ended as stale and name no
+    replacement yet (a configuration's ``config_digest``, a sweep's ``sweep_digest``); returns their ids."""
+    client = MlflowClient(uri)
+    found = client.search_runs([experiment_id], f"tags.{key} = '{value}' and attributes.status = 'KILLED'")
+    replaced = [r.info.run_id for r in found if r.info.run_id != run_id and STALE_REASON in r.data.tags
+                and REPLACED_BY not in r.data.tags]
+    for old in replaced:
+        client.set_tag(old, REPLACED_BY, run_id)
+    return replaced
 
 
 @contextmanager
@@ -481,7 +561,7 @@ class RunTracker:
 
     def __init__(self, uri: str, experiment: str, run_name: str, tags: dict[str, str] | None = None,
                  flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None,
-                 system_metrics: float | None = None) -> None:
+                 system_metrics: float | None = None, heartbeat: float | None = process.DEFAULT_HEARTBEAT) -> None:
         self.uri, self.experiment, self.run_name = uri, experiment, run_name
         self.extra_tags = dict(tags or {})
         self.flush_seconds = flush_seconds
@@ -498,19 +578,20 @@ class RunTracker:
         self.model_seconds = 0.0  # logging models (after training, outside the loop; not in logging_seconds)
         self.system_metrics = system_metrics  # seconds between MLflow's system/* samples; None: none
         self._monitor = None
+        self.heartbeat = heartbeat  # seconds between two process.heartbeat tags; None: none (a run left as killed)
+        self._heartbeat: Heartbeat | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
         self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
-        tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags})
+        # who runs it (host, pid, start time, heartbeat): depthbench.stale ends it KILLED once that process is gone
+        tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags, **process.identity_tags()})
         parent = os.environ.get(PARENT_ENV)
         if parent:  # a resumed run moves to the sweep that continues it, so that parent lists every job
             tags[MLFLOW_PARENT_RUN_ID] = parent
         try:
             if self.resumed:
-                self._reopen()
-                for k, v in tags.items():
-                    self.client.set_tag(self.run_id, k, v)
+                self._reopen(tags)
             else:
                 self.run_id = self.client.create_run(exp_id, run_name=self.run_name, tags=tags).info.run_id
         except STORE_ERRORS as e:
@@ -521,6 +602,8 @@ class RunTracker:
                  " (resumed)" if self.resumed else "")
         if self.system_metrics:
             self._start_system_metrics()
+        if self.heartbeat:
+            self._heartbeat = Heartbeat(self.uri, self.run_id, self.heartbeat).start()
         return self
 
     def _start_system_metrics(self) -> None:
@@ -538,7 +621,7 @@ class RunTracker:
                                              resume_logging=self.resumed, tracking_uri=self.uri)
         self._monitor.start()
 
-    def _reopen(self) -> None:
+    def _reopen(self, tags: dict[str, str]) -> None:
         try:
             run = self.client.get_run(self.run_id)
         except MlflowException:
@@ -551,9 +634,16 @@ class RunTracker:
         if "error" in run.data.tags:  # the stop that this resume repairs: kept, but no longer the run's error
             self.client.set_tag(self.run_id, "error.before_resume", run.data.tags["error"])
             self.client.delete_tag(self.run_id, "error")
+        for k, v in tags.items():  # this process' identity first: a RUNNING run with a dead pid would be ended as stale
+            self.client.set_tag(self.run_id, k, v)
+        for k in (STALE_REASON, "stale.ended_by"):  # it was ended as stale (a kill -9 after its checkpoint): it lives
+            if k in run.data.tags:
+                self.client.delete_tag(self.run_id, k)
         self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
         if self._monitor is not None and (self.spool is None or time.monotonic() >= self._down_until):
             self._monitor.finish()  # its last samples, while the run is RUNNING; with the store down it ends alone
         flush_error = None

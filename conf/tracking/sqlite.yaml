@@ -8,3 +8,5 @@ experiment: depthbench
 log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none
 system_metrics: true      # MLflow's system/* metrics per run (CPU, memory, disk, network; NVIDIA GPU with nvidia-ml-py)
 system_metrics_interval: 10  # seconds between two samples
+heartbeat_interval: 60    # seconds between two heartbeats of a run (tag process.heartbeat): how other hosts tell it lives
+stale_after: 900          # a RUNNING run of another host with no heartbeat this long is gone: the next job ends it KILLED

@@ -72,7 +72,7 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
             "backbone_weights": backbone_weights or ("none" if model == "pure" else "random")}
     if parent:
         tags[MLFLOW_PARENT_RUN_ID] = parent
-    tracker = tracking.RunTracker(uri, experiment, name, tags)
+    tracker = tracking.RunTracker(uri, experiment, name, tags, heartbeat=None)
     tracker.__enter__()
     try:
         tracker.log_params({"model": model, "loss": loss, "schedule": "fake", "subset": subset, "data": data_source,

@@ -8,6 +8,7 @@ import sys
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
 from depthbench.report.register import DEFAULT_METRIC, register_best
+from depthbench.stale import end_stale
 from depthbench.tracking import resolve_uri
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
@@ -33,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
+        end_stale(args.tracking_uri, args.experiment)  # runs a killed process left RUNNING are not "in progress"
         path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
         print(f"report: {path}")
         if args.register:

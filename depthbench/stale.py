@@ -1,0 +1,124 @@
+"""Runs left RUNNING by a process that is gone (``kill -9``, a node that died, an OOM kill) are ended KILLED.
+
+Every job, sweep and report that opens a store first calls ``end_stale`` on its experiment: each RUNNING run whose
+process is gone (``depthbench.process`` says how that is told) is ended as KILLED at its last heartbeat, tagged
+``stale.reason`` (and ``error``, what the report lists) and ``stale.ended_by``. A run of the same configuration (or
+sweep) that comes after it names it ``stale.replaced_by``. ``python -m depthbench.stale`` does the same across a
+whole store on demand, as a dry run unless ``--end`` is given.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+
+from depthbench import process, tracking
+from depthbench.errors import DepthbenchError
+
+__all__ = ["review", "end_stale", "main"]
+
+log = logging.getLogger(__name__)
+
+
+def review(uri: str, experiment: str | None = None, stale_after: float = process.DEFAULT_STALE_AFTER,
+           me: process.Identity | None = None) -> list[tuple[object, process.Verdict]]:
+    """Every RUNNING run of ``experiment`` (all experiments when None) with its verdict; changes nothing."""
+    me = me or process.here()
+    now = int(time.time() * 1000)
+    return [(r, process.judge(r.data.tags, r.info.start_time, stale_after, me, now))
+            for r in tracking.running_runs(uri, experiment)]
+
+
+def _end(uri: str, found: list[tuple[object, process.Verdict]], me: process.Identity) -> list:
+    by = f"process {me.pid} on {me.host} at {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"
+    ended = []
+    for run, verdict in found:
+        if verdict.state == "gone":
+            tracking.end_stale_run(uri, run.info.run_id, verdict.reason, verdict.last_seen_ms, by)
+            ended.append((run, verdict))
+    return ended
+
+
+def end_stale(uri: str, experiment: str, stale_after: float = process.DEFAULT_STALE_AFTER) -> list:
+    """Ends the stale runs of ``experiment`` as KILLED, each logged; returns them as ``(run, verdict)``. A store that
+    cannot be read or written here is only warned about: the job goes on, and its own writes say what is wrong."""
+    me = process.here()
+    try:
+        ended = _end(uri, review(uri, experiment, stale_after, me), me)
+    except tracking.STORE_ERRORS as e:
+        log.warning("could not look for runs left RUNNING by a killed process in %s (%s: %s); "
+                    "python -m depthbench.stale --tracking-uri %s lists them", tracking.redact(uri), type(e).__name__,
+                    str(e)[:200], tracking.redact(uri))
+        return []
+    for run, verdict in ended:
+        log.warning("run %s (%s) was RUNNING, but %s: ended as KILLED (tag %s)", run.info.run_name, run.info.run_id,
+                    verdict.reason, tracking.STALE_REASON)
+    return ended
+
+
+def _age(ms: int) -> str:
+    seconds = max(0, time.time() - ms / 1000)
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min" if seconds < 7200 else \
+        f"{seconds / 3600:.1f} h"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m depthbench.stale",
+        description="Lists the RUNNING runs of an MLflow store and whether the process running each still lives; "
+                    "with --end, ends those whose process is gone as KILLED (tag stale.reason). A dry run by default.")
+    parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "
+                                               "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
+    parser.add_argument("--experiment", help="only this experiment (default: every experiment of the store)")
+    parser.add_argument("--stale-after", type=float, default=process.DEFAULT_STALE_AFTER, metavar="SECONDS",
+                        help="a run on another host whose heartbeat is older than this is gone (tracking.stale_after; "
+                             f"default {process.DEFAULT_STALE_AFTER:.0f})")
+    parser.add_argument("--end", action="store_true", help="end the runs whose process is gone as KILLED")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    try:
+        if args.stale_after <= 0:
+            raise DepthbenchError(f"--stale-after {args.stale_after}: give a number of seconds > 0 (a run on another "
+                                  f"host is gone once its heartbeat is this old; default {process.DEFAULT_STALE_AFTER:.0f}).")
+        uri = tracking.resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"})
+        if (db := tracking.sqlite_path(uri)) is not None and not db.is_file():
+            raise DepthbenchError(f"no MLflow store at {uri}: pass --tracking-uri sqlite:////abs/path/mlflow.db (or "
+                                  f"http://host:port for a server), or run from the folder that holds mlflow.db.")
+        me = process.here()
+        found = review(uri, args.experiment, args.stale_after, me)
+    except DepthbenchError as e:
+        logging.error("%s", e)
+        return 2
+    except tracking.STORE_ERRORS as e:
+        refused = tracking.auth_error(uri, e)
+        logging.error("%s", refused or f"cannot read the MLflow store {tracking.redact(uri)} ({type(e).__name__}: "
+                                       f"{str(e)[:300]}): check --tracking-uri, and that the server runs.")
+        return 2
+    where = f"experiment {args.experiment!r} of " if args.experiment else ""
+    print(f"RUNNING runs in {where}{tracking.redact(uri)}, seen from process {me.pid} on {me.host} "
+          f"(a run on another host is gone after {args.stale_after:.0f} s without a heartbeat):")
+    for run, verdict in found:
+        print(f"  {verdict.state.upper():8} {run.info.run_id}  {run.info.run_name}  last seen {_age(verdict.last_seen_ms)} "
+              f"ago: {verdict.reason}")
+    if not found:
+        print("  none")
+    counts = {s: sum(v.state == s for _, v in found) for s in ("gone", "alive", "unknown")}
+    summary = f"{counts['gone']} gone, {counts['alive']} alive, {counts['unknown']} unknown (left alone)"
+    if not args.end:
+        print(f"{summary}. Dry run: nothing changed" + (
+            "; add --end to end the gone runs as KILLED." if counts["gone"] else "."))
+        return 0
+    try:
+        ended = _end(uri, found, me)
+    except tracking.STORE_ERRORS as e:
+        logging.error("%s", tracking.auth_error(uri, e) or f"could not end the runs in {tracking.redact(uri)} "
+                                                           f"({type(e).__name__}: {str(e)[:300]}).")
+        return 2
+    print(f"{summary}. Ended {len(ended)} run(s) as KILLED (tag {tracking.STALE_REASON} says why).")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,239 @@
+"""Runs never outlive their process as RUNNING: the liveness rules on real processes (fast), the store-wide command,
+and ``kill -9`` of real jobs and sweeps followed by the next job, sweep or resume (slow)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+from mlflow.tracking import MlflowClient
+
+from depthbench import process, stale, tracking
+from depthbench.bench.fake_store import fake_run
+from depthbench.rules import problems
+from depthbench.tracking import ensure_experiment
+from tests.conftest import TINY
+from tests.servers import wait_for
+from tests.test_faults import finish, start
+
+ME = process.here()
+
+
+def _tags(pid, host=ME.host, started=None, pid_ns=ME.pid_ns, beat_ms=None):
+    return {process.HOST: host, process.PID: str(pid), process.PID_NS: pid_ns,
+            process.STARTED: process.start_token(pid) if started is None else started,
+            process.HEARTBEAT: str(int(time.time() * 1000) if beat_ms is None else beat_ms)}
+
+
+def _exited_pid() -> int:
+    """The pid of a real process that has run and been reaped."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+# -- the liveness rules, on real processes ----------------------------------------------------------------------
+def test_this_process_is_alive_and_an_exited_one_is_gone():
+    assert process.judge(process.identity_tags(), 0, 900).state == "alive"
+    pid = _exited_pid()
+    verdict = process.judge(_tags(pid, started="ticks:1"), 0, 900)
+    assert verdict.state == "gone" and f"its process {pid} on {ME.host} no longer exists" == verdict.reason
+
+
+def test_a_reused_pid_is_told_by_its_start_time():
+    """A live pid whose process started at another time than the run's is another process now."""
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert process.judge(_tags(child.pid), 0, 900).state == "alive"
+        verdict = process.judge(_tags(child.pid, started="ticks:1"), 0, 900)
+        assert verdict.state == "gone" and "is another process now (its pid was reused" in verdict.reason
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_a_killed_process_not_yet_reaped_is_gone():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    tags = _tags(child.pid)
+    os.kill(child.pid, signal.SIGKILL)
+    try:
+        wait_for(lambda: psutil.Process(child.pid).status() == psutil.STATUS_ZOMBIE, timeout=10, what="the zombie")
+        verdict = process.judge(tags, 0, 900)
+        assert verdict.state == "gone" and "has exited (a zombie its parent has not reaped)" in verdict.reason
+    finally:
+        child.wait()
+
+
+def test_another_host_is_judged_by_its_heartbeat_age():
+    now = int(time.time() * 1000)
+    fresh = _tags(12345, host="node-7", started="ticks:99", beat_ms=now - 10_000)
+    old = {**fresh, process.HEARTBEAT: str(now - 1_000_000)}
+    assert process.judge(fresh, now - 3_600_000, 900, now_ms=now).state == "alive"
+    verdict = process.judge(old, now - 3_600_000, 900, now_ms=now)
+    assert verdict.state == "gone" and verdict.last_seen_ms == now - 1_000_000
+    assert "no heartbeat from process 12345 on node-7 for 1000 s (the limit is 900 s: tracking.stale_after)" in verdict.reason
+    # this host's name, another pid namespace (a container): its pids mean nothing here, the heartbeat decides
+    other_ns = {**fresh, process.HOST: ME.host, process.PID_NS: "pid:[1]", process.PID: str(_exited_pid())}
+    assert process.judge(other_ns, 0, 900, now_ms=now).state == "alive"
+    assert process.judge({**other_ns, process.HEARTBEAT: str(now - 1_000_000)}, 0, 900, now_ms=now).state == "gone"
+
+
+def test_a_run_without_process_tags_is_left_alone():
+    verdict = process.judge({"host": ME.host}, 123, 900)
+    assert verdict.state == "unknown" and "left alone" in verdict.reason
+
+
+def test_the_heartbeat_is_rewritten_while_its_process_lives(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with tracking.RunTracker(uri, "depthbench", "beating", heartbeat=0.2) as tracker:
+        client = MlflowClient(uri)
+        first = int(client.get_run(tracker.run_id).data.tags[process.HEARTBEAT])
+        wait_for(lambda: int(client.get_run(tracker.run_id).data.tags[process.HEARTBEAT]) > first, timeout=20,
+                 what="a second heartbeat")
+        assert client.get_run(tracker.run_id).data.tags[process.PID] == str(os.getpid())
+    assert not tracker._heartbeat._thread.is_alive()  # stopped with its run
+
+
+def test_a_limit_under_three_heartbeats_is_refused(make_cfg):
+    (found,) = problems(make_cfg("tracking.heartbeat_interval=60", "tracking.stale_after=100"))
+    assert "tracking.stale_after=100" in found and "tracking.stale_after=900" in found
+
+
+def test_the_command_lists_first_and_ends_only_with_end(tmp_path, capsys):
+    """A RUNNING run whose (real, exited) process is gone, one of this live process, one made by another tool."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    dead, alive, foreign = (fake_run(uri, seed=s, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False)
+                            for s in (0, 1, 2))
+    client = MlflowClient(uri)
+    pid = _exited_pid()
+    client.set_tag(dead, process.PID, str(pid))
+    for key in (process.HOST, process.PID, process.STARTED, process.PID_NS, process.HEARTBEAT):
+        client.delete_tag(foreign, key)
+
+    assert stale.main(["--tracking-uri", uri]) == 0
+    out = capsys.readouterr().out
+    assert f"GONE     {dead}" in out and f"process {pid} on {ME.host} no longer exists" in out
+    assert f"ALIVE    {alive}" in out and f"UNKNOWN  {foreign}" in out
+    assert "1 gone, 1 alive, 1 unknown (left alone). Dry run: nothing changed; add --end" in out
+    assert {client.get_run(r).info.status for r in (dead, alive, foreign)} == {"RUNNING"}
+
+    assert stale.main(["--tracking-uri", uri, "--end"]) == 0
+    assert "Ended 1 run(s) as KILLED" in capsys.readouterr().out
+    ended = client.get_run(dead)
+    assert ended.info.status == "KILLED" and "no longer exists" in ended.data.tags[tracking.STALE_REASON]
+    assert ended.data.tags["error"].startswith("stale: its process") and ended.info.end_time is not None
+    assert f"process {os.getpid()} on {ME.host}" in ended.data.tags["stale.ended_by"]
+    assert client.get_run(alive).info.status == client.get_run(foreign).info.status == "RUNNING"
+
+
+def test_the_command_names_a_missing_store(tmp_path, caplog):
+    assert stale.main(["--tracking-uri", f"sqlite:///{tmp_path / 'none.db'}"]) == 2
+    assert "no MLflow store at" in caplog.text and not (tmp_path / "none.db").exists()
+
+
+# -- kill -9 of real jobs and sweeps -----------------------------------------------------------------------------
+# 12 epochs of 2 steps and no checkpoint until interrupted (checkpoint_every=0; SIGKILL interrupts nothing): every
+# kill below comes before the first checkpoint, whenever it lands
+JOB = [*TINY, "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
+       "trainer.eval_every=4", "trainer.checkpoint_every=0", "trainer.threads=1", "trainer.precision=fp32",
+       "tracking.system_metrics=false"]
+OTHER_JOB = [*TINY, "schedule.phases=[{start:0,end:1,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
+             "trainer.seed=7", "trainer.threads=1", "trainer.precision=fp32", "tracking.system_metrics=false"]
+
+
+def _kill_when(proc, text: str, count: int = 1) -> str:
+    """Reads the job's output until ``text`` has appeared ``count`` times (the run exists in the store by then),
+    then ``kill -9``; returns what it printed."""
+    lines = []
+    while sum(text in line for line in lines) < count:
+        line = proc.stdout.readline()
+        assert line or proc.poll() is None, "".join(lines)[-3000:]
+        lines.append(line)
+    proc.send_signal(signal.SIGKILL)
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    return "".join(lines) + rest
+
+
+def _runs(uri):
+    client = MlflowClient(uri)
+    return client, client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+
+
+def _killed_and_left_running(tmp_path, uri, *args, cache, text="MLflow run ", count=1):
+    proc = start(tmp_path, *args, cache=cache)
+    out = _kill_when(proc, text, count)
+    assert not list((tmp_path / "checkpoints").glob("*.pt")), "a checkpoint before the kill: the test proves nothing"
+    _, runs = _runs(uri)
+    assert runs and all(r.info.status == "RUNNING" for r in runs), out[-3000:]  # what MLflow alone leaves behind
+    return runs
+
+
+@pytest.mark.slow
+def test_kill_9_before_the_first_checkpoint_then_resume_leaves_one_finished_run(tmp_path, frame_cache):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")
+    (killed,) = _killed_and_left_running(tmp_path, uri, *JOB, cache=frame_cache)
+
+    rc, out = finish(start(tmp_path, *JOB, "resume=true", cache=frame_cache))
+    assert rc == 0, out[-3000:]
+    assert "no checkpoint" in out and f"run {killed.info.run_name} ({killed.info.run_id}) was RUNNING, but its process" in out
+    client, runs = _runs(uri)
+    by_status = {s: [r for r in runs if r.info.status == s] for s in ("FINISHED", "KILLED", "RUNNING")}
+    assert len(runs) == 2 and not by_status["RUNNING"], [(r.info.run_id, r.info.status) for r in runs]
+    (done,), (old,) = by_status["FINISHED"], by_status["KILLED"]
+    assert old.info.run_id == killed.info.run_id
+    assert f"its process {killed.data.tags[process.PID]} on {ME.host} no longer exists" == old.data.tags[tracking.STALE_REASON]
+    assert old.data.tags[tracking.REPLACED_BY] == done.info.run_id  # the one live run of this configuration
+    assert old.data.tags["config_digest"] == done.data.tags["config_digest"]
+
+
+@pytest.mark.slow
+def test_kill_9_then_any_later_job_ends_the_killed_run_as_killed(tmp_path, frame_cache):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")
+    (killed,) = _killed_and_left_running(tmp_path, uri, *JOB, cache=frame_cache)
+
+    rc, out = finish(start(tmp_path, *OTHER_JOB, cache=frame_cache))  # another configuration
+    assert rc == 0, out[-3000:]
+    client = MlflowClient(uri)
+    old = client.get_run(killed.info.run_id)
+    assert old.info.status == "KILLED" and "no longer exists" in old.data.tags[tracking.STALE_REASON]
+    assert tracking.REPLACED_BY not in old.data.tags  # nothing of its configuration ran since
+    assert old.info.end_time <= int(old.data.tags[process.HEARTBEAT]) + 1  # ended at its last sign of life
+    _, runs = _runs(uri)
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_sweeps_launcher_then_a_job_then_the_sweep_resumed(tmp_path, frame_cache):
+    """The launching ``python -m depthbench -m`` process killed while its first job trains (basic launcher: the
+    job dies with it): the next job ends the parent and that job KILLED; the sweep rerun with resume=true names
+    the killed parent's replacement and ends FINISHED, with nothing left RUNNING."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")
+    sweep = ["-m", *JOB, "trainer.seed=0,1", "report.auto=false"]
+    runs = _killed_and_left_running(tmp_path, uri, *sweep, cache=frame_cache)
+    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
+    (child,) = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+
+    rc, out = finish(start(tmp_path, *OTHER_JOB, cache=frame_cache))
+    assert rc == 0, out[-3000:]
+    client = MlflowClient(uri)
+    for r in (parent, child):
+        ended = client.get_run(r.info.run_id)
+        assert ended.info.status == "KILLED" and "no longer exists" in ended.data.tags[tracking.STALE_REASON]
+
+    rc, out = finish(start(tmp_path, *sweep, "resume=true", cache=frame_cache))
+    assert rc == 0, out[-3000:]
+    _, runs = _runs(uri)
+    assert not [r for r in runs if r.info.status == "RUNNING"]
+    (new_parent,) = [r for r in runs if r.data.tags.get("sweep") == "true" and r.info.run_id != parent.info.run_id]
+    assert new_parent.info.status == "FINISHED"
+    assert client.get_run(parent.info.run_id).data.tags[tracking.REPLACED_BY] == new_parent.info.run_id
+    new_children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == new_parent.info.run_id]
+    assert sorted(r.info.status for r in new_children) == ["FINISHED", "FINISHED"]
+    (same_config,) = [r for r in new_children if r.data.tags["config_digest"] == child.data.tags["config_digest"]]
+    assert client.get_run(child.info.run_id).data.tags[tracking.REPLACED_BY] == same_config.info.run_id
