@@ -52,7 +52,7 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_
            "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
            "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "Heartbeat",
-           "running_runs", "end_stale_run", "mark_replaced", "STALE_REASON", "REPLACED_BY", "STORE_ERRORS"]
+           "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY", "STORE_ERRORS"]
 
 log = logging.getLogger(__name__)
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
@@ -344,6 +344,7 @@ class Heartbeat:
         while not self._stop.wait(self.interval):
             try:
                 client.set_tag(self.run_id, process.HEARTBEAT, str(int(time.time() * 1000)))
+                revive(client, self.run_id)
             except Exception as e:  # the store is down or refuses: the run's own writes say so; keep beating
                 log.debug("heartbeat of run %s not written: %s", self.run_id, e)
 
@@ -351,6 +352,24 @@ class Heartbeat:
         self._stop.set()
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=15)  # a beat in flight: a store that hangs is left to its own timeout
+
+
+def revive(client: MlflowClient, run_id: str, reopen: bool = True) -> None:
+    """A run that was ended as stale while its process lived on (another host judged it by a heartbeat that a long
+    store outage held back) is this process' again: the mistake is kept as ``stale.mistaken``, ``stale.reason`` and
+    its ``error`` go, and (``reopen``) it is RUNNING again."""
+    run = client.get_run(run_id)
+    reason = run.data.tags.get(STALE_REASON)
+    if reason is None:
+        return
+    client.set_tag(run_id, "stale.mistaken", f"ended as stale ({reason}) while its process still ran")
+    client.delete_tag(run_id, STALE_REASON)
+    if run.data.tags.get("error", "").startswith("stale: "):
+        client.delete_tag(run_id, "error")
+    if reopen and run.info.status == "KILLED":
+        client.update_run(run_id, status="RUNNING")
+    log.warning("run %s had been ended as stale (%s), but its process still runs it: %s", run_id, reason,
+                "reopened as RUNNING" if reopen else "its own end stands")
 
 
 def running_runs(uri: str, experiment: str | None = None) -> list:
@@ -679,6 +698,7 @@ class RunTracker:
                 log.info("the store is back: replayed %s", counts)
             if message is not None:
                 self.client.log_text(self.run_id, message, "error.txt")
+            revive(self.client, self.run_id, reopen=False)  # ended as stale by a heartbeat that came late: not so
             for k, v in tags.items():
                 self.client.set_tag(self.run_id, k, v)
             self.client.set_terminated(self.run_id, status)
