@@ -378,6 +378,8 @@ def running_runs(uri: str, experiment: str | None = None) -> list:
     db = sqlite_path(uri)
     if db is not None and not db.is_file():
         return []
+    for k, v in HTTP_DEFAULTS.items():  # a server that is down costs seconds here, not MLflow's two minutes of retries
+        os.environ.setdefault(k, v)
     client = MlflowClient(uri)
     if experiment is None:
         ids = [e.experiment_id for e in client.search_experiments()]
