@@ -34,8 +34,8 @@ def _end(uri: str, found: list[tuple[object, process.Verdict]], me: process.Iden
     by = f"process {me.pid} on {me.host} at {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"
     ended = []
     for run, verdict in found:
-        if verdict.state == "gone":
-            tracking.end_stale_run(uri, run.info.run_id, verdict.reason, verdict.last_seen_ms, by)
+        if verdict.state == "gone" and tracking.end_stale_run(uri, run.info.run_id, verdict.reason,
+                                                               verdict.last_seen_ms, by):
             ended.append((run, verdict))
     return ended
 

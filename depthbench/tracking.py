@@ -396,27 +396,38 @@ def running_runs(uri: str, experiment: str | None = None) -> list:
     return runs
 
 
-def end_stale_run(uri: str, run_id: str, reason: str, end_ms: int, by: str) -> None:
+def end_stale_run(uri: str, run_id: str, reason: str, end_ms: int, by: str) -> bool:
     """Ends a RUNNING run whose process is gone as KILLED, at ``end_ms`` (its last sign of life), tagged why
-    (``stale.reason``, and ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``)."""
+    (``stale.reason``, and ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``).
+    Read again first: a process that ended its run and exited between the listing and the pid check is gone, but
+    its run's end stands (False)."""
     client = MlflowClient(uri)
+    run = client.get_run(run_id)
+    if run.info.status != "RUNNING":
+        return False
     tags = {STALE_REASON: reason, "stale.ended_by": by}
-    if "error" not in client.get_run(run_id).data.tags:
+    if "error" not in run.data.tags:
         tags["error"] = f"stale: {reason}"
     for k, v in redact(tags).items():
         client.set_tag(run_id, k, v)
     client.set_terminated(run_id, "KILLED", end_time=int(end_ms))
+    return True
 
 
 def mark_replaced(uri: str, experiment_id: str, key: str, value: str, run_id: str) -> list[str]:
     """Tags ``stale.replaced_by=run_id`` on the runs with tag ``key == value`` that were ended as stale and name no
     replacement yet (a configuration's ``config_digest``, a sweep's ``sweep_digest``); returns their ids."""
     client = MlflowClient(uri)
-    found = client.search_runs([experiment_id], f"tags.{key} = '{value}' and attributes.status = 'KILLED'")
-    replaced = [r.info.run_id for r in found if r.info.run_id != run_id and STALE_REASON in r.data.tags
-                and REPLACED_BY not in r.data.tags]
-    for old in replaced:
-        client.set_tag(old, REPLACED_BY, run_id)
+    try:
+        found = client.search_runs([experiment_id], f"tags.{key} = '{value}' and attributes.status = 'KILLED'")
+        replaced = [r.info.run_id for r in found if r.info.run_id != run_id and STALE_REASON in r.data.tags
+                    and REPLACED_BY not in r.data.tags]
+        for old in replaced:
+            client.set_tag(old, REPLACED_BY, run_id)
+    except STORE_ERRORS as e:  # a pointer between two records: not worth failing the new run for
+        log.warning("could not name run %s as the replacement of this configuration's stale runs (%s: %s)", run_id,
+                    type(e).__name__, str(e)[:200])
+        return []
     return replaced
 
 

@@ -100,6 +100,9 @@ def test_the_heartbeat_is_rewritten_while_its_process_lives(tmp_path):
     r = client.get_run(tracker.run_id)
     assert r.info.status == "FINISHED" and tracking.STALE_REASON not in r.data.tags and "error" not in r.data.tags
     assert "while its process still ran" in r.data.tags["stale.mistaken"]
+    # judged gone just after it ended its run and exited: the run's own end stands
+    assert not tracking.end_stale_run(uri, tracker.run_id, "its process 1 on vm no longer exists", first, "node-8")
+    assert client.get_run(tracker.run_id).info.status == "FINISHED"
 
 
 def test_a_limit_under_three_heartbeats_is_refused(make_cfg):
