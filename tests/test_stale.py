@@ -246,3 +246,16 @@ def test_kill_9_of_a_sweeps_launcher_then_a_job_then_the_sweep_resumed(tmp_path,
     assert sorted(r.info.status for r in new_children) == ["FINISHED", "FINISHED"]
     (same_config,) = [r for r in new_children if r.data.tags["config_digest"] == child.data.tags["config_digest"]]
     assert client.get_run(child.info.run_id).data.tags[tracking.REPLACED_BY] == same_config.info.run_id
+
+
+def test_the_report_ends_a_stale_run_before_it_reads_the_store(tmp_path, capsys):
+    from depthbench.report.__main__ import main as report
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    fake_run(uri, seed=0, epochs=2, eval_every=1, snapshots=False)
+    dead = fake_run(uri, seed=1, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False)
+    MlflowClient(uri).set_tag(dead, process.PID, str(_exited_pid()))
+    assert report(["--tracking-uri", uri, "--out", str(tmp_path / "report")]) == 0
+    r = MlflowClient(uri).get_run(dead)
+    assert r.info.status == "KILLED" and "no longer exists" in r.data.tags[tracking.STALE_REASON]
+    assert "stale: its process" in (tmp_path / "report" / "README.md").read_text()  # listed with its reason
