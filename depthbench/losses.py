@@ -6,8 +6,12 @@ that still carries the graph, so training never sees NaN from missing depth.
 """
 from __future__ import annotations
 
+from typing import Annotated
+
 import torch
 from torch import nn
+
+from depthbench.ranges import Range
 
 __all__ = ["RMSELoss", "RMSLELoss", "SILogLoss", "valid_mask"]
 
@@ -24,7 +28,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 class RMSELoss(nn.Module):
     """sqrt(mean((p − g)²)). ``eps`` inside the root keeps its gradient finite at zero error."""
 
-    def __init__(self, eps: float = 1e-12) -> None:
+    def __init__(self, eps: Annotated[float, Range(gt=0)] = 1e-12) -> None:
         super().__init__()
         self.eps = eps
 
@@ -41,7 +45,7 @@ class RMSLELoss(nn.Module):
     prediction that collapses to 0 gives a large finite loss instead of −inf; valid targets are > 0.
     """
 
-    def __init__(self, eps: float = 1e-6) -> None:
+    def __init__(self, eps: Annotated[float, Range(gt=0)] = 1e-6) -> None:
         super().__init__()
         self.eps = eps
 
@@ -57,7 +61,7 @@ class SILogLoss(nn.Module):
     λ = 0 is the log-space MSE, λ = 1 is fully scale invariant; Eigen et al. train with 0.5.
     """
 
-    def __init__(self, lam: float = 0.5, eps: float = 1e-6) -> None:
+    def __init__(self, lam: Annotated[float, Range(min=0, max=1)] = 0.5, eps: Annotated[float, Range(gt=0)] = 1e-6) -> None:
         super().__init__()
         self.lam, self.eps = lam, eps
 

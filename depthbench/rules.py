@@ -1,16 +1,18 @@
 """Every check on a composed config, in one place: ``check(cfg)`` runs before any store or run is created.
 
-Hydra has already refused wrong types and unknown keys (``depthbench.schema``). Here come the
-ranges the schema's fields declare (``min``/``gt``/``max``/``lt``, ``choices``, ``length``) and
-the rules between keys. Each problem is one sentence naming the key, the value, the rule and a
+Hydra has already refused wrong types and unknown keys of the shared keys (``depthbench.schema``).
+Here come the ranges the schema's fields declare (``min``/``gt``/``max``/``lt``, ``choices``, ``length``),
+the keys of ``model.net``, ``loss.fn`` and ``data.source`` against the signature of the class their
+``_target_`` names (its types and ranges: ``depthbench.ranges``; its own rules between keys: that class's
+``config_problems``), and the rules between keys of different groups. Each problem is one sentence naming the key, the value, the rule and a
 value that works; all of a config's problems are reported together.
 """
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import operator
-import os
 
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
@@ -18,9 +20,10 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import final_metric_problem
+from depthbench.ranges import spec
 from depthbench.schema import bounds
 
-__all__ = ["check", "problems", "kwarg_bounds"]
+__all__ = ["check", "problems", "kwarg_bounds", "option_class"]
 
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
@@ -40,7 +43,7 @@ def problems(cfg: DictConfig) -> list[str]:
     out = _fields(cfg, "")
     if out:  # the rules between keys assume each key is in its own range
         return out
-    for rule in (_depth_range, _phases, _snapshots, _subset, _transfer_layers, _eigen_stage, _optimizer, _device,
+    for rule in (_depth_range, _phases, _snapshots, _subset, _option_rules, _optimizer, _device,
                  _search_metric, _search_pruner):
         out += rule(cfg)
     return out
@@ -59,24 +62,103 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
             out.append(f"{key} has no value: set it (e.g. {key}=… on the command line, or in its YAML option).")
             continue
         value = node[f.name]
-        if f.metadata.get("open"):  # keyword arguments of a class: rules between keys check them
+        if f.metadata.get("signature"):  # a class's keyword arguments: typed by its signature
+            out += _signature(value, key)
+        elif f.metadata.get("open"):  # keyword arguments of a class: rules between keys check them
             continue
-        if isinstance(value, DictConfig):
+        elif isinstance(value, DictConfig):
             out += _fields(value, key + ".")
-        elif isinstance(value, ListConfig):
-            rule = bounds(f.metadata)
-            example = _example(key, rule)
-            example = _show(example if isinstance(example, list) else [example])
-            if "length" in rule and len(value) != rule["length"]:
-                out.append(f"{key}={_show(value)} has {len(value)} values: give {rule['length']} (e.g. {key}={example}).")
+        elif isinstance(value, ListConfig) and any(isinstance(item, DictConfig) for item in value):
             for i, item in enumerate(value):
-                if isinstance(item, DictConfig):
-                    out += _fields(item, f"{key}.{i}.")
-                elif (problem := _in_range(item, rule)) is not None:
-                    out.append(f"{key}={_show(value)}: each value {problem} (e.g. {key}={example}).")
-                    break
-        elif (problem := _in_range(value, bounds(f.metadata))) is not None:
-            out.append(f"{key}={value!r}: {problem} (e.g. {key}={_show(_example(key, bounds(f.metadata)))}).")
+                out += _fields(item, f"{key}.{i}.")
+        else:
+            out += _range(key, value, bounds(f.metadata))
+    return out
+
+
+def _range(key: str, value, rule: dict, example=None) -> list[str]:
+    """What is wrong with ``value`` (a number, a name or a list of them) under ``rule``, as sentences."""
+    example = _example(key, rule) if example is None else example
+    if isinstance(value, (ListConfig, list, tuple)):
+        example = _show(example if isinstance(example, (list, tuple)) else [example])
+        if "length" in rule and len(value) != rule["length"]:
+            return [f"{key}={_show(value)} has {len(value)} values: give {rule['length']} (e.g. {key}={example})."]
+        problem = next(filter(None, (_in_range(item, rule) for item in value)), None)
+        return [] if problem is None else [f"{key}={_show(value)}: each value {problem} (e.g. {key}={example})."]
+    problem = _in_range(value, rule)
+    return [] if problem is None else [f"{key}={value!r}: {problem} (e.g. {key}={_show(example)})."]
+
+
+HYDRA_KEYS = ("_target_", "_partial_", "_recursive_", "_convert_", "_args_")  # instantiate's, not the class's
+
+
+def option_class(node, key: str):
+    """The class ``node._target_`` names, or a DepthbenchError naming ``key`` and the fix."""
+    target = node.get("_target_") if isinstance(node, DictConfig) else None
+    if not isinstance(target, str):
+        raise DepthbenchError(f"{key}={_show(node)} names no class: give {key}._target_ (e.g. the one in its YAML "
+                              f"option under conf/).")
+    module, _, name = target.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except Exception as e:  # ImportError, AttributeError, a module failing on import: all say "cannot be found"
+        raise DepthbenchError(f"{key}._target_={target} cannot be imported ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}): name a class importable here (check its "
+                              f"spelling, and that its package is installed or on PYTHONPATH).") from None
+
+
+def _signature(node, key: str) -> list[str]:
+    """``node``'s keys as keyword arguments of its ``_target_``: each one it takes, of its type, in its range."""
+    try:
+        cls = option_class(node, key)
+    except DepthbenchError as e:
+        return [str(e)]
+    params, given, out = spec(cls), {k: v for k, v in node.items() if k not in HYDRA_KEYS}, []
+    name = getattr(cls, "__name__", str(cls))
+    for k in given:
+        if k not in params:
+            out.append(f"{key}.{k}: {name} takes no parameter {k}; it takes {', '.join(params) or 'none'} "
+                       f"(remove it: ~{key}.{k}).")
+    for k, p in params.items():
+        rule = p.rule or {}
+        default = None if p.required else p.default
+        ok_default = default is not None and not p.wrong_type(list(default) if isinstance(default, tuple) else default)
+        example = (default if ok_default and not _range(k, default, rule) else "null" if p.optional
+                   else f"<{k}>" if p.kind is str and not rule else _example(f"{key}.{k}", rule))
+        if k not in given:
+            if p.required:
+                out.append(f"{key}.{k} has no value: {name} needs it (e.g. +{key}.{k}={_show(example)}).")
+            continue
+        value = given[k]
+        plain = OmegaConf.to_container(value) if isinstance(value, (DictConfig, ListConfig)) else value
+        if p.wrong_type(plain):
+            out.append(f"{key}.{k}={_show(value)}: {name} takes {p.describe()} (e.g. {key}.{k}={_show(example)}).")
+        else:
+            out += _range(f"{key}.{k}", value, rule, example)
+    return out
+
+
+def _option_nodes(node, prefix: str = ""):
+    """(key, node) of every class node the schema types by its signature (model.net, loss.fn, data.source)."""
+    kind = OmegaConf.get_type(node)
+    for f in dataclasses.fields(kind) if dataclasses.is_dataclass(kind) else ():
+        child = node.get(f.name)
+        if f.metadata.get("signature"):
+            yield prefix + f.name, child
+        elif isinstance(child, DictConfig):
+            yield from _option_nodes(child, f"{prefix}{f.name}.")
+
+
+def _option_rules(cfg) -> list[str]:
+    """Each class's own rules between its keys: ``config_problems(kwargs, key)`` beside the class, given its keyword
+    arguments (the node's values over the signature's defaults)."""
+    out = []
+    for key, node in _option_nodes(cfg):
+        cls = option_class(node, key)
+        if hasattr(cls, "config_problems"):
+            defaults = {k: p.default for k, p in spec(cls).items() if not p.required}
+            given = OmegaConf.to_container(node, resolve=True)
+            out += cls.config_problems({**defaults, **{k: v for k, v in given.items() if k not in HYDRA_KEYS}}, key)
     return out
 
 
@@ -109,7 +191,7 @@ def _show(value) -> str:
     """A value as it is typed on the command line."""
     if isinstance(value, (ListConfig, list, tuple)):
         return "[" + ",".join(_show(v) for v in value) + "]"
-    return str(value)
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 # -- rules between keys -------------------------------------------------------------------------------
@@ -170,33 +252,6 @@ def _subset(cfg) -> list[str]:
         return []
     return [f"subset={cfg.subset} but the {cfg.data.name} train split has {pool} images: choose a subset between "
             f"1 and {pool} (e.g. subset={min(32, pool)}), or a larger train split."]
-
-
-def _transfer_layers(cfg) -> list[str]:
-    net = cfg.model.net
-    if "valid_layer" not in net or net.valid_layer < len(net.head_channels):
-        return []
-    return [f"model.net.valid_layer={net.valid_layer} but model.net.head_channels has {len(net.head_channels)} "
-            f"layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. model.net.valid_layer=3)."]
-
-
-def _eigen_stage(cfg) -> list[str]:
-    """model=eigen2014: stage=fine trains on a frozen coarse network, which must come from a file."""
-    net = cfg.model.net
-    if "stage" not in net or "coarse_from" not in net:
-        return []
-    if net.coarse_from is None:
-        if net.stage != "fine":
-            return []
-        return ["model.net.stage=fine but model.net.coarse_from is null: the fine network trains on a frozen coarse "
-                "one, so first run model.net.stage=coarse, then pass its weights (e.g. model.net.coarse_from="
-                "final.pt after `mlflow artifacts download -r <that run id> -a checkpoints/final.pt`), or train "
-                "both at once with model.net.stage=joint."]
-    if os.path.isfile(os.path.expanduser(net.coarse_from)):
-        return []
-    return [f"model.net.coarse_from={net.coarse_from} is not a file: give the checkpoints/final.pt of a finished "
-            f"model=eigen2014 run (`mlflow artifacts download -r <run id> -a checkpoints/final.pt`), or "
-            f"model.net.coarse_from=null."]
 
 
 def kwarg_bounds(name: str) -> dict:

@@ -1,12 +1,15 @@
-"""The typed schema of every config group: Hydra refuses a wrong type or an unknown key while composing.
+"""The typed schema of the keys every option of a group shares: Hydra refuses a wrong type or an unknown key while composing.
 
-Each YAML option names its schema first in its defaults list (``- /schema_model_pure``), so the
-values and their comments stay in ``conf/`` and no field here has a default. A field's metadata
-says what range of values it takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for
-a list on each element; ``choices``; ``length`` of a list, ``open`` for a node whose keys are a
-class's keyword arguments); ``depthbench.rules`` checks them with
-the rules between keys, before any store or run is created. Importing this module registers the
-schemas: ``depthbench.__main__`` and the tests' compose fixture do it before composing.
+A model's ``net``, a loss's ``fn`` and a data source's ``source`` are not typed here: their keys are the
+constructor parameters of the class their ``_target_`` names, typed and ranged in its signature
+(``depthbench.ranges``), so a new model, loss or source is its class and its YAML. The schedule, trainer and
+tracking options name their schema first in their defaults list (``- /schema_trainer``); the values and their
+comments stay in ``conf/`` and no field here has a default. A field's metadata says what range of values it
+takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for a list on each element; ``choices``;
+``length`` of a list; ``open`` for a node whose keys are a class's keyword arguments, ``signature`` when they are
+checked against that class's signature); ``depthbench.rules`` checks them with the rules between keys, before
+any store or run is created. Importing this module registers the schemas: ``depthbench.__main__`` and the tests'
+compose fixture do it before composing.
 """
 from __future__ import annotations
 
@@ -28,6 +31,12 @@ def _list(**rule) -> Any:
     return field(default=MISSING, metadata={"list": True, **rule})
 
 
+def _option() -> Any:
+    """An option's class node (``model.net``, ``loss.fn``, ``data.source``): open here, its keys checked by
+    ``depthbench.rules`` against the signature of the class its ``_target_`` names."""
+    return field(default=MISSING, metadata={"open": True, "signature": True})
+
+
 def bounds(metadata) -> dict:
     """The range keys of a field's metadata (what ``rules`` checks and the schema test tries to break)."""
     return {k: metadata[k] for k in ("min", "gt", "max", "lt", "choices", "length") if k in metadata}
@@ -35,95 +44,19 @@ def bounds(metadata) -> dict:
 
 # -- model --------------------------------------------------------------------------------------------
 @dataclass
-class PureNet:
-    _target_: str = MISSING
-    stem_channels: int = _v(min=1)
-    width: int = _v(min=1)
-    mix_channels: int = _v(min=1)
-    dilations: List[int] = _list(min=1)
-
-
-@dataclass
-class TransferNet:
-    _target_: str = MISSING
-    head_channels: List[int] = _list(min=1)
-    valid_layer: int = _v(min=0)  # and < len(head_channels): a rule between keys
-    freeze_backbone: bool = MISSING
-    pretrained: str = _v(choices=("auto", "imagenet", "none"))
-    checkpoint_dir: Optional[str] = MISSING
-
-
-@dataclass
-class EigenNet:
-    _target_: str = MISSING
-    stage: str = _v(choices=("joint", "coarse", "fine"))  # fine needs coarse_from: a rule between keys
-    coarse_from: Optional[str] = MISSING
-    dropout: float = _v(min=0, lt=1)
-    coarse5_padding: List[int] = _list(min=0, max=2, length=2)
-
-
-@dataclass
 class Model:
-    """What every model option holds; an option's own schema types its ``net`` (the field keeps its place)."""
+    """What every model option holds beside its ``net``, whose keys are its class's (``depthbench.ranges``)."""
     name: str = MISSING
-    net: Any = MISSING
+    net: Dict[str, Any] = _option()
     channels_last: Optional[bool] = MISSING  # null: the precision probe measures it
     bf16_checked: bool = MISSING
 
 
-@dataclass
-class PureModel(Model):
-    net: PureNet = MISSING
-
-
-@dataclass
-class TransferModel(Model):
-    net: TransferNet = MISSING
-
-
-@dataclass
-class EigenModel(Model):
-    net: EigenNet = MISSING
-
-
 # -- loss ---------------------------------------------------------------------------------------------
 @dataclass
-class RMSEFn:
-    _target_: str = MISSING
-
-
-@dataclass
-class RMSLEFn:
-    _target_: str = MISSING
-    eps: float = _v(gt=0)
-
-
-@dataclass
-class SILogFn:
-    _target_: str = MISSING
-    lam: float = _v(min=0, max=1)
-
-
-@dataclass
 class Loss:
-    """What every loss option holds; an option's own schema types its ``fn``."""
     name: str = MISSING
-    fn: Any = MISSING
-
-
-@dataclass
-class RMSELoss(Loss):
-    fn: RMSEFn = MISSING
-
-
-@dataclass
-class RMSLELoss(Loss):
-    fn: RMSLEFn = MISSING
-
-
-@dataclass
-class SILogLoss(Loss):
-    fn: SILogFn = MISSING
+    fn: Dict[str, Any] = _option()
 
 
 # -- schedule -----------------------------------------------------------------------------------------
@@ -161,33 +94,9 @@ class Eval:
 
 
 @dataclass
-class SyntheticSource:
-    _target_: str = MISSING
-    train_size: int = _v(min=1)
-    test_size: int = _v(min=1)
-    seed: int = _v(min=0)
-    cache_dir: str = MISSING
-    frame_size: List[int] = _list(min=1, length=2)
-
-
-@dataclass
-class NYUSource:
-    _target_: str = MISSING
-    path: str = MISSING
-    cache_dir: str = MISSING
-    chunk: int = _v(min=1)
-
-
-@dataclass
-class DenseDepthSource:
-    _target_: str = MISSING
-    path: str = MISSING
-    cache_dir: str = MISSING
-
-
-@dataclass
 class Data:
-    """The keys every source shares (set in config.yaml); each source's option adds ``name`` and ``source``."""
+    """The keys every source shares (set in config.yaml); each source's option adds ``name`` and ``source``, whose
+    keys are its class's (``depthbench.ranges``)."""
     input_size: List[int] = _list(min=1, length=2)
     output_size: List[int] = _list(min=1, length=2)
     depth_norm: str = _v(choices=("none", "per_image_max", "max_depth"))
@@ -197,22 +106,7 @@ class Data:
     eval: Eval = MISSING
     test_limit: Optional[int] = _v(min=1)
     name: str = MISSING
-    source: Any = MISSING
-
-
-@dataclass
-class SyntheticData(Data):
-    source: SyntheticSource = MISSING
-
-
-@dataclass
-class NYUData(Data):
-    source: NYUSource = MISSING
-
-
-@dataclass
-class DenseDepthData(Data):
-    source: DenseDepthSource = MISSING
+    source: Dict[str, Any] = _option()
 
 
 # -- trainer ------------------------------------------------------------------------------------------
@@ -291,8 +185,8 @@ class Config:
     data: Data = MISSING
     report: Report = MISSING
     search: Search = MISSING
-    model: Any = MISSING
-    loss: Any = MISSING
+    model: Model = MISSING
+    loss: Loss = MISSING
     schedule: Schedule = MISSING
     trainer: Trainer = MISSING
     tracking: Any = MISSING
@@ -300,11 +194,7 @@ class Config:
 
 SCHEMAS = {
     "schema": Config,
-    "schema_model_pure": PureModel, "schema_model_transfer": TransferModel,
-    "schema_model_eigen2014": EigenModel,
-    "schema_loss_rmse": RMSELoss, "schema_loss_rmsle": RMSLELoss, "schema_loss_silog": SILogLoss,
     "schema_schedule": Schedule, "schema_schedule_searched": SearchedSchedule,
-    "schema_data_synthetic": SyntheticData, "schema_data_nyu": NYUData, "schema_data_nyu_csv": DenseDepthData,
     "schema_trainer": Trainer,
     "schema_tracking_sqlite": SQLiteTracking, "schema_tracking_server": ServerTracking,
 }

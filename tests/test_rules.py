@@ -1,7 +1,8 @@
 """Every key of every composed config is typed and range-checked before a run opens; runs that measure nothing fail.
 
-The walk below finds its keys in the composed configs and their ranges in depthbench/schema.py,
-so a key added to a YAML option (and to its schema) is covered without a new test.
+The walk below finds its keys in the composed configs and their ranges in depthbench/schema.py, or for
+model.net, loss.fn and data.source in the signature of the class their _target_ names (depthbench.ranges),
+so a key added to a YAML option (and to its schema or its class) is covered without a new test.
 """
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from omegaconf.nodes import AnyNode, BooleanNode, FloatNode, IntegerNode, String
 
 from depthbench import schema
 from depthbench.errors import DepthbenchError
-from depthbench.rules import check, kwarg_bounds, problems
+from depthbench.ranges import spec
+from depthbench.rules import HYDRA_KEYS, check, kwarg_bounds, option_class, problems
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import CONF, TINY
@@ -45,7 +47,13 @@ def _leaves(node: DictConfig, prefix: str = ""):
     kind = OmegaConf.get_type(node)
     for f in dataclasses.fields(kind):
         key, child = f"{prefix}{f.name}", node._get_node(f.name)
-        if f.metadata.get("open"):  # a class's keyword arguments (or null): untyped, each checked by the rules
+        if f.metadata.get("signature"):  # a class's keyword arguments, typed by its signature
+            yield key, f.metadata, child
+            params = spec(option_class(child, key))
+            for name in child:
+                meta = {"param": params[name]} if name not in HYDRA_KEYS else {"kwarg": name}
+                yield f"{key}.{name}", meta, child._get_node(name)
+        elif f.metadata.get("open"):  # a class's keyword arguments (or null): untyped, each checked by the rules
             yield key, f.metadata, child
             for name in child if isinstance(child, DictConfig) else ():
                 yield f"{key}.{name}", {"kwarg": name}, child._get_node(name)
@@ -61,8 +69,13 @@ def _leaves(node: DictConfig, prefix: str = ""):
             yield key, f.metadata, child
 
 
-def _wrong_type(child) -> str:
-    """A value of the wrong type for this node, as a user would type it."""
+def _wrong_type(child, metadata) -> str | None:
+    """A value of the wrong type for this node, as a user would type it (None: it takes any value)."""
+    if "param" in metadata:  # a constructor parameter: the type its annotation gives
+        p = metadata["param"]
+        if p.kind is None:
+            return None
+        return "abc" if p.items else {str: "[1,2]", bool: "maybe", int: "abc", float: "abc"}[p.kind]
     if isinstance(child, AnyNode):  # an optimizer argument: the type of its current value
         value = child._value()
         return "maybe" if isinstance(value, bool) else "[1,2]" if isinstance(value, str) else "abc"
@@ -82,10 +95,11 @@ def _out_of_range(metadata, child):
     """A value that breaks the field's range (a bound just past it, or a name not among the choices), or None."""
     if metadata.get("kwarg") in ("_target_", "_partial_"):
         return None
-    rule = kwarg_bounds(metadata["kwarg"]) if "kwarg" in metadata else schema.bounds(metadata)
+    rule = (kwarg_bounds(metadata["kwarg"]) if "kwarg" in metadata else (metadata["param"].rule or {})
+            if "param" in metadata else schema.bounds(metadata))
     if "choices" in rule:
         return "nonsense"
-    integer = (isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
+    integer = ("param" in metadata and metadata["param"].kind is int) or (isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
                or isinstance(child._value(), int))
     for name, past in (("min", -1), ("gt", 0), ("max", +1), ("lt", 0)):
         if name in rule:
@@ -106,17 +120,42 @@ def test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it(make
     assert problems(cfg) == []  # every shipped option passes the rules
     walked = set()
     for key, metadata, child in _leaves(cfg):
-        line = f"{key}={_wrong_type(child)}"
-        with pytest.raises((ConfigCompositionException, DepthbenchError)) as e:  # Hydra's schema, or the rules
-            check(_override(cfg, line))
-        text = f"{e.value} {e.value.__cause__}"
-        assert key in text or key.replace(".0.", "[0].") in text, (line, text)
+        wrong = _wrong_type(child, metadata)
+        if wrong is not None:
+            line = f"{key}={wrong}"
+            with pytest.raises((ConfigCompositionException, DepthbenchError)) as e:  # Hydra's schema, or the rules
+                check(_override(cfg, line))
+            text = f"{e.value} {e.value.__cause__}"
+            assert key in text or key.replace(".0.", "[0].") in text, (line, text)
         bad = _out_of_range(metadata, child)
         if bad is not None:
             with pytest.raises(DepthbenchError, match=rf"(^|\s){key.replace('.', '[.]')}="):
                 check(_override(cfg, f"{key}={bad}"))
         walked.add(key)
-    assert {"subset", "data.eval.crop", "schedule.phases.0.lr", "trainer.optimizer.betas", "model.net"} <= walked
+    assert {"subset", "data.eval.crop", "schedule.phases.0.lr", "trainer.optimizer.betas", "model.net", "loss.fn",
+            "data.source"} <= walked
+
+
+@pytest.mark.parametrize("option", OPTIONS, ids=[" ".join(o) or "default" for o in OPTIONS])
+def test_a_key_its_class_does_not_take_is_refused_naming_the_classs_parameters(make_cfg, option):
+    cfg = _composed(make_cfg, option)
+    for key in ("model.net", "loss.fn", "data.source"):
+        params = ", ".join(spec(option_class(OmegaConf.select(cfg, key), key)))
+        with pytest.raises(DepthbenchError, match=rf"{key}.bogus: \w+ takes no parameter bogus; it takes {params} "):
+            check(_override(cfg, f"+{key}.bogus=1"))
+
+
+def test_every_number_an_option_class_takes_declares_its_range():
+    """The signature's counterpart of the schema test below: every conf/model, conf/loss and conf/data option's class."""
+    unbounded, seen = [], 0
+    for group, node in (("model", "net"), ("loss", "fn"), ("data", "source")):
+        for path in sorted((CONF / group).glob("*.yaml")):
+            target = OmegaConf.load(path)[node]._target_
+            for name, p in spec(option_class(OmegaConf.create({"_target_": target}), target)).items():
+                seen += p.kind in (int, float)
+                if p.kind in (int, float) and not p.rule:
+                    unbounded.append(f"{target}({name})")
+    assert seen > 10 and unbounded == []
 
 
 @pytest.mark.parametrize("option", OPTIONS, ids=[" ".join(o) or "default" for o in OPTIONS])

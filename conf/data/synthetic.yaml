@@ -1,9 +1,6 @@
 # Rendered rooms with furniture: exact metric depth, Kinect-like holes in the raw depth.
-defaults:
-  - /schema_data_synthetic   # types and ranges: depthbench/schema.py
-  - _self_
 name: synthetic
-source:
+source:                    # the keyword arguments of _target_: types and ranges in its signature
   _target_: depthbench.data.synthetic.SyntheticSource
   train_size: 795          # as many frames as NYU's official train split; only the drawn subset is rendered
   test_size: 64            # NYU's test split has 654; 64 keeps CPU evaluation short

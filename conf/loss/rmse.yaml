@@ -1,6 +1,4 @@
-defaults:
-  - /schema_loss_rmse   # types and ranges: depthbench/schema.py
-  - _self_
 name: rmse
-fn:
+fn:                       # the keyword arguments of _target_: types and ranges in its signature
   _target_: depthbench.losses.RMSELoss
+  eps: 1.0e-12             # inside the square root: a finite gradient at zero error

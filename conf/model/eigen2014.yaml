@@ -1,10 +1,7 @@
 # Model 0: Eigen, Puhrsch & Fergus (NIPS 2014), coarse (5 conv + 2 fc -> the 55x74 map) and fine (3 conv)
 # networks predicting log depth; train it with loss=silog (lambda 0.5, as they did). docs/models.md: its layers.
-defaults:
-  - /schema_model_eigen2014   # types and ranges: depthbench/schema.py
-  - _self_
 name: eigen2014
-net:
+net:                       # the keyword arguments of _target_: types and ranges in its signature
   _target_: depthbench.models.EigenCoarseFine
   # joint: both networks through the fine output (default) | coarse: the coarse network alone, on its
   # own output | fine: coarse loaded from coarse_from and frozen, fine trained. The published way is

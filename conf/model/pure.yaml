@@ -1,9 +1,6 @@
 # Model 1: 8 conv+BN+ReLU layers (3 with dilation 4/8/16 for scene-wide context) + 1x1 output.
-defaults:
-  - /schema_model_pure   # types and ranges: depthbench/schema.py
-  - _self_
 name: pure
-net:
+net:                       # the keyword arguments of _target_: types and ranges in its signature
   _target_: depthbench.models.PureCNN
   stem_channels: 48
   width: 120               # with these widths: 711,697 parameters (paper: 711,682)

@@ -1,10 +1,7 @@
 # Model 2: VGG19 (to block3_conv3) and ResNet-50 (to conv2_block1_2_bn) stems in parallel,
 # concatenated (256 + 64 ch at 57x76), six conv+BN+ReLU layers, 1x1 output.
-defaults:
-  - /schema_model_transfer   # types and ranges: depthbench/schema.py
-  - _self_
 name: transfer
-net:
+net:                       # the keyword arguments of _target_: types and ranges in its signature
   _target_: depthbench.models.TransferCNN
   head_channels: [256, 256, 144, 144, 48, 48]   # 3,717,425 parameters in all (paper: 3,725,717)
   valid_layer: 3           # the 3x3 conv without padding that maps 57x76 onto the 55x74 output

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 from importlib import resources
 from pathlib import Path
+from typing import Annotated
 
 import h5py
 import numpy as np
@@ -22,6 +23,7 @@ import numpy as np
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError
+from depthbench.ranges import Range
 
 __all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES", "NYU_SHA256"]
 
@@ -111,7 +113,7 @@ def official_split(split: str) -> np.ndarray:
 class NYULabeledSource:
     """The labeled file, split officially; frames read in chunks and cached preprocessed."""
 
-    def __init__(self, *, path: str, cache_dir: str, chunk: int = 32) -> None:
+    def __init__(self, *, path: str, cache_dir: str, chunk: Annotated[int, Range(min=1)] = 32) -> None:
         self.path = Path(os.path.expanduser(path)).resolve()
         self.cache_dir = Path(os.path.expanduser(cache_dir))
         self.chunk = int(chunk)

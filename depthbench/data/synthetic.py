@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.data.render import render_scene
+from depthbench.ranges import Range
 
 __all__ = ["SyntheticSource"]
 
@@ -22,8 +24,9 @@ _SPLIT_CODE = {"train": 0, "test": 1}
 
 
 class SyntheticSource:
-    def __init__(self, *, train_size: int, test_size: int, seed: int, cache_dir: str,
-                 frame_size: tuple[int, int] = (480, 640)) -> None:
+    def __init__(self, *, train_size: Annotated[int, Range(min=1)], test_size: Annotated[int, Range(min=1)],
+                 seed: Annotated[int, Range(min=0)], cache_dir: str,
+                 frame_size: Annotated[tuple[int, int], Range(min=1)] = (480, 640)) -> None:
         self.sizes = {"train": int(train_size), "test": int(test_size)}
         self.seed = int(seed)
         self.frame_size = tuple(frame_size)

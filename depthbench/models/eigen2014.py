@@ -19,17 +19,20 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from pathlib import Path
-from typing import Sequence
+import os
+from typing import Annotated, Literal, Sequence, get_args
 
 import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
 from depthbench.models.layers import ImageNetNormalize
+from depthbench.ranges import Range
 
 __all__ = ["EigenCoarseFine", "STAGES", "coarse_shapes"]
 
-STAGES = ("joint", "coarse", "fine")
+Stage = Literal["joint", "coarse", "fine"]
+STAGES = get_args(Stage)
 INPUT = (228, 304)   # H, W: the paper's input, and depthbench's data.input_size
 OUTPUT = (55, 74)    # H, W: fc 4070 = 74×55
 LOG_RANGE = 20.0     # log depth clamped to ±20 so exp gives a finite positive depth in any units
@@ -71,8 +74,9 @@ def _load_coarse(path: str) -> dict[str, torch.Tensor]:
 class EigenCoarseFine(nn.Module):
     backbone_weights = "none"  # nothing pretrained (stage=fine: the coarse net is a previous run's, see coarse_from)
 
-    def __init__(self, *, stage: str = "joint", coarse_from: str | None = None, dropout: float = 0.5,
-                 coarse5_padding: Sequence[int] = (1, 0)) -> None:
+    def __init__(self, *, stage: Stage = "joint", coarse_from: str | None = None,
+                 dropout: Annotated[float, Range(min=0, lt=1)] = 0.5,
+                 coarse5_padding: Annotated[Sequence[int], Range(min=0, max=2, length=2)] = (1, 0)) -> None:
         super().__init__()
         if stage not in STAGES:
             raise DepthbenchError(f"model.net.stage={stage}: choose one of {', '.join(STAGES)}.")
@@ -102,6 +106,23 @@ class EigenCoarseFine(nn.Module):
         for part in frozen:
             for p in part.parameters():
                 p.requires_grad_(False)
+
+    @staticmethod
+    def config_problems(net: dict, key: str) -> list[str]:
+        """stage=fine trains on a frozen coarse network, which must come from a file (``net``: its keyword
+        arguments, ``key``: where they are, e.g. model.net)."""
+        if net["coarse_from"] is None:
+            if net["stage"] != "fine":
+                return []
+            return [f"{key}.stage=fine but {key}.coarse_from is null: the fine network trains on a frozen coarse "
+                    f"one, so first run {key}.stage=coarse, then pass its weights (e.g. {key}.coarse_from="
+                    "final.pt after `mlflow artifacts download -r <that run id> -a checkpoints/final.pt`), or train "
+                    f"both at once with {key}.stage=joint."]
+        if os.path.isfile(os.path.expanduser(net["coarse_from"])):
+            return []
+        return [f"{key}.coarse_from={net['coarse_from']} is not a file: give the checkpoints/final.pt of a finished "
+                f"model=eigen2014 run (`mlflow artifacts download -r <run id> -a checkpoints/final.pt`), or "
+                f"{key}.coarse_from=null."]
 
     def train(self, mode: bool = True) -> "EigenCoarseFine":
         super().train(mode)

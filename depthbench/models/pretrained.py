@@ -12,19 +12,21 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import Literal, get_args
 
 import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
 
-__all__ = ["CHECKPOINTS", "load_stem", "apply_pretrained"]
+__all__ = ["CHECKPOINTS", "Pretrained", "load_stem", "apply_pretrained"]
 
 log = logging.getLogger(__name__)
 _URL = "https://download.pytorch.org/models/"
 # stem attribute → accepted torchvision files, the first one fetched when missing
 CHECKPOINTS = {"vgg": ("vgg19-dcbb9e9d.pth",), "resnet": ("resnet50-0676ba61.pth", "resnet50-11ad3fa6.pth")}
-MODES = ("auto", "imagenet", "none")
+Pretrained = Literal["auto", "imagenet", "none"]  # the modes above, as TransferCNN types its pretrained
+MODES = get_args(Pretrained)
 
 
 def _checkpoint_dir(directory: str | None) -> Path:

@@ -13,11 +13,12 @@ Default widths give 711,697 trainable parameters (+0.002 %).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Annotated, Sequence
 
 import torch
 from torch import nn
 
+from depthbench.ranges import Range
 from depthbench.models.layers import DepthHead, ImageNetNormalize, conv_bn_relu
 
 __all__ = ["PureCNN"]
@@ -26,8 +27,9 @@ __all__ = ["PureCNN"]
 class PureCNN(nn.Module):
     backbone_weights = "none"  # nothing pretrained
 
-    def __init__(self, *, stem_channels: int = 48, width: int = 120, mix_channels: int = 48,
-                 dilations: Sequence[int] = (4, 8, 16)) -> None:
+    def __init__(self, *, stem_channels: Annotated[int, Range(min=1)] = 48, width: Annotated[int, Range(min=1)] = 120,
+                 mix_channels: Annotated[int, Range(min=1)] = 48,
+                 dilations: Annotated[Sequence[int], Range(min=1)] = (4, 8, 16)) -> None:
         super().__init__()
         self.normalize = ImageNetNormalize()
         self.local = nn.Sequential(

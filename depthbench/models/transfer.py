@@ -12,22 +12,24 @@ counting BatchNorm's moving statistics and conv biases that ResNet's convs do no
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Annotated, Sequence
 
 import torch
 from torch import nn
 import torch.nn.functional as F
 
 from depthbench.models.layers import DepthHead, ImageNetNormalize, conv_bn_relu
-from depthbench.models.pretrained import apply_pretrained
+from depthbench.models.pretrained import Pretrained, apply_pretrained
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
+from depthbench.ranges import Range
 
 __all__ = ["TransferCNN"]
 
 
 class TransferCNN(nn.Module):
-    def __init__(self, *, head_channels: Sequence[int] = (256, 256, 144, 144, 48, 48), valid_layer: int = 3,
-                 freeze_backbone: bool = True, pretrained: str = "none", checkpoint_dir: str | None = None) -> None:
+    def __init__(self, *, head_channels: Annotated[Sequence[int], Range(min=1)] = (256, 256, 144, 144, 48, 48),
+                 valid_layer: Annotated[int, Range(min=0)] = 3, freeze_backbone: bool = True,
+                 pretrained: Pretrained = "none", checkpoint_dir: str | None = None) -> None:
         super().__init__()
         self.normalize = ImageNetNormalize()
         self.vgg = VGG19Stem()
@@ -44,6 +46,14 @@ class TransferCNN(nn.Module):
         if freeze_backbone:
             for p in self.backbone_parameters():
                 p.requires_grad_(False)
+
+    @staticmethod
+    def config_problems(net: dict, key: str) -> list[str]:
+        """The rule between its keys (``net``: its keyword arguments, ``key``: where they are, e.g. model.net)."""
+        if net["valid_layer"] < len(net["head_channels"]):
+            return []
+        return [f"{key}.valid_layer={net['valid_layer']} but {key}.head_channels has {len(net['head_channels'])} "
+                f"layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. {key}.valid_layer=3)."]
 
     def backbone_parameters(self):
         yield from self.vgg.parameters()
