@@ -9,11 +9,16 @@ a GPU's measured throughput turns into time. Each job is composed as the sweep w
 evaluations (every eval_every epochs, each snapshot, the end) × the test split. A test image costs
 ``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
 reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged models: seconds
-to a minute) are left out of the Xeon's numbers; they are small next to hours.
+to a minute) are left out of the Xeon's numbers; they are small next to hours. A model option measured
+nowhere (a newcomer's) is estimated from its own forward FLOP count, every layer trained, at pure's measured
+seconds per GFLOP on each machine (marked * in the table).
 """
 from __future__ import annotations
 
 import argparse
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
@@ -21,6 +26,7 @@ from hydra.utils import instantiate
 
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
 from depthbench.config import CONF_DIR
+from depthbench.runner import build
 from depthbench.sweep import is_basic, job_overrides
 from hydra_plugins.depthbench_search.search_sweeper import studies
 
@@ -40,6 +46,24 @@ EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.
 # layers, frozen stems 0 (cached); fine-tuned stems are trained too, so 3× the whole forward (43.04)
 TRAIN_GFLOP = {"pure": 17.89, "transfer": 49.70, "finetuned": 3 * 43.04, "eigen2014": 3 * 4.4}
 EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.4}  # eigen2014: ≈ 2.2 GMAC (docs/models.md)
+ESTIMATED: dict[str, float] = {}  # forward GFLOP per image of the variants measured nowhere, counted here
+
+
+def forward_gflop(cfg) -> float:
+    """GFLOP of one image through ``cfg``'s model, as torch counts them (pure: 5.96, as measured)."""
+    model = build(cfg.model.net).eval()
+    with FlopCounterMode(display=False) as flops, torch.no_grad():
+        model(torch.rand(1, 3, *cfg.data.input_size))
+    return flops.get_total_flops() / 1e9
+
+
+def gflop(v: str) -> tuple[float, float]:
+    """(train, eval) GFLOP per image: measured, or a newcomer's forward count with every layer trained (3×)."""
+    return (TRAIN_GFLOP[v], EVAL_GFLOP[v]) if v in TRAIN_GFLOP else (3 * ESTIMATED[v], ESTIMATED[v])
+
+
+def train_seconds(machine: dict[str, float], v: str) -> float:
+    return machine[v] if v in machine else machine["pure"] / TRAIN_GFLOP["pure"] * gflop(v)[0]
 
 
 def variant(cfg) -> str:
@@ -73,13 +97,16 @@ def study_images(study: str) -> tuple[int, dict[str, tuple[int, int]]]:
     for job in jobs:
         cfg = loader.load_sweep_config(sweep, list(job))
         train, test = job_images(cfg)
+        if variant(cfg) not in TRAIN_GFLOP and variant(cfg) not in ESTIMATED:
+            ESTIMATED[variant(cfg)] = forward_gflop(cfg)
         a, b = by.get(variant(cfg), (0, 0))
         by[variant(cfg)] = (a + train, b + test)
     return len(jobs), by
 
 
 def seconds(by: dict[str, tuple[int, int]], train_s: dict[str, float]) -> float:
-    return sum(train_s[v] * (train + EVAL_RATIO[v] * test) for v, (train, test) in by.items())
+    return sum(train_seconds(train_s, v) * (train + EVAL_RATIO.get(v, EVAL_RATIO["pure"]) * test)
+               for v, (train, test) in by.items())
 
 
 def human(seconds: float) -> str:
@@ -102,10 +129,13 @@ def main() -> None:
         print(f"|---|---:|---|---:|{'---:|' * len(machines)}")
         for study in studies:
             n, by = study_images(study)
-            images = ", ".join(f"{v} {t:,} / {e:,}" for v, (t, e) in sorted(by.items()))
-            pflop = sum(TRAIN_GFLOP[v] * t + EVAL_GFLOP[v] * e for v, (t, e) in by.items()) / 1e6
+            images = ", ".join(f"{v}{'*' * (v in ESTIMATED)} {t:,} / {e:,}" for v, (t, e) in sorted(by.items()))
+            pflop = sum(gflop(v)[0] * t + gflop(v)[1] * e for v, (t, e) in by.items()) / 1e6
             print(f"| `{study}` | {n} | {images} | {pflop:.1f} | "
                   f"{' | '.join(human(seconds(by, m)) for m in machines.values())} |")
+    if ESTIMATED:
+        print(f"\n\\* measured nowhere: {', '.join(f'{v} {g:.2f} GFLOP forward' for v, g in sorted(ESTIMATED.items()))}, "
+              f"costed at pure's seconds per GFLOP with every layer trained.")
 
 
 if __name__ == "__main__":

@@ -44,8 +44,8 @@ if __name__ == "__main__":  # one table per conf/model/*.yaml, built as a run bu
     from hydra.utils import instantiate
 
     from depthbench.config import CONF_DIR, compose_config
-    from depthbench.report.paper import MODEL_NAMES
+    from depthbench.report.paper import model_name
 
     for name in sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml")):
-        title = f"{name} ({MODEL_NAMES[name].split(' (')[0]})" if name in MODEL_NAMES else name
+        title = f"{name} ({model_name(name).split(' (')[0]})" if model_name(name) != name else name
         print(f"### {title}\n\n{markdown_table(instantiate(compose_config([f'model={name}']).model.net))}\n")

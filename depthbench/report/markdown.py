@@ -144,7 +144,7 @@ def _verdict(s) -> list[str]:
         hand = float(first["objective"].iloc[0]) if s.enqueued and len(first) else math.nan
         best = float(t.loc[st.best, "objective"]) if st.best is not None else math.nan
         values[model] = (hand, best)
-        rows.append([paper.MODEL_NAMES[model], f"`{st.name}`", _num(hand),
+        rows.append([paper.model_name(model), f"`{st.name}`", _num(hand),
                      f"#{t.loc[st.best, 'trial']} (`{st.best}`)" if st.best is not None else "–", _num(best),
                      f"{(t['status'] == 'COMPLETE').sum()} / {(t['status'] == 'PRUNED').sum()} / "
                      f"{(t['status'] == 'FAIL').sum()}"])
@@ -213,7 +213,7 @@ def render(sel: Selection, t1, t2_norm, t2_m, mc, comparisons, incomplete, figur
     parts += [_table2(t2_norm, True) if len(t2_norm) else "No complete run.", ""]
     parts += ["### The same in metres", "", _table2(t2_m, False) if len(t2_m) else "No complete run.", ""]
     shown = [m for m in paper.PUBLISHED if len(t2_m) and (t2_m["model"] == m).any()]  # models another paper reports
-    parts += [f"Published {paper.MODEL_NAMES[m]} values: {paper.PUBLISHED[m]['protocol']}. Not the same protocol as "
+    parts += [f"Published {paper.model_name(m)} values: {paper.PUBLISHED[m]['protocol']}. Not the same protocol as "
               f"these runs' (see the header): a reference point, not a difference." for m in shown]
     parts += [""] if shown else []
     model0 = " (and Model 0, Eigen et al. 2014)" if "eigen2014" in set(mc.get("model", ())) else ""

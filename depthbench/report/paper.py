@@ -24,3 +24,12 @@ PUBLISHED = {  # model -> metric (metres) -> value, and the protocol those value
     },
 }
 LOSS_NAMES = {"rmse": "RMSE", "rmsle": "RMSLE", "silog": "SILog"}
+
+
+def model_name(name: str) -> str:
+    """A model option's name in reports: the paper's for its models, the option's own for any other."""
+    return MODEL_NAMES.get(name, name)
+
+
+def loss_name(name: str) -> str:
+    return LOSS_NAMES.get(name, name)

@@ -89,7 +89,7 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
     if len(models) > 1:
         first = "rmse" if "rmse" in losses else losses[0]  # §7.1 compares the models with RMSE loss
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-        draw_lines(loss[loss["loss"] == first], palette, ax, f"training {paper.LOSS_NAMES.get(first, first)} loss",
+        draw_lines(loss[loss["loss"] == first], palette, ax, f"training {paper.loss_name(first)} loss",
                logy=True)
         ax.set_title("Fig 7 — training error, Model 1 vs Model 2")
         written.append(save(fig, out / "fig7_training_error.png"))
@@ -99,13 +99,13 @@ def training_curves(runs: pd.DataFrame, curves: pd.DataFrame, palette, out: Path
         part = mine[mine["loss"] == name]
         if not part.empty:
             fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
-            draw_lines(part, palette, ax, f"training {paper.LOSS_NAMES[name]} loss", logy=True)
-            ax.set_title(f"Fig {number} — {paper.MODEL_NAMES.get(model, model)}, {paper.LOSS_NAMES[name]} loss")
+            draw_lines(part, palette, ax, f"training {paper.loss_name(name)} loss", logy=True)
+            ax.set_title(f"Fig {number} — {paper.model_name(model)}, {paper.loss_name(name)} loss")
             written.append(save(fig, out / f"fig{number}_{name}_loss.png"))
     if mine["loss"].nunique() > 1:
         fig, ax = plt.subplots(figsize=(7, 4.2), constrained_layout=True)
         draw_lines(mine, palette, ax, "training loss (each in its own units)", logy=True)
-        ax.set_title(f"Fig 17 — {paper.MODEL_NAMES.get(model, model)}, the losses together")
+        ax.set_title(f"Fig 17 — {paper.model_name(model)}, the losses together")
         written.append(save(fig, out / "fig17_losses.png"))
     return written
 

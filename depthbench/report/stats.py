@@ -44,9 +44,9 @@ def paired_bootstrap(diffs: np.ndarray, n_boot: int = 10_000, seed: int = 0, lev
 
 def factor_name(factor: str, value) -> str:
     if factor == "model":
-        return paper.MODEL_NAMES.get(value, value)
+        return paper.model_name(value)
     if factor == "loss":
-        return paper.LOSS_NAMES.get(value, value)
+        return paper.loss_name(value)
     return f"{factor}={value}"
 
 

@@ -126,7 +126,7 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
             rows.append({"group": group, "model": g["model"].iloc[0], "loss": loss, "n": len(g),
                          "parameters": g["n_parameters"].iloc[0],
                          "paper_parameters": paper.PARAMETERS.get(g["model"].iloc[0], np.nan),
-                         "name": paper.MODEL_NAMES.get(g["model"].iloc[0], g["model"].iloc[0]),
+                         "name": paper.model_name(g["model"].iloc[0]),
                          "abs_rel": g["metric.test_norm/abs_rel"].mean(skipna=False),
                          "rmse": g["metric.test_norm/rmse"].mean(skipna=False),
                          "final_loss": g["final_loss"].mean(skipna=False), "loss_threshold": threshold,
