@@ -254,6 +254,22 @@ def test_the_command_line_refuses_in_seconds_before_any_store(tmp_path, frame_ca
     assert out.returncode == 1 and "full_key: trainer.seed" in out.stderr and "converted to Integer" in out.stderr
 
 
+def test_a_class_key_out_of_range_or_unknown_is_refused_by_the_command_line_before_any_store(tmp_path, frame_cache):
+    out = depthbench(tmp_path, *TINY, "loss.fn.eps=-1", "+model.net.bogus=1", cache=frame_cache)
+    text = out.stdout + out.stderr
+    assert out.returncode == 2 and "Traceback" not in text and not (tmp_path / "mlflow.db").exists()
+    assert "loss.fn.eps=-1: must be > 0 (e.g. loss.fn.eps=1e-12)." in text
+    assert ("model.net.bogus: PureCNN takes no parameter bogus; it takes stem_channels, width, mix_channels, "
+            "dilations (remove it: ~model.net.bogus).") in text
+
+
+def test_a_class_key_its_yaml_sets_is_overridden_in_range_and_trains(make_cfg):
+    cfg = make_cfg("loss.fn.eps=1e-10", "trainer.precision=fp32", "model.channels_last=false")
+    run(cfg)
+    r = _only_run(cfg)
+    assert r.info.status == "FINISHED" and float(r.data.params["loss.fn.eps"]) == 1e-10
+
+
 def test_a_sweep_with_bad_jobs_starts_nothing_and_names_each(tmp_path, frame_cache):
     out = depthbench(tmp_path, "-m", *TINY, "subset=1,4", "trainer.seed=0,abc", cache=frame_cache)
     text = out.stdout + out.stderr
