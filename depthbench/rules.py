@@ -40,8 +40,14 @@ def check(cfg: DictConfig) -> None:
 
 
 def problems(cfg: DictConfig) -> list[str]:
+    """Three passes, each only when the one before found nothing: the schema's keys (no torch imported, so a bad
+    value there is refused in about two seconds), the option classes' keys (importing their modules imports torch),
+    then the rules between keys, which assume each key is in its own range."""
     out = _fields(cfg, "")
-    if out:  # the rules between keys assume each key is in its own range
+    if out:
+        return out
+    out = [p for key, node in _option_nodes(cfg) for p in _signature(node, key)]
+    if out:
         return out
     for rule in (_depth_range, _phases, _snapshots, _subset, _option_rules, _optimizer, _device,
                  _search_metric, _search_pruner):
@@ -62,11 +68,9 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
             out.append(f"{key} has no value: set it (e.g. {key}=… on the command line, or in its YAML option).")
             continue
         value = node[f.name]
-        if f.metadata.get("signature"):  # a class's keyword arguments: typed by its signature
-            out += _signature(value, key)
-        elif f.metadata.get("open"):  # keyword arguments of a class: rules between keys check them
+        if f.metadata.get("open"):  # keyword arguments of a class: typed by its signature, or checked by a rule
             continue
-        elif isinstance(value, DictConfig):
+        if isinstance(value, DictConfig):
             out += _fields(value, key + ".")
         elif isinstance(value, ListConfig) and any(isinstance(item, DictConfig) for item in value):
             for i, item in enumerate(value):

@@ -231,8 +231,22 @@ def test_cuda_without_a_gpu_is_refused_before_a_run(make_cfg):
 
 
 def test_all_of_a_configs_problems_are_named_at_once(make_cfg):
-    found = problems(make_cfg("trainer.eval_batch_size=0", "data.eval.crop=kitti", "loss=silog", "loss.fn.lam=2"))
-    assert [p.split("=")[0] for p in found] == ["data.eval.crop", "loss.fn.lam", "trainer.eval_batch_size"]
+    """All of one pass's: the schema's keys first (refused without importing torch), then the option classes' keys."""
+    bad_classes = ("loss=silog", "loss.fn.lam=2", "model.net.width=0", "data.source.seed=-1")
+    found = problems(make_cfg("trainer.eval_batch_size=0", "data.eval.crop=kitti", *bad_classes))
+    assert [p.split("=")[0] for p in found] == ["data.eval.crop", "trainer.eval_batch_size"]
+    found = problems(make_cfg(*bad_classes))
+    assert [p.split("=")[0] for p in found] == ["data.source.seed", "model.net.width", "loss.fn.lam"]
+
+
+def test_a_bad_schema_key_is_refused_without_importing_torch(make_cfg):
+    import subprocess
+    import sys
+
+    code = ("import sys; from depthbench.config import compose_config; from depthbench.rules import problems; "
+            "assert problems(compose_config(['data.max_depth=-1'])); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False", out.stderr[-2000:]
 
 
 def test_a_bad_value_creates_no_store_and_no_run(make_cfg, tmp_path):
