@@ -127,3 +127,12 @@ def test_a_new_model_and_loss_train_and_their_keys_are_checked(checkout):
     text = out.stdout + out.stderr
     assert out.returncode == 2 and "model.net.dropout=1: must be ≥ 0 and < 1" in text, text[-3000:]
     assert "loss.fn.scale=0: must be > 0" in text
+
+
+@pytest.mark.slow
+def test_a_study_of_a_new_model_is_costed_from_its_flop_count(checkout):
+    out = _run(checkout, "scripts/study_cost.py")
+    assert out.returncode == 0, out.stderr[-3000:]
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| `newcomer_study` |")]
+    assert "newcomer_cnn* 8,000 / " in row and "pure 8,000 / " in row, row  # 250 epochs × 32 images each
+    assert "* measured nowhere: newcomer_cnn 5.96 GFLOP forward" in out.stdout  # PureCNN's layers, and a dropout
