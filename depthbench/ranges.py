@@ -11,7 +11,7 @@ import collections.abc
 import inspect
 import types
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 __all__ = ["Range", "Spec", "spec"]
 
@@ -36,17 +36,18 @@ class Spec:
     kind: type | None
     items: bool = False
     optional: bool = False
-    rule: dict | None = None
+    rule: dict = field(default_factory=dict)
     default: typing.Any = inspect.Parameter.empty
     required: bool = False
 
     def describe(self) -> str:
+        """What it takes, as a clause: "an integer", "one of joint, coarse, fine", "a list of 2 integers or null"."""
         one = {int: "an integer", float: "a number", bool: "true or false", str: "a string", None: "any value"}[self.kind]
-        if self.rule and "choices" in self.rule:
+        if "choices" in self.rule:
             one = "one of " + ", ".join(map(str, self.rule["choices"]))
         if self.items:
             many = {int: "integers", float: "numbers", bool: "true/false values", str: "strings", None: "values"}
-            one = f"a list of {self.rule['length'] if 'length' in (self.rule or {}) else ''} {many[self.kind]}".replace("  ", " ")
+            one = " ".join(["a list of", *([str(self.rule["length"])] if "length" in self.rule else []), many[self.kind]])
         return f"{one} or null" if self.optional else one
 
     def wrong_type(self, value) -> bool:
@@ -88,23 +89,18 @@ def _from_hint(hint) -> Spec:
         for extra in extras:
             if isinstance(extra, Range):
                 rule.update(extra.rule())
-    optional = False
-    args = typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):  # X | None: optional; a union of two kinds is not checked here
         rest = [a for a in args if a is not type(None)]
-        optional = len(rest) < len(args)
-        if len(rest) != 1:
-            return Spec(None, optional=optional, rule=rule or None)
-        inner = _from_hint(rest[0])
-        return Spec(inner.kind, inner.items, True if optional else inner.optional, {**(inner.rule or {}), **rule} or None)
-    origin = typing.get_origin(hint)
+        inner = _from_hint(rest[0]) if len(rest) == 1 else Spec(None)
+        return Spec(inner.kind, inner.items, len(rest) < len(args) or inner.optional, {**inner.rule, **rule})
     if origin is typing.Literal:
         return Spec(type(args[0]), rule={"choices": tuple(args), **rule})
     if origin in (list, tuple, collections.abc.Sequence):
         if origin is tuple and args and args[-1] is not Ellipsis:
             rule.setdefault("length", len(args))
         item = _from_hint(args[0]) if args else Spec(None)
-        return Spec(item.kind, True, rule={**(item.rule or {}), **rule} or None)
+        return Spec(item.kind, True, rule={**item.rule, **rule})
     if hint in (int, float, bool, str):
-        return Spec(hint, rule=rule or None)
-    return Spec(None, rule=rule or None)  # a type a config cannot spell (a module, a tensor): not checked here
+        return Spec(hint, rule=rule)
+    return Spec(None, rule=rule)  # a type a config cannot spell (a module, a tensor): not checked here

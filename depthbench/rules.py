@@ -124,7 +124,7 @@ def _signature(node, key: str) -> list[str]:
             out.append(f"{key}.{k}: {name} takes no parameter {k}; it takes {', '.join(params) or 'none'} "
                        f"(remove it: ~{key}.{k}).")
     for k, p in params.items():
-        rule = p.rule or {}
+        rule = p.rule
         default = None if p.required else p.default
         ok_default = default is not None and not p.wrong_type(list(default) if isinstance(default, tuple) else default)
         example = (default if ok_default and not _range(k, default, rule) else "null" if p.optional

@@ -95,7 +95,7 @@ def _out_of_range(metadata, child):
     """A value that breaks the field's range (a bound just past it, or a name not among the choices), or None."""
     if metadata.get("kwarg") in ("_target_", "_partial_"):
         return None
-    rule = (kwarg_bounds(metadata["kwarg"]) if "kwarg" in metadata else (metadata["param"].rule or {})
+    rule = (kwarg_bounds(metadata["kwarg"]) if "kwarg" in metadata else metadata["param"].rule
             if "param" in metadata else schema.bounds(metadata))
     if "choices" in rule:
         return "nonsense"
