@@ -5,7 +5,7 @@ from omegaconf import DictConfig
 import depthbench.config  # noqa: F401  registers the groups' schemas and resolvers before Hydra composes
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     """Returns the run's final ``search.metric``: what hydra/sweeper=search tells Optuna (other sweepers ignore it).
     A failed or pruned job returns None: the sweeper tells Optuna FAIL, or PRUNED when the job's trial says it was.

@@ -10,12 +10,11 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
 import depthbench.schema  # noqa: F401  registers the groups' schemas before Hydra composes
+from depthbench.config_roots import CONF_DIR, SWEEPS_DIR
 from depthbench.metric_names import direction
 from depthbench.schedule import phase_end
 
-__all__ = ["CONF_DIR", "compose_config", "threads_per_job"]
-
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"  # conf/ beside the package, as @hydra.main finds it
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job"]
 
 
 def threads_per_job(n_jobs) -> int:
@@ -35,7 +34,7 @@ def threads_per_job(n_jobs) -> int:
 # it, each run's logged params show the number it got, and `trainer.threads=K` on the command line replaces it.
 OmegaConf.register_new_resolver("depthbench.threads_per_job", threads_per_job, replace=True)
 
-# `${depthbench.phase_end:budget,start,share,later}` in conf/schedule/searched.yaml: phases that stay contiguous
+# `${depthbench.phase_end:budget,start,share,later}` in depthbench/conf/schedule/searched.yaml: phases that stay contiguous
 # when a search moves their shares (the resolved phases are what the rules check and each run logs).
 OmegaConf.register_new_resolver("depthbench.phase_end", phase_end, replace=True)
 
@@ -45,7 +44,7 @@ OmegaConf.register_new_resolver("depthbench.direction", direction, replace=True)
 
 
 def compose_config(overrides=(), return_hydra_config: bool = False) -> DictConfig:
-    """``conf/config.yaml`` with ``overrides`` applied, as ``python -m depthbench <overrides>`` composes it."""
+    """``depthbench/conf/config.yaml`` with ``overrides`` applied, as ``python -m depthbench <overrides>`` composes it."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

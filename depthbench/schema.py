@@ -1,7 +1,7 @@
 """The typed schema of every config group: Hydra refuses a wrong type or an unknown key while composing.
 
 Each YAML option names its schema first in its defaults list (``- /schema_model_pure``), so the
-values and their comments stay in ``conf/`` and no field here has a default. A field's metadata
+values and their comments stay in ``depthbench/conf/`` and no field here has a default. A field's metadata
 says what range of values it takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for
 a list on each element; ``choices``; ``length`` of a list, ``open`` for a node whose keys are a
 class's keyword arguments); ``depthbench.rules`` checks them with

@@ -91,7 +91,8 @@ def replay(path: str | Path, uri: str | None = None) -> dict[str, int]:
     return written
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help") or len(argv) > 2:
         print(__doc__.strip() + "\n\nusage: python -m depthbench.spool FILE [URI]")
         return 0 if argv and argv[0] in ("-h", "--help") else 2

@@ -50,7 +50,7 @@ for module in "${@:-${ORDER[@]}}"; do
 source_paths = ["${SOURCE[$module]}"]
 pytest_add_cli_args_test_selection = [${tests%, }]
 pytest_add_cli_args = ["-q", "-p", "no:cacheprovider"]
-also_copy = ["conf", "tests", "depthbench"]
+also_copy = ["sweeps", "hydra_plugins", "tests", "depthbench"]  # depthbench holds conf/; sweeps/ and the search-path plugin: the studies
 TOML
   start=$(date +%s)
   (cd "$scratch" && TQDM_DISABLE=1 MLFLOW_DISABLE_TELEMETRY=true python -m mutmut run --max-children "$JOBS" \

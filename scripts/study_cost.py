@@ -20,7 +20,7 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
-from depthbench.config import CONF_DIR
+from depthbench.config import CONF_DIR, SWEEPS_DIR
 from depthbench.sweep import is_basic, job_overrides
 from hydra_plugins.depthbench_search.search_sweeper import studies
 
@@ -96,7 +96,7 @@ def main() -> None:
     machines = dict(MACHINES)
     if args.train:
         machines["given"] = {**MACHINES["2-core AMD EPYC, fp32"], **{k: float(v) for k, v in (a.split("=") for a in args.train)}}
-    studies = sorted(p.stem for p in (CONF_DIR.parent / "sweeps").glob("*.yaml"))
+    studies = sorted(p.stem for p in (SWEEPS_DIR / "experiment").glob("*.yaml"))
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         print(f"| study | jobs | train / test images | PFLOP | {' | '.join(machines)} |")
         print(f"|---|---:|---|---:|{'---:|' * len(machines)}")

@@ -24,7 +24,7 @@ os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems s
 # probe's answers, so that two runs a test compares are trained on the same fast path.
 SESSION_CACHE = Path(tempfile.mkdtemp(prefix="depthbench-tests-"))
 os.environ["DEPTHBENCH_CACHE"] = str(SESSION_CACHE)
-CONF = CONF_DIR  # the conf/ folder the tests glob
+CONF = CONF_DIR  # the depthbench/conf/ folder the tests glob
 TINY = [
     "schedule=constant",
     "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]",
@@ -54,7 +54,7 @@ def diverge_at_call(monkeypatch, n: int) -> None:
 
 @contextmanager
 def hydra_app():
-    """Hydra initialised on conf/ as inside ``python -m depthbench``: the sweep callback composes each job with it."""
+    """Hydra initialised on depthbench/conf/ as inside ``python -m depthbench``: the sweep callback composes each job with it."""
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         yield

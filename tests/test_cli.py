@@ -42,9 +42,9 @@ def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
     assert r.info.status == "FAILED" and r.data.tags["data_source"] == "nyu"
     # the failed run has Hydra's job log, with the error in it, and its .hydra/ config
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
-    assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/__main__.log"}
+    assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/depthbench.log"}
     assert "hydra/.hydra/overrides.yaml" in {f.path for f in client.list_artifacts(r.info.run_id, "hydra/.hydra")}
-    with open(client.download_artifacts(r.info.run_id, "hydra/__main__.log", str(tmp_path))) as f:
+    with open(client.download_artifacts(r.info.run_id, "hydra/depthbench.log", str(tmp_path))) as f:
         assert "NYU Depth v2 labeled file not found at" in f.read()
 
 
@@ -86,6 +86,6 @@ def test_a_failed_job_does_not_stop_the_sweep(tmp_path, frame_cache):
     assert by_mode["none"].info.status == "FINISHED"
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     for r in by_mode.values():  # failed or not, each job's run has its Hydra job log and .hydra/
-        assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/__main__.log"}
+        assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/depthbench.log"}
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     assert parent.info.status == "FAILED"

@@ -1,4 +1,4 @@
-"""Every option of every config group composes and instantiates, and ``--help`` lists what conf/ holds: a new
+"""Every option of every config group composes and instantiates, and ``--help`` lists what depthbench/conf/ holds: a new
 option is tested with no edit here (a new study too: tests/test_studies.py). The schedules are the paper's."""
 import subprocess
 import sys
@@ -7,6 +7,7 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
+from depthbench.config import SWEEPS_DIR
 from tests.conftest import CONF
 
 GROUPS = ["model", "loss", "schedule", "data", "trainer", "tracking"]
@@ -57,8 +58,13 @@ def test_quick_is_table1_at_one_fiftieth(make_cfg):
 def test_help_lists_every_option_of_every_group():
     out = subprocess.run([sys.executable, "-m", "depthbench", "--help"], capture_output=True, text=True,
                          timeout=60, check=True).stdout
-    folders = sorted(p for p in CONF.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
+    roots = [CONF, SWEEPS_DIR]  # the package's groups and the studies' (sweeps/ on Hydra's search path)
+    folders = sorted((p for root in roots for p in root.iterdir() if p.is_dir() and any(p.glob("*.yaml"))),
+                     key=lambda p: p.name)
     assert {p.name for p in folders} == {*GROUPS, "experiment", "launcher"}
+    groups = [line.split(":")[0] for line in out.split("== Configuration groups ==")[1].split("== Config ==")[0]
+              .splitlines()[2:] if line.strip()]
+    assert sorted(groups) == sorted(p.name for p in folders), "--help lists these groups and no other (no phantom)"
     for folder in folders:
         assert f"{folder.name}: {', '.join(sorted(p.stem for p in folder.glob('*.yaml')))}" in out
     assert "subset: 32" in out

@@ -1,4 +1,4 @@
-"""Searched schedules (sweeps/search_schedule.yaml, hydra/sweeper=search: our sweeper on Optuna's ask/tell): phases
+"""Searched schedules (sweeps/experiment/search_schedule.yaml, hydra/sweeper=search: our sweeper on Optuna's ask/tell): phases
 that stay contiguous whatever a search draws, the space's syntax, the objective each job returns, a 4-trial search
 from the command line into one parent and its report, and a pruned trial stopped early, tagged and told PRUNED."""
 import itertools

@@ -1,6 +1,6 @@
 """Every study of sweeps/ at smoke size: its README command composes every job the sweep will launch and each
 passes the rules at full size, one job trains to a FINISHED run that logged the study's values, and
-sweeps/README.md lists exactly the studies `ls sweeps/*.yaml` shows. A new study is tested with no edit here."""
+sweeps/README.md lists exactly the studies `ls sweeps/experiment/*.yaml` shows. A new study is tested with no edit here."""
 import math
 import re
 
@@ -9,21 +9,20 @@ import torch
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf, open_dict
 
-from depthbench.config import CONF_DIR
+from depthbench.config import SWEEPS_DIR
 from depthbench.sweep import check_jobs, is_basic, job_overrides, search_space
 from tests.conftest import TINY, hydra_app
 from tests.test_cli import depthbench, runs
 from tests.test_pretrained import resnet50_state, vgg19_state
 
-SWEEPS = CONF_DIR.parent / "sweeps"
-STUDIES = sorted(p.stem for p in SWEEPS.glob("*.yaml"))
+STUDIES = sorted(p.stem for p in (SWEEPS_DIR / "experiment").glob("*.yaml"))
 # | `study` | what | `python -m depthbench -m experiment=study` | jobs | CPU time | GPU time |
 ROW = re.compile(r"^\| `(\w+)` \|[^|]*\| `(python -m depthbench -m [^`]+)` \| (\d+) \|[^|]+\|[^|]+\|$")
 
 
 def readme_rows() -> dict[str, tuple[list[str], int]]:
     """study → (its command's overrides, its number of jobs), from sweeps/README.md's table."""
-    rows = [ROW.match(line) for line in (SWEEPS / "README.md").read_text().splitlines() if line.startswith("| `")]
+    rows = [ROW.match(line) for line in (SWEEPS_DIR / "README.md").read_text().splitlines() if line.startswith("| `")]
     assert all(rows), "every table row of sweeps/README.md reads | `study` | what | `command` | jobs | CPU | GPU |"
     return {m[1]: (m[2].split()[4:], int(m[3])) for m in rows}
 
@@ -122,8 +121,8 @@ def test_study_composes_every_job_and_runs_one_at_smoke_size(make_cfg, stem_chec
 
 @pytest.mark.slow
 def test_a_study_runs_from_the_command_line_into_its_report(tmp_path, frame_cache):
-    """One job of a study that reuses another through its defaults list, launched as a user would: conf/experiment
-    links to sweeps/, command-line values narrow the study's sweep, the report lands in reports/<study>/."""
+    """One job of a study that reuses another through its defaults list, launched as a user would: sweeps/ on
+    Hydra's search path, command-line values narrow the study's sweep, the report lands in reports/<study>/."""
     out = depthbench(tmp_path, "-m", "experiment=paper_models_5seeds", "model=pure", "trainer.seed=3", *TINY,
                      cache=frame_cache)
     assert out.returncode == 0, out.stderr[-3000:]

@@ -23,11 +23,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from depthbench.config_roots import SWEEPS_DIR
 from depthbench.errors import DepthbenchError
 
 __all__ = ["main", "LAUNCHERS"]
 
-PROFILES = Path(__file__).resolve().parent.parent.parent / "sweeps" / "launcher"
+PROFILES = SWEEPS_DIR / "launcher"
 # each launcher as command-line overrides of the sweep ({n}: --n-jobs)
 LAUNCHERS = {
     "basic": [],

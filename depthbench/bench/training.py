@@ -7,7 +7,7 @@
 
 1. the machine: fp32 and bf16 matmul and 3×3 conv throughput (GFLOP/s, best of a few repeats);
 2. the harness: ``engine.train`` with the real ``RunTracker`` into a temp SQLite store, configured by
-   composing ``conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
+   composing ``depthbench/conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
    (one step per epoch; the first epoch is warm-up and dropped); eval images/s from timing
    ``engine.predict`` on the test inputs; the logging share is ``logging_seconds`` / wall;
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full

@@ -1,5 +1,5 @@
 # Table 1's three phases inside a fixed epoch budget, their lengths set by two shares so that a search
-# (sweeps/search_schedule.yaml) can move them and they stay contiguous; the defaults are quick's 5/10/20.
+# (sweeps/experiment/search_schedule.yaml) can move them and they stay contiguous; the defaults are quick's 5/10/20.
 defaults:
   - /schema_schedule_searched   # types and ranges: depthbench/schema.py
   - _self_

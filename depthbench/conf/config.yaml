@@ -41,7 +41,7 @@ report:                    # after every -m sweep: <dir>/<experiment choice or s
   register: null           # a model name: register the sweep's best finished run as its new version, alias best
   register_metric: test_norm/abs_rel  # the final metric that picks it (delta*: higher is better, else lower)
 
-search:                    # hydra/sweeper=search (sweeps/search_schedule.yaml, docs/search-optuna.md): Optuna's ask/tell
+search:                    # hydra/sweeper=search (sweeps/experiment/search_schedule.yaml, docs/search-optuna.md): Optuna's ask/tell
   metric: test_norm/abs_rel  # what each job returns; delta* is maximised, the rest minimised (${depthbench.direction:...})
   pruner: null             # an optuna.pruners class ({_target_: optuna.pruners.MedianPruner, ...}) fed search.metric at
                            # every evaluation (trainer.eval_every, Optuna's step = the epoch); null: no pruning
@@ -49,6 +49,7 @@ search:                    # hydra/sweeper=search (sweeps/search_schedule.yaml, 
 
 hydra:
   job:
+    name: depthbench       # the job's log is depthbench.log (Hydra names it after the calling module: __main__)
     chdir: false           # keep the launch dir as cwd: relative paths and mlflow.db stay where you ran
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
@@ -68,4 +69,5 @@ hydra:
         python -m depthbench -m model=pure,transfer loss=rmse,rmsle schedule=quick   the 2x2 study
         mlflow ui --backend-store-uri sqlite:///mlflow.db                 browse the runs
     footer: |
-      Override any key (trainer.seed=1, data.depth_norm=max_depth); --cfg job prints the resolved config.
+      Override any key (trainer.seed=1, data.depth_norm=max_depth); --cfg job prints the config, --cfg job --resolve
+      with its interpolations resolved.

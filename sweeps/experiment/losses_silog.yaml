@@ -3,7 +3,7 @@
 # Model 2, Table 1's schedule, seeds 0-2 (the paper has no SILog run: its row in Table 2 stays empty).
 #   python -m depthbench -m experiment=losses_silog
 defaults:
-  - paper_table2           # its model, schedule and seeds (sweeps/paper_table2.yaml); one more loss here
+  - paper_table2           # its model, schedule and seeds (sweeps/experiment/paper_table2.yaml); one more loss here
   - _self_
 
 hydra:

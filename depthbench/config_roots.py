@@ -1,0 +1,36 @@
+"""Where Hydra finds depthbench's configs: the package's ``depthbench/conf/`` (the primary config and its groups), the studies
+and launcher profiles of ``sweeps/`` (groups ``experiment`` and ``launcher``), and a user's own ``depthbench/conf/`` and
+``sweeps/`` in the folder a command runs from. Light on purpose: Hydra's plugin scan imports it at every start."""
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "extra_roots", "is_depthbench_root"]
+
+PACKAGE = Path(__file__).resolve().parent
+CONF_DIR = PACKAGE / "conf"
+# sweeps/ is the repo's top-level home of the studies; a wheel ships it inside the package (setup.py's package_dir)
+SWEEPS_DIR = PACKAGE / "sweeps" if (PACKAGE / "sweeps").is_dir() else PACKAGE.parent / "sweeps"
+
+
+def is_depthbench_root(path: str) -> bool:
+    """Whether a search-path entry is the package's depthbench/conf/: as ``python -m depthbench``/``depthbench`` name it
+    (``pkg://depthbench/conf``) or as the compose API does (its absolute folder)."""
+    plain = path.removeprefix("file://").rstrip("/")
+    return plain in ("pkg://depthbench/conf", "pkg://depthbench.conf") or (
+        not plain.startswith("pkg://") and Path(plain).resolve() == CONF_DIR)
+
+
+def extra_roots(cwd: Path | None = None) -> list[Path]:
+    """The config roots after the package's depthbench/conf/, in Hydra's order (the first to hold a name wins): the studies,
+    then ``./conf`` and ``./sweeps`` of ``cwd`` where they exist. A user's file therefore adds an option (a model,
+    a study, ``local/default.yaml``) but cannot replace a shipped one of the same name: give it its own name."""
+    cwd = Path.cwd() if cwd is None else cwd
+    roots = [SWEEPS_DIR, cwd / "conf", cwd / "sweeps"]
+    seen, out = {CONF_DIR}, []
+    for root in roots:
+        root = root.resolve()
+        if root.is_dir() and root not in seen:
+            seen.add(root)
+            out.append(root)
+    return out
