@@ -5,6 +5,7 @@ from setuptools import find_namespace_packages, setup
 
 setup(
     # hydra_plugins/*: Hydra finds sweepers and search-path plugins only there
-    packages=find_namespace_packages(include=["depthbench*", "hydra_plugins*"]) + ["depthbench.sweeps"],
+    packages=[*find_namespace_packages(include=["depthbench*", "hydra_plugins*"]),
+              "depthbench.sweeps", *(f"depthbench.sweeps.{p}" for p in find_namespace_packages(where="sweeps"))],
     package_dir={"depthbench.sweeps": "sweeps"},  # its files: pyproject.toml's package-data
 )

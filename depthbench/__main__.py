@@ -3,9 +3,12 @@ import hydra
 from omegaconf import DictConfig
 
 import depthbench.config  # noqa: F401  registers the groups' schemas and resolvers before Hydra composes
+from depthbench.config_roots import CONF_DIR
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+# an absolute folder: the same under `python -m depthbench` and the `depthbench` command (a pkg:// path would need
+# conf/ to be a regular package)
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> float | None:
     """Returns the run's final ``search.metric``: what hydra/sweeper=search tells Optuna (other sweepers ignore it).
     A failed or pruned job returns None: the sweeper tells Optuna FAIL, or PRUNED when the job's trial says it was.

@@ -14,11 +14,8 @@ SWEEPS_DIR = PACKAGE / "sweeps" if (PACKAGE / "sweeps").is_dir() else PACKAGE.pa
 
 
 def is_depthbench_root(path: str) -> bool:
-    """Whether a search-path entry is the package's depthbench/conf/: as ``python -m depthbench``/``depthbench`` name it
-    (``pkg://depthbench/conf``) or as the compose API does (its absolute folder)."""
-    plain = path.removeprefix("file://").rstrip("/")
-    return plain in ("pkg://depthbench/conf", "pkg://depthbench.conf") or (
-        not plain.startswith("pkg://") and Path(plain).resolve() == CONF_DIR)
+    """Whether a search-path entry is the package's conf/ (``@hydra.main`` and the compose API both name the folder)."""
+    return not path.startswith("pkg://") and Path(path.removeprefix("file://")).resolve() == CONF_DIR
 
 
 def extra_roots(cwd: Path | None = None) -> list[Path]:

@@ -8,6 +8,7 @@ there (its own ``.pth`` finder) stays invisible. The test asserts that depthbenc
 each requirement the wheel declares is met by the versions it runs with."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -20,6 +21,7 @@ from depthbench.config import CONF_DIR, SWEEPS_DIR
 from tests.conftest import TINY
 
 REPO = Path(__file__).resolve().parent.parent
+BUILD_INPUTS = ["pyproject.toml", "setup.py", "README.md", "depthbench", "hydra_plugins", "sweeps"]
 SCRIPTS = ["depthbench", "depthbench-report", "depthbench-predict", "depthbench-data", "depthbench-spool",
            "depthbench-server", "depthbench-bench"]
 
@@ -46,13 +48,23 @@ print(json.dumps({"file": depthbench.__file__, "path": sys.path, "unmet": unmet}
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("wheel")
+    # the build's inputs, copied: setuptools writes build/ and *.egg-info beside them, which must not land in the
+    # clone (an egg-info on PYTHONPATH reads as depthbench installed); anything else the build needed would fail here
+    source = root / "source"
+    source.mkdir()
+    for name in BUILD_INPUTS:
+        if (REPO / name).is_dir():
+            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "local"))
+        else:
+            shutil.copy2(REPO / name, source / name)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(root / "dist"), str(REPO)], check=True, timeout=300, cwd=root)
+                    "-w", str(root / "dist"), str(source)], check=True, timeout=300, cwd=root, env=env)
     (wheel,) = (root / "dist").glob("depthbench-*.whl")
     venv = root / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--no-deps",
-                    "-q", str(wheel)], check=True, timeout=300)
+                    "-q", str(wheel)], check=True, timeout=300, env=env)
     site = subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                           capture_output=True, text=True, check=True).stdout.strip()
     (Path(site) / "deps-from-outer-venv.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
@@ -63,16 +75,19 @@ def run(venv: Path, cwd: Path, *cmd: str, timeout: int = 300) -> subprocess.Comp
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MLFLOW_TRACKING_URI",
                                                                "MLFLOW_EXPERIMENT_NAME", "DEPTHBENCH_PARENT_RUN_ID")}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env['PATH']}"
-    return subprocess.run(list(cmd), cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([str(venv / "bin" / cmd[0]), *cmd[1:]], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
 
 
 @pytest.mark.slow
 def test_the_wheel_runs_from_an_empty_folder(venv, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    seen = json.loads(run(venv, empty, "python", "-c", CHECK).stdout)
+    out = run(venv, empty, "python", "-c", CHECK)
+    assert out.returncode == 0, out.stderr[-2000:]
+    seen = json.loads(out.stdout)
     assert Path(seen["file"]).is_relative_to(venv), "depthbench comes from the wheel in the venv"
-    assert not any(Path(p or ".").resolve() == REPO for p in seen["path"]), "the clone is not on the path"
+    assert not any(Path(empty, p).resolve() == REPO for p in seen["path"]), "the clone is not on the path"
     assert seen["unmet"] == [], "every requirement the wheel declares is met"
     for script in SCRIPTS:
         assert (venv / "bin" / script).exists(), script
