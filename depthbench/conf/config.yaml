@@ -12,6 +12,8 @@ defaults:
   - tracking: sqlite       # MLflow store: sqlite (file in the launch dir) | server
   - experiment: null       # a study of sweeps/ (ls sweeps/): experiment=paper_table2 sets only its deltas
   - launcher: null         # how -m jobs run (sweeps/launcher/): null = one after another | joblib | slurm
+  - optional local: default  # your machine's settings, git-ignored: depthbench/conf/local/default.yaml or, for an
+                           # installed depthbench, ./conf/local/default.yaml where you run (docs/install.md)
 
 # Training-subset size: a value, not a group, so `subset=8` and `-m subset=8,32,128,795` work
 # (Hydra reads `subset=8` as an int, which a group option name cannot be).
