@@ -260,8 +260,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
     start = _start(cfg, uri, digest, ckpts)
     if start.finished is not None:
         return start.finished
-    tags = {"overrides": " ".join(overrides or []), "data_source": cfg.data.name, "host": socket.gethostname(),
-            "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
+    tags = {**tracking.user_tags(cfg.tracking), "overrides": " ".join(overrides or []), "data_source": cfg.data.name,
+            "host": socket.gethostname(), "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
     new_run = start.checkpoint is None
     system = float(cfg.tracking.system_metrics_interval) if cfg.tracking.get("system_metrics") else None
     with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,

@@ -245,6 +245,7 @@ class SQLiteTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
+    tags: Dict[str, str] = MISSING
 
 
 @dataclass
@@ -254,6 +255,7 @@ class ServerTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
+    tags: Dict[str, str] = MISSING
 
 
 # -- the primary config -------------------------------------------------------------------------------

@@ -140,7 +140,8 @@ class SweepCallback(Callback):
             exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
-                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true", **search_tags(config)},
+                **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
+                "sweep": "true", **search_tags(config)},
                 config.tracking.experiment)
         except DepthbenchError as e:
             log.error("%s", e)

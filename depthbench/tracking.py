@@ -46,8 +46,8 @@ from depthbench.files import probe_writable
 from depthbench.redaction import redact, redact_files
 from depthbench.spool import BATCH_LIMIT, Spool, replay
 
-__all__ = ["sqlite_path", "logged_value", "resolve_uri", "check_store", "ensure_experiment", "RunTracker", "flatten",
-           "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
+__all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
+           "flatten", "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run", "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
            "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT"]
 
@@ -64,6 +64,7 @@ RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the sp
 # the experiment tag MLflow 3's UI reads to open an experiment in its model-training view instead of GenAI's
 # (the UI's values: genai_development, custom_model_development, ...)
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+SAMPLING_ENV = "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"  # tracking.system_metrics_interval's default (conf/tracking)
 DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as a run's (or a model version's) description
 # where MLflow's client reads a server's credentials; the only place depthbench takes them from
 CREDENTIAL_ENV = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")
@@ -174,6 +175,11 @@ def resolve_uri(tracking_cfg) -> str:
             uri = "sqlite:///" + str(sqlite_path(uri).resolve())
         return uri
     return "sqlite:///" + str(Path(tracking_cfg.get("db_file", "mlflow.db")).resolve())
+
+
+def user_tags(tracking_cfg) -> dict[str, str]:
+    """``tracking.tags``: the user's own tags of every run and sweep parent (ours win where a key is both)."""
+    return {str(k): str(v) for k, v in (tracking_cfg.get("tags") or {}).items()}
 
 
 def check_store(uri: str) -> None:
@@ -534,8 +540,18 @@ class RunTracker:
             log.warning("no system metrics for run %s (%s): pip install psutil, or tracking.system_metrics=false",
                         self.run_id, e)
             return
-        self._monitor = SystemMetricsMonitor(self.run_id, sampling_interval=float(self.system_metrics),
-                                             resume_logging=self.resumed, tracking_uri=self.uri)
+        # MLflow's monitor prefers $MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL to its argument; that variable is already
+        # tracking.system_metrics_interval's default, so the config's value (what the run logs as a param) is the one
+        env = os.environ.get(SAMPLING_ENV)
+        os.environ[SAMPLING_ENV] = str(float(self.system_metrics))
+        try:
+            self._monitor = SystemMetricsMonitor(self.run_id, sampling_interval=float(self.system_metrics),
+                                                 resume_logging=self.resumed, tracking_uri=self.uri)
+        finally:
+            if env is None:
+                del os.environ[SAMPLING_ENV]
+            else:
+                os.environ[SAMPLING_ENV] = env
         self._monitor.start()
 
     def _reopen(self) -> None:

@@ -62,8 +62,11 @@ def hydra_app():
 
 @pytest.fixture(autouse=True)
 def no_inherited_tracking_uri(monkeypatch):
-    """$MLFLOW_TRACKING_URI wins over a test's store (as it should for a user): no test may inherit one."""
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    """$MLFLOW_TRACKING_URI wins over a test's store (as it should for a user): no test may inherit one, nor MLflow's
+    other variables that are defaults of conf/tracking (experiment, system metrics)."""
+    for name in ("MLFLOW_TRACKING_URI", "MLFLOW_EXPERIMENT_NAME", "MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING",
+                 "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"):
+        monkeypatch.delenv(name, raising=False)
 
 
 @pytest.fixture(scope="session")

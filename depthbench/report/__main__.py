@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from depthbench.errors import DepthbenchError
@@ -19,7 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=DESCRIPTION)
     parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "
                                                "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
-    parser.add_argument("--experiment", default="depthbench", help="MLflow experiment (tracking.experiment)")
+    parser.add_argument("--experiment", default=os.environ.get("MLFLOW_EXPERIMENT_NAME", "depthbench"),
+                        help="MLflow experiment (tracking.experiment; default: $MLFLOW_EXPERIMENT_NAME when set, else "
+                             "depthbench)")
     parser.add_argument("--sweep", help="a sweep's parent run id or name (sweep-YYYYmmdd-HHMMSS), or 'latest'")
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
     parser.add_argument("--out", help="output folder (default: reports/<sweep name or experiment>)")

@@ -3,7 +3,10 @@ defaults:
   - /schema_tracking_server   # types and ranges: depthbench/schema.py
   - _self_
 uri: ${oc.env:MLFLOW_TRACKING_URI,http://127.0.0.1:5000}
-experiment: depthbench
+experiment: ${oc.env:MLFLOW_EXPERIMENT_NAME,depthbench}  # MLflow's variable, as its fluent API reads it
 log_models: snapshots     # logged MLflow models: snapshots (final + each snapshot epoch, at its step) | final | none
-system_metrics: true      # MLflow's system/* metrics per run (CPU, memory, disk, network; NVIDIA GPU with nvidia-ml-py)
-system_metrics_interval: 10  # seconds between two samples
+# MLflow's system/* metrics per run (CPU, memory, disk, network; NVIDIA GPU with nvidia-ml-py); MLflow's own variables
+# are the defaults (its monitor also reads MLFLOW_SYSTEM_METRICS_SAMPLES_BEFORE_LOGGING and _NODE_ID itself)
+system_metrics: ${oc.env:MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING,true}
+system_metrics_interval: ${oc.env:MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL,10}  # seconds between two samples
+tags: {}                  # set on every run and sweep parent: +tracking.tags.team=vision, or in a study or conf/local

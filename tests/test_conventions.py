@@ -1,0 +1,55 @@
+"""What MLflow users expect: $MLFLOW_EXPERIMENT_NAME picks the experiment, tracking.tags land on every run and sweep
+parent, and MLflow's system-metrics variables are the defaults of tracking.system_metrics*, the config's value the one
+the monitor uses."""
+import os
+import time
+
+from mlflow.tracking import MlflowClient
+
+from depthbench.runner import run
+from depthbench.sweep import SweepCallback
+from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
+from tests.conftest import hydra_app
+
+TAGS = ["+tracking.tags.team=vision", "+tracking.tags.ticket=DB-12"]
+
+
+def test_runs_and_parents_land_in_mlflow_experiment_name_with_the_users_tags(make_cfg, monkeypatch):
+    monkeypatch.setenv("MLFLOW_EXPERIMENT_NAME", "team-depth")
+    cfg = make_cfg(*TAGS, hydra_config=True)
+    assert cfg.tracking.experiment == "team-depth"
+    cb = SweepCallback()
+    with hydra_app():
+        cb.on_multirun_start(config=cfg)
+    parent = os.environ[PARENT_ENV]
+    job = make_cfg(*TAGS, "trainer.precision=fp32", "model.channels_last=false")
+    result = run(job, overrides=TAGS)
+    cb.on_multirun_end(config=cfg)
+    client = MlflowClient(resolve_uri(cfg.tracking))
+    for run_id in (parent, result["run_id"]):
+        r = client.get_run(run_id)
+        assert client.get_experiment(r.info.experiment_id).name == "team-depth"
+        assert (r.data.tags["team"], r.data.tags["ticket"]) == ("vision", "DB-12")
+    assert client.get_run(result["run_id"]).data.tags["mlflow.parentRunId"] == parent
+    assert client.get_experiment_by_name("depthbench") is None, "nothing was written to the default experiment"
+
+
+def test_mlflows_system_metrics_variables_are_the_defaults(make_cfg, monkeypatch):
+    monkeypatch.setenv("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "false")
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "2.5")
+    cfg = make_cfg()
+    assert (cfg.tracking.system_metrics, cfg.tracking.system_metrics_interval) == (False, 2.5)
+    cfg = make_cfg("tracking.system_metrics=true", "tracking.system_metrics_interval=4")
+    assert (cfg.tracking.system_metrics, cfg.tracking.system_metrics_interval) == (True, 4.0)
+
+
+def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, monkeypatch):
+    """MLflow's monitor prefers its variable to its argument: with the variable at 60 s and the config at 0.25 s, a
+    1.5 s run still gets several samples, and the variable is left as it was."""
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "60")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with RunTracker(uri, "depthbench", "sampled", system_metrics=0.25) as tracker:
+        time.sleep(1.5)
+    assert os.environ["MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"] == "60"
+    history = MlflowClient(uri).get_metric_history(tracker.run_id, "system/cpu_utilization_percentage")
+    assert len(history) >= 2, history
