@@ -36,11 +36,12 @@ import requests
 
 from depthbench.errors import DepthbenchError
 
-__all__ = ["main", "parse_args", "start_command", "grant", "is_loopback", "LEGACY_ADMIN_PASSWORD"]
+__all__ = ["main", "parse_args", "start_command", "allowed_hosts", "grant", "is_loopback", "LEGACY_ADMIN_PASSWORD"]
 
 log = logging.getLogger("depthbench.server")
 LEGACY_ADMIN_PASSWORD = "password1234"  # what MLflow's basic_auth.ini shipped before 3.x; must never work here
 PERMISSIONS = ("NO_PERMISSIONS", "READ", "EDIT", "MANAGE")
+LOOPBACK_HOSTS = ("localhost", "localhost:*", "127.0.0.1", "127.0.0.1:*", "[::1]", "[[]::1]:*")  # MLflow's own patterns
 
 
 def is_loopback(host: str) -> bool:
@@ -64,6 +65,14 @@ def _secret(file: Path, env: str | None = None, nbytes: int = 24) -> str:
     with os.fdopen(fd, "w") as f:
         f.write(value + "\n")
     return value
+
+
+def allowed_hosts(names: str) -> str:
+    """``--allowed-hosts`` as MLflow gets it: each name given, on any port too (``name:*``; a TLS proxy forwards the bare
+    name, a client of the port itself sends ``name:5000``), and loopback, which a list of one's own would drop."""
+    given = [n.strip() for n in names.split(",") if n.strip()]
+    out = [*given, *(f"{n}:*" for n in given if ":" not in n and "*" not in n), *LOOPBACK_HOSTS]
+    return ",".join(dict.fromkeys(out))
 
 
 def start_command(args: argparse.Namespace) -> tuple[list[str], dict[str, str]]:
@@ -101,6 +110,16 @@ def start_command(args: argparse.Namespace) -> tuple[list[str], dict[str, str]]:
         env.update(MLFLOW_AUTH_CONFIG_PATH=str(ini), MLFLOW_AUTH_ADMIN_PASSWORD=password,
                    MLFLOW_FLASK_SERVER_SECRET_KEY=_secret(state / "secret_key", "MLFLOW_FLASK_SERVER_SECRET_KEY"))
         argv += ["--app-name", "basic-auth"]
+    # MLflow 3 answers only Host headers it allows (localhost and private IPs by default) and browser origins it allows
+    # (localhost): a server reached by a DNS name, or through a TLS proxy that forwards the name, needs both named
+    if args.allowed_hosts:  # a list replaces MLflow's defaults: loopback stays allowed (jobs here, the lock check)
+        argv += ["--allowed-hosts", allowed_hosts(args.allowed_hosts)]
+    if args.cors_allowed_origins:
+        argv += ["--cors-allowed-origins", args.cors_allowed_origins]
+    if not is_loopback(args.host) and not args.allowed_hosts:
+        log.warning("--host %s without --allowed-hosts: MLflow refuses requests that reach it by a DNS name (or "
+                    "through a proxy): add --allowed-hosts mlflow.example.org --cors-allowed-origins "
+                    "https://mlflow.example.org", args.host)
     return argv, env
 
 
@@ -229,6 +248,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--ready-timeout", type=float, default=120.0)
     s.add_argument("--no-auth", action="store_true", help="no basic auth: a try-out, refused off loopback")
+    s.add_argument("--allowed-hosts", help="comma-separated Host headers MLflow answers besides its defaults' (localhost, "
+                                           "private IPs): the server's DNS name, e.g. mlflow.example.org (docs/team-server.md)")
+    s.add_argument("--cors-allowed-origins", help="comma-separated browser origins allowed to call the API, e.g. "
+                                                  "https://mlflow.example.org (the UI's address behind a TLS proxy)")
     g = sub.add_parser("grant", help="create users and give a study's experiment EDIT (owners) / READ (readers)")
     g.add_argument("--tracking-uri", help="the server (default: $MLFLOW_TRACKING_URI)")
     g.add_argument("--experiment", required=True, help="the study's MLflow experiment (tracking.experiment)")
