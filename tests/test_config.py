@@ -68,6 +68,7 @@ def test_help_lists_every_option_of_every_group():
     for folder in folders:
         assert f"{folder.name}: {', '.join(sorted(p.stem for p in folder.glob('*.yaml')))}" in out
     assert "subset: 32" in out
+    assert "--cfg job --resolve" in out  # --cfg job alone prints the interpolations unresolved
 
 
 @pytest.mark.parametrize("experiment,expected", [
