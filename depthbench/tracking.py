@@ -41,6 +41,7 @@ from mlflow.tracking.context.registry import resolve_tags
 from mlflow.utils.mlflow_tags import (MLFLOW_DATASET_CONTEXT, MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_REPO_URL,
                                      MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME)
 
+import depthbench
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.files import probe_writable
 from depthbench.redaction import redact, redact_files
@@ -408,7 +409,11 @@ def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: s
 
 
 def git_info() -> dict[str, str]:
+    """The commit of the clone this package runs from; none for an installed wheel (site-packages is no clone of
+    depthbench, though it may sit inside some other repository)."""
     def git(*args: str) -> str:
+        if not (PROJECT_ROOT / "pyproject.toml").is_file():
+            return ""
         try:
             return subprocess.run(["git", *args], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=5,
                                   check=True).stdout.strip()
@@ -436,7 +441,8 @@ def source_tags() -> dict[str, str]:
         for key in (MLFLOW_GIT_BRANCH, MLFLOW_GIT_REPO_URL):
             tags.pop(key, None)
     return {**tags, MLFLOW_SOURCE_NAME: "python -m depthbench", **ours,
-            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])), "torch_version": torch.__version__}
+            "command": redact(" ".join(["python -m depthbench", *sys.argv[1:]])), "torch_version": torch.__version__,
+            "depthbench_version": depthbench.__version__}
 
 
 class _Reweighted:

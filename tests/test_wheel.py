@@ -109,6 +109,7 @@ def test_the_wheel_runs_from_an_empty_folder(venv, tmp_path):
     client = MlflowClient(f"sqlite:///{empty / 'mlflow.db'}")
     (r,) = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
     assert r.info.status == "FINISHED" and "test_norm/abs_rel" in r.data.metrics
+    assert r.data.tags["depthbench_version"] == "0.1.0" and r.data.tags["mlflow.source.git.commit"] == "unknown"
     assert list((empty / "outputs").rglob("depthbench.log")), "the job's log is named after the app"
 
     out = run(venv, empty, "python", "-m", "depthbench.report", "--help")
