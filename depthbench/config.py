@@ -34,7 +34,7 @@ def threads_per_job(n_jobs) -> int:
 # it, each run's logged params show the number it got, and `trainer.threads=K` on the command line replaces it.
 OmegaConf.register_new_resolver("depthbench.threads_per_job", threads_per_job, replace=True)
 
-# `${depthbench.phase_end:budget,start,share,later}` in depthbench/conf/schedule/searched.yaml: phases that stay contiguous
+# `${depthbench.phase_end:budget,start,share,later}` in conf/schedule/searched.yaml: phases that stay contiguous
 # when a search moves their shares (the resolved phases are what the rules check and each run logs).
 OmegaConf.register_new_resolver("depthbench.phase_end", phase_end, replace=True)
 
@@ -44,7 +44,7 @@ OmegaConf.register_new_resolver("depthbench.direction", direction, replace=True)
 
 
 def compose_config(overrides=(), return_hydra_config: bool = False) -> DictConfig:
-    """``depthbench/conf/config.yaml`` with ``overrides`` applied, as ``python -m depthbench <overrides>`` composes it."""
+    """``conf/config.yaml`` with ``overrides`` applied, as ``python -m depthbench <overrides>`` composes it."""
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

@@ -1,6 +1,6 @@
-"""Where Hydra finds depthbench's configs: the package's ``depthbench/conf/`` (the primary config and its groups), the studies
-and launcher profiles of ``sweeps/`` (groups ``experiment`` and ``launcher``), and a user's own ``depthbench/conf/`` and
-``sweeps/`` in the folder a command runs from. Light on purpose: Hydra's plugin scan imports it at every start."""
+"""Where Hydra finds depthbench's configs: the package's ``conf/`` (the primary config and its groups), the studies
+and launcher profiles of ``sweeps/`` (groups ``experiment`` and ``launcher``), and a user's own ``./conf`` and
+``./sweeps`` in the folder a command runs from (docs/install.md). Light: Hydra's plugin scan imports it at each start."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,7 +19,7 @@ def is_depthbench_root(path: str) -> bool:
 
 
 def extra_roots(cwd: Path | None = None) -> list[Path]:
-    """The config roots after the package's depthbench/conf/, in Hydra's order (the first to hold a name wins): the studies,
+    """The config roots after the package's conf/, in Hydra's order (the first to hold a name wins): the studies,
     then ``./conf`` and ``./sweeps`` of ``cwd`` where they exist. A user's file therefore adds an option (a model,
     a study, ``local/default.yaml``) but cannot replace a shipped one of the same name: give it its own name."""
     cwd = Path.cwd() if cwd is None else cwd

@@ -68,8 +68,8 @@ def _secret(file: Path, env: str | None = None, nbytes: int = 24) -> str:
 
 
 def allowed_hosts(names: str) -> str:
-    """``--allowed-hosts`` as MLflow gets it: each name given, on any port too (``name:*``; a TLS proxy forwards the bare
-    name, a client of the port itself sends ``name:5000``), and loopback, which a list of one's own would drop."""
+    """``--allowed-hosts`` as MLflow gets it: each name given, on any port too (``name:*``; a TLS proxy forwards the
+    bare name, a client of the port itself sends ``name:5000``), and loopback, which a list of one's own would drop."""
     given = [n.strip() for n in names.split(",") if n.strip()]
     out = [*given, *(f"{n}:*" for n in given if ":" not in n and "*" not in n), *LOOPBACK_HOSTS]
     return ",".join(dict.fromkeys(out))
@@ -248,8 +248,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     s.add_argument("--workers", type=int, default=2)
     s.add_argument("--ready-timeout", type=float, default=120.0)
     s.add_argument("--no-auth", action="store_true", help="no basic auth: a try-out, refused off loopback")
-    s.add_argument("--allowed-hosts", help="comma-separated Host headers MLflow answers besides its defaults' (localhost, "
-                                           "private IPs): the server's DNS name, e.g. mlflow.example.org (docs/team-server.md)")
+    s.add_argument("--allowed-hosts", help="comma-separated Host headers MLflow answers (its default: localhost, "
+                                           "private IPs): the server's DNS name, e.g. mlflow.example.org; loopback "
+                                           "stays allowed (docs/team-server.md)")
     s.add_argument("--cors-allowed-origins", help="comma-separated browser origins allowed to call the API, e.g. "
                                                   "https://mlflow.example.org (the UI's address behind a TLS proxy)")
     g = sub.add_parser("grant", help="create users and give a study's experiment EDIT (owners) / READ (readers)")

@@ -54,7 +54,8 @@ def diverge_at_call(monkeypatch, n: int) -> None:
 
 @contextmanager
 def hydra_app():
-    """Hydra initialised on depthbench/conf/ as inside ``python -m depthbench``: the sweep callback composes each job with it."""
+    """Hydra initialised on the package's conf/ as inside ``python -m depthbench``: the sweep callback composes each job
+    with it."""
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         yield

@@ -1,4 +1,4 @@
-"""hydra/sweeper=search (conf/hydra/sweeper/search.yaml): Optuna's ask/tell, each trial one Hydra job.
+"""hydra/sweeper=search (depthbench/conf/hydra/sweeper/search.yaml): Optuna's ask/tell, each trial one Hydra job.
 
 Hydra instantiates sweepers only from the ``hydra_plugins`` package, hence this module's place. It imports nothing
 heavy at module level: Hydra scans every plugin module at each start. Per batch of ``n_jobs`` trials it asks Optuna,
