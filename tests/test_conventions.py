@@ -53,3 +53,18 @@ def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, mo
     assert os.environ["MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"] == "60"
     history = MlflowClient(uri).get_metric_history(tracker.run_id, "system/cpu_utilization_percentage")
     assert len(history) >= 2, history
+
+
+def test_a_resumed_runs_system_metrics_continue_its_steps(tmp_path):
+    """SystemMetricsMonitor(resume_logging=True) (docs/dependencies.md): the resumed run's samples come after the
+    first run's, none written twice at one step."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with RunTracker(uri, "depthbench", "first", system_metrics=0.25) as tracker:
+        time.sleep(1.0)
+    client, key = MlflowClient(uri), "system/cpu_utilization_percentage"
+    first = [m.step for m in client.get_metric_history(tracker.run_id, key)]
+    with RunTracker(uri, "depthbench", "first", run_id=tracker.run_id, system_metrics=0.25):
+        time.sleep(1.0)
+    steps = [m.step for m in client.get_metric_history(tracker.run_id, key)]
+    assert first and len(steps) > len(first)
+    assert len(steps) == len(set(steps)) and min(set(steps) - set(first)) > max(first)
