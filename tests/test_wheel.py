@@ -30,6 +30,7 @@ CHECK = """
 import json, sys, importlib.metadata as md
 from packaging.requirements import Requirement
 import depthbench
+import hydra_plugins.depthbench_searchpath.searchpath as plugin
 unmet = []
 for line in md.requires("depthbench"):
     req = Requirement(line)
@@ -41,7 +42,7 @@ for line in md.requires("depthbench"):
         version = None
     if version is None or not req.specifier.contains(version, prereleases=True):
         unmet.append(f"{line} (found {version})")
-print(json.dumps({"file": depthbench.__file__, "path": sys.path, "unmet": unmet}))
+print(json.dumps({"file": depthbench.__file__, "plugin": plugin.__file__, "path": sys.path, "unmet": unmet}))
 """
 
 
@@ -54,7 +55,7 @@ def venv(tmp_path_factory) -> Path:
     source.mkdir()
     for name in BUILD_INPUTS:
         if (REPO / name).is_dir():
-            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "local"))
+            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "local"))  # local: a dev's config
         else:
             shutil.copy2(REPO / name, source / name)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
@@ -65,7 +66,8 @@ def venv(tmp_path_factory) -> Path:
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--no-deps",
                     "-q", str(wheel)], check=True, timeout=300, env=env)
-    site = subprocess.run([str(venv / "bin" / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+    site = subprocess.run([str(venv / "bin" / "python"), "-c",
+                           "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                           capture_output=True, text=True, check=True).stdout.strip()
     (Path(site) / "deps-from-outer-venv.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     return venv
@@ -87,6 +89,7 @@ def test_the_wheel_runs_from_an_empty_folder(venv, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     seen = json.loads(out.stdout)
     assert Path(seen["file"]).is_relative_to(venv), "depthbench comes from the wheel in the venv"
+    assert Path(seen["plugin"]).is_relative_to(venv), "so does its search-path plugin"
     assert not any(Path(empty, p).resolve() == REPO for p in seen["path"]), "the clone is not on the path"
     assert seen["unmet"] == [], "every requirement the wheel declares is met"
     for script in SCRIPTS:
