@@ -5,12 +5,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["CONF_DIR", "SWEEPS_DIR", "extra_roots", "is_depthbench_root"]
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "group_dir", "extra_roots", "is_depthbench_root"]
 
 PACKAGE = Path(__file__).resolve().parent
 CONF_DIR = PACKAGE / "conf"
 # sweeps/ is the repo's top-level home of the studies; a wheel ships it inside the package (setup.py's package_dir)
 SWEEPS_DIR = PACKAGE / "sweeps" if (PACKAGE / "sweeps").is_dir() else PACKAGE.parent / "sweeps"
+
+
+def group_dir(group: str) -> Path:
+    """The shipped folder of a config group: ``experiment`` and ``launcher`` in sweeps/, the others in conf/."""
+    return (SWEEPS_DIR if (SWEEPS_DIR / group).is_dir() else CONF_DIR) / group
 
 
 def is_depthbench_root(path: str) -> bool:

@@ -245,7 +245,7 @@ class SQLiteTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
-    tags: Dict[str, str] = MISSING
+    tags: Dict[str, str] = field(default=MISSING, metadata={"open": True})  # the user's own keys: any name, str values
 
 
 @dataclass
@@ -255,7 +255,7 @@ class ServerTracking:
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
     system_metrics_interval: float = _v(gt=0)
-    tags: Dict[str, str] = MISSING
+    tags: Dict[str, str] = field(default=MISSING, metadata={"open": True})  # the user's own keys: any name, str values
 
 
 # -- the primary config -------------------------------------------------------------------------------

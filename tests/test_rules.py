@@ -21,15 +21,16 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.nodes import AnyNode, BooleanNode, FloatNode, IntegerNode, StringNode
 
 from depthbench import schema
+from depthbench.config_roots import group_dir
 from depthbench.errors import DepthbenchError
 from depthbench.rules import check, kwarg_bounds, problems
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
-from tests.conftest import CONF, TINY
+from tests.conftest import TINY
 from tests.test_cli import depthbench
 
 GROUPS = ["model", "loss", "schedule", "data", "trainer", "tracking", "experiment"]
-OPTIONS = [()] + [(f"{g}={p.stem}",) for g in GROUPS for p in sorted((CONF / g).glob("*.yaml"))]
+OPTIONS = [()] + [(f"{g}={p.stem}",) for g in GROUPS for p in sorted(group_dir(g).glob("*.yaml"))]
 PARSER = OverridesParser.create()
 
 

@@ -1,6 +1,7 @@
 """A short end-to-end run into a temp SQLite store, read back through MLflow."""
 import math
 import subprocess
+from pathlib import Path
 
 import mlflow
 import pandas as pd
@@ -105,7 +106,7 @@ def test_artifacts(finished, tmp_path):
     assert "context.0.0.weight" in ckpt["model"] and ckpt["epochs"] == 2
     png = mlflow.artifacts.download_artifacts(run_id=r.info.run_id, artifact_path="predictions/epoch_00002.png",
                                               dst_path=str(tmp_path), tracking_uri=client.tracking_uri)
-    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert Path(png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_bad_config_is_refused_before_any_store_or_run(make_cfg, tmp_path):
