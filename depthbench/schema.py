@@ -4,7 +4,7 @@ A model's ``net``, a loss's ``fn`` and a data source's ``source`` are not typed 
 constructor parameters of the class their ``_target_`` names, typed and ranged in its signature
 (``depthbench.ranges``), so a new model, loss or source is its class and its YAML. The schedule, trainer and
 tracking options name their schema first in their defaults list (``- /schema_trainer``); the values and their
-comments stay in ``conf/`` and no field here has a default. A field's metadata says what range of values it
+comments stay in ``depthbench/conf/`` and no field here has a default. A field's metadata says what range of values it
 takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for a list on each element; ``choices``;
 ``length`` of a list; ``open`` for a node whose keys are a class's keyword arguments, ``signature`` when they are
 checked against that class's signature); ``depthbench.rules`` checks them with the rules between keys, before
@@ -141,6 +141,7 @@ class SQLiteTracking:
     system_metrics_interval: float = _v(gt=0)
     heartbeat_interval: float = _v(gt=0)
     stale_after: float = _v(gt=0)
+    tags: Dict[str, str] = field(default=MISSING, metadata={"open": True})  # the user's own keys: any name, str values
 
 
 @dataclass
@@ -152,6 +153,7 @@ class ServerTracking:
     system_metrics_interval: float = _v(gt=0)
     heartbeat_interval: float = _v(gt=0)
     stale_after: float = _v(gt=0)
+    tags: Dict[str, str] = field(default=MISSING, metadata={"open": True})  # the user's own keys: any name, str values
 
 
 # -- the primary config -------------------------------------------------------------------------------

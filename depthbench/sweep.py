@@ -151,8 +151,8 @@ class SweepCallback(Callback):
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config)
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
-                "overrides": " ".join(config.hydra.overrides.task), "sweep": "true", "sweep_digest": digest,
-                **search_tags(config)}, config.tracking.experiment)
+                **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
+                "sweep": "true", "sweep_digest": digest, **search_tags(config)}, config.tracking.experiment)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:

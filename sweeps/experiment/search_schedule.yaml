@@ -2,7 +2,7 @@
 # Beyond the paper (issue 14): search Table 1's schedule instead of hand-picking it. Optuna's TPE (seeded) picks each
 # trial's phase lengths inside a fixed 35-epoch budget, learning rates and batch sizes; each trial is one job, nested
 # under the sweep's parent run, returning its final search.metric (lower Abs Rel here; search.metric=test_norm/delta1
-# maximises). Model 1 by default; model=transfer searches Model 2's schedule (sweeps/search_models.yaml: both).
+# maximises). Model 1 by default; model=transfer searches Model 2's schedule (sweeps/experiment/search_models.yaml: both).
 #   python -m depthbench -m experiment=search_schedule
 # The sweeper is ours (hydra/sweeper=search: Optuna's ask/tell, the study in <sweep dir>/optuna.journal). Trial 0 is
 # the hand-picked schedule, for comparison. The median pruner stops a trial whose Abs Rel at an evaluation (every
@@ -10,7 +10,7 @@
 # after epoch 10 (docs/search-optuna.md).
 defaults:
   - override /schedule: searched      # three contiguous phases from two shares of schedule.epochs
-  - override /hydra/sweeper: search   # conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
+  - override /hydra/sweeper: search   # depthbench/conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
 
 search:
   metric: test_norm/abs_rel
