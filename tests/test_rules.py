@@ -147,10 +147,10 @@ def test_a_key_its_class_does_not_take_is_refused_naming_the_classs_parameters(m
 
 
 def test_every_number_an_option_class_takes_declares_its_range():
-    """The signature's counterpart of the schema test below: every conf/model, conf/loss and conf/data option's class."""
+    """The signature's counterpart of the schema test below: every model, loss and data option's class."""
     unbounded, seen = [], 0
     for group, node in (("model", "net"), ("loss", "fn"), ("data", "source")):
-        for path in sorted((CONF / group).glob("*.yaml")):
+        for path in sorted(group_dir(group).glob("*.yaml")):
             target = OmegaConf.load(path)[node]._target_
             for name, p in spec(option_class(OmegaConf.create({"_target_": target}), target)).items():
                 seen += p.kind in (int, float)
