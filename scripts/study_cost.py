@@ -24,16 +24,20 @@ from depthbench.config import CONF_DIR
 from depthbench.sweep import is_basic, job_overrides
 from hydra_plugins.depthbench_search.search_sweeper import studies
 
-# Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time, their
-# evaluations taken out at EVAL_RATIO (fixed costs stay in); fine-tuned there was not measured: the
-# frozen-stem time scaled by the FLOP ratio. Xeon: training epochs only.
+# Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time
+# (reports/quick-2x2-synthetic/README.md), their evaluations taken out at EVAL_RATIO (fixed costs stay in);
+# fine-tuned there was not measured: the frozen-stem time scaled by the FLOP ratio. Xeon: the harness's
+# `auto` rows of reports/bench/README.md (pure 9.40, transfer with cached stems 7.65 train img/s; steps only, no
+# fixed costs); fine-tuned: transfer's scaled by the FLOP ratio (not measured).
 # Model 0 (eigen2014, fp32: not bf16-checked): an Adam step of batch 4 timed beside pure's on the Xeon (fp32,
-# 2 threads, best of 5, load 1.1; `python scripts/step_time.py pure eigen2014`): 0.824 s vs 0.529 s; the EPYC's is
+# 2 threads, best of 5; `python scripts/step_time.py pure eigen2014`): 0.824 s vs 0.529 s; the EPYC's is
 # pure's scaled by that ratio (not measured there).
+FINETUNED_FLOPS = 3 * 43.04 / 49.70
 MACHINES = {
-    "2-core AMD EPYC, fp32": {"pure": 0.266, "transfer": 0.632, "finetuned": 0.632 * 3 * 43.04 / 49.70,
+    "2-core AMD EPYC, fp32": {"pure": 0.266, "transfer": 0.632, "finetuned": 0.632 * FINETUNED_FLOPS,
                               "eigen2014": 0.266 * 0.824 / 0.529},
-    "2-core Intel Xeon (AMX), precision=auto": {"pure": 0.026, "transfer": 0.64, "finetuned": 5.0, "eigen2014": 0.206},
+    "2-core Intel Xeon (AMX), precision=auto": {"pure": 1 / 9.40, "transfer": 1 / 7.65,
+                                                "finetuned": FINETUNED_FLOPS / 7.65, "eigen2014": 0.824 / 4},
 }
 EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
 # GFLOP per image (2·MACs of every conv, reports/bench/README.md): a train step counts 3× forward for trained
