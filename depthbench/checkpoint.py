@@ -3,7 +3,8 @@
 The file is keyed by a digest of the resolved config without the keys that do not change what
 is trained (``resume``, where checkpoints and caches live, thread count), so re-running the same
 command finds it. It is a plain dict: model and optimizer state, the loop position (epoch, batch,
-step), the batch-order generator and torch RNG states, and the MLflow run it belongs to.
+step), the batch-order generator and torch RNG states, and the MLflow run it belongs to: tensors and plain values
+only, which is all ``files.load_tensors`` (weights only) reads back, so a file planted in its place runs nothing.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import probe_writable
+from depthbench.files import load_tensors, probe_writable
 from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
@@ -85,11 +86,7 @@ class Checkpoints:
 
     def load(self) -> dict:
         fix = f"delete it (rm {self.path}) to start again, or run with resume=false (which replaces it)"
-        try:
-            state = torch.load(self.path, map_location="cpu", weights_only=False)
-        except Exception as e:  # truncated, zeroed or not a torch file: torch raises several types
-            raise DepthbenchError(f"the checkpoint {self.path} cannot be read ({type(e).__name__}: {e}); "
-                                  f"it is damaged: {fix}.") from None
+        state = load_tensors(self.path, f"the checkpoint {self.path}", fix)
         if not isinstance(state, dict) or state.get("digest") != self.digest or "loop" not in state:
             raise DepthbenchError(f"the checkpoint {self.path} is not one of this configuration's: {fix}.")
         return state

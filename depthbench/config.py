@@ -10,12 +10,11 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
 import depthbench.schema  # noqa: F401  registers the groups' schemas before Hydra composes
+from depthbench.config_roots import CONF_DIR, SWEEPS_DIR
 from depthbench.metric_names import direction
 from depthbench.schedule import phase_end
 
-__all__ = ["CONF_DIR", "compose_config", "threads_per_job"]
-
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"  # conf/ beside the package, as @hydra.main finds it
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job"]
 
 
 def threads_per_job(n_jobs) -> int:

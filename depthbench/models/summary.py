@@ -40,12 +40,12 @@ def markdown_table(model: nn.Module, input_size=(1, 3, 228, 304)) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # one table per conf/model/*.yaml, built as a run builds it
+if __name__ == "__main__":  # one table per depthbench/conf/model/*.yaml, built as a run builds it
     from hydra.utils import instantiate
 
     from depthbench.config import CONF_DIR, compose_config
-    from depthbench.report.paper import MODEL_NAMES
+    from depthbench.report.paper import model_name
 
     for name in sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml")):
-        title = f"{name} ({MODEL_NAMES[name].split(' (')[0]})" if name in MODEL_NAMES else name
+        title = f"{name} ({model_name(name).split(' (')[0]})" if model_name(name) != name else name
         print(f"### {title}\n\n{markdown_table(instantiate(compose_config([f'model={name}']).model.net))}\n")

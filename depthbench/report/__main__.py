@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
 from depthbench.report.register import DEFAULT_METRIC, register_best
+from depthbench.stale import end_stale
 from depthbench.tracking import resolve_uri
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "
@@ -19,7 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m depthbench.report", description=DESCRIPTION)
     parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "
                                                "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
-    parser.add_argument("--experiment", default="depthbench", help="MLflow experiment (tracking.experiment)")
+    parser.add_argument("--experiment", default=os.environ.get("MLFLOW_EXPERIMENT_NAME", "depthbench"),
+                        help="MLflow experiment (tracking.experiment; default: $MLFLOW_EXPERIMENT_NAME when set, else "
+                             "depthbench)")
     parser.add_argument("--sweep", help="a sweep's parent run id or name (sweep-YYYYmmdd-HHMMSS), or 'latest'")
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
     parser.add_argument("--out", help="output folder (default: reports/<sweep name or experiment>)")
@@ -33,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
+        end_stale(args.tracking_uri, args.experiment)  # runs a killed process left RUNNING are not "in progress"
         path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
         print(f"report: {path}")
         if args.register:
