@@ -15,6 +15,7 @@ from omegaconf import OmegaConf
 
 from depthbench import tracking
 from depthbench.errors import DepthbenchError
+from depthbench.files import load_tensors
 from depthbench.models import check_model
 
 __all__ = ["Source", "open_source", "predict", "KINDS"]
@@ -45,14 +46,8 @@ def _unknown(text: str) -> DepthbenchError:
 
 
 def _from_file(path: Path, cfg) -> Source:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # not a torch file, damaged, or pickled objects weights_only refuses: torch raises several
-        raise DepthbenchError(
-            f"cannot read {path} as depthbench weights with torch.load(weights_only=True) ({type(e).__name__}: "
-            f"{str(e).strip().splitlines()[0][:200] if str(e).strip() else ''}): pass a run's checkpoints/final.pt "
-            f"(mlflow artifacts download -r <run id> -a checkpoints/final.pt) or a training checkpoint; a file of "
-            f"pickled objects is not loaded (it could run code).") from None
+    state = load_tensors(path, f"the weights file {path}", "pass a run's checkpoints/final.pt (mlflow artifacts "
+                         "download -r <run id> -a checkpoints/final.pt) or a training checkpoint")
     if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
         raise DepthbenchError(f"{path} is a torch file but not depthbench weights (no 'model' state dict in it): "
                               f"pass a run's checkpoints/final.pt or a training checkpoint.")
