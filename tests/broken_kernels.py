@@ -19,7 +19,7 @@ class BrokenPath(nn.Module):
         self.conv = nn.Conv2d(3, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        bf16 = torch.is_autocast_cpu_enabled() if hasattr(torch, "is_autocast_cpu_enabled") else torch.is_autocast_enabled("cpu")
+        bf16 = torch.is_autocast_enabled("cpu")
         nhwc = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
         broken = {"bf16": bf16, "nhwc": nhwc, "bf16-nhwc": bf16 and nhwc}[self.when]
         y = self.conv(x)
