@@ -338,6 +338,14 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
     if channels_last is None:
         _refuse_broken(choice.broken, precision, layouts[0] if len(layouts) == 1 else None)
         channels_last = bool(choice.channels_last)
+    if getattr(s, "compile", False) and precision == "bf16" and "bf16-nhwc" in choice.broken:
+        # inductor lays convolutions out channels_last by itself, whatever the eager layout: a broken bf16 NHWC kernel
+        # breaks the compiled bf16 path too (NaN at step 2 on the EPYC with AVX-512 bf16)
+        if s.precision == "bf16":
+            _refuse_broken({"bf16": "trainer.compile runs it channels_last, " + choice.broken["bf16-nhwc"]}, "bf16", False)
+        precision, channels_last = "fp32", bool(best_layout(choice.seconds, "fp32", layouts))
+        choice = replace(choice, precision="fp32", channels_last=channels_last,
+                         why=choice.why + "; compiled, bf16 runs channels_last, which is broken here: fp32")
     if s.precision != "auto":  # the probe chose the layout only: the tags say what the run trains with
         if s.precision == "bf16" and (warning := slowdown(choice.seconds)):
             log.warning("%s (%s)", warning, machine(s.device))

@@ -131,6 +131,10 @@ class SweepCallback(Callback):
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
 
+    def __getstate__(self) -> dict:
+        # joblib and submitit pickle the callbacks with every job: the heartbeat's thread stays in this process
+        return {**self.__dict__, "heartbeat": None}
+
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
             check_jobs(config)
@@ -171,7 +175,8 @@ class SweepCallback(Callback):
             return
         from depthbench import tracking
 
-        self.heartbeat.stop()
+        if self.heartbeat:
+            self.heartbeat.stop()
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         error = "the sweep stopped before all its jobs ended" + (
             " (interrupted)" if interrupted else " (see the launching process' output)")
@@ -211,7 +216,8 @@ class SweepCallback(Callback):
         from depthbench import tracking
 
         parent_id, self.parent_id = self.parent_id, None
-        self.heartbeat.stop()
+        if self.heartbeat:
+            self.heartbeat.stop()
         os.environ.pop(tracking.PARENT_ENV, None)
         runs = tracking.child_runs(self.uri, parent_id)
         failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]
