@@ -10,7 +10,7 @@ __all__ = ["BrokenPath"]
 
 
 class BrokenPath(nn.Module):
-    """A 1x1 conv whose output turns bad on one path: ``how`` (nan | noise | segfault) under ``when``
+    """A 1x1 conv whose output turns bad on one path: ``how`` (nan | noise: wrong gradients | segfault) under ``when``
     (bf16: inside bf16 autocast | nhwc: on a channels_last input | bf16-nhwc: both)."""
 
     def __init__(self, how: str, when: str) -> None:
@@ -29,4 +29,4 @@ class BrokenPath(nn.Module):
             os.kill(os.getpid(), signal.SIGSEGV)
         if self.how == "nan":
             return y * float("nan")
-        return y + 10 * torch.randn_like(y)  # noise: finite gradients that point anywhere
+        return 2 * y.detach() - y  # the same values, gradients pointing the other way (finite, cosine -1)
