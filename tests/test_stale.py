@@ -211,7 +211,9 @@ def test_kill_9_then_any_later_job_ends_the_killed_run_as_killed(tmp_path, frame
     old = client.get_run(killed.info.run_id)
     assert old.info.status == "KILLED" and "no longer exists" in old.data.tags[tracking.STALE_REASON]
     assert tracking.REPLACED_BY not in old.data.tags  # nothing of its configuration ran since
-    assert old.info.end_time <= int(old.data.tags[process.HEARTBEAT]) + 1  # ended at its last sign of life
+    # ended at its last sign of life: its last heartbeat, or its start when that came later (the first heartbeat
+    # is written a few ms before MLflow stamps the run's start)
+    assert old.info.end_time == max(int(old.data.tags[process.HEARTBEAT]), old.info.start_time)
     _, runs = _runs(uri)
     assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
 
