@@ -34,3 +34,11 @@ def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):
 def test_bench_rejects_an_unknown_subcommand_option():
     with pytest.raises(SystemExit):
         main(["--no-such-option"])
+
+
+def test_bench_help_lists_every_subcommand_with_its_defaults(capsys):
+    main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("speed", "precision", "report", "launchers"):
+        assert f"usage: python -m depthbench.bench {command}" in out
+    assert "--steps STEPS" in out and "(default: 6)" in out

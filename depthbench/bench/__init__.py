@@ -15,8 +15,22 @@ import sys
 __all__ = ["main"]
 
 
+SUBCOMMANDS = (("training", ["speed", "--help"]), ("training", ["precision", "--help"]), ("report", ["--help"]),
+               ("launchers", ["--help"]))
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] in (["-h"], ["--help"]):  # every subcommand with its options and their defaults, not only speed's
+        import importlib
+
+        print(__doc__.split("\n\n")[1].rstrip(), end="\n\n")
+        for module, args in SUBCOMMANDS:
+            try:
+                importlib.import_module(f"depthbench.bench.{module}").main(args)
+            except SystemExit:  # argparse's --help exits after printing
+                print()
+        return
     if argv[:1] == ["report"]:
         from depthbench.bench import report
 

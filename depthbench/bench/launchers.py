@@ -103,7 +103,8 @@ def table(rows: list[dict], argv: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench launchers", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m depthbench.bench launchers", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of every job (e.g. model=transfer)")
     parser.add_argument("--launchers", default="basic,joblib", help=f"comma-separated, of: {', '.join(LAUNCHERS)}")
     parser.add_argument("--jobs", type=int, default=4, help="jobs in each sweep")

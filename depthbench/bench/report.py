@@ -30,7 +30,8 @@ def _fill(uri: str, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench report", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m depthbench.bench report", description=__doc__,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--epochs", type=int, default=1750)
     parser.add_argument("--test-images", type=int, default=654)

@@ -471,7 +471,8 @@ def main(argv: list[str] | None = None) -> None:
         argv.insert(0, "speed")
     parser = argparse.ArgumentParser(prog="python -m depthbench.bench", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    sp = sub.add_parser("speed", help="train/eval images/s: harness vs textbook loop vs machine peak (default)")
+    sp = sub.add_parser("speed", help="train/eval images/s: harness vs textbook loop vs machine peak (default)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     sp.add_argument("overrides", nargs="*", help="Hydra overrides for every configuration (e.g. model.net.width=8)")
     sp.add_argument("--steps", type=int, default=6, help="timed fp32 train steps per configuration (after 1 warm-up)")
     sp.add_argument("--bf16-steps", type=int, default=1, help="timed bf16 steps (bf16 is ~10x slower without AMX)")
@@ -488,7 +489,8 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
     sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
-    pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)")
+    pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)",
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
                     help="Hydra overrides of each run (default: schedule=quick, the README's quick sweep)")
     pp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
