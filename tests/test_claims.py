@@ -9,7 +9,7 @@ from omegaconf import open_dict
 from depthbench import losses
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run
-from tests.test_resume import LONGER, _checkpoints, _history, _resume, _runs, _signal_at
+from tests.test_resume import LONGER, _history, _resume, _runs, _signal_at, checkpoints_of
 
 
 def poison_gradient_at_call(monkeypatch, n: int) -> None:
@@ -39,7 +39,7 @@ def test_nan_weights_with_a_finite_loss_never_replace_the_last_good_checkpoint(m
         run(cfg)
     monkeypatch.undo()
     assert "not writing a checkpoint: the model has non-finite weights" in caplog.text
-    ckpt = torch.load(_checkpoints(cfg).path, weights_only=True)
+    ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
     assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 0, "step": 2}
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
     client, (failed,) = _runs(cfg)
@@ -80,7 +80,7 @@ def test_the_transfer_model_resumes_exactly_across_a_change_of_lr_and_batch_size
         with pytest.raises(KeyboardInterrupt):
             run(cfg) if stop_at == 2 else _resume(cfg)
         monkeypatch.undo()
-        ckpt = torch.load(_checkpoints(cfg).path, weights_only=True)
+        ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
         assert {k: ckpt["loop"][k] for k in where} == where
     result, client, r = _resume(cfg)
     assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 2 batch 1 step 3"

@@ -19,7 +19,8 @@ from tests.conftest import TINY, diverge_at_call
 LONGER = ["schedule.phases=[{start:0,end:3,lr:1e-3,batch_size:2}]", "trainer.checkpoint_every=1"]
 
 
-def _checkpoints(cfg) -> Checkpoints:
+def checkpoints_of(cfg) -> Checkpoints:
+    """Where ``resume=true`` looks for this config's checkpoint (as the runner names it)."""
     from omegaconf import OmegaConf
 
     uri = resolve_uri(cfg.tracking)
@@ -97,7 +98,7 @@ def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_ru
     with pytest.raises(KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()
-    ckpt = torch.load(_checkpoints(cfg).path, weights_only=True)
+    ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
     assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 1, "step": 3}
     client, (killed,) = _runs(cfg)
     assert killed.info.status == "KILLED" and ckpt["run_id"] == killed.info.run_id
@@ -107,7 +108,7 @@ def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_ru
     assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 1 batch 1 step 3"
     assert r.data.params["resume"] == "False"  # params stay as first logged
     _assert_same_as_reference(client, r.info.run_id, result, reference)
-    assert not _checkpoints(cfg).exists()  # a finished run leaves no checkpoint behind
+    assert not checkpoints_of(cfg).exists()  # a finished run leaves no checkpoint behind
 
 
 def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logged(make_cfg, monkeypatch, reference):
@@ -118,7 +119,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
     with pytest.raises(DepthbenchError, match="diverged.*The last good checkpoint is kept"):
         run(cfg)
     monkeypatch.undo()
-    ckpts = _checkpoints(cfg)
+    ckpts = checkpoints_of(cfg)
     ckpt = torch.load(ckpts.path, weights_only=True)
     assert ckpt["loop"]["step"] == 4 and ckpt["loop"]["epoch"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
@@ -200,7 +201,7 @@ def test_a_damaged_checkpoint_is_named_with_the_fix(make_cfg, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()
-    path = _checkpoints(cfg).path
+    path = checkpoints_of(cfg).path
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # a disk that filled up, a copy that broke off
     with open_dict(cfg):

@@ -7,22 +7,14 @@ import re
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
-from omegaconf import OmegaConf
 
-from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.errors import DepthbenchError
-from depthbench.runner import run, run_name
+from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import TINY
 from tests.test_cli import depthbench, runs
 from tests.test_eigen2014 import FAST
-
-
-def checkpoints_of(cfg) -> Checkpoints:
-    """Where ``resume=true`` looks for this config's checkpoint (as the runner names it)."""
-    uri = resolve_uri(cfg.tracking)
-    return Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg),
-                       config_digest(OmegaConf.to_container(cfg, resolve=True), uri))
+from tests.test_resume import checkpoints_of
 
 
 def only_run(cfg):
