@@ -118,44 +118,45 @@ def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     return out
 
 
-def _step_seconds(model: torch.nn.Module, x: torch.Tensor, device: torch.device, precision: str,
-                  channels_last: bool, cache_stems: bool) -> float:
-    """One training step (forward + backward) of a copy of ``model`` on ``x`` (``_probe_input``); the run's model,
-    loss and RNG are untouched (a mean square stands in for the loss: a few elementwise operations on the 55x74
-    output either way)."""
-    m = copy.deepcopy(model).to(device)
-    forward = m.forward_from_stems if cache_stems else m  # the run trains on cached stem features: time that step
-    m.train()
-    if channels_last:
-        m.to(memory_format=torch.channels_last)
-        x = x.contiguous(memory_format=torch.channels_last)
-    ctx = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else torch.autocast(
-        device.type, enabled=False)
-
-    def step():
-        with ctx:
-            pred = forward(x)
-        pred.float().square().mean().backward()
-        m.zero_grad(set_to_none=True)
-
-    return best_seconds(step, device, reps=2)
-
-
 def path_name(precision: str, channels_last: bool) -> str:
     return precision + ("-nhwc" if channels_last else "")
 
 
-def _gradient(model: torch.nn.Module, x: torch.Tensor, device: torch.device, path: str,
-              cache_stems: bool) -> torch.Tensor:
-    """All parameter gradients of one step of ``path`` on a copy of ``model``, flattened, in fp32."""
+def _path_step(model: torch.nn.Module, x: torch.Tensor, device: torch.device, path: str, cache_stems: bool):
+    """(a copy of ``model`` in train mode, a function running one training step of ``path`` on ``x``, forward and
+    backward, on that copy). The run's model, loss and RNG are untouched (a mean square stands in for the loss: a
+    few elementwise operations on the 55x74 output either way); with ``cache_stems`` the step is the run's, on
+    cached stem features (``_probe_input``)."""
     m = copy.deepcopy(model).to(device).train()
     forward = m.forward_from_stems if cache_stems else m
     if path.endswith("-nhwc"):
         m.to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=path.startswith("bf16")):
-        pred = forward(x)
-    pred.float().square().mean().backward()
+
+    def step() -> None:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=path.startswith("bf16")):
+            pred = forward(x)
+        pred.float().square().mean().backward()
+
+    return m, step
+
+
+def _step_seconds(model: torch.nn.Module, x: torch.Tensor, device: torch.device, path: str, cache_stems: bool) -> float:
+    """Seconds of one training step of ``path`` (``_path_step``)."""
+    m, step = _path_step(model, x, device, path, cache_stems)
+
+    def timed() -> None:
+        step()
+        m.zero_grad(set_to_none=True)
+
+    return best_seconds(timed, device, reps=2)
+
+
+def _gradient(model: torch.nn.Module, x: torch.Tensor, device: torch.device, path: str,
+              cache_stems: bool) -> torch.Tensor:
+    """All parameter gradients of one step of ``path`` (``_path_step``), flattened, in fp32."""
+    m, step = _path_step(model, x, device, path, cache_stems)
+    step()
     return torch.cat([p.grad.flatten().float() for p in m.parameters() if p.grad is not None])
 
 
@@ -236,7 +237,7 @@ def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cach
     broken = check_paths(model, x, device, [p for p in paths if p != "fp32"], cache_stems)
     for p in paths:
         if p not in broken:
-            seconds[p] = _step_seconds(model, x, device, p.split("-")[0], p.endswith("-nhwc"), cache_stems)
+            seconds[p] = _step_seconds(model, x, device, p, cache_stems)
     return decide(seconds, layouts, bf16_checked, broken)
 
 
