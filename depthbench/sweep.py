@@ -28,12 +28,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from depthbench import rules, slurm
 from depthbench.errors import DepthbenchError
+from depthbench.search.space import check_sweep
+from depthbench.search.sweeper import parent_tags, trial_count
 
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
-__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "search_space", "search_tags",
-           "search_trials", "sweep_digest"]
+__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "sweep_digest"]
 
 log = logging.getLogger("depthbench.sweep")
 
@@ -50,51 +51,11 @@ def is_basic(config: DictConfig) -> bool:
     return str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
 
 
-def search_space(config: DictConfig) -> list[str]:
-    """A search's space as its sweeper reads it: ``hydra.sweeper.params``, then the command line (per key)."""
-    return [*(f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()), *config.hydra.overrides.task]
-
-
-def search_trials(config: DictConfig) -> int:
-    """How many trials a search asks: ``n_trials`` per study (one, or one per ``hydra.sweeper.per`` value)."""
-    from hydra_plugins.depthbench_search.search_sweeper import studies
-
-    sweeper = config.hydra.sweeper
-    return int(sweeper.get("n_trials") or 0) * len(studies(str(sweeper.get("study_name")), sweeper.get("per")))
-
-
-def search_tags(config: DictConfig) -> dict[str, str]:
-    """The parent's tags of a search (hydra/sweeper=search): what it optimises, its space, its pruner and where
-    Optuna's study is (the sweeper's journal file), for the report."""
-    if is_basic(config):
-        return {}
-    pruner = config.search.get("pruner")
-    return {"search": str(config.hydra.sweeper._target_).rsplit(".", 1)[-1], "search_metric": str(config.search.metric),
-            "search_direction": str(config.hydra.sweeper.get("direction", "minimize")),
-            "search_trials": str(search_trials(config)),
-            "search_pruner": json.dumps(None if pruner is None else OmegaConf.to_container(pruner)),
-            "search_enqueue_defaults": str(bool(config.hydra.sweeper.get("enqueue_defaults"))).lower(),
-            "search_storage": str((Path(config.hydra.sweep.dir) / "optuna.journal").resolve()),
-            "search_space": json.dumps(search_space(config))}
-
-
 def sweep_digest(config: DictConfig) -> str:
     """12 hex digits of the sweep's command line without ``resume=``: a rerun of a killed sweep has the same, so its
     parent names the killed parent's replacement (``stale.replaced_by``)."""
     kept = sorted(o for o in config.hydra.overrides.task if not o.lstrip("+~").startswith("resume="))
     return hashlib.sha256(json.dumps([str(config.tracking.experiment), kept]).encode()).hexdigest()[:12]
-
-
-def _check_search(config: DictConfig) -> None:
-    """A search's jobs are drawn as it runs (the rules check each as it starts); its space must parse before."""
-    from depthbench.search.space import read
-
-    try:
-        read(search_space(config))
-    except HydraException as e:
-        raise DepthbenchError(f"the search space (hydra.sweeper.params, then the command line) does not parse: {e}. "
-                              f"Write each searched key as interval(a, b), tag(log, interval(a, b)), choice(x, y, ...) "
-                              f"or range(a, b).") from None
 
 
 def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
@@ -103,7 +64,7 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
     before it runs: without ``jobs`` given, each is checked as it starts."""
     if jobs is None and not is_basic(config):
         log.info("sweeper %s: each trial's values are checked as it starts", config.hydra.sweeper._target_)
-        _check_search(config)
+        check_sweep(config)
         return
     loader, jobs, bad = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), []
     hydra_config, saved = HydraConfig.instance(), HydraConfig.instance().cfg
@@ -154,9 +115,10 @@ class SweepCallback(Callback):
             stale.end_stale(self.uri, config.tracking.experiment, float(config.tracking.stale_after))
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config)
+            search = {} if is_basic(config) else parent_tags(config)
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search_tags(config)}, config.tracking.experiment)
+                "sweep": "true", "sweep_digest": digest, **search}, config.tracking.experiment)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
@@ -222,7 +184,7 @@ class SweepCallback(Callback):
         runs = tracking.child_runs(self.uri, parent_id)
         failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]
         # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
-        refused = 0 if is_basic(config) else max(0, search_trials(config) - len(runs))
+        refused = 0 if is_basic(config) else max(0, trial_count(config) - len(runs))
         seconds = time.perf_counter() - self.started
         name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed or refused else "FINISHED",
                                        {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs)),
@@ -233,7 +195,7 @@ class SweepCallback(Callback):
         if refused:
             log.error("%d of the search's %d trials were refused before a run opened (each job's error above says why; "
                       "Optuna was told FAIL): narrow the search space or the fixed values that clash.", refused,
-                      search_trials(config))
+                      trial_count(config))
         if failed:
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)

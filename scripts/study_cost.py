@@ -27,8 +27,8 @@ from hydra.utils import instantiate
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
 from depthbench.config import CONF_DIR, SWEEPS_DIR
 from depthbench.runner import build
+from depthbench.search.sweeper import studies
 from depthbench.sweep import is_basic, job_overrides
-from hydra_plugins.depthbench_search.search_sweeper import studies
 
 # Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time
 # (reports/quick-2x2-synthetic/README.md), their evaluations taken out at EVAL_RATIO (fixed costs stay in);

@@ -74,7 +74,7 @@ def test_tpe_gets_the_constant_liar_when_trials_are_in_flight_together():
     so TPE does not draw the batch around one region; an explicit constant_liar and other samplers are left alone."""
     import optuna
     from hydra.utils import instantiate
-    from hydra_plugins.depthbench_search.search_sweeper import in_flight, sampler_config
+    from depthbench.search.sweeper import in_flight, sampler_config
 
     tpe = {"_target_": "optuna.samplers.TPESampler", "seed": 0}
     assert sampler_config(tpe, 1) == tpe and sampler_config(None, 1) is None  # one at a time: as configured

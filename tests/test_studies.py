@@ -10,7 +10,8 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf, open_dict
 
 from depthbench.config import SWEEPS_DIR
-from depthbench.sweep import check_jobs, is_basic, job_overrides, search_space
+from depthbench.search.space import sweep_lines
+from depthbench.sweep import check_jobs, is_basic, job_overrides
 from tests.conftest import TINY, hydra_app
 from tests.test_cli import depthbench, runs
 from tests.test_pretrained import resnet50_state, vgg19_state
@@ -68,9 +69,9 @@ def search_trials(sweep) -> list[list[str]]:
     as the sweeper writes a trial's overrides (its values, then the fixed ones and its study's ``per`` values)."""
     import optuna
     from depthbench.search.space import job_overrides as trial_overrides, read
-    from hydra_plugins.depthbench_search.search_sweeper import studies
+    from depthbench.search.sweeper import studies
 
-    distributions, fixed = read(search_space(sweep))
+    distributions, fixed = read(sweep_lines(sweep))
     jobs = []
     for _, apart in studies(sweep.hydra.sweeper.study_name, sweep.hydra.sweeper.get("per")):
         study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))

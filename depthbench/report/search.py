@@ -53,7 +53,7 @@ class Search:
 
 def space(tags: dict) -> tuple[dict, dict]:
     """A search's (Optuna distributions of the searched keys, fixed overrides) from its parent's tags
-    (``depthbench.sweep.search_tags``): keys the command line fixed are not searched, as the sweeper reads them."""
+    (``depthbench.search.sweeper.parent_tags``): keys the command line fixed are not searched, as the sweeper reads them."""
     from depthbench.search.space import read
 
     return read(json.loads(tags["search_space"]))

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, Override, RangeSweep, Transformer
+from hydra.errors import HydraException
+from omegaconf import DictConfig
 
 from depthbench.errors import DepthbenchError
 
-__all__ = ["read", "job_overrides"]
+__all__ = ["read", "job_overrides", "sweep_lines", "check_sweep"]
 
 
 def _distribution(o: Override):
@@ -55,3 +57,18 @@ def read(lines: list[str]) -> tuple[dict, dict[str, str]]:
 def job_overrides(params: dict, fixed: dict[str, str]) -> list[str]:
     """A trial's overrides as a job gets them: its drawn values, then the fixed ones (the run's ``overrides`` tag)."""
     return [*(f"{k}={v}" for k, v in params.items()), *(f"{k}={v}" for k, v in fixed.items())]
+
+
+def sweep_lines(config: DictConfig) -> list[str]:
+    """A search's space as its sweeper reads it: ``hydra.sweeper.params``, then the command line (per key)."""
+    return [*(f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()), *config.hydra.overrides.task]
+
+
+def check_sweep(config: DictConfig) -> None:
+    """A search's jobs are drawn as it runs (the rules check each as it starts); its space must parse before."""
+    try:
+        read(sweep_lines(config))
+    except HydraException as e:
+        raise DepthbenchError(f"the search space (hydra.sweeper.params, then the command line) does not parse: {e}. "
+                              f"Write each searched key as interval(a, b), tag(log, interval(a, b)), choice(x, y, ...) "
+                              f"or range(a, b).") from None

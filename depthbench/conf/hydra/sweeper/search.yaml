@@ -1,4 +1,4 @@
-# hydra/sweeper=search: Optuna's ask/tell from a sweeper of ours (hydra_plugins/depthbench_search; docs/search-optuna.md).
+# hydra/sweeper=search: Optuna's ask/tell from a sweeper of ours (depthbench/search/sweeper.py; docs/search-optuna.md).
 # A study sets the space in params and, for pruning, search.pruner; what each job returns is its final search.metric.
 _target_: hydra_plugins.depthbench_search.search_sweeper.SearchSweeper
 _recursive_: false         # the sweeper builds one sampler per study (an Optuna sampler serves one study)
