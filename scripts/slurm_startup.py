@@ -1,12 +1,12 @@
-"""python scripts/slurm_startup.py [bench args]: ``python -m depthbench.bench launchers --launchers basic,joblib,slurm``
-on a one-node SLURM started here on 127.0.0.1 (tests/slurm_cluster.py's), for a machine without a cluster of its own."""
+"""python -m scripts.slurm_startup [bench args] (from the repo root, which holds tests/slurm_cluster.py):
+``python -m depthbench.bench launchers --launchers basic,joblib,slurm`` on a one-node SLURM started here on 127.0.0.1
+(tests/slurm_cluster.py's), for a machine without a cluster of its own."""
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: tests/ holds the cluster
-from tests.slurm_cluster import SlurmCluster  # noqa: E402
+from tests.slurm_cluster import SlurmCluster
 
 cluster = SlurmCluster(Path(tempfile.mkdtemp(prefix="depthbench-slurm-")) / "cluster").start()
 try:

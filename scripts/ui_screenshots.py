@@ -1,4 +1,5 @@
-"""python scripts/ui_screenshots.py [--out docs] [--work DIR]: the README's two MLflow UI screenshots,
+"""python -m scripts.ui_screenshots [--out docs] [--work DIR] (from the repo root, which holds the tests' server and
+browser helpers, tests/servers.py and tests/mlflow_ui.py): the README's two MLflow UI screenshots,
 ``ui-runs-table.png`` (the experiment's training view, the sweep unfolded, three test metrics as columns; its top
 480 px, the rest is empty) and
 ``ui-metric-charts.png`` (the best run's "Model metrics" tab).
@@ -15,11 +16,11 @@ import tempfile
 from pathlib import Path
 
 
+from tests.mlflow_ui import (browser, expand_run, open_training_view, playwright_missing, show_metric_columns,
+                             sweep_runs, table_cell)
+from tests.servers import mlflow_server
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))  # the repo root: tests/ holds the server and browser helpers
-from tests.mlflow_ui import (browser, expand_run, open_training_view, playwright_missing,  # noqa: E402
-                             show_metric_columns, sweep_runs, table_cell)
-from tests.servers import mlflow_server  # noqa: E402
 
 SWEEP = ["-m", "model=pure,transfer", "loss=rmse,rmsle", "schedule=constant",
          "schedule.phases=[{start:0,end:8,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]", "subset=8",

@@ -17,6 +17,7 @@ from omegaconf import open_dict
 
 from depthbench.config import CONF_DIR, compose_config
 
+pytest.register_assert_rewrite("tests.helpers")  # its assert_* helpers say what differed, as a test's asserts do
 pytest_plugins = ["tests.servers"]  # the real-server fixtures: postgres, postgres_db (mlflow_server is a context manager)
 
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)

@@ -1,4 +1,5 @@
-"""The MLflow UI (3.18's React app) in headless Chromium, for tests/test_ui.py and scripts/ui_screenshots.py.
+"""The MLflow UI (3.18's React app) in headless Chromium, for tests/test_ui.py and scripts/ui_screenshots.py
+(``python -m scripts.ui_screenshots``).
 
 Debian's ``chromium`` driven by Playwright from PyPI (``executable_path``: Playwright's own browser download is never
 used). Pages come from a server the caller started on 127.0.0.1; any request elsewhere is aborted. Every step waits

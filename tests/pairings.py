@@ -20,8 +20,7 @@ from omegaconf import OmegaConf
 from depthbench.config import CONF_DIR
 from tests.conftest import TINY
 from tests.servers import mlflow_server
-from tests.test_faults import ONE_EPOCH, finish, start
-from tests.test_search import SEARCH_TINY
+from tests.helpers import ONE_EPOCH, SEARCH_TINY, finish, start
 
 __all__ = ["LAUNCHERS", "SWEEPERS", "TRACKING", "PAIRINGS", "SMOKED", "instantiate_sweeper", "pairing_server",
            "smoke_sweep"]

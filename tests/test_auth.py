@@ -25,8 +25,7 @@ from depthbench import tracking
 from depthbench.errors import DepthbenchError
 from tests.conftest import TINY
 from tests.servers import free_port, start_mlflow_server, stop_server, wait_for
-from tests.test_faults import ONE_EPOCH
-from tests.test_server import assert_report_lists, assert_steps_once
+from tests.helpers import ONE_EPOCH, assert_report_lists, assert_steps_once
 
 LOSSES = ["rmse", "rmsle"]
 JOB = [*TINY, ONE_EPOCH[0], "trainer.threads=1", "tracking=server"]  # one epoch, 2 steps, its snapshot kept

@@ -9,7 +9,7 @@ from omegaconf import open_dict
 from depthbench import losses
 from depthbench.errors import DepthbenchError
 from depthbench.runner import run
-from tests.test_resume import LONGER, _history, _resume, _runs, _signal_at, checkpoints_of
+from tests.helpers import LONGER, history, resume, runs_of, signal_at, checkpoints_of
 
 
 def poison_gradient_at_call(monkeypatch, n: int) -> None:
@@ -42,9 +42,9 @@ def test_nan_weights_with_a_finite_loss_never_replace_the_last_good_checkpoint(m
     ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
     assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 0, "step": 2}
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
-    client, (failed,) = _runs(cfg)
+    client, (failed,) = runs_of(cfg)
     assert failed.info.status == "FAILED"
-    losses_logged = _history(client, failed.info.run_id, "train/loss")
+    losses_logged = history(client, failed.info.run_id, "train/loss")
     assert [s for s, _ in losses_logged] == [1, 2, 3, 4] and all(v == v for _, v in losses_logged)  # all finite
 
 
@@ -57,7 +57,7 @@ TRANSFER = ["model=transfer", "model.net.pretrained=none", "subset=2", "data.sou
 
 def _curves(client, run_id):
     keys = ("train/loss", "train/lr", "train/batch_size", "test_norm/abs_rel", "test_m/rmse", "train/epoch_loss")
-    return {k: _history(client, run_id, k) for k in keys}
+    return {k: history(client, run_id, k) for k in keys}
 
 
 def test_the_transfer_model_resumes_exactly_across_a_change_of_lr_and_batch_size(make_cfg, monkeypatch, tmp_path):
@@ -68,7 +68,7 @@ def test_the_transfer_model_resumes_exactly_across_a_change_of_lr_and_batch_size
     with open_dict(reference_cfg):  # a store of its own
         reference_cfg.tracking.uri = f"sqlite:///{tmp_path / 'reference' / 'mlflow.db'}"
     reference = run(reference_cfg)
-    ref_client, (ref_run,) = _runs(reference_cfg)
+    ref_client, (ref_run,) = runs_of(reference_cfg)
     assert ref_run.data.tags["backbone_weights"] == "random"
     expected = _curves(ref_client, ref_run.info.run_id)
     assert [v for _, v in expected["train/lr"]] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-4])
@@ -76,13 +76,13 @@ def test_the_transfer_model_resumes_exactly_across_a_change_of_lr_and_batch_size
 
     cfg = make_cfg(*TRANSFER)
     for stop_at, where in ((2, {"epoch": 2, "batch": 0, "step": 2}), (3, {"epoch": 2, "batch": 1, "step": 3})):
-        _signal_at(monkeypatch, stop_at)
+        signal_at(monkeypatch, stop_at)
         with pytest.raises(KeyboardInterrupt):
-            run(cfg) if stop_at == 2 else _resume(cfg)
+            run(cfg) if stop_at == 2 else resume(cfg)
         monkeypatch.undo()
         ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
         assert {k: ckpt["loop"][k] for k in where} == where
-    result, client, r = _resume(cfg)
+    result, client, r = resume(cfg)
     assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 2 batch 1 step 3"
     got = _curves(client, r.info.run_id)
     for key, hist in expected.items():

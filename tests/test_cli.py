@@ -1,25 +1,9 @@
 """The command line as a user meets it: sweeps, parent/child runs, and readable failures."""
-import os
-import subprocess
-import sys
-
 import pytest
 from mlflow.tracking import MlflowClient
 
 from tests.conftest import TINY
-
-
-def depthbench(cwd, *args, cache):
-    env = {**os.environ, "DEPTHBENCH_CACHE": str(cache), "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true"}
-    env.pop("DEPTHBENCH_PARENT_RUN_ID", None)
-    return subprocess.run([sys.executable, "-m", "depthbench", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=900)
-
-
-def runs(cwd):
-    client = MlflowClient(f"sqlite:///{cwd / 'mlflow.db'}")
-    exp = client.get_experiment_by_name("depthbench")
-    return client.search_runs([exp.experiment_id])
+from tests.helpers import depthbench, runs
 
 
 def test_bad_value_exits_nonzero_with_one_paragraph_before_any_run(tmp_path, frame_cache):

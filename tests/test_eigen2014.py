@@ -12,6 +12,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.models import EigenCoarseFine, count_parameters
 from depthbench.models.summary import layer_table, markdown_table
 from depthbench.rules import check
+from tests.helpers import EIGEN2014_FAST
 
 # The paper's layers (Fig. 1): (name, kernel, in, out) for convs, (name, in, out) for fully connected.
 # coarse5's map is 8×6 (W×H) in the figure, so fc6 sees 256·6·8 inputs; fc7's 4070 outputs are the 74×55 map.
@@ -21,8 +22,6 @@ PUBLISHED_FCS = [("coarse6", 256 * 6 * 8, 4096), ("coarse7", 4096, 74 * 55)]
 PUBLISHED_MAPS = {"coarse.pool1": (27, 37), "coarse.conv2": (27, 37), "coarse.conv3": (13, 18), "coarse.conv4": (13, 18),
                   "coarse.pool5": (6, 8), "fine1.pool1": (55, 74), "fine.conv4": (55, 74)}  # (H, W) of the figure's W×H
 FINE = ("fine1.", "fine.")
-FAST = ["model=eigen2014", "loss=silog", "trainer.threads=1", "trainer.precision=fp32", "model.channels_last=false",
-        "trainer.checkpoint_every=0"]  # no probe, no mid-run checkpoint (850 MB with Adam's state)
 
 
 def published_count() -> int:
@@ -74,9 +73,9 @@ def test_stages_train_what_they_say(tmp_path):
 
 def test_stage_fine_without_coarse_weights_is_refused_before_a_run(make_cfg, tmp_path):
     with pytest.raises(DepthbenchError, match=r"model.net.stage=fine but model.net.coarse_from is null.*stage=coarse"):
-        check(make_cfg(*FAST, "model.net.stage=fine"))
+        check(make_cfg(*EIGEN2014_FAST, "model.net.stage=fine"))
     with pytest.raises(DepthbenchError, match=r"model.net.coarse_from=\S*nowhere.pt is not a file"):
-        check(make_cfg(*FAST, "model.net.stage=fine", f"model.net.coarse_from={tmp_path / 'nowhere.pt'}"))
+        check(make_cfg(*EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={tmp_path / 'nowhere.pt'}"))
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(DepthbenchError, match="cannot be read"):
         EigenCoarseFine(stage="fine", coarse_from=str(tmp_path / "junk.pt"))
@@ -88,7 +87,7 @@ def test_smoke_schedule_trains_model0_with_silog(make_cfg):
     from depthbench.runner import run
     from depthbench.tracking import resolve_uri
 
-    cfg = make_cfg(*FAST)
+    cfg = make_cfg(*EIGEN2014_FAST)
     assert (cfg.model.name, cfg.model.net.stage, cfg.loss.name, cfg.loss.fn.lam) == ("eigen2014", "joint", "silog", 0.5)
     result = run(cfg)
     assert all(math.isfinite(result[f"test_norm/{m}"]) for m in ("abs_rel", "rmse", "delta1"))
@@ -101,9 +100,9 @@ def test_smoke_schedule_trains_model0_with_silog(make_cfg):
 
 def test_the_metres_table_sets_eigen_et_als_own_numbers_beside_model0_only():
     from depthbench.report import paper, tables
-    from tests.test_report_frames import _frame, _run
+    from tests.helpers import frame, run_row
 
-    runs = _frame(_run("e", model="eigen2014", loss="silog", n_parameters=published_count()), _run("p"))
+    runs = frame(run_row("e", model="eigen2014", loss="silog", n_parameters=published_count()), run_row("p"))
     metres = tables.table2(runs, "m").set_index("model")
     published = ["published_abs_rel", "published_rmse", "published_delta1"]
     assert metres.loc["eigen2014", published].tolist() == [0.215, 0.907, 0.611]
@@ -126,7 +125,7 @@ def test_the_model0_study_runs_one_seed_and_its_report_has_a_model0_row(tmp_path
 
     env = {k: v for k, v in os.environ.items() if k not in (tracking.PARENT_ENV, "MLFLOW_TRACKING_URI")}
     out = subprocess.run([sys.executable, "-m", "depthbench", "-m", "experiment=model0_vs_paper", "loss=silog",
-                          "trainer.seed=0", *TINY, *FAST[2:], f"data.source.cache_dir={frame_cache}",
+                          "trainer.seed=0", *TINY, *EIGEN2014_FAST[2:], f"data.source.cache_dir={frame_cache}",
                           f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp_path, env={**env, "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true"},
                          capture_output=True, text=True, timeout=900)
@@ -154,11 +153,11 @@ def test_the_published_two_step_training_is_two_jobs(make_cfg, tmp_path):
     from depthbench.runner import run
     from depthbench.tracking import resolve_uri
 
-    first_cfg = make_cfg(*FAST, "model.net.stage=coarse")
+    first_cfg = make_cfg(*EIGEN2014_FAST, "model.net.stage=coarse")
     client = MlflowClient(resolve_uri(first_cfg.tracking))
     first = run(first_cfg)["run_id"]
     weights = client.download_artifacts(first, "checkpoints/final.pt", str(tmp_path))
-    second = run(make_cfg(*FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}"))["run_id"]
+    second = run(make_cfg(*EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}"))["run_id"]
     n_fine = sum(k * k * cin * cout + cout for name, k, cin, cout in PUBLISHED_CONVS if name.startswith("fine"))
     params = {r: client.get_run(r).data.params for r in (first, second)}
     assert params[first]["n_trainable"] == str(published_count() - n_fine)  # the coarse network alone

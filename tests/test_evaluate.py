@@ -4,37 +4,22 @@ a run opens. Models (a logged model, a weights file, the exact round trip) are i
 
 Frames are rendered at 120x160 (the crops scale onto any frame: evaluation.crop_mask) so that the 60 variants of the
 full-resolution protocol cost seconds."""
-import math
 import shutil
 
 import numpy as np
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
-from omegaconf import open_dict
 from PIL import Image
 
 from depthbench import tracking
-from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import evaluate
 from depthbench.evaluate.__main__ import main
 from depthbench.evaluate.variants import GTS, parse
 from depthbench.metrics import ALIGNMENTS, METRICS
-from tests.conftest import TINY
-
-# one torch thread: many small tensors on a shared 2-core machine are slower with two (they wait for each other)
-SMALL = ["data.source.frame_size=[120,160]", "data.source.test_size=3", "trainer.threads=1"]
-
-
-def small_cfg(tmp, *overrides):
-    cfg = compose_config([*TINY, *SMALL, *overrides])
-    with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
-        cfg.data.source.cache_dir = str(tmp / "frames")
-        cfg.trainer.cache_dir = str(tmp / "frames")
-    return cfg
+from tests.helpers import SMALL, small_cfg, same_metrics
 
 
 @pytest.fixture(scope="module")
@@ -52,15 +37,6 @@ def case(tmp_path_factory):
         np.save(tmp / "preds" / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
     return {"tmp": tmp, "uri": f"sqlite:///{tmp / 'mlflow.db'}", "test": test,
             "evaluated": evaluate(small_cfg(tmp), str(tmp / "preds"))}
-
-
-def same_metrics(a: dict, b: dict, keys, rel=0.0, abs_=0.0, pixel=0.0):
-    """Equal to ``rel``/``abs_``; a δ to ``pixel`` (a pixel whose ratio lies on 1.25^k within rounding may flip)."""
-    for k in keys:
-        if math.isnan(a[k]):
-            assert math.isnan(b[k]), k
-        else:
-            assert b[k] == pytest.approx(a[k], rel=rel, abs=pixel if "/delta" in k else abs_), k
 
 
 def _scaled_folder(src, dst, fn):

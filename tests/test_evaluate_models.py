@@ -11,7 +11,7 @@ from depthbench.evaluate import evaluate
 from depthbench.report import build, published
 from depthbench.report.query import select
 from depthbench.runner import run
-from tests.test_evaluate import same_metrics, small_cfg
+from tests.helpers import same_metrics, small_cfg
 
 pytestmark = pytest.mark.slow
 

@@ -9,29 +9,7 @@ from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
 from depthbench.runner import build, fast_path, run, train_settings
 from depthbench.schedule import parse_phases
-
-
-class ListTracker(engine.Tracker):
-    """A tracker keeping metrics in memory."""
-
-    def __init__(self):
-        self.metrics = []
-
-    def log_metrics(self, metrics, step):
-        self.metrics.append((step, dict(metrics)))
-
-    def log_figure(self, fig, path):
-        import matplotlib.pyplot as plt
-        plt.close(fig)
-
-    def log_text(self, text, path):
-        pass
-
-    def log_state(self, state, path):
-        pass
-
-    def flush(self, force=True):
-        pass
+from tests.helpers import ListTracker
 
 
 def _losses(cfg) -> list[float]:

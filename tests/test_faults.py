@@ -14,32 +14,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY
 from tests.servers import start_mlflow_server, stop_server, wait_for
-
-# 12 epochs of 2 steps (24 steps), a checkpoint after every epoch: long enough to kill after the first
-LONG = [*TINY, "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
-        "trainer.eval_every=4", "trainer.checkpoint_every=1", "trainer.threads=1"]
-ONE_EPOCH = ["schedule.phases=[{start:0,end:1,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]"]
-
-
-def _env(cache, **extra):
-    env = {**os.environ, "DEPTHBENCH_CACHE": str(cache), "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true",
-           **extra}
-    env.pop("DEPTHBENCH_PARENT_RUN_ID", None)
-    return env
-
-
-def start(cwd, *args, cache, prefix=(), **env):
-    return subprocess.Popen([*prefix, sys.executable, "-m", "depthbench", *args], cwd=cwd, env=_env(cache, **env),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def finish(proc, timeout=300) -> tuple[int, str]:
-    out, _ = proc.communicate(timeout=timeout)
-    return proc.returncode, out
-
-
-def checkpoint_files(folder):
-    return sorted(folder.glob("*.pt")) if folder.is_dir() else []
+from tests.helpers import LONG, ONE_EPOCH, depthbench_env, start, finish, checkpoint_files
 
 
 def only_run(uri):
@@ -96,7 +71,7 @@ def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
 
         server = start_mlflow_server(store, artifacts, port=server.port)
         replay = subprocess.run([sys.executable, "-m", "depthbench.spool", str(spool_file)], capture_output=True,
-                                text=True, timeout=120, env=_env(frame_cache))
+                                text=True, timeout=120, env=depthbench_env(frame_cache))
         assert replay.returncode == 0, replay.stdout + replay.stderr
         assert "1 final status set" in replay.stdout
         client, r = only_run(uri)

@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from depthbench.config import compose_config, threads_per_job
 from depthbench.tracking import ensure_experiment, flatten
 from tests.conftest import TINY
-from tests.test_faults import _env
+from tests.helpers import depthbench_env
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -46,7 +46,7 @@ def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_
     # fp32: no precision probe, which four jobs on an empty probe cache would each run at once
     job = [*TINY, "trainer.precision=fp32"]
     proc = subprocess.Popen([sys.executable, "-m", "depthbench", "-m", *job, "launcher=joblib", "hydra.launcher.n_jobs=4",
-                             "trainer.seed=0,1,2,3"], cwd=tmp_path, env=_env(frame_cache), stdout=subprocess.PIPE,
+                             "trainer.seed=0,1,2,3"], cwd=tmp_path, env=depthbench_env(frame_cache), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:  # ~1 min on 2 quiet cores; 5-14 min were seen on 2 cores shared with 5 other test sessions
         out, _ = proc.communicate(timeout=1200)

@@ -12,7 +12,7 @@ import pytest
 
 from depthbench.config import CONF_DIR
 from tests.conftest import TINY
-from tests.test_cli import runs
+from tests.helpers import runs
 
 REPO = CONF_DIR.parent.parent  # the checkout: depthbench/conf/ is the package's
 # the existing tests a newcomer is picked up by: model (forward, backward, export), config, rules, losses, studies

@@ -107,7 +107,7 @@ def test_checkpoints_hold_the_path_they_were_trained_with(make_cfg):
     model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
     settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, 2)
     saved = []
-    from tests.test_fast import ListTracker
+    from tests.helpers import ListTracker
 
     engine.train(model, loss_fn, train_set, test_set, phases=phases, settings=settings, tracker=ListTracker(),
                  optimizer_factory=torch.optim.Adam, save=saved.append)

@@ -10,52 +10,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.models import TransferCNN
 from depthbench.models.pretrained import apply_pretrained
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
-
-
-def _t(*shape, real: bool):
-    return torch.randn(*shape) if real else torch.zeros(1).expand(*shape)
-
-
-def vgg19_state() -> dict:
-    state, cin = {}, 3
-    convs = [0, 2, 5, 7, 10, 12, 14, 16, 19, 21, 23, 25, 28, 30, 32, 34]
-    widths = [64, 64, 128, 128, 256, 256, 256, 256, 512, 512, 512, 512, 512, 512, 512, 512]
-    for i, cout in zip(convs, widths):
-        state[f"features.{i}.weight"] = _t(cout, cin, 3, 3, real=i <= 14)
-        state[f"features.{i}.bias"] = _t(cout, real=i <= 14)
-        cin = cout
-    for i, (o, n) in {0: (4096, 25088), 3: (4096, 4096), 6: (1000, 4096)}.items():
-        state[f"classifier.{i}.weight"], state[f"classifier.{i}.bias"] = _t(o, n, real=False), _t(o, real=False)
-    return state
-
-
-def _bn(state, prefix, c, real):
-    for k in ("weight", "bias", "running_mean"):
-        state[f"{prefix}.{k}"] = _t(c, real=real)
-    state[f"{prefix}.running_var"] = torch.rand(c) + 0.5 if real else torch.ones(1).expand(c)
-    state[f"{prefix}.num_batches_tracked"] = torch.tensor(0)
-
-
-def resnet50_state() -> dict:
-    state = {"conv1.weight": _t(64, 3, 7, 7, real=True)}
-    _bn(state, "bn1", 64, True)
-    cin = 64
-    for layer, (blocks, width) in enumerate([(3, 64), (4, 128), (6, 256), (3, 512)], start=1):
-        for b in range(blocks):
-            p = f"layer{layer}.{b}"
-            real = p == "layer1.0"
-            state[f"{p}.conv1.weight"] = _t(width, cin, 1, 1, real=real)
-            _bn(state, f"{p}.bn1", width, real)
-            state[f"{p}.conv2.weight"] = _t(width, width, 3, 3, real=real)
-            _bn(state, f"{p}.bn2", width, real)
-            state[f"{p}.conv3.weight"] = _t(width * 4, width, 1, 1, real=False)
-            _bn(state, f"{p}.bn3", width * 4, False)
-            if b == 0:
-                state[f"{p}.downsample.0.weight"] = _t(width * 4, cin, 1, 1, real=False)
-                _bn(state, f"{p}.downsample.1", width * 4, False)
-            cin = width * 4
-    state["fc.weight"], state["fc.bias"] = _t(1000, 2048, real=False), _t(1000, real=False)
-    return state
+from tests.helpers import vgg19_state, resnet50_state
 
 
 @pytest.fixture(scope="module")

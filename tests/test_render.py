@@ -15,7 +15,7 @@ def small():
 
 
 def test_public_api():
-    assert set(R.__all__) == {"render_scene", "NYU_INTRINSICS"}
+    assert {"render_scene", "NYU_INTRINSICS"} <= set(R.__all__) and all(hasattr(R, n) for n in R.__all__)
     assert NYU_INTRINSICS["fx"] == pytest.approx(518.8579)
     assert NYU_INTRINSICS["cy"] == pytest.approx(253.7362)
 
@@ -92,26 +92,26 @@ def test_cast_exact_z_depth_on_known_scene():
     # is at z-depth exactly 7 for every pixel, the floor at 1.5*fy/(v-cy), and a
     # box front face at x=2.5 at z-depth exactly 1.5.
     h, w = 48, 64
-    rot = R._camera_rotation(0.0, 0.0, 0.0)
+    rot = R.camera_rotation(0.0, 0.0, 0.0)
     np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(rot[:, 2], [1, 0, 0], atol=1e-12)
-    dirs = R._ray_dirs(rot, h, w)
+    dirs = R.ray_dirs(rot, h, w)
     origin = np.array([1.0, 2.0, 1.5])
     room = np.array([8.0, 4.0, 3.0])
     box = (np.array([2.5, 1.5, 0.0]), np.array([3.0, 2.5, 1.2]))
-    t, surf, axis, normal = R._cast(origin, dirs, room, [box])
+    t, surf, axis, normal = R.cast(origin, dirs, room, [box])
     t, surf = t.reshape(h, w), surf.reshape(h, w)
-    far_wall = surf == R._WALL0 + 1
+    far_wall = surf == R.WALL0 + 1
     assert far_wall.sum() > 0.1 * h * w
     np.testing.assert_allclose(t[far_wall], 7.0, rtol=1e-6)
     # Euclidean ray length differs from z-depth off-axis: z-depth is what we return.
     assert (np.linalg.norm(dirs, axis=0).reshape(h, w)[far_wall] * 7.0 > 7.0 + 1e-3).any()
-    _, fy, _, cy = R._intrinsics(h, w)
+    _, fy, _, cy = R.intrinsics(h, w)
     v = np.broadcast_to(np.arange(h)[:, None], (h, w))
-    floor = surf == R._FLOOR
+    floor = surf == R.FLOOR
     assert floor.sum() > 0
     np.testing.assert_allclose(t[floor], 1.5 * fy / (v[floor] - cy), rtol=1e-5)
-    front = (surf == R._BOX0) & (axis.reshape(h, w) == 0)
+    front = (surf == R.BOX0) & (axis.reshape(h, w) == 0)
     assert front.sum() > 0
     np.testing.assert_allclose(t[front], 1.5, rtol=1e-6)
     assert (normal[:, front.ravel()] == np.array([[-1.0], [0.0], [0.0]])).all()
@@ -127,9 +127,9 @@ def test_kinect_shadow_is_one_sided():
     ones = np.ones((h, w), np.float32)
     zeros = np.zeros((h, w), int)
     fx = 200.0
-    raw = R._kinect_raw(depth, zeros, zeros, ones, fx, scene, np.random.default_rng(0))
+    raw = R.kinect_raw(depth, zeros, zeros, ones, fx, scene, np.random.default_rng(0))
     missing_col = (raw == 0).mean(axis=0)
-    width = round(fx * R._KINECT_BASELINE * (1 / 1.0 - 1 / 3.0))             # 10 px
+    width = round(fx * R.KINECT_BASELINE * (1 / 1.0 - 1 / 3.0))             # 10 px
     assert (missing_col[100 - width:100] == 1).all()                          # shadow, left side
     assert missing_col[102:150].mean() < 0.05                                 # right side intact
     assert missing_col[20:100 - width - 2].mean() < 0.05

@@ -6,28 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from depthbench.metrics import METRICS
 from depthbench.report import paper, stats, tables
-
-PHASES = [{"start": 0, "end": 2, "lr": 1e-3, "batch_size": 4}, {"start": 2, "end": 4, "lr": 1e-4, "batch_size": 8}]
-
-
-def _run(run_id, model="pure", loss="rmse", seed=0, abs_rel=0.2, rmse=0.1, status="FINISHED", subset=32, **extra):
-    row = {"run_id": run_id, "name": f"{model}-{loss}-s{seed}", "status": status, "model": model, "loss": loss,
-           "schedule": "quick", "subset": subset, "data": "synthetic", "precision": "fp32",
-           "depth_norm": "per_image_max", "seed": seed, "backbone_weights": "none" if model == "pure" else "random",
-           "n_parameters": 711_697 if model == "pure" else 3_717_425, "wall_s": 60.0 * (1 + seed),
-           "phases": PHASES, "error": None}
-    for unit, k in (("norm", 1.0), ("m", 4.0)):
-        for i, m in enumerate(METRICS):
-            row[f"metric.test_{unit}/{m}"] = abs_rel + i / 10 if m != "rmse" else rmse * k
-        row[f"metric.test_{unit}/abs_rel"] = abs_rel
-    row.update(extra)
-    return row
-
-
-def _frame(*rows):
-    return pd.DataFrame(rows).set_index("run_id")
+from tests.helpers import PHASES, run_row, frame
 
 
 def _images(run_id, values, metric="abs_rel", unit="norm"):
@@ -37,24 +17,24 @@ def _images(run_id, values, metric="abs_rel", unit="norm"):
 # -- tables ----------------------------------------------------------------------------------------
 
 def test_complete_needs_finished_and_a_final_metric():
-    runs = _frame(_run("a"), _run("b", status="FAILED"), _run("c", **{"metric.test_norm/abs_rel": np.nan}))
+    runs = frame(run_row("a"), run_row("b", status="FAILED"), run_row("c", **{"metric.test_norm/abs_rel": np.nan}))
     assert tables.complete(runs).tolist() == [True, False, False]
     assert not tables.complete(runs.drop(columns="metric.test_norm/abs_rel")).any()
 
 
 def test_factors_and_labels_follow_what_varies():
-    runs = _frame(_run("a", subset=32), _run("b", subset=8), _run("c", model="transfer", subset=8))
+    runs = frame(run_row("a", subset=32), run_row("b", subset=8), run_row("c", model="transfer", subset=8))
     assert tables.factors(runs) == ["model", "loss", "subset"]
     assert tables.factors(runs.iloc[:1]) == ["model", "loss"]
-    assert tables.factors(_frame(_run("a"), _run("b", precision=None))) == ["model", "loss", "precision"]  # NaN counts
+    assert tables.factors(frame(run_row("a"), run_row("b", precision=None))) == ["model", "loss", "precision"]  # NaN counts
     out = tables.labelled(runs)
     assert list(out.index) == ["b", "a", "c"]  # subset 8 before 32: as numbers
     assert out["group"].tolist() == ["pure · rmse · n8", "pure · rmse · n32", "transfer · rmse · n8"]
 
 
 def test_representatives_are_the_lowest_complete_seed_of_each_configuration():
-    runs = _frame(_run("a", seed=2), _run("b", seed=1), _run("c", seed=0, status="FAILED"),
-                  _run("d", model="transfer", seed=5))
+    runs = frame(run_row("a", seed=2), run_row("b", seed=1), run_row("c", seed=0, status="FAILED"),
+                  run_row("d", model="transfer", seed=5))
     assert tables.representatives(runs) == ["b", "d"]
 
 
@@ -71,20 +51,20 @@ def test_epoch_curve_counts_epochs_and_joins_test_epochs():
 
 
 def test_table1_lists_our_phases_beside_the_papers():
-    t1 = tables.table1(_frame(_run("a"), _run("b", seed=1)))
+    t1 = tables.table1(frame(run_row("a"), run_row("b", seed=1)))
     assert t1["phase"].tolist() == [1, 2, 3] and t1["runs"].tolist() == [2, 2, 2]
     assert t1[["start", "end", "lr", "batch_size"]].iloc[:2].values.tolist() == [[0, 2, 1e-3, 4], [2, 4, 1e-4, 8]]
     assert t1.iloc[2][["start", "end", "lr", "batch_size"]].isna().all()  # ours has two phases, the paper three
     assert t1["paper_epochs"].tolist() == ["0–250", "250–750", "750–1750"]
     assert t1["paper_lr"].tolist() == [1e-3, 1e-3, 1e-4] and t1["paper_batch_size"].tolist() == [4, 16, 32]
-    four = tables.table1(_frame(_run("a", phases=PHASES * 2)))
+    four = tables.table1(frame(run_row("a", phases=PHASES * 2)))
     assert len(four) == 4 and four["paper_epochs"].iloc[3] == "" and math.isnan(four["paper_lr"].iloc[3])
 
 
 def test_stems_are_a_factor_only_when_they_vary_within_a_model():
     # pure (no stems) vs transfer (random stems): one factor, model; the labels stay "model · loss"
-    assert tables.factors(_frame(_run("a"), _run("b", model="transfer", freeze_backbone="True"))) == ["model", "loss"]
-    runs = _frame(*(_run(f"{w}{f}{s}", model="transfer", seed=s, backbone_weights=w, freeze_backbone=f, abs_rel=0.2 + s / 100)
+    assert tables.factors(frame(run_row("a"), run_row("b", model="transfer", freeze_backbone="True"))) == ["model", "loss"]
+    runs = frame(*(run_row(f"{w}{f}{s}", model="transfer", seed=s, backbone_weights=w, freeze_backbone=f, abs_rel=0.2 + s / 100)
                     for w in ("imagenet", "random") for f in ("True", "False") for s in (0, 1)))
     t2 = tables.table2(runs).set_index("group")  # four configurations of two seeds each, not one of eight
     assert list(t2.index) == ["transfer · rmse · imagenet stems · frozen=False", "transfer · rmse · imagenet stems · frozen=True",
@@ -93,9 +73,9 @@ def test_stems_are_a_factor_only_when_they_vary_within_a_model():
 
 
 def test_table2_means_stds_and_the_papers_numbers():
-    runs = _frame(_run("a", model="transfer", seed=0, abs_rel=0.20, rmse=0.10),
-                  _run("b", model="transfer", seed=3, abs_rel=0.24, rmse=0.12),
-                  _run("c", abs_rel=0.3, rmse=0.2), _run("d", seed=9, status="FAILED", abs_rel=9.0))
+    runs = frame(run_row("a", model="transfer", seed=0, abs_rel=0.20, rmse=0.10),
+                  run_row("b", model="transfer", seed=3, abs_rel=0.24, rmse=0.12),
+                  run_row("c", abs_rel=0.3, rmse=0.2), run_row("d", seed=9, status="FAILED", abs_rel=9.0))
     t2 = tables.table2(runs).set_index("group")
     assert list(t2.index) == ["pure · rmse", "transfer · rmse"]
     tr = t2.loc["transfer · rmse"]
@@ -111,8 +91,8 @@ def test_table2_means_stds_and_the_papers_numbers():
 
 
 def test_model_comparison_in_memory():
-    runs = _frame(_run("p0", seed=0, abs_rel=0.3, rmse=0.2), _run("p1", seed=1, abs_rel=0.32, rmse=0.22),
-                  _run("t0", model="transfer", abs_rel=0.2, rmse=0.1), _run("z0", loss="silog", abs_rel=0.25))
+    runs = frame(run_row("p0", seed=0, abs_rel=0.3, rmse=0.2), run_row("p1", seed=1, abs_rel=0.32, rmse=0.22),
+                  run_row("t0", model="transfer", abs_rel=0.2, rmse=0.1), run_row("z0", loss="silog", abs_rel=0.25))
     # z0 sorts last by id but before t0 by configuration: the finals must follow the ids
     losses = {"p0": [0.9, 0.5, 0.30, 0.20], "p1": [0.8, 0.6, 0.4, 0.30], "t0": [0.5, 0.26, 0.25, 0.24],
               "z0": [3.0, 2.0, 1.0, 1.0]}
@@ -134,8 +114,8 @@ def test_model_comparison_in_memory():
 
 
 def test_incomplete_runs_say_why():
-    runs = _frame(_run("a"), _run("b", status="RUNNING"), _run("c", status="FAILED", error="boom"),
-                  _run("d", status="FAILED"), _run("e", **{"metric.test_norm/abs_rel": np.nan}))
+    runs = frame(run_row("a"), run_row("b", status="RUNNING"), run_row("c", status="FAILED", error="boom"),
+                  run_row("d", status="FAILED"), run_row("e", **{"metric.test_norm/abs_rel": np.nan}))
     curves = pd.DataFrame([("b", "train/epoch_loss", s, 1.0) for s in (8, 16, 24)], columns=["run_id", "key", "step", "value"])
     bad = tables.incomplete(runs, curves).set_index("run_id")
     assert list(bad.index) == ["b", "c", "d", "e"] and bad.loc["b", "last_epoch"] == 3
@@ -170,8 +150,8 @@ def test_paired_bootstrap_intervals():
 
 
 def test_comparisons_pair_images_over_seeds_and_one_factor():
-    runs = _frame(_run("a0", seed=0), _run("a1", seed=1), _run("b0", loss="rmsle"),
-                  _run("c0", model="transfer", loss="rmsle"), _run("x", loss="rmsle", status="FAILED"))
+    runs = frame(run_row("a0", seed=0), run_row("a1", seed=1), run_row("b0", loss="rmsle"),
+                  run_row("c0", model="transfer", loss="rmsle"), run_row("x", loss="rmsle", status="FAILED"))
     base = np.linspace(0.1, 0.5, 6)
     per_image = pd.concat([_images("a0", base), _images("a1", base + 0.02), _images("b0", base - 0.05),
                            _images("c0", base[:4] + 0.1), _images("x", base + 5)], ignore_index=True)
@@ -198,7 +178,7 @@ def test_comparisons_pair_images_over_seeds_and_one_factor():
 
 
 def test_comparisons_skip_pairs_without_two_shared_images_or_the_metric():
-    runs = _frame(_run("a"), _run("b", loss="rmsle"), _run("c", subset=8))
+    runs = frame(run_row("a"), run_row("b", loss="rmsle"), run_row("c", subset=8))
     per_image = pd.concat([_images("a", [0.1, 0.2]), _images("b", [0.3]), _images("c", [0.4, 0.6])])
     c = stats.comparisons(runs, per_image, metrics=("abs_rel", "rmse"), n_boot=200)
     # rmse vs rmsle shares one image, rmsle vs n8 differs in two factors: only n8 vs n32 is left
@@ -221,8 +201,8 @@ def test_names_of_factor_values():
 
 def test_runs_missing_a_factor_value_still_form_a_configuration():
     """Older runs log no precision (NaN): they are a configuration of their own, compared and tabled."""
-    runs = _frame(_run("a", precision=None, abs_rel=0.3, backbone_weights=None), _run("b", abs_rel=0.2),
-                  _run("c", schedule=None))
+    runs = frame(run_row("a", precision=None, abs_rel=0.3, backbone_weights=None), run_row("b", abs_rel=0.2),
+                  run_row("c", schedule=None))
     t2 = tables.table2(runs).set_index("group")
     assert t2["n"].sum() == 3 and t2.loc["pure · rmse · quick · nan", "stems"] == "?"
     assert tables.table1(runs)["runs"].sum() == 3 * 3  # each schedule's rows, the unnamed one included
@@ -234,16 +214,16 @@ def test_runs_missing_a_factor_value_still_form_a_configuration():
 
 def test_runs_with_other_stems_are_other_configurations():
     # e.g. pretrained=auto that found ImageNet files on one host and not on another: never averaged together
-    runs = _frame(_run("a", model="transfer", backbone_weights="imagenet"), _run("b", model="transfer", seed=1),
-                  _run("c", model="transfer", seed=2, backbone_weights=None))
+    runs = frame(run_row("a", model="transfer", backbone_weights="imagenet"), run_row("b", model="transfer", seed=1),
+                  run_row("c", model="transfer", seed=2, backbone_weights=None))
     assert tables.table2(runs)["stems"].tolist() == ["imagenet", "random", "?"]
 
 
 def test_a_nan_seed_makes_its_configurations_numbers_nan():
-    runs = _frame(_run("a", abs_rel=0.2), _run("b", seed=1, abs_rel=0.3, **{"metric.test_norm/rmse": np.nan}))
+    runs = frame(run_row("a", abs_rel=0.2), run_row("b", seed=1, abs_rel=0.3, **{"metric.test_norm/rmse": np.nan}))
     (t2,) = tables.table2(runs).itertuples()
     assert t2.abs_rel_mean == pytest.approx(0.25) and math.isnan(t2.rmse_mean) and math.isnan(t2.rmse_std)
-    (t3,) = tables.table2(pd.concat([runs, _frame(_run("c", seed=2))])).itertuples()  # two finite seeds and a NaN
+    (t3,) = tables.table2(pd.concat([runs, frame(run_row("c", seed=2))])).itertuples()  # two finite seeds and a NaN
     assert math.isnan(t3.rmse_mean) and math.isnan(t3.rmse_std) and t3.abs_rel_std == pytest.approx(np.std([0.2, 0.3, 0.2], ddof=1))
     curves = pd.DataFrame([("a", "train/epoch_loss", 8, 0.5), ("b", "train/epoch_loss", 8, np.nan)],
                           columns=["run_id", "key", "step", "value"])
@@ -255,7 +235,7 @@ def test_a_nan_seed_makes_its_configurations_numbers_nan():
 
 
 def test_model_comparison_rows_keep_the_configuration_order_and_name_their_loss():
-    runs = _frame(_run("b", subset=32), _run("a", subset=8), _run("z", model="resnet", subset=8))
+    runs = frame(run_row("b", subset=32), run_row("a", subset=8), run_row("z", model="resnet", subset=8))
     curves = pd.DataFrame([(r, "train/epoch_loss", 8, 0.5) for r in ("a", "b", "z")],
                           columns=["run_id", "key", "step", "value"])
     mc = tables.model_comparison(runs, curves)
@@ -266,7 +246,7 @@ def test_model_comparison_rows_keep_the_configuration_order_and_name_their_loss(
 
 
 def test_the_running_reason_reads_in_full():
-    bad = tables.incomplete(_frame(_run("a", status="RUNNING")), pd.DataFrame(columns=["run_id", "key", "step", "value"]))
+    bad = tables.incomplete(frame(run_row("a", status="RUNNING")), pd.DataFrame(columns=["run_id", "key", "step", "value"]))
     assert bad["reason"].tolist() == [
         "still RUNNING: in progress, or its process was killed (kill -9) before it could close"]
 
@@ -275,7 +255,7 @@ def test_the_bootstrap_defaults_to_10000_resamples_and_passes_n_boot_on():
     diff = np.random.default_rng(2).normal(0, 1, 30)
     assert stats.paired_bootstrap(diff) == stats.paired_bootstrap(diff, n_boot=10_000)
     assert stats.paired_bootstrap(diff) != stats.paired_bootstrap(diff, n_boot=10_001)
-    runs = _frame(_run("a"), _run("b", loss="rmsle"))
+    runs = frame(run_row("a"), run_row("b", loss="rmsle"))
     per_image = pd.concat([_images("a", np.zeros(30)), _images("b", diff)])
     c = stats.comparisons(runs, per_image, metrics=("abs_rel",), n_boot=300).iloc[0]
     assert (c["diff"], c["lo"], c["hi"]) == pytest.approx(stats.paired_bootstrap(diff, n_boot=300), abs=1e-12)
@@ -290,7 +270,7 @@ def test_float32_differences_are_averaged_in_float64():
 
 def test_an_interval_touching_zero_is_not_significant():
     """One image of 20 differs: 36 % of resamples miss it, so one end of the interval is exactly 0."""
-    runs = _frame(_run("a"), _run("b", loss="rmsle"), _run("c", loss="silog"))
+    runs = frame(run_row("a"), run_row("b", loss="rmsle"), run_row("c", loss="silog"))
     ups = np.r_[np.zeros(19), 0.1]
     per_image = pd.concat([_images("a", np.zeros(20)), _images("b", ups), _images("c", -ups)])
     c = stats.comparisons(runs, per_image, metrics=("abs_rel",), n_boot=2000).set_index(["a", "b"])
@@ -301,7 +281,7 @@ def test_an_interval_touching_zero_is_not_significant():
 
 
 def test_a_metric_missing_for_one_pair_does_not_drop_the_others():
-    runs = _frame(_run("a"), _run("b", loss="rmsle"))
+    runs = frame(run_row("a"), run_row("b", loss="rmsle"))
     rmse_a = _images("a", [0.1, 0.2], metric="rmse")
     per_image = pd.concat([_images("a", [0.1, 0.2]).assign(rmse_norm=[0.3, 0.4]),
                            _images("b", [0.2, 0.4]).assign(rmse_norm=np.nan)])

@@ -1,63 +1,17 @@
 """Checkpoints and ``resume=true``: an interrupted run continues in the same MLflow run and ends where an
 uninterrupted one ends, with every metric step written once."""
-import os
 import signal
 
 import pytest
 import torch
-from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 
-from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
+from depthbench.checkpoint import Checkpoints, config_digest
 from depthbench.errors import DepthbenchError
-from depthbench.runner import run, run_name
+from depthbench.runner import run
 from depthbench.tracking import RunTracker, resolve_uri
-from depthbench.config import compose_config
 from tests.conftest import TINY, diverge_at_call
-
-# 3 epochs of 2 steps, a checkpoint after each epoch, evaluation after each
-LONGER = ["schedule.phases=[{start:0,end:3,lr:1e-3,batch_size:2}]", "trainer.checkpoint_every=1"]
-
-
-def checkpoints_of(cfg) -> Checkpoints:
-    """Where ``resume=true`` looks for this config's checkpoint (as the runner names it)."""
-    from omegaconf import OmegaConf
-
-    uri = resolve_uri(cfg.tracking)
-    return Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg),
-                       config_digest(OmegaConf.to_container(cfg, resolve=True), uri))
-
-
-def _runs(cfg):
-    client = MlflowClient(resolve_uri(cfg.tracking))
-    return client, client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
-
-
-def _resume(cfg):
-    """The same command again with resume=true: its result, then the store's client and (only) run."""
-    with open_dict(cfg):
-        cfg.resume = True
-    result = run(cfg)
-    client, (r,) = _runs(cfg)
-    return result, client, r
-
-
-def _history(client, run_id, key):
-    return [(m.step, m.value) for m in sorted(client.get_metric_history(run_id, key), key=lambda m: m.step)]
-
-
-def uninterrupted(folder, frame_cache, overrides: list[str]):
-    """``overrides`` run to the end in a store of its own in ``folder``: its result, and each metric's
-    (step, value) history (timings and system metrics left out): what an interrupted and resumed run must end with."""
-    cfg = compose_config(overrides)
-    with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{folder / 'mlflow.db'}"
-        cfg.data.source.cache_dir = str(frame_cache)
-    result = run(cfg)
-    client = MlflowClient(resolve_uri(cfg.tracking))
-    run_ = client.get_run(result["run_id"])
-    return result, {k: _history(client, result["run_id"], k) for k in run_.data.metrics
-                    if not k.endswith("seconds") and not k.startswith("system/")}  # timings and machine load differ
+from tests.helpers import LONGER, checkpoints_of, runs_of, resume, history, uninterrupted, signal_at
 
 
 @pytest.fixture(scope="module")
@@ -66,22 +20,10 @@ def reference(tmp_path_factory, frame_cache):
     return uninterrupted(tmp_path_factory.mktemp("reference"), frame_cache, [*TINY, *LONGER])
 
 
-def _signal_at(monkeypatch, at: int, sig=signal.SIGTERM):
-    """Sends ``sig`` to this process when the metrics of ``step`` are logged: mid-epoch for odd steps."""
-    real = RunTracker.log_metrics
-
-    def log_metrics(self, metrics, step):
-        real(self, metrics, step=step)
-        if step == at and "train/loss" in metrics:
-            os.kill(os.getpid(), sig)
-
-    monkeypatch.setattr(RunTracker, "log_metrics", log_metrics)
-
-
 def _assert_same_as_reference(client, run_id, result, reference):
     ref_result, ref_hist = reference
     for key, hist in ref_hist.items():
-        got = _history(client, run_id, key)
+        got = history(client, run_id, key)
         steps = [s for s, _ in got]
         assert len(steps) == len(set(steps)), f"{key}: duplicated steps {steps}"
         assert steps == [s for s, _ in hist], key
@@ -94,16 +36,16 @@ def _assert_same_as_reference(client, run_id, result, reference):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_run(make_cfg, monkeypatch, reference, sig):
     cfg = make_cfg(*LONGER)
-    _signal_at(monkeypatch, 3, sig)  # step 3: the first batch of epoch 2
+    signal_at(monkeypatch, 3, sig)  # step 3: the first batch of epoch 2
     with pytest.raises(KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()
     ckpt = torch.load(checkpoints_of(cfg).path, weights_only=True)
     assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 1, "step": 3}
-    client, (killed,) = _runs(cfg)
+    client, (killed,) = runs_of(cfg)
     assert killed.info.status == "KILLED" and ckpt["run_id"] == killed.info.run_id
 
-    result, client, r = _resume(cfg)  # the same run, continued: no second run
+    result, client, r = resume(cfg)  # the same run, continued: no second run
     assert r.info.run_id == killed.info.run_id == result["run_id"]
     assert r.info.status == "FINISHED" and r.data.tags["resumed"] == "epoch 1 batch 1 step 3"
     assert r.data.params["resume"] == "False"  # params stay as first logged
@@ -123,11 +65,11 @@ def test_nan_keeps_the_last_good_checkpoint_and_resume_skips_steps_already_logge
     ckpt = torch.load(ckpts.path, weights_only=True)
     assert ckpt["loop"]["step"] == 4 and ckpt["loop"]["epoch"] == 2
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
-    client, (failed,) = _runs(cfg)
+    client, (failed,) = runs_of(cfg)
     assert failed.info.status == "FAILED"
-    assert [s for s, _ in _history(client, failed.info.run_id, "train/loss")] == [1, 2, 3, 4]
+    assert [s for s, _ in history(client, failed.info.run_id, "train/loss")] == [1, 2, 3, 4]
 
-    result, client, r = _resume(cfg)
+    result, client, r = resume(cfg)
     assert r.info.run_id == failed.info.run_id and r.info.status == "FINISHED"
     assert "error" not in r.data.tags and "diverged" in r.data.tags["error.before_resume"]  # repaired, not hidden
     _assert_same_as_reference(client, r.info.run_id, result, reference)
@@ -147,9 +89,9 @@ def test_metrics_logged_after_the_checkpoint_are_not_duplicated(make_cfg, monkey
     with pytest.raises(RuntimeError, match="power cut"):
         run(cfg)
     monkeypatch.undo()
-    client, (crashed,) = _runs(cfg)
-    assert [s for s, _ in _history(client, crashed.info.run_id, "train/loss")] == [1, 2, 3, 4, 5]
-    result, client, r = _resume(cfg)
+    client, (crashed,) = runs_of(cfg)
+    assert [s for s, _ in history(client, crashed.info.run_id, "train/loss")] == [1, 2, 3, 4, 5]
+    result, client, r = resume(cfg)
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 
@@ -167,9 +109,9 @@ def test_a_checkpoint_is_never_ahead_of_the_store(make_cfg, monkeypatch, referen
     with pytest.raises(RuntimeError, match="kill -9"):
         run(cfg)
     monkeypatch.undo()
-    client, (died,) = _runs(cfg)
-    assert [s for s, _ in _history(client, died.info.run_id, "train/loss")] == [1, 2]
-    result, client, r = _resume(cfg)
+    client, (died,) = runs_of(cfg)
+    assert [s for s, _ in history(client, died.info.run_id, "train/loss")] == [1, 2]
+    result, client, r = resume(cfg)
     _assert_same_as_reference(client, r.info.run_id, result, reference)
 
 
@@ -177,7 +119,7 @@ def test_resume_without_checkpoint_starts_once_then_reports_the_finished_run(mak
     cfg = make_cfg("resume=true")
     first = run(cfg)
     again = run(cfg)  # e.g. a whole sweep re-run with resume=true: finished jobs are not redone
-    client, runs = _runs(cfg)
+    client, runs = runs_of(cfg)
     assert len(runs) == 1 and runs[0].info.status == "FINISHED"
     assert again["run_id"] == first["run_id"]
     assert again["test_norm/abs_rel"] == pytest.approx(first["test_norm/abs_rel"])
@@ -197,7 +139,7 @@ def test_the_digest_ignores_where_things_go_but_not_what_is_trained(make_cfg):
 
 def test_a_damaged_checkpoint_is_named_with_the_fix(make_cfg, monkeypatch):
     cfg = make_cfg(*LONGER)
-    _signal_at(monkeypatch, 3)
+    signal_at(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         run(cfg)
     monkeypatch.undo()
@@ -209,7 +151,7 @@ def test_a_damaged_checkpoint_is_named_with_the_fix(make_cfg, monkeypatch):
     with pytest.raises(DepthbenchError, match="cannot be read") as e:
         run(cfg)
     assert str(path) in str(e.value) and f"rm {path}" in str(e.value) and "resume=false" in str(e.value)
-    client, runs = _runs(cfg)
+    client, runs = runs_of(cfg)
     failed = [r for r in runs if r.info.status == "FAILED"]
     assert len(failed) == 1 and "damaged" in failed[0].data.tags["error"]
     assert path.read_bytes() == data[: len(data) // 2]  # left for the user to look at or delete

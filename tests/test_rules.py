@@ -29,7 +29,7 @@ from depthbench.rules import HYDRA_KEYS, check, kwarg_bounds, option_class, prob
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import TINY
-from tests.test_cli import depthbench
+from tests.helpers import depthbench
 
 GROUPS = ["model", "loss", "schedule", "data", "trainer", "tracking", "experiment"]
 OPTIONS = [()] + [(f"{g}={p.stem}",) for g in GROUPS for p in sorted(group_dir(g).glob("*.yaml"))]

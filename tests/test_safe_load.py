@@ -12,9 +12,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import TINY
-from tests.test_cli import depthbench, runs
-from tests.test_eigen2014 import FAST
-from tests.test_resume import checkpoints_of
+from tests.helpers import EIGEN2014_FAST, checkpoints_of, depthbench, runs
 
 
 def only_run(cfg):
@@ -79,7 +77,7 @@ def test_a_crafted_coarse_from_is_refused_with_a_failed_run(make_cfg, tmp_path, 
     """Read by the same function as checkpoints (depthbench.files.load_tensors): one way of writing the pickle."""
     weights, marker = tmp_path / "final.pt", tmp_path / "marker"
     write_crafted(weights, marker, {"model": {"coarse.conv1.weight": torch.zeros(1)}, "epochs": 1}, how)
-    cfg = make_cfg(*FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}")
+    cfg = make_cfg(*EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}")
     with pytest.raises(DepthbenchError) as e:
         run(cfg)
     message = str(e.value)
@@ -98,7 +96,7 @@ def test_a_crafted_coarse_from_exits_nonzero_from_the_command_line(tmp_path, fra
     """Through ``python -m depthbench`` as a user runs it: exit 2, the one paragraph, no traceback, the run FAILED."""
     weights, marker = tmp_path / "final.pt", tmp_path / "marker"
     write_crafted(weights, marker, {"model": {"coarse.conv1.weight": torch.zeros(1)}, "epochs": 1}, "torch.save")
-    out = depthbench(tmp_path, *TINY, *FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}",
+    out = depthbench(tmp_path, *TINY, *EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}",
                      f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}", cache=frame_cache)
     text = out.stdout + out.stderr
     assert out.returncode == 2 and "Traceback" not in text, text[-3000:]

@@ -16,13 +16,7 @@ from depthbench.metric_names import direction
 from depthbench.rules import check
 from depthbench.schedule import phase_end
 from depthbench.search.space import read
-from tests.conftest import TINY
-from tests.test_cli import depthbench, runs
-
-# TINY with schedule=searched's own keys in place of its schedule: 3 epochs, batches that fit 4 images
-SEARCH_TINY = [*(o for o in TINY if not o.startswith("schedule")), "schedule.epochs=3", "schedule.snapshot_epochs=[1]",
-               "schedule.phases.0.batch_size=2", "schedule.phases.1.batch_size=2", "schedule.phases.2.batch_size=4",
-               "trainer.threads=1", "trainer.precision=fp32", "model.channels_last=false"]
+from tests.helpers import SEARCH_TINY, depthbench, runs
 
 
 def test_searched_phases_are_contiguous_non_empty_and_fill_the_budget():

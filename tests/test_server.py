@@ -8,13 +8,12 @@ import subprocess
 import sys
 import time
 
-import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
 from tests.conftest import TINY
 from tests.servers import free_port, mlflow_server
-from tests.test_faults import ONE_EPOCH, _env, finish, start
+from tests.helpers import ONE_EPOCH, assert_report_lists, assert_steps_once, depthbench_env, finish, start
 
 SEEDS = ["0", "1", "2"]
 # one epoch with its snapshot (TINY's snapshot_epochs=[1]): the report draws it from artifacts read through the proxy
@@ -24,23 +23,6 @@ SWEEP = ["-m", *TINY, ONE_EPOCH[0], f"trainer.seed={','.join(SEEDS)}", "trainer.
 def local_stores(folder):
     """What a job would leave if it wrote to a local store instead of the server."""
     return [p for pat in ("mlflow.db", "mlruns", "mlartifacts") for p in folder.rglob(pat)]
-
-
-def assert_steps_once(client, run, n_steps):
-    for key in run.data.metrics:
-        steps = [m.step for m in client.get_metric_history(run.info.run_id, key)]
-        assert len(steps) == len(set(steps)), f"{run.info.run_name} {key}: a step logged twice: {steps}"
-    assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "train/loss")) == list(range(1, n_steps + 1))
-    assert [m.step for m in client.get_metric_history(run.info.run_id, "test_norm/rmse")] == [n_steps]
-
-
-def assert_report_lists(readme, children):
-    assert readme.is_file(), readme
-    text = readme.read_text()
-    assert f"{len(children)} runs selected: {len(children)} complete" in text
-    assert sorted(pd.read_csv(readme.parent / "runs.csv", index_col=0).index) == sorted(r.info.run_id for r in children)
-    figures = {p.name for p in (readme.parent / "figures").iterdir()}
-    assert "qualitative_epoch_00001.png" in figures, figures  # drawn from predictions/*.pt, downloaded
 
 
 @pytest.mark.slow
@@ -70,7 +52,7 @@ def test_a_sweep_on_the_postgres_server_is_reported_from_the_server_alone(tmp_pa
         assert "README.md" in {a.path.split("/")[-1] for a in client.list_artifacts(parent.info.run_id, "report")}
         rebuilt = subprocess.run([sys.executable, "-m", "depthbench.report", "--tracking-uri", server.url,
                                   "--sweep", parent.info.run_id, "--out", "rebuilt"], cwd=fresh,
-                                 env=_env(frame_cache), capture_output=True, text=True, timeout=300)
+                                 env=depthbench_env(frame_cache), capture_output=True, text=True, timeout=300)
         assert rebuilt.returncode == 0, rebuilt.stdout + rebuilt.stderr
     for readme in (auto, fresh / "rebuilt" / "README.md"):
         assert_report_lists(readme, children)

@@ -16,8 +16,8 @@ from depthbench.runner import run
 from tests.conftest import TINY
 from tests.pairings import SMOKED, pairing_server, smoke_sweep  # noqa: F401  (pairing_server: a fixture)
 from tests.slurm_cluster import SlurmCluster, slurm_cluster  # noqa: F401  (the session fixture)
-from tests.test_faults import LONG, checkpoint_files, wait_for
-from tests.test_resume import _history, uninterrupted
+from tests.helpers import LONG, checkpoint_files, history, uninterrupted
+from tests.servers import wait_for
 
 # one CPU and one torch thread per job: two jobs at once on a 2-core machine, as the profile splits a node
 SMALL_JOBS = ["launcher=slurm", "trainer.threads=1", "hydra.launcher.mem_gb=1",
@@ -54,7 +54,7 @@ def _finish(proc, timeout=300):
     return proc.returncode, out
 
 
-def _runs(tmp_path):
+def runs_of(tmp_path):
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     exp = client.get_experiment_by_name("depthbench")
     return client, (client.search_runs([exp.experiment_id]) if exp else [])
@@ -62,7 +62,7 @@ def _runs(tmp_path):
 
 def _family(tmp_path):
     """(client, the one parent run, its children); fails unless every run of the store is one of them."""
-    client, runs = _runs(tmp_path)
+    client, runs = runs_of(tmp_path)
     (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert len(children) == len(runs) - 1, [(r.info.run_name, r.data.tags.get("mlflow.parentRunId")) for r in runs]
@@ -91,8 +91,8 @@ def test_a_sweep_on_slurm_nests_its_jobs_under_the_parent_and_writes_its_report(
     for r in children:
         assert r.info.status == "FINISHED"
         assert r.data.params["trainer.threads"] == "1"
-        assert [s for s, _ in _history(client, r.info.run_id, "train/loss")] == [1, 2, 3, 4]
-        assert [s for s, _ in _history(client, r.info.run_id, "test_norm/rmse")] == [2, 4]
+        assert [s for s, _ in history(client, r.info.run_id, "train/loss")] == [1, 2, 3, 4]
+        assert [s for s, _ in history(client, r.info.run_id, "test_norm/rmse")] == [2, 4]
     assert (tmp_path / "reports" / parent.info.run_name / "README.md").is_file()
     started = [(r.info.start_time - parent.info.start_time) / 1000 for r in children]
     print(f"jobs' runs opened {', '.join(f'{s:.1f}' for s in sorted(started))} s after the sweep's parent; "
@@ -146,12 +146,12 @@ def test_a_job_stopped_twice_by_slurm_is_requeued_and_ends_as_one_finished_run_l
     assert r.data.tags["slurm_restarts"] == "2", r.data.tags  # both stops requeued the job
     assert 0 < first < 24 and r.data.tags["resumed"].startswith("epoch "), (first, r.data.tags["resumed"])
     for key, hist in reference.items():
-        got = _history(client, r.info.run_id, key)
+        got = history(client, r.info.run_id, key)
         steps = [s for s, _ in got]
         assert len(steps) == len(set(steps)), f"{key}: repeated steps {steps}"
         assert steps == [s for s, _ in hist], key  # every step there, the partial epochs' too
         assert [v for _, v in got] == pytest.approx([v for _, v in hist], rel=1e-6, abs=1e-9), key
-    assert [s for s, _ in _history(client, r.info.run_id, "train/loss")] == list(range(1, 25))
+    assert [s for s, _ in history(client, r.info.run_id, "train/loss")] == list(range(1, 25))
     assert not checkpoint_files(ckpts)  # the finished run left no checkpoint behind
 
 
@@ -175,18 +175,18 @@ def test_an_unreachable_slurm_is_named_in_seconds_and_creates_no_run(tmp_path, b
 def test_a_fresh_job_does_not_take_another_jobs_checkpoint_for_its_own(make_cfg, monkeypatch):
     """SLURM_RESTART_COUNT is inherited from a submitting shell that is itself a requeued job: only a checkpoint
     stamped with this very SLURM_JOB_ID makes a job continue it (tests/test_slurm.py's SLURM runs show that)."""
-    from tests.test_resume import LONGER, _runs, _signal_at
+    from tests.helpers import LONGER, runs_of, signal_at
 
     cfg = make_cfg(*LONGER)
     monkeypatch.setenv("SLURM_JOB_ID", "7")
-    _signal_at(monkeypatch, 3)
+    signal_at(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         run(cfg)  # job 7's checkpoint, at step 3
     monkeypatch.undo()
     monkeypatch.setenv("SLURM_JOB_ID", "8")
     monkeypatch.setenv("SLURM_RESTART_COUNT", "1")  # inherited, not job 8's own
     result = run(cfg)
-    client, runs = _runs(cfg)
+    client, runs = runs_of(cfg)
     assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]  # a new run: job 7's was left alone
     (new,) = [r for r in runs if r.info.status == "FINISHED"]
     assert new.info.run_id == result["run_id"] and "resumed" not in new.data.tags

@@ -16,7 +16,7 @@ from depthbench.rules import problems
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY
 from tests.servers import wait_for
-from tests.test_faults import finish, start
+from tests.helpers import finish, start
 
 ME = process.here()
 

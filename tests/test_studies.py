@@ -13,8 +13,7 @@ from depthbench.config import SWEEPS_DIR
 from depthbench.search.space import sweep_lines
 from depthbench.sweep import check_jobs, is_basic, job_overrides
 from tests.conftest import TINY, hydra_app
-from tests.test_cli import depthbench, runs
-from tests.test_pretrained import resnet50_state, vgg19_state
+from tests.helpers import depthbench, resnet50_state, runs, vgg19_state
 
 STUDIES = sorted(p.stem for p in (SWEEPS_DIR / "experiment").glob("*.yaml"))
 # | `study` | what | `python -m depthbench -m experiment=study` | jobs | CPU time | GPU time |

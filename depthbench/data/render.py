@@ -18,24 +18,26 @@ byte-identical output.  World frame: x, y horizontal, z up; the room spans
 """
 import numpy as np
 
-__all__ = ["NYU_INTRINSICS", "render_scene"]
+# render_scene is the renderer; the camera, the ray cast and the Kinect model are public for tests/test_render.py
+__all__ = ["NYU_INTRINSICS", "render_scene", "intrinsics", "camera_rotation", "ray_dirs", "cast", "kinect_raw",
+           "KINECT_BASELINE", "FLOOR", "CEIL", "WALL0", "BOX0"]
 
 NYU_INTRINSICS = dict(fx=518.8579, fy=519.4696, cx=325.5824, cy=253.7362)  # NYU Kinect camera
 
-_KINECT_BASELINE = 0.075       # m, IR projector <-> IR camera; sets occlusion-shadow width
+KINECT_BASELINE = 0.075       # m, IR projector <-> IR camera; sets occlusion-shadow width
 _MIN_RANGE, _MAX_RANGE = 0.5, 8.0
 _JUMP = 0.1                     # m, neighbour depth jump treated as a discontinuity
-_FLOOR, _CEIL, _WALL0, _BOX0 = 0, 1, 2, 6   # surface ids: walls 2..5, boxes 6..
+FLOOR, CEIL, WALL0, BOX0 = 0, 1, 2, 6   # surface ids: walls 2..5, boxes 6..
 
 
-def _intrinsics(height, width):
+def intrinsics(height, width):
     """NYU intrinsics rescaled from the native 480x640 to (height, width)."""
     sx, sy = width / 640.0, height / 480.0
     k = NYU_INTRINSICS
     return k["fx"] * sx, k["fy"] * sy, k["cx"] * sx, k["cy"] * sy
 
 
-def _camera_rotation(yaw, pitch, roll):
+def camera_rotation(yaw, pitch, roll):
     """Camera-to-world rotation (columns = camera x/right, y/down, z/forward in world)."""
     fwd = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
     right = np.cross(fwd, [0.0, 0.0, 1.0])
@@ -46,9 +48,9 @@ def _camera_rotation(yaw, pitch, roll):
     return np.stack([right, down, fwd], axis=1)
 
 
-def _ray_dirs(rot, height, width):
+def ray_dirs(rot, height, width):
     """World ray directions (3, H*W) with camera-frame z component 1, so the ray parameter t is z-depth."""
-    fx, fy, cx, cy = _intrinsics(height, width)
+    fx, fy, cx, cy = intrinsics(height, width)
     u = (np.arange(width) - cx) / fx
     v = (np.arange(height) - cy) / fy
     d_cam = np.stack([np.broadcast_to(u[None, :], (height, width)),
@@ -64,10 +66,10 @@ def _slabs(origin, inv, lo, hi):
     return np.minimum(t1, t2), np.maximum(t1, t2)
 
 
-def _cast(origin, dirs, room, boxes):
+def cast(origin, dirs, room, boxes):
     """Nearest hit of rays (origin inside ``room``) with room interior and boxes.
 
-    Returns t (N,) (= z-depth for `_ray_dirs` directions), surface id (N,),
+    Returns t (N,) (= z-depth for `ray_dirs` directions), surface id (N,),
     hit axis (N,) and the unit normal (3, N) of the face hit, facing the camera.
     """
     origin = np.asarray(origin, np.float32)
@@ -80,7 +82,7 @@ def _cast(origin, dirs, room, boxes):
     axis = np.argmin(tmax, axis=0)
     t = np.take_along_axis(tmax, axis[None], 0)[0]
     positive = np.take_along_axis(dirs, axis[None], 0)[0] > 0
-    surf = np.where(axis == 2, np.where(positive, _CEIL, _FLOOR), _WALL0 + 2 * axis + positive)
+    surf = np.where(axis == 2, np.where(positive, CEIL, FLOOR), WALL0 + 2 * axis + positive)
     # 2. Boxes: entry distance where the slabs overlap in front of the camera and
     #    nearer than anything found so far; the entry axis is the face hit.
     for k, (lo, hi) in enumerate(boxes):
@@ -88,7 +90,7 @@ def _cast(origin, dirs, room, boxes):
         t_near = tmin.max(axis=0)
         hit = np.flatnonzero((t_near < tmax.min(axis=0)) & (t_near > 1e-6) & (t_near < t))
         t[hit] = t_near[hit]
-        surf[hit] = _BOX0 + k
+        surf[hit] = BOX0 + k
         axis[hit] = np.argmax(tmin[:, hit], axis=0)
     # 3. Face normal opposes the ray along the hit axis (room faces point inward).
     normal = np.zeros((3, n), np.float32)
@@ -124,7 +126,7 @@ def _albedo(p, surf, axis, scene):
     x, y, z = p
     col = np.empty((p.shape[1], 3), np.float32)
     # 1. Floor: wooden planks (per-plank tint, staggered joints, grain) or checker tiles.
-    m = surf == _FLOOR
+    m = surf == FLOOR
     fx_, fy_ = (x[m], y[m]) if scene["plank_dir"] == 0 else (y[m], x[m])
     if scene["floor_tiles"]:
         s = 0.5
@@ -142,7 +144,7 @@ def _albedo(p, surf, axis, scene):
     col[m] = scene["floor_rgb"] * shade[:, None]
     # 2. Walls: wallpaper stripes or blotchy paint along the wall, dark skirting board.
     for wall in range(4):
-        m = surf == _WALL0 + wall
+        m = surf == WALL0 + wall
         h = y[m] if wall < 2 else x[m]
         if scene["wall_stripes"]:
             pat = 0.88 + 0.12 * (np.sin(h * 2 * np.pi / scene["stripe"]) > 0)
@@ -158,11 +160,11 @@ def _albedo(p, surf, axis, scene):
         c[z[m] < 0.1] = 0.35 * base                       # skirting board
         col[m] = c
     # 3. Ceiling: off-white with faint noise.
-    m = surf == _CEIL
+    m = surf == CEIL
     col[m] = np.array([0.9, 0.9, 0.88]) * (0.92 + 0.08 * _value_noise(x[m] * 2, y[m] * 2, 20.0))[:, None]
     # 4. Boxes: per-box colour and pattern (3-D checker, drawer stripes or wood grain), lighter top.
     for k, (lo, hi) in enumerate(scene["boxes"]):
-        m = surf == _BOX0 + k
+        m = surf == BOX0 + k
         bx, by, bz = x[m], y[m], z[m]
         kind, f = scene["box_pattern"][k], scene["box_freq"][k]
         if kind == 0:
@@ -206,7 +208,7 @@ def _shade(p, normal, albedo, depth, scene):
     return np.sqrt(np.clip(rad, 0, 1))   # ~gamma 2
 
 
-def _kinect_raw(depth, surf, axis, cos_inc, fx, scene, rng):
+def kinect_raw(depth, surf, axis, cos_inc, fx, scene, rng):
     """Kinect-like raw depth: axial noise, 1 mm quantisation and holes (0)."""
     h, w = depth.shape
     # 1. Axial noise (Nguyen et al. 2012 model), clipped at 3 sigma, then 1 mm steps.
@@ -225,7 +227,7 @@ def _kinect_raw(depth, surf, axis, cos_inc, fx, scene, rng):
     # object; its width is the disparity difference fx*b*(1/z_near - 1/z_far).
     near, far = depth[:, 1:], depth[:, :-1]
     edge = (far - near) > _JUMP
-    shadow_px = np.ceil(fx * _KINECT_BASELINE * (1 / near - 1 / far))
+    shadow_px = np.ceil(fx * KINECT_BASELINE * (1 / near - 1 / far))
     kmax = max(2, int(0.03 * w))
     for s in range(kmax):
         hole[:, : w - 1 - s] |= (edge & (shadow_px > s))[:, s:]
@@ -235,7 +237,7 @@ def _kinect_raw(depth, surf, axis, cos_inc, fx, scene, rng):
     if scene["dark_face"] is not None:
         k, ax = scene["dark_face"]
         vv, uu = np.mgrid[0:h, 0:w] / max(h, w) * 12
-        hole |= (surf == _BOX0 + k) & (axis == ax) & (_value_noise(uu, vv, 40.0) > 0.3)
+        hole |= (surf == BOX0 + k) & (axis == ax) & (_value_noise(uu, vv, 40.0) > 0.3)
     vv, uu = np.mgrid[0:h, 0:w]
     for cu, cv, ru, rv in scene["blobs"]:
         hole |= ((uu / w - cu) / ru) ** 2 + ((vv / h - cv) / rv) ** 2 < 1
@@ -266,7 +268,7 @@ def _sample_scene(rng):
     pitch = rng.uniform(0.15, 0.45)
     yaws = rng.uniform(0, 2 * np.pi) + np.arange(8) * np.pi / 4
     probe = np.stack([np.cos(pitch) * np.cos(yaws), np.cos(pitch) * np.sin(yaws), np.full(8, -np.sin(pitch))])
-    far = np.argsort(_cast(cam, probe, room, boxes)[0])[-3:]
+    far = np.argsort(cast(cam, probe, room, boxes)[0])[-3:]
     yaw = yaws[rng.choice(far)] + rng.normal(0, 0.15)
     wall_rects = []                      # 0-2 doors / posters per wall, in along-wall coordinates
     for length in (room[1], room[1], room[0], room[0]):
@@ -302,16 +304,16 @@ def render_scene(seed: int, height: int = 480, width: int = 640) -> dict:
     """
     rng = np.random.default_rng(seed)
     scene = _sample_scene(rng)
-    rot = _camera_rotation(scene["yaw"], scene["pitch"], scene["roll"])
-    dirs = _ray_dirs(rot, height, width)
-    t, surf, axis, normal = _cast(scene["cam"], dirs, scene["room"], scene["boxes"])
+    rot = camera_rotation(scene["yaw"], scene["pitch"], scene["roll"])
+    dirs = ray_dirs(rot, height, width)
+    t, surf, axis, normal = cast(scene["cam"], dirs, scene["room"], scene["boxes"])
     p = scene["cam"].astype(np.float32)[:, None] + dirs.astype(np.float32) * t
     cos_inc = np.abs((normal * dirs).sum(0)) / np.sqrt((dirs ** 2).sum(0)).astype(np.float32)
     col = _shade(p, normal, _albedo(p, surf, axis, scene), t, scene)
     noise = rng.standard_normal((height, width, 3), np.float32)       # sensor noise, ~2 grey levels
     rgb = col.reshape(height, width, 3) * 255 + 2.0 * noise
     depth = t.reshape(height, width)
-    raw = _kinect_raw(depth, surf.reshape(height, width), axis.reshape(height, width),
-                      cos_inc.reshape(height, width), _intrinsics(height, width)[0], scene, rng)
+    raw = kinect_raw(depth, surf.reshape(height, width), axis.reshape(height, width),
+                      cos_inc.reshape(height, width), intrinsics(height, width)[0], scene, rng)
     return {"rgb": np.clip(np.round(rgb), 0, 255).astype(np.uint8),
             "depth": depth.astype(np.float32), "raw": raw}

@@ -1,0 +1,127 @@
+"""CONTRIBUTING's house rules on imports, read from the source (no import, no run): no ``_private`` name of ours is
+imported or reached across modules in depthbench/, tests/, scripts/ or hydra_plugins/; test modules share helpers
+through tests/helpers.py, never through one another; the package imports neither the tests nor the Hydra plugin; no
+file edits ``sys.path``; hydra_plugins/depthbench_search holds only the class Hydra must find."""
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = ("depthbench", "tests", "scripts", "hydra_plugins")
+OURS = ("depthbench", "tests", "hydra_plugins", "scripts")  # the top-level names whose privates are ours to keep
+
+
+def private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports(path: Path, tree: ast.Module):
+    """(line, module, name or None) of each import in ``path`` (relative ones made absolute)."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield node.lineno, a.name, None, a.asname
+        elif isinstance(node, ast.ImportFrom):
+            module = node.module or ""
+            if node.level:  # from . import x / from ..a import b, relative to the package the file is in
+                package = module_name(path).split(".")[: None if path.name == "__init__.py" else -1]
+                package = package[: len(package) - node.level + 1]
+                module = ".".join([*package, *([module] if module else [])])
+            for a in node.names:
+                yield node.lineno, module, a.name, a.asname
+
+
+def private_uses(path: Path, source: str) -> list[str]:
+    """Each private name of ours this file takes from another module: imported (``from m import _x``, a private
+    module ``m._y``), reached on an imported module or object (``m._x``, ``Cls._x``), or patched by name
+    (``setattr(m, "_x", ...)``, ``monkeypatch.setattr("depthbench.m._x", ...)``)."""
+    tree, found, bound = ast.parse(source), [], set()
+    for line, module, name, asname in imports(path, tree):
+        if not module.startswith(OURS):
+            continue
+        if any(private(p) for p in module.split(".")):
+            found.append(f"{path}:{line}: imports the private module {module}")
+        if name is not None and private(name):
+            found.append(f"{path}:{line}: from {module} import {name}")
+        bound.add(asname or (name if name is not None else module.split(".")[0]))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and private(node.attr):
+            base = node.value
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in bound:
+                found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "setattr" \
+                and len(node.args) > 1:
+            target, name = node.args[0], node.args[1]
+            on_module = isinstance(target, ast.Name) and target.id in bound and isinstance(name, ast.Constant) \
+                and isinstance(name.value, str) and private(name.value)
+            by_path = isinstance(target, ast.Constant) and isinstance(target.value, str) \
+                and target.value.startswith(OURS) and any(private(p) for p in target.value.split("."))
+            if on_module or by_path:
+                found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
+    return found
+
+
+def sources():
+    for folder in FOLDERS:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            yield path.relative_to(ROOT), path.read_text()
+
+
+def test_the_checker_finds_each_kind_of_private_use():
+    source = ("from depthbench.tracking import _open, run\nfrom depthbench import tracking\nimport depthbench.data._x\n"
+              "from . import _sibling\nfrom tests import helpers as h\nfrom hydra._internal import utils\n"
+              "tracking._store()\nrun._cache\nh._private\nmonkeypatch.setattr(tracking, '_uri', 1)\n"
+              "monkeypatch.setattr('depthbench.tracking._uri', 1)\nself._mine\nutils._get_cls_name\n")
+    found = private_uses(Path("tests/test_x.py"), source)
+    assert sorted(f.split(": ", 1)[1] for f in found) == sorted([
+        "from depthbench.tracking import _open", "imports the private module depthbench.data._x",
+        "from tests import _sibling", "tracking._store", "run._cache", "h._private",
+        "monkeypatch.setattr(tracking, '_uri', 1)", "monkeypatch.setattr('depthbench.tracking._uri', 1)"]), found
+    # a module's own privates, and third-party ones (docs/dependencies.md lists those), are not its business
+    assert private_uses(Path("depthbench/x.py"), "_a = 1\nprint(_a)\nimport hydra\nhydra._internal\n") == []
+
+
+def test_no_private_name_is_used_across_modules():
+    found = [f for path, source in sources() for f in private_uses(path, source)]
+    assert not found, "make these public (and list them in the module's __all__) or keep them inside:\n" + "\n".join(found)
+
+
+def test_test_modules_share_helpers_through_tests_helpers_only():
+    """A test module's helpers break when that test is tidied: what two modules share lives in tests/helpers.py (or a
+    fixture in conftest.py, or a support module such as tests/servers.py), never in a test_*.py another imports."""
+    found = [f"{path}:{line}: {module}" for path, source in sources() for line, module, name, _ in imports(path,
+             ast.parse(source)) if module.startswith("tests.test_") or (module == "tests" and str(name).startswith("test_"))]
+    assert not found, "move what these import into tests/helpers.py:\n" + "\n".join(found)
+
+
+@pytest.mark.parametrize("forbidden", ["tests", "hydra_plugins", "scripts"])
+def test_the_package_imports_neither_tests_nor_scripts_nor_the_plugin(forbidden):
+    """The wheel ships depthbench/ without tests/; Hydra finds the plugin, the package never imports it (the search is
+    depthbench/search/)."""
+    found = [f"{path}:{line}: {module}" for path, source in sources() if path.parts[0] == "depthbench"
+             for line, module, _, _ in imports(path, ast.parse(source)) if module.split(".")[0] == forbidden]
+    assert not found, "\n".join(found)
+
+
+def test_no_file_edits_sys_path():
+    """Scripts that use the tests' helpers run from the repo root as ``python -m scripts.<name>``."""
+    found = [f"{path}:{node.lineno}: {ast.unparse(node)}" for path, source in sources()
+             for node in ast.walk(ast.parse(source)) if isinstance(node, ast.Attribute)
+             and node.attr in ("insert", "append", "extend") and ast.unparse(node.value) == "sys.path"]
+    assert not found, "\n".join(found)
+
+
+def test_the_search_plugin_is_one_thin_class():
+    """Hydra instantiates sweepers only from ``hydra_plugins``: that class is all the search keeps there."""
+    modules = sorted((ROOT / "hydra_plugins" / "depthbench_search").glob("*.py"))
+    defined = [(m.name, type(node).__name__, node.name) for m in modules for node in ast.parse(m.read_text()).body
+               if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef))]
+    assert defined == [("search_sweeper.py", "ClassDef", "SearchSweeper")], defined
