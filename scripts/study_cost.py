@@ -1,6 +1,7 @@
 """Expected CPU time of every study in sweeps/: each job's training and test images × measured seconds per image.
 
     python scripts/study_cost.py                     # sweeps/README.md's jobs, CPU times and PFLOP
+    python scripts/study_cost.py --readme            # and write them into its table (depthbench.studies)
     python scripts/study_cost.py --train pure=0.03 --train transfer=0.09 --train finetuned=0.3
 
 Also each study's floating-point work (PFLOP, from the per-image counts of reports/bench/README.md), which
@@ -25,9 +26,10 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
-from depthbench.config import CONF_DIR, SWEEPS_DIR
+from depthbench.config import CONF_DIR
 from depthbench.runner import build
 from depthbench.search.sweeper import studies
+from depthbench.studies import README, names, row, with_table
 from depthbench.sweep import is_basic, job_overrides
 
 # Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time
@@ -123,23 +125,30 @@ def main() -> None:
     ap.add_argument("--train", action="append", default=[], metavar="VARIANT=S",
                     help="your machine's train seconds per image for pure / transfer (frozen stems) / finetuned: "
                          "one more column")
+    ap.add_argument("--readme", action="store_true", help="write sweeps/README.md's table: each study's header, "
+                                                          "command, jobs, EPYC and Xeon times and PFLOP")
     args = ap.parse_args()
     machines = dict(MACHINES)
     if args.train:
         machines["given"] = {**MACHINES["2-core AMD EPYC, fp32"], **{k: float(v) for k, v in (a.split("=") for a in args.train)}}
-    studies = sorted(p.stem for p in (SWEEPS_DIR / "experiment").glob("*.yaml"))
+    rows = {}
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         print(f"| study | jobs | train / test images | PFLOP | {' | '.join(machines)} |")
         print(f"|---|---:|---|---:|{'---:|' * len(machines)}")
-        for study in studies:
+        for study in names():
             n, by = study_images(study)
             images = ", ".join(f"{v}{'*' * (v in ESTIMATED)} {t:,} / {e:,}" for v, (t, e) in sorted(by.items()))
             pflop = sum(gflop(v)[0] * t + gflop(v)[1] * e for v, (t, e) in by.items()) / 1e6
             print(f"| `{study}` | {n} | {images} | {pflop:.1f} | "
                   f"{' | '.join(human(seconds(by, m)) for m in machines.values())} |")
+            rows[study] = row(study, n, " · ".join(human(seconds(by, m)) for m in MACHINES.values()),
+                              f"not measured; {pflop:.1f} PFLOP")
     if ESTIMATED:
         print(f"\n\\* measured nowhere: {', '.join(f'{v} {g:.2f} GFLOP forward' for v, g in sorted(ESTIMATED.items()))}, "
               f"costed at pure's seconds per GFLOP with every layer trained.")
+    if args.readme:
+        README.write_text(with_table(README.read_text(), rows))
+        print(f"\nwrote the table of {README}")
 
 
 if __name__ == "__main__":

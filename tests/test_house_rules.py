@@ -1,8 +1,10 @@
 """CONTRIBUTING's house rules on imports, read from the source (no import, no run): no ``_private`` name of ours is
 imported or reached across modules in depthbench/, tests/, scripts/ or hydra_plugins/; test modules share helpers
 through tests/helpers.py, never through one another; the package imports neither the tests nor the Hydra plugin; no
-file edits ``sys.path``; hydra_plugins/depthbench_search holds only the class Hydra must find."""
+file edits ``sys.path``; hydra_plugins/depthbench_search holds only the class Hydra must find; config.yaml leaves the
+list of each group's options to its folder."""
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -125,3 +127,11 @@ def test_the_search_plugin_is_one_thin_class():
     defined = [(m.name, type(node).__name__, node.name) for m in modules for node in ast.parse(m.read_text()).body
                if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef))]
     assert defined == [("search_sweeper.py", "ClassDef", "SearchSweeper")], defined
+
+
+def test_config_yaml_lists_no_group_options_by_hand():
+    """A new option is its files alone: config.yaml's defaults comments say what each default is and leave the list of
+    options to the group folders, which ``--help`` shows (tests/test_config.py checks it lists every one)."""
+    lines = (ROOT / "depthbench" / "conf" / "config.yaml").read_text().split("defaults:\n", 1)[1].split("\n\n", 1)[0]
+    listed = [line for line in lines.splitlines() if re.search(r"#.*\S \| \S", line)]
+    assert not listed, "drop these option lists (python -m depthbench --help lists the options):\n" + "\n".join(listed)

@@ -1,6 +1,6 @@
-"""A new model is two files, a new loss two, a new study one YAML (and, until its row is generated, its
-sweeps/README.md row): added to a copy of this checkout, the existing tests pick them up and pass with no other
-file edited, and they train. Their keys are checked by the new class's own signature from the first run on."""
+"""A new model is two files, a new loss two, a new study one YAML (sweeps/README.md's row is generated from it by
+``scripts/study_cost.py --readme``): added to a copy of this checkout, the existing tests pick them up and pass with no
+other file edited, and they train. Their keys are checked by the new class's own signature from the first run on."""
 import os
 import re
 import shutil
@@ -73,10 +73,6 @@ class NewcomerL1Loss(nn.Module):
     for path, text in files.items():
         (root / path).write_text(text)
         written.append(root / path)
-    # the study's README row, which tests/test_studies.py reads its command and job count from
-    readme = root / "sweeps/README.md"
-    row = next(line for line in readme.read_text().splitlines() if line.startswith("| `paper_models` |"))
-    readme.write_text(readme.read_text().replace(row, row + "\n" + row.replace("paper_models", "newcomer_study")))
     return written
 
 
@@ -88,7 +84,9 @@ def checkout(tmp_path_factory):
         ".git", "__pycache__", "reports", "docs", "outputs", "multirun", "mlflow.db", ".pytest_cache", ".venv*", ".cache",
         "mlartifacts", "checkpoints"))
     newcomer_files(root)
-    return root
+    costed = _run(root, "scripts/study_cost.py", "--readme")  # the study's row of sweeps/README.md, generated
+    assert costed.returncode == 0, costed.stderr[-3000:]
+    return root, costed.stdout
 
 
 def _run(root: Path, *args: str, timeout: int = 900) -> subprocess.CompletedProcess:
@@ -99,6 +97,7 @@ def _run(root: Path, *args: str, timeout: int = 900) -> subprocess.CompletedProc
 
 @pytest.mark.slow
 def test_a_new_model_loss_and_study_pass_the_existing_tests(checkout):
+    checkout, _ = checkout
     out = _run(checkout, "-m", "pytest", "-n", "0", "-v", "-p", "no:cacheprovider", *PICKED_UP,
                "-k", "newcomer or help_lists or every_number or readme_lists")
     text = out.stdout + out.stderr
@@ -110,13 +109,14 @@ def test_a_new_model_loss_and_study_pass_the_existing_tests(checkout):
                  "test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it[model=newcomer_cnn]",
                  "test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it[loss=newcomer_l1]",
                  "test_every_number_an_option_class_takes_declares_its_range", "test_never_nan[exact-newcomer_l1]",
-                 "test_help_lists_every_option_of_every_group", "test_readme_lists_every_study_and_nothing_else",
+                 "test_help_lists_every_option_of_every_group", "test_readme_lists_every_study_with_its_header_and_command",
                  "test_study_composes_every_job_and_runs_one_at_smoke_size[newcomer_study]"):
         assert test in passed, (test, sorted(passed))
 
 
 @pytest.mark.slow
 def test_a_new_model_and_loss_train_and_their_keys_are_checked(checkout):
+    checkout, _ = checkout
     out = _run(checkout, "-m", "depthbench", "model=newcomer_cnn", "loss=newcomer_l1", "model.net.dropout=0.3",
                *TINY, "trainer.precision=fp32", "model.channels_last=false")
     assert out.returncode == 0, out.stderr[-3000:]
@@ -132,8 +132,9 @@ def test_a_new_model_and_loss_train_and_their_keys_are_checked(checkout):
 
 @pytest.mark.slow
 def test_a_study_of_a_new_model_is_costed_from_its_flop_count(checkout):
-    out = _run(checkout, "scripts/study_cost.py")
-    assert out.returncode == 0, out.stderr[-3000:]
-    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| `newcomer_study` |")]
+    checkout, stdout = checkout
+    (row,) = [line for line in stdout.splitlines() if line.startswith("| `newcomer_study` |")]
     assert "newcomer_cnn* 8,000 / " in row and "pure 8,000 / " in row, row  # 250 epochs × 32 images each
-    assert "* measured nowhere: newcomer_cnn 5.96 GFLOP forward" in out.stdout  # PureCNN's layers, and a dropout
+    assert "* measured nowhere: newcomer_cnn 5.96 GFLOP forward" in stdout  # PureCNN's layers, and a dropout
+    readme = [line for line in (checkout / "sweeps/README.md").read_text().splitlines() if "`newcomer_study`" in line]
+    assert len(readme) == 1 and "| 2 |" in readme[0] and "PFLOP |" in readme[0], readme  # its generated row: 2 jobs

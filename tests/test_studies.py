@@ -1,36 +1,45 @@
 """Every study of sweeps/ at smoke size: its README command composes every job the sweep will launch and each
 passes the rules at full size, one job trains to a FINISHED run that logged the study's values, and
-sweeps/README.md lists exactly the studies `ls sweeps/experiment/*.yaml` shows. A new study is tested with no edit here."""
+sweeps/README.md's table is the one made from the YAMLs (``python scripts/study_cost.py --readme``: each study's
+header and command, as many jobs as it composes). A new study is tested with no edit here."""
 import math
-import re
 
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf, open_dict
 
-from depthbench.config import SWEEPS_DIR
+from depthbench import studies
+from depthbench.errors import DepthbenchError
 from depthbench.search.space import sweep_lines
 from depthbench.sweep import check_jobs, is_basic, job_overrides
 from tests.conftest import TINY, hydra_app
 from tests.helpers import depthbench, resnet50_state, runs, vgg19_state
 
-STUDIES = sorted(p.stem for p in (SWEEPS_DIR / "experiment").glob("*.yaml"))
-# | `study` | what | `python -m depthbench -m experiment=study` | jobs | CPU time | GPU time |
-ROW = re.compile(r"^\| `(\w+)` \|[^|]*\| `(python -m depthbench -m [^`]+)` \| (\d+) \|[^|]+\|[^|]+\|$")
+STUDIES = studies.names()
+TABLE = studies.read_table(studies.README.read_text())
+STALE = "sweeps/README.md's table is not the one the studies make: run python scripts/study_cost.py --readme"
 
 
-def readme_rows() -> dict[str, tuple[list[str], int]]:
-    """study → (its command's overrides, its number of jobs), from sweeps/README.md's table."""
-    rows = [ROW.match(line) for line in (SWEEPS_DIR / "README.md").read_text().splitlines() if line.startswith("| `")]
-    assert all(rows), "every table row of sweeps/README.md reads | `study` | what | `command` | jobs | CPU | GPU |"
-    return {m[1]: (m[2].split()[4:], int(m[3])) for m in rows}
+def test_readme_lists_every_study_with_its_header_and_command():
+    assert sorted(TABLE) == STUDIES, STALE
+    for study, cells in TABLE.items():
+        assert (cells["what"], cells["command"]) == (studies.description(study), studies.command(study)), STALE
+        assert cells["gpu"].endswith(" PFLOP") and " · " in cells["cpu"], STALE  # study_cost.py's two machines
 
 
-def test_readme_lists_every_study_and_nothing_else():
-    rows = readme_rows()
-    assert sorted(rows) == STUDIES
-    assert all(overrides[0] == f"experiment={study}" for study, (overrides, _) in rows.items())
+def test_the_table_is_rewritten_from_the_studies_in_its_order_and_a_study_without_a_header_is_named(tmp_path, monkeypatch):
+    readme = studies.README.read_text()
+    rows = {n: studies.row(n, int(c["jobs"]), c["cpu"], c["gpu"]) for n, c in TABLE.items()}
+    assert studies.with_table(readme, rows) == readme  # the table as study_cost.py --readme writes it
+    first, *rest = TABLE
+    new = rows[first].replace(f"`{first}`", "`zz_new`", 1)
+    grown = studies.with_table(readme, {**{n: rows[n] for n in rest}, "zz_new": new})
+    assert list(studies.read_table(grown)) == [*rest, "zz_new"]  # a dropped study leaves, a new one comes last
+    (tmp_path / "bare.yaml").write_text("# @package _global_\ndefaults: [paper_models, _self_]\n")
+    monkeypatch.setattr(studies, "STUDIES_DIR", tmp_path)
+    with pytest.raises(DepthbenchError, match=r"bare.yaml does not open with its header.*experiment=bare"):
+        studies.description("bare")
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +94,7 @@ def search_trials(sweep) -> list[list[str]]:
 def test_study_composes_every_job_and_runs_one_at_smoke_size(make_cfg, stem_checkpoints, study):
     from depthbench.runner import run
 
-    overrides, n_jobs = readme_rows()[study]
+    overrides, n_jobs = [f"experiment={study}"], int(TABLE[study]["jobs"])
     sweep = make_cfg(*overrides, tiny=False, hydra_config=True)
     assert sweep.hydra.sweeper.params, "a study sweeps something (hydra.sweeper.params)"
     with hydra_app():

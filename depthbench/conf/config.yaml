@@ -1,17 +1,19 @@
 # depthbench: one job = one configuration of the study = one MLflow run.
 # Defaults follow the paper (Table 1 schedule, 32 training images, RMSE loss) except the data,
 # which is synthetic so it runs anywhere: data=nyu reads the real labeled file.
+# A group's options are the files of its folder (depthbench/conf/<group>/; sweeps/<group>/ for experiment and
+# launcher), each saying in its first lines what it is; `python -m depthbench --help` lists them all.
 defaults:
   - schema                 # every key's type and range (depthbench/schema.py), checked before a run opens
   - _self_
-  - model: pure            # pure (paper's Model 1) | transfer (Model 2, VGG19 + ResNet-50 stems)
-  - loss: rmse             # rmse | rmsle | silog
-  - schedule: table1       # table1 (paper, 1750 epochs) | quick (1/50, CPU demo) | constant
-  - data: synthetic        # synthetic (rendered rooms, exact depth) | nyu (the labeled file, official split)
+  - model: pure            # the paper's Model 1 (Model 2: transfer)
+  - loss: rmse             # the paper's first loss
+  - schedule: table1       # the paper's Table 1, 1750 epochs (quick: 1/50 of it, a CPU demo)
+  - data: synthetic        # rendered rooms with exact depth, so it runs anywhere (nyu: the labeled file)
   - trainer: default       # device, precision, seed, evaluation interval, optimizer
-  - tracking: sqlite       # MLflow store: sqlite (file in the launch dir) | server
-  - experiment: null       # a study of sweeps/ (ls sweeps/): experiment=paper_table2 sets only its deltas
-  - launcher: null         # how -m jobs run (sweeps/launcher/): null = one after another | joblib | slurm
+  - tracking: sqlite       # MLflow store: a file in the launch dir (server: a shared one)
+  - experiment: null       # a study of sweeps/experiment/: experiment=paper_table2 sets only its deltas
+  - launcher: null         # how -m jobs run (sweeps/launcher/): null = one after another
   - optional local: default  # your machine's settings, git-ignored: depthbench/conf/local/default.yaml or, for an
                            # installed depthbench, ./conf/local/default.yaml where you run (docs/install.md)
 

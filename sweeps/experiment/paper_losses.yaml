@@ -1,5 +1,5 @@
 # @package _global_
-# Paper §7.2, Figs 8-17: RMSE vs RMSLE loss on Model 2, snapshots at 250 / 750 / 1000 iterations.
+# §7.2, Figs 8–17: RMSE vs RMSLE on Model 2, 1000 epochs, snapshots at 250 / 750 / 1000, seed 0
 #   python -m depthbench -m experiment=paper_losses
 defaults:
   - override /model: transfer

@@ -1,5 +1,5 @@
 # @package _global_
-# paper_losses (§7.2, Figs 8-17: RMSE vs RMSLE on Model 2) with 5 seeds instead of one.
+# `paper_losses` with seeds 0–4
 #   python -m depthbench -m experiment=paper_losses_5seeds
 defaults:
   - paper_losses           # the study itself (sweeps/experiment/paper_losses.yaml); only the seeds are added here

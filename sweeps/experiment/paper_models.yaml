@@ -1,5 +1,5 @@
 # @package _global_
-# Paper §7.1, Figs 3-7: Model 1 vs Model 2, RMSE loss, 32 images, 250 iterations (epochs here).
+# §7.1, Figs 3–7: Model 1 vs Model 2, RMSE loss, 32 images, 250 epochs, seed 0
 #   python -m depthbench -m experiment=paper_models
 defaults:
   - override /loss: rmse

@@ -1,5 +1,5 @@
 # @package _global_
-# Paper Table 2: Model 2 trained with Table 1's schedule, RMSE vs RMSLE loss, 3 seeds for a spread.
+# Tables 1–2: Model 2, Table 1's schedule (1750 epochs), RMSE vs RMSLE, seeds 0–2
 #   python -m depthbench -m experiment=paper_table2
 defaults:
   - override /model: transfer

@@ -1,9 +1,12 @@
 # @package _global_
+# beyond the paper: Optuna (TPE, seed 0; median pruner) searches Model 1's schedule (phase lengths in a fixed 35-epoch
+# budget, learning rates, batch sizes), 32 images, minimising final Abs Rel, trial 0 the hand-picked schedule;
+# `hydra.sweeper.n_trials=N` for more or fewer trials
+#   python -m depthbench -m experiment=search_schedule
 # Beyond the paper (issue 14): search Table 1's schedule instead of hand-picking it. Optuna's TPE (seeded) picks each
 # trial's phase lengths inside a fixed 35-epoch budget, learning rates and batch sizes; each trial is one job, nested
 # under the sweep's parent run, returning its final search.metric (lower Abs Rel here; search.metric=test_norm/delta1
 # maximises). Model 1 by default; model=transfer searches Model 2's schedule (sweeps/experiment/search_models.yaml: both).
-#   python -m depthbench -m experiment=search_schedule
 # The sweeper is ours (hydra/sweeper=search: Optuna's ask/tell, the study in <sweep dir>/optuna.journal). Trial 0 is
 # the hand-picked schedule, for comparison. The median pruner stops a trial whose Abs Rel at an evaluation (every
 # trainer.eval_every epochs) is worse than the median of the earlier trials at that epoch, from the 6th trial on and
