@@ -127,10 +127,10 @@ class SweepCallback(Callback):
         self.heartbeat = tracking.Heartbeat(self.uri, self.parent_id, float(config.tracking.heartbeat_interval)).start()
         os.environ[tracking.PARENT_ENV] = self.parent_id
         self.started = time.perf_counter()
-        atexit.register(self._close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
+        atexit.register(self.close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
         log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
 
-    def _close_if_open(self) -> None:
+    def close_if_open(self) -> None:
         """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
         job's config that failed to compose after the sweep had started (FAILED)."""
         if self.parent_id is None:

@@ -52,7 +52,7 @@ class SlurmCluster:
         self.conf = root / "slurm.conf"
         self.env = {**os.environ, "SLURM_CONF": str(self.conf)}
 
-    def _write_conf(self) -> None:
+    def write_conf(self) -> None:
         r = self.root
         for d in ("state", "spool", "log", "munge"):
             (r / d).mkdir(parents=True, exist_ok=True)
@@ -114,7 +114,7 @@ PartitionName=debug Nodes={self.node} Default=YES MaxTime=INFINITE State=UP
         return done.stdout
 
     def start(self) -> "SlurmCluster":
-        self._write_conf()
+        self.write_conf()
         m = self.root / "munge"
         key = m / "munge.key"
         key.write_bytes(os.urandom(1024))

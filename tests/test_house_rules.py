@@ -15,7 +15,8 @@ OURS = ("depthbench", "tests", "hydra_plugins", "scripts")  # the top-level name
 
 
 def private(name: str) -> bool:
-    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+    """``_x``; not ``__x__`` (Python's), nor ``_target_`` and its kin (Hydra's config keys)."""
+    return name.startswith("_") and not name.endswith("_")
 
 
 def module_name(path: Path) -> str:
@@ -39,9 +40,17 @@ def imports(path: Path, tree: ast.Module):
                 yield node.lineno, module, a.name, a.asname
 
 
+def root_name(node: ast.expr) -> str | None:
+    """``a`` of ``a.b.c``, ``a.b()``, ``a``."""
+    while isinstance(node, (ast.Attribute, ast.Call)):
+        node = node.value if isinstance(node, ast.Attribute) else node.func
+    return node.id if isinstance(node, ast.Name) else None
+
+
 def private_uses(path: Path, source: str) -> list[str]:
     """Each private name of ours this file takes from another module: imported (``from m import _x``, a private
-    module ``m._y``), reached on an imported module or object (``m._x``, ``Cls._x``), or patched by name
+    module ``m._y``), reached on an imported module or object or one made by it (``m._x``, ``Cls._x``,
+    ``x = Cls(); x._y``), or patched by name
     (``setattr(m, "_x", ...)``, ``monkeypatch.setattr("depthbench.m._x", ...)``)."""
     tree, found, bound = ast.parse(source), [], set()
     for line, module, name, asname in imports(path, tree):
@@ -52,12 +61,15 @@ def private_uses(path: Path, source: str) -> list[str]:
         if name is not None and private(name):
             found.append(f"{path}:{line}: from {module} import {name}")
         bound.add(asname or (name if name is not None else module.split(".")[0]))
+    for node in ast.walk(tree):  # an object made by a class or function of ours: x = Ours(...) / with Ours() as x
+        made = [(t, node.value) for t in node.targets] if isinstance(node, ast.Assign) else \
+            [(i.optional_vars, i.context_expr) for i in node.items] if isinstance(node, ast.With) else []
+        for target, value in made:
+            if isinstance(target, ast.Name) and isinstance(value, ast.Call) and root_name(value.func) in bound:
+                bound.add(target.id)
     for node in ast.walk(tree):
         if isinstance(node, ast.Attribute) and private(node.attr):
-            base = node.value
-            while isinstance(base, ast.Attribute):
-                base = base.value
-            if isinstance(base, ast.Name) and base.id in bound:
+            if root_name(node.value) in bound:
                 found.append(f"{path}:{node.lineno}: {ast.unparse(node)}")
         if isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "setattr" \
                 and len(node.args) > 1:
@@ -81,12 +93,14 @@ def test_the_checker_finds_each_kind_of_private_use():
     source = ("from depthbench.tracking import _open, run\nfrom depthbench import tracking\nimport depthbench.data._x\n"
               "from . import _sibling\nfrom tests import helpers as h\nfrom hydra._internal import utils\n"
               "tracking._store()\nrun._cache\nh._private\nmonkeypatch.setattr(tracking, '_uri', 1)\n"
-              "monkeypatch.setattr('depthbench.tracking._uri', 1)\nself._mine\nutils._get_cls_name\n")
+              "monkeypatch.setattr('depthbench.tracking._uri', 1)\nself._mine\nutils._get_cls_name\n"
+              "cb = tracking.Callback()\ncb._close()\nwith h.Cluster() as c:\n    c._conf\n")
     found = private_uses(Path("tests/test_x.py"), source)
     assert sorted(f.split(": ", 1)[1] for f in found) == sorted([
         "from depthbench.tracking import _open", "imports the private module depthbench.data._x",
         "from tests import _sibling", "tracking._store", "run._cache", "h._private",
-        "monkeypatch.setattr(tracking, '_uri', 1)", "monkeypatch.setattr('depthbench.tracking._uri', 1)"]), found
+        "monkeypatch.setattr(tracking, '_uri', 1)", "monkeypatch.setattr('depthbench.tracking._uri', 1)", "cb._close",
+        "c._conf"]), found
     # a module's own privates, and third-party ones (docs/dependencies.md lists those), are not its business
     assert private_uses(Path("depthbench/x.py"), "_a = 1\nprint(_a)\nimport hydra\nhydra._internal\n") == []
 

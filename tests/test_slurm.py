@@ -158,7 +158,7 @@ def test_a_job_stopped_twice_by_slurm_is_requeued_and_ends_as_one_finished_run_l
 @pytest.mark.parametrize("broken", ["no controller", "no sbatch"])
 def test_an_unreachable_slurm_is_named_in_seconds_and_creates_no_run(tmp_path, broken):
     cluster = SlurmCluster(tmp_path / "cluster")  # a slurm.conf whose daemons never start
-    cluster._write_conf()
+    cluster.write_conf()
     env = {"SLURM_CONF": str(cluster.conf)}
     if broken == "no sbatch":
         env["PATH"] = os.path.dirname(sys.executable)  # the venv only: no SLURM commands

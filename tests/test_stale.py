@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import psutil
@@ -96,7 +97,7 @@ def test_the_heartbeat_is_rewritten_while_its_process_lives(tmp_path):
         # another host ended it, misled by a heartbeat a store outage held back: the next beat takes it back
         tracking.end_stale_run(uri, tracker.run_id, "no heartbeat from process 1 on node-7", first, "node-8")
         wait_for(lambda: client.get_run(tracker.run_id).info.status == "RUNNING", timeout=20, what="the revival")
-    assert not tracker._heartbeat._thread.is_alive()  # stopped with its run
+    assert f"heartbeat-{tracker.run_id[:8]}" not in {t.name for t in threading.enumerate()}  # stopped with its run
     r = client.get_run(tracker.run_id)
     assert r.info.status == "FINISHED" and tracking.STALE_REASON not in r.data.tags and "error" not in r.data.tags
     assert "while its process still ran" in r.data.tags["stale.mistaken"]

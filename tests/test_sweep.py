@@ -40,7 +40,7 @@ def test_a_sweep_that_never_ends_leaves_no_running_parent(make_cfg, monkeypatch,
         cb.on_multirun_start(config=cfg)
     parent = os.environ.pop(PARENT_ENV)
     monkeypatch.setattr(sys, "last_value", last_error, raising=False)
-    cb._close_if_open()  # what atexit runs when on_multirun_end never comes
+    cb.close_if_open()  # what atexit runs when on_multirun_end never comes
     run = MlflowClient(resolve_uri(cfg.tracking)).get_run(parent)
     assert run.info.status == status and "stopped before all its jobs ended" in run.data.tags["error"]
-    cb._close_if_open()  # idempotent: the real atexit call after a normal end does nothing
+    cb.close_if_open()  # idempotent: the real atexit call after a normal end does nothing
