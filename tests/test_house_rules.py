@@ -25,7 +25,7 @@ def module_name(path: Path) -> str:
 
 
 def imports(path: Path, tree: ast.Module):
-    """(line, module, name or None) of each import in ``path`` (relative ones made absolute)."""
+    """(line, module, name or None, alias or None) of each import in ``path`` (relative ones made absolute)."""
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for a in node.names:
