@@ -20,10 +20,13 @@ log = logging.getLogger(__name__)
 
 
 def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench", sweep: str | None = None,
-          filter_string: str = "", title: str | None = None, n_boot: int = 10_000) -> Path:
+          filter_string: str = "", title: str | None = None, n_boot: int = 10_000,
+          published_csv: Path | str | None = None) -> Path:
     """Writes the report for the selected runs into ``out`` (default ``reports/<sweep or experiment>``);
-    returns the README's path."""
+    returns the README's path. ``published_csv``: the published rows set beside matching measurements (default
+    ``published.PUBLISHED_CSV``)."""
     tic = time.perf_counter()
+    published.load_published(published_csv or published.PUBLISHED_CSV)  # a bad table is refused before any work
     sel = select(uri, experiment, sweep, filter_string)
     out = Path(out) if out else Path("reports") / (sel.sweep.get("name") or experiment)
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -36,8 +39,9 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
     sel.per_image = sel.per_image[sel.per_image["run_id"].isin(runs.index)]
     command = " ".join(["python -m depthbench.report", f"--tracking-uri {uri}", f"--experiment {experiment}",
                         *([f"--sweep {sel.sweep['run_id']}"] if sweep else []),
-                        *([f"--filter {shlex.quote(filter_string)}"] if filter_string else []), f"--out {out}"])
-    by_protocol = published.section(every)
+                        *([f"--filter {shlex.quote(filter_string)}"] if filter_string else []),
+                        *([f"--published {published_csv}"] if published_csv else []), f"--out {out}"])
+    by_protocol = published.section(every, published_csv)
     if runs.empty:  # evaluations alone: their section is the report
         heading = title or f"Report: {sel.sweep.get('name') or experiment}"
         (out / "README.md").write_text(f"# {heading}\n\n{len(every)} evaluation runs selected ({sel.description}); "

@@ -28,6 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--filter", default="", help="MLflow filter, e.g. \"params.model = 'transfer'\"")
     parser.add_argument("--out", help="output folder (default: reports/<sweep name or experiment>)")
     parser.add_argument("--title", help="the report's heading")
+    parser.add_argument("--published", metavar="CSV", help="published results to set beside the runs measured under "
+                                                           "their protocol, in the layout of "
+                                                           "depthbench/report/published_nyu.csv (the default)")
     parser.add_argument("--register", metavar="NAME", help="register the best finished run as a new version of the "
                                                           "model NAME and point its alias 'best' at it")
     parser.add_argument("--register-metric", default=DEFAULT_METRIC,
@@ -38,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:
         end_stale(args.tracking_uri, args.experiment)  # runs a killed process left RUNNING are not "in progress"
-        path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title)
+        path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title,
+                     published_csv=args.published)
         print(f"report: {path}")
         if args.register:
             run_id, version = register_best(args.tracking_uri, path, args.register, args.register_metric)

@@ -1,11 +1,12 @@
-"""Evaluated models beside trained ones, and published NYU results beside the numbers measured the same way.
+"""Evaluated models beside trained ones, and published results beside the numbers measured the same way.
 
 A *measurement* is one run's metres metrics under one protocol: a training run's ``test_m/*`` (its protocol read
 from its ``eval.*`` tags) or an evaluation run's ``eval_m/<variant>/*`` (the protocol is the variant's name). A
-protocol is the test set (data source, number of frames) and ``PROTOCOL``; two numbers share a table only when
-every field matches, so no column mixes protocols. ``published_nyu.csv`` holds the published rows (values and
-protocols from ../shared/SPEC.md, cited per row); a row is shown only beside measurements under its own protocol on
-NYU's 654 test frames, and every row left out is listed with the reason.
+protocol is the test set (``TEST_SET``: data source, number of frames) and ``PROTOCOL``; two numbers share a table
+only when every field matches, so no column mixes protocols. A table of published rows (``published_nyu.csv`` by
+default: values and protocols from ../shared/SPEC.md, cited per row; ``--published`` names another in its layout)
+states each row's test set and protocol; a row is shown only beside measurements under both, and every row left out
+is listed with the reason.
 """
 from __future__ import annotations
 
@@ -15,8 +16,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from depthbench.evaluate.variants import parse
+from depthbench.errors import DepthbenchError
+from depthbench.evaluate.variants import GTS, parse
+from depthbench.evaluation import CROPS, RESOLUTIONS
 from depthbench.metric_names import METRIC_NAMES
+from depthbench.metrics import ALIGNMENTS
 
 __all__ = ["PUBLISHED_CSV", "PROTOCOL", "load_published", "measurements", "section", "training_runs"]
 
@@ -25,13 +29,42 @@ PROTOCOL = ("gt", "crop", "resolution", "cap", "alignment", "averaging", "metres
 TEST_SET = ("data_source", "n_test")
 SHOWN = ("abs_rel", "rmse", "log10", "delta1", "delta2", "delta3")
 SPEED = {"speed/ms_per_image_batch1": "ms/image (batch 1)", "speed/images_per_s": "images/s (best batch)"}
-NYU_TEST = ("nyu", 654)  # what every published row was measured on
+UNKNOWN = "unknown"  # a field the source does not state: the row is never shown, and the report says so
+CHOICES = {"gt": GTS, "crop": tuple(CROPS), "resolution": RESOLUTIONS, "alignment": ALIGNMENTS,
+           "averaging": ("per image", "pooled"), "metres": ("predicted", "oracle")}  # cap: a number of metres
 
 
-def load_published(path: Path = PUBLISHED_CSV) -> pd.DataFrame:
-    rows = pd.read_csv(path, dtype=str, keep_default_na=False)
+def _bad_fields(row: dict) -> list[str]:
+    bad = [f"{k}={row[k]!r} (one of {', '.join(v)}, or {UNKNOWN})" for k, v in CHOICES.items()
+           if row[k] not in (*v, UNKNOWN)]
+    if row["cap"] != UNKNOWN and not re.fullmatch(r"\d+(\.\d+)?", row["cap"]):
+        bad.append(f"cap={row['cap']!r} (metres, e.g. 10, or {UNKNOWN})")
+    if not re.fullmatch(r"[1-9]\d*", row["n_test"]):
+        bad.append(f"n_test={row['n_test']!r} (the number of test frames, e.g. 654)")
+    return bad
+
+
+def load_published(path: Path | str = PUBLISHED_CSV) -> pd.DataFrame:
+    """The published rows of ``path``, each with its test set and protocol checked: a field that could never match a
+    measurement (a typo, a crop depthbench does not score) is refused rather than silently never shown."""
+    path = Path(path)
+    needed = ["method", *SHOWN, *TEST_SET, *PROTOCOL, "source"]
+    try:
+        rows = pd.read_csv(path, dtype=str, keep_default_na=False)
+    except (OSError, pd.errors.ParserError, UnicodeDecodeError) as e:
+        raise DepthbenchError(f"cannot read the published results {path} ({e}): pass --published a CSV in the layout "
+                              f"of {PUBLISHED_CSV}.") from None
+    missing = [k for k in needed if k not in rows.columns]
+    bad = [f"row {i + 2} ({r.get('method', '?')}): {'; '.join(b)}" for i, r in enumerate(rows.to_dict("records"))
+           if not missing and (b := _bad_fields(r))]
+    if missing or bad:
+        raise DepthbenchError(f"the published results {path} " + (f"lack the columns {', '.join(missing)}" if missing
+                              else "have fields no measurement can match: " + " | ".join(bad)) +
+                              f": write them as {PUBLISHED_CSV} does (one row per method: {', '.join(needed)}).")
     for k in SHOWN:
         rows[k] = pd.to_numeric(rows[k], errors="coerce")
+    rows["n_test"] = rows["n_test"].astype(int)
+    rows["cap"] = [c if c == UNKNOWN else f"{float(c):g}" for c in rows["cap"]]  # "10.0" is the measurements' "10"
     return rows
 
 
@@ -50,11 +83,24 @@ def _metres(tag) -> str:
     return "oracle" if str(tag or "").startswith("each test image") else "predicted"
 
 
+def _scored(r, names: dict) -> str:
+    """What a run's numbers score: a training run its own model; an evaluation the model of the training run it names
+    (by name when that run is in the report), or its folder (name and digest), or its source as given."""
+    if r.get("kind") != "evaluation":
+        return "its model"
+    if r.get("eval.source_kind") == "folder":
+        return f"folder {Path(str(r.get('eval.source'))).name} (digest {r.get('eval.folder_digest')})"
+    run = r.get("eval.source_run")
+    return f"model of {names[run]}" if isinstance(run, str) and run in names else str(r.get("eval.source"))
+
+
 def measurements(runs: pd.DataFrame) -> pd.DataFrame:
-    """One row per (run, protocol): ``run_id``, ``name``, ``kind``, the test set, ``PROTOCOL``, and metres metrics."""
+    """One row per (run, protocol): ``run_id``, ``name``, ``kind``, ``scored``, the test set, ``PROTOCOL``, and metres
+    metrics."""
     out = []
+    names = runs["name"].to_dict()
     for run_id, r in runs[runs["status"] == "FINISHED"].iterrows():
-        base = {"run_id": run_id, "name": r["name"], "data_source": r.get("data_source"),
+        base = {"run_id": run_id, "name": r["name"], "scored": _scored(r, names), "data_source": r.get("data_source"),
                 "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"), "metres": _metres(r.get("eval.metres_scale")),
                 "averaging": "per image", **{k: r.get(f"metric.{k}") for k in SPEED}}
         if r.get("kind") == "evaluation":
@@ -70,7 +116,7 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
                         "resolution": res, "cap": _cap(r.get("eval.depth_range")),
                         "alignment": "median" if r.get("eval.median_scaling") == "true" else "none",
                         **{k: r.get(f"metric.test_m/{k}") for k in SHOWN}})
-    return pd.DataFrame(out, columns=["run_id", "name", "kind", "key", *TEST_SET, *PROTOCOL, *SHOWN, *SPEED])
+    return pd.DataFrame(out, columns=["run_id", "name", "kind", "scored", "key", *TEST_SET, *PROTOCOL, *SHOWN, *SPEED])
 
 
 def _num(v, digits: int = 4) -> str:
@@ -87,22 +133,29 @@ def _protocol_text(values: dict) -> str:
 
 
 def _why_not(row, measured: pd.DataFrame) -> str:
-    unknown = [k for k in PROTOCOL if row[k] == "unknown"]
+    unknown = [k for k in PROTOCOL if row[k] == UNKNOWN]
     if unknown:
-        return f"its {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not stated in SPEC.md ({row['source']})"
+        return f"its {', '.join(unknown)} {'is' if len(unknown) == 1 else 'are'} not stated ({row['source']})"
     if row["averaging"] != "per image":
         return "it pools pixels over all test images; depthbench averages per image (SPEC.md §4)"
-    nyu = measured[(measured["data_source"] == NYU_TEST[0]) & (measured["n_test"] == NYU_TEST[1])]
-    if nyu.empty:
-        return "no run here was measured on NYU Depth v2's 654 official test frames (data=nyu, no data.test_limit)"
+    if _on_test_set(measured, row).empty:
+        if (row["data_source"], row["n_test"]) == ("nyu", 654):
+            return "no run here was measured on NYU Depth v2's 654 official test frames (data=nyu, no data.test_limit)"
+        return f"no run here was measured on its test set (data `{row['data_source']}`, {row['n_test']} frames)"
     return "no run here was measured under its protocol (" + ", ".join(f"{k} `{row[k]}`" for k in PROTOCOL) + ")"
 
 
-def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
-    """The report's markdown section: trained and evaluated runs by protocol, then the published rows."""
-    published = load_published() if published is None else published
+def _on_test_set(measured: pd.DataFrame, row) -> pd.DataFrame:
+    return measured[(measured["data_source"] == row["data_source"]) & (measured["n_test"] == row["n_test"])]
+
+
+def section(runs: pd.DataFrame, published: Path | str | None = None) -> str:
+    """The report's markdown section: trained and evaluated runs by protocol, then the rows of the published table
+    ``published`` (default ``PUBLISHED_CSV``)."""
+    path = Path(published or PUBLISHED_CSV)
+    published = load_published(path)
     measured = measurements(runs)
-    header = ["run", "kind", "keys", *(METRIC_NAMES[k] for k in SHOWN)]
+    header = ["run", "kind", "scored", "keys", *(METRIC_NAMES[k] for k in SHOWN)]
     parts = ["## Trained and evaluated models, by protocol", "",
              "Metres; inference speed of evaluated models (fp32 on the CPU named in each run's `speed.device`, with the "
              "machine's load in `speed.load_average`: compare speeds measured on one machine only). Each table holds "
@@ -120,24 +173,25 @@ def section(runs: pd.DataFrame, published: pd.DataFrame | None = None) -> str:
         for key, group in defaults.groupby([*TEST_SET, *PROTOCOL], dropna=False, sort=True):
             parts += [f"**Protocol**: {_protocol_text(dict(zip((*TEST_SET, *PROTOCOL), key)))}", ""]
             parts += _table([*header, *SPEED.values()],  # an evaluation's default is under test_m/* too
-                            [[g["name"], g["kind"], "`test_m/*`", *(_num(g[k]) for k in SHOWN),
+                            [[g["name"], g["kind"], g["scored"], "`test_m/*`", *(_num(g[k]) for k in SHOWN),
                               *(_num(g[k], 1) for k in SPEED)] for g in group.to_dict("records")]) + [""]
-    parts += ["## Published NYU Depth v2 results, beside the numbers measured the same way", "",
-              f"From `depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them). "
-              f"A row is shown only beside measurements on NYU's 654 test frames under every one of its protocol's "
-              f"fields.", ""]
+    where = (f"`depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them)"
+             if path == PUBLISHED_CSV else f"`{path}` (--published)")
+    heading = "Published NYU Depth v2 results" if path == PUBLISHED_CSV else "Published results"
+    parts += [f"## {heading}, beside the numbers measured the same way", "",
+              f"From {where}. A row is shown only beside measurements on its test set under every one of its "
+              f"protocol's fields.", ""]
     left_out = []
     for row in published.to_dict("records"):
-        same = measured[(measured["data_source"] == NYU_TEST[0]) & (measured["n_test"] == NYU_TEST[1])]
+        same = _on_test_set(measured, row)
         for k in PROTOCOL:
             same = same[same[k].astype(str) == str(row[k])]
-        if row["averaging"] != "per image" or any(row[k] == "unknown" for k in PROTOCOL) or same.empty:
+        if row["averaging"] != "per image" or any(row[k] == UNKNOWN for k in PROTOCOL) or same.empty:
             left_out.append(f"- {row['method']}: {_why_not(row, measured)}.")
             continue
-        parts += [f"**{row['method']}** ({_protocol_text({**row, 'data_source': 'nyu', 'n_test': 654})}; "
-                  f"{row['source']})", ""]
-        parts += _table(header, [[row["method"], "published", "–", *(_num(row[k]) for k in SHOWN)]] +
-                        [[g.name, g.kind, f"`{g.key}`", *(_num(getattr(g, k)) for k in SHOWN)]
+        parts += [f"**{row['method']}** ({_protocol_text(row)}; {row['source']})", ""]
+        parts += _table(header, [[row["method"], "published", "–", "–", *(_num(row[k]) for k in SHOWN)]] +
+                        [[g.name, g.kind, g.scored, f"`{g.key}`", *(_num(getattr(g, k)) for k in SHOWN)]
                          for g in same.itertuples()]) + [""]
     if left_out:
         parts += ["Published rows left out:", "", *left_out, ""]
