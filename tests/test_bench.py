@@ -18,11 +18,12 @@ def test_train_flops_counts_forward_and_backward_of_trainable_layers():
 
 
 def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):
+    """... into reports/bench/ of the folder it runs in (an installed package must not write into site-packages)."""
     monkeypatch.setenv("DEPTHBENCH_CACHE", str(frame_cache))
-    out = tmp_path / "bench.md"
+    monkeypatch.chdir(tmp_path)
     main(["--steps", "1", "--bf16-steps", "1", "--batch", "1", "--test-images", "1", "--models", "pure",
-          "--precisions", "fp32", "--peak-size", "64", "--peak-reps", "1", "--logging-steps", "8", "--out", str(out), *TINY_PURE])
-    text = out.read_text()
+          "--precisions", "fp32", "--peak-size", "64", "--peak-reps", "1", "--logging-steps", "8", *TINY_PURE])
+    text = (tmp_path / "reports" / "bench" / "README.md").read_text()
     assert "| matmul 64³ |" in text and "load average" in text and "torch " + torch.__version__ in text
     rows = [line for line in text.splitlines() if line.startswith("| pure |")]
     assert [r.split("|")[2].strip() for r in rows] == ["textbook loop", "harness", "harness", "harness"]

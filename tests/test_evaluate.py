@@ -37,19 +37,24 @@ def small_cfg(tmp, *overrides):
     return cfg
 
 
-@pytest.fixture(scope="module")
-def case(tmp_path_factory):
-    """A store, the test frames, and a folder of predictions made from their ground truth (no training): the filled
-    depth on the output grid, off by a smooth per-pixel factor between 0.8 and 1.2."""
-    tmp = tmp_path_factory.mktemp("evaluate")
-    cfg = small_cfg(tmp)
+def wobbled_predictions(cfg, folder):
+    """A folder of predictions made from the test frames' ground truth (no training): the filled depth on the output
+    grid, off by a smooth per-pixel factor between 0.8 and 1.2. Returns the test split."""
     _, _, test = load_splits(cfg.data, 1, 0)
     h, w = test.filled.shape[-2:]
     wobble = 1 + 0.2 * np.sin(np.linspace(0, 7, h * w)).reshape(h, w)
-    (tmp / "preds").mkdir()
+    folder.mkdir()
     for k, i in enumerate(test.indices):
         gt = test.filled[k, 0].numpy()
-        np.save(tmp / "preds" / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
+        np.save(folder / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
+    return test
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A store, the test frames, and a folder of wobbled_predictions."""
+    tmp = tmp_path_factory.mktemp("evaluate")
+    test = wobbled_predictions(small_cfg(tmp), tmp / "preds")
     return {"tmp": tmp, "uri": f"sqlite:///{tmp / 'mlflow.db'}", "test": test,
             "evaluated": evaluate(small_cfg(tmp), str(tmp / "preds"))}
 

@@ -48,7 +48,9 @@ from depthbench.schedule import parse_phases
 
 __all__ = ["main", "machine_peaks", "train_flops", "speed", "peak_target", "precision_check", "paired_summary"]
 
-REPORT = tracking.PROJECT_ROOT / "reports" / "bench"
+# relative to the folder the command runs in (from a checkout's root: the committed reports/bench/); never the
+# package's own folder, which in an installed wheel is site-packages
+REPORT = Path("reports") / "bench"
 QUIET = ["trainer.snapshot_images=2"]
 
 
@@ -488,7 +490,8 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--logging-steps", type=int, default=200, help="steps of the MLflow logging-cost measurement")
     sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
     sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
-    sp.add_argument("--out", type=Path, default=REPORT / "README.md", help="markdown report ('-': print only)")
+    sp.add_argument("--out", type=Path, default=REPORT / "README.md",
+                    help="markdown report, relative to the current folder ('-': print only)")
     pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)",
                         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
@@ -500,7 +503,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="paired seeds (the table says the smallest true |Δ| they detect at 80 %% power)")
     pp.add_argument("--matters", type=float, default=0.01,
                     help="the smallest difference that would matter (Abs Rel, normalised RMSE, δ1): is it detectable?")
-    pp.add_argument("--out", type=Path, default=REPORT / "precision.md", help="markdown report ('-': print only)")
+    pp.add_argument("--out", type=Path, default=REPORT / "precision.md",
+                    help="markdown report, relative to the current folder ('-': print only)")
     args = parser.parse_args(argv)
     if getattr(args, "device", None):
         args.overrides = [*args.overrides, f"trainer.device={args.device}"]
