@@ -160,3 +160,18 @@ def test_a_published_table_that_no_measurement_could_match_is_refused(tmp_path):
         build(uri, tmp_path / "report", published_csv=tmp_path / "typos.csv")
     assert not (tmp_path / "report").exists()  # refused before anything is written
     assert report_main(["--tracking-uri", uri, "--published", str(tmp_path / "nowhere.csv")]) == 2
+
+
+def test_training_runs_under_two_protocols_are_two_rows_of_table_2(tmp_path):
+    """Seeds of one configuration tested under two crops (a sweep over data.eval.crop): two rows, never one mean, and
+    no 'comparison' of a model with itself under another protocol."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    for seed, abs_rel in ((0, 0.2), (1, 0.22)):
+        fake_run(uri, seed=seed, abs_rel=abs_rel, snapshots=False, epochs=2, eval_every=1)
+    MlflowClient(uri).set_tag(fake_run(uri, seed=0, abs_rel=0.3, snapshots=False, epochs=2, eval_every=1),
+                              "eval.crop", "eigen")
+    text = build(uri, tmp_path / "report", n_boot=100).read_text()
+    table2 = text.split("## Table 2")[1].split("### The same in metres")[0]
+    assert "| pure · rmse · filled gt, crop eigen, output | none | 1 | 0.3000 |" in table2
+    assert "| pure · rmse · filled gt, crop none, output | none | 2 | 0.2100 ± 0.0141 |" in table2
+    assert "protocol=" not in text.split("## How sure each comparison is")[1].split("## Figures")[0]

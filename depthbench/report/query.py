@@ -25,7 +25,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.tracking import HTTP_DEFAULTS, auth_error, logged_value, sqlite_path
 from depthbench.report.tables import representatives
 
-__all__ = ["Selection", "select", "read_curves", "CURVE_KEYS"]
+__all__ = ["Selection", "select", "read_curves", "protocol_label", "CURVE_KEYS"]
 
 log = logging.getLogger(__name__)
 MAX_DRAWN = 12  # configurations with qualitative grids: more would not be read
@@ -100,6 +100,18 @@ def _sweep_parent(client: MlflowClient, exp_id: str, sweep: str):
     return parents[0]
 
 
+def protocol_label(tags: dict) -> str | None:
+    """The protocol a training run's test metrics were measured under, as one label (``eval.*`` tags): Table 2 splits
+    configurations by it when it varies, rather than averaging two crops as if they were seeds."""
+    gt, crop, res, depth_range, median = (tags.get(f"eval.{k}") for k in ("gt", "crop", "resolution", "depth_range",
+                                                                            "median_scaling"))
+    if gt is None and crop is None:
+        return None  # a run older than its protocol tags
+    parts = [f"{gt} gt" if gt else None, f"crop {crop}" if crop else None, res, depth_range,
+             "median-scaled" if median == "true" else None]
+    return ", ".join(p for p in parts if p)
+
+
 def _row(run) -> dict:
     p, t = run.data.params, run.data.tags
     row = {"run_id": run.info.run_id, "name": run.info.run_name, "status": run.info.status,
@@ -110,6 +122,7 @@ def _row(run) -> dict:
     row.update({k: p.get(v) for k, v in PARAMS.items()})
     row.update({k: t.get(v) for k, v in TAGS.items()})
     row.update({k: v for k, v in t.items() if k.startswith("eval.")})
+    row["protocol"] = protocol_label(t)
     row.update({f"metric.{k}": logged_value(v) for k, v in run.data.metrics.items()})
     return row
 

@@ -52,7 +52,8 @@ def factor_name(factor: str, value) -> str:
 
 def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel", "rmse"), unit: str = "norm",
                 n_boot: int = 10_000) -> pd.DataFrame:
-    """Every pair of configurations that differ in exactly one factor, per metric: B − A with a 95 % interval.
+    """Every pair of configurations that differ in exactly one factor (not the protocol), per metric: B − A with a 95 %
+    interval.
 
     A configuration's per-image value is the mean over its seeds; pairs are matched by test-image index.
     The interval covers test-image sampling, not seed-to-seed spread (Table 2's std shows that).
@@ -68,7 +69,7 @@ def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel",
     # in groupby's order: sorted by factor values, a missing one (NaN) last; sorted() would compare NaN with str
     for (va, ia), (vb, ib) in combinations(configs.items(), 2):
         differ = [k for k, a, b in zip(keys, va, vb) if a != b]
-        if len(differ) != 1:
+        if len(differ) != 1 or differ[0] == "protocol":  # one model under two protocols is not a comparison
             continue
         factor = differ[0]
         same = ", ".join(factor_name(k, v) for k, v in zip(keys, va) if k != factor)

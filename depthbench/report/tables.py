@@ -10,7 +10,8 @@ from depthbench.report import paper
 __all__ = ["FACTORS", "STEM_FACTORS", "ORDER", "complete", "factors", "labelled", "representatives", "epoch_curve",
            "table1", "table2", "model_comparison", "incomplete"]
 
-FACTORS = ("model", "loss", "schedule", "subset", "data", "precision", "depth_norm")  # what a study varies
+# what a study varies; "protocol" (query.protocol_label: the eval.* tags) so that no mean mixes two protocols
+FACTORS = ("model", "loss", "schedule", "subset", "data", "precision", "depth_norm", "protocol")
 # Model 2's stems (ImageNet or random, frozen or fine-tuned): factors when they vary within one model, so a
 # stems study's configurations are told apart while pure vs transfer (none vs random stems) stays one factor;
 # a run that logged no value (older runs) does not make one
@@ -28,7 +29,7 @@ def complete(runs: pd.DataFrame) -> pd.Series:
 def factors(runs: pd.DataFrame) -> list[str]:
     """Model and loss, plus every other factor that takes more than one value in the selection (the stems' when
     they take more than one within a model)."""
-    out = [f for f in FACTORS if f in ("model", "loss") or runs[f].nunique(dropna=False) > 1]
+    out = [f for f in FACTORS if f in ("model", "loss") or (f in runs and runs[f].nunique(dropna=False) > 1)]
     return out + [f for f in STEM_FACTORS if f in runs and runs.groupby("model")[f].nunique().max() > 1]
 
 
