@@ -141,6 +141,30 @@ def test_published_rows_stand_beside_exactly_the_measurements_of_their_protocol(
     assert len(reasons) == 6 + 4  # every committed NYU row and the four made-up rows no run matches
 
 
+@pytest.mark.slow
+def test_a_sweep_report_holds_the_evaluations_of_its_models(experiment, tmp_path):
+    """--sweep: the sweep's runs and the evaluation of one of their models; not the folder, which names no run."""
+    assert report_main(["--tracking-uri", experiment["uri"], "--sweep", "latest", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "README.md").read_text()
+    assert "and 1 evaluation of its models" in text and "4 runs selected: 4 complete" in text
+    section = text.split("## Trained and evaluated models, by protocol")[1]
+    model = f"eval-runs-{experiment['trained'][experiment['source']].info.run_id}-model"
+    assert {r[0] for r in table_rows(section)} == {*experiment["trained"], model}
+
+
+@pytest.mark.slow
+def test_register_picks_the_best_training_run_never_an_evaluation(experiment, tmp_path):
+    """The folder's evaluation scores best (the ground truth, wobbled) but has no model: --register skips evaluations."""
+    runs = experiment["runs"]
+    best = min(runs, key=lambda n: runs[n].data.metrics["test_norm/abs_rel"])
+    assert best == "eval-folder-elsewhere"
+    args = ["--tracking-uri", experiment["uri"], "--out", str(tmp_path)]
+    assert report_main([*args, "--register", "depth"]) == 0
+    version = MlflowClient(experiment["uri"]).get_model_version_by_alias("depth", "best")
+    trained = experiment["trained"]
+    assert version.run_id == min(trained.values(), key=lambda r: r.data.metrics["test_norm/abs_rel"]).info.run_id
+
+
 def test_a_published_table_that_no_measurement_could_match_is_refused(tmp_path):
     """A typo in a protocol field would silently never match: the table is refused, naming the row and the fix."""
     path = published_table(tmp_path / "published.csv")

@@ -22,7 +22,8 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.tracking import HTTP_DEFAULTS, auth_error, logged_value, sqlite_path
+from depthbench.tracking import HTTP_DEFAULTS, KIND_TAG, auth_error, logged_value, sqlite_path
+from depthbench.report.published import training_runs
 from depthbench.report.tables import representatives
 
 __all__ = ["Selection", "select", "read_curves", "protocol_label", "CURVE_KEYS"]
@@ -222,7 +223,8 @@ def _snapshots(files: _Artifacts, run_id: str, artifact_uri: str) -> dict:
 
 def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, filter_string: str = "",
            workers: int = 8) -> Selection:
-    """Runs of ``experiment`` (sweep parents excluded), optionally one sweep's children and an MLflow filter."""
+    """Runs of ``experiment`` (sweep parents excluded), optionally one sweep's children (with the evaluations of their
+    models) and an MLflow filter."""
     client = _client(uri)
     exp = _experiment(client, uri, experiment)
     filters, described, sweep_tags = [], [f"experiment `{experiment}`"], {}
@@ -242,6 +244,16 @@ def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, f
         raise DepthbenchError(f"MLflow rejected the selection ({str(e).splitlines()[0][:300]}): a filter reads like "
                               f"\"params.model = 'transfer' AND tags.data_source = 'nyu'\".") from None
     runs = [r for r in runs if r.data.tags.get("sweep") != "true"]
+    if sweep and runs:  # and the evaluations of the sweep's models (python -m depthbench.evaluate runs:/<child>/model)
+        children = {r.info.run_id for r in runs}
+        evaluations = client.search_runs([exp.experiment_id], " AND ".join([f"tags.`{KIND_TAG}` = 'evaluation'",
+                                                                            *filters[1:]]),
+                                         max_results=50000, order_by=["attributes.start_time ASC"])
+        of_children = [r for r in evaluations if r.data.tags.get("eval.source_run") in children]
+        if of_children:
+            runs += of_children
+            described[1] += (f" and {len(of_children)} evaluation{'s' * (len(of_children) > 1)} "
+                             f"of its models")
     if not runs:
         raise DepthbenchError(f"no runs match {', '.join(described)} in {uri}: check the experiment, sweep and "
                               f"filter (mlflow ui --backend-store-uri {uri} lists what is there).")
@@ -249,7 +261,7 @@ def select(uri: str, experiment: str = "depthbench", sweep: str | None = None, f
     ids, uris = list(frame.index), list(frame["artifact_uri"])
     curves = read_curves(client, uri, ids, workers)
     # snapshots are drawn for the lowest-seed complete run of each configuration only: read just those
-    drawn = representatives(frame)[:MAX_DRAWN]
+    drawn = representatives(frame[training_runs(frame)])[:MAX_DRAWN]  # evaluations have no snapshots
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(workers) as pool:
         files = _Artifacts(client, tmp)
         tables = [t for t in pool.map(lambda r: _per_image(files, *r), zip(ids, uris)) if t is not None]

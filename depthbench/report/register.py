@@ -12,6 +12,7 @@ import pandas as pd
 from depthbench import tracking
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import higher_is_better
+from depthbench.report.published import training_runs
 
 __all__ = ["register_best", "DEFAULT_METRIC"]
 
@@ -19,17 +20,18 @@ DEFAULT_METRIC = "test_norm/abs_rel"
 
 
 def register_best(uri: str, report: Path, name: str, metric: str = DEFAULT_METRIC) -> tuple[str, int]:
-    """Registers the best FINISHED run of the report at ``report`` (its README.md) by ``metric`` as a new version
-    of ``name``, alias ``best``; returns (run id, version)."""
+    """Registers the best FINISHED training run of the report at ``report`` (its README.md) by ``metric`` as a new
+    version of ``name``, alias ``best``; returns (run id, version)."""
     runs = pd.read_csv(Path(report).parent / "runs.csv", index_col="run_id")
     column = f"metric.{metric}"
     if column not in runs:
         known = sorted(c.removeprefix("metric.") for c in runs if c.startswith("metric.test"))
         raise DepthbenchError(f"--register-metric {metric}: the runs have no such metric; choose one of "
                               f"{', '.join(known) or 'the test_norm/* or test_m/* metrics'}.")
-    complete = runs[(runs["status"] == "FINISHED") & runs[column].notna()]
+    # a training run's model only: an evaluation logs the same test metrics but no model (a folder has none at all)
+    complete = runs[(runs["status"] == "FINISHED") & runs[column].notna() & training_runs(runs)]
     if complete.empty:
-        raise DepthbenchError(f"no FINISHED run with {metric} in the selection, so nothing to register as {name!r}: "
+        raise DepthbenchError(f"no FINISHED training run with {metric} in the selection, so nothing to register as {name!r}: "
                               f"select runs that finished (the report lists the others under failed runs).")
     higher = higher_is_better(metric)
     best = complete[column].idxmax() if higher else complete[column].idxmin()
