@@ -70,7 +70,7 @@ def load_published(path: Path | str = PUBLISHED_CSV) -> pd.DataFrame:
 
 def training_runs(runs: pd.DataFrame) -> pd.Series:
     """True for a training run, False for an evaluation (``depthbench.kind=evaluation``)."""
-    return runs.get("kind", pd.Series(index=runs.index, dtype=object)).fillna("") != "evaluation"
+    return runs.get("kind", pd.Series(index=runs.index, dtype=object)) != "evaluation"  # NaN (no tag): a training run
 
 
 def _cap(depth_range) -> str:
