@@ -154,7 +154,8 @@ def test_a_sweep_report_holds_the_evaluations_of_its_models(experiment, tmp_path
 
 @pytest.mark.slow
 def test_register_picks_the_best_training_run_never_an_evaluation(experiment, tmp_path):
-    """The folder's evaluation scores best (the ground truth, wobbled) but has no model: --register skips evaluations."""
+    """The folder's evaluation scores best (the ground truth, wobbled) but has no model: --register skips
+    evaluations."""
     runs = experiment["runs"]
     best = min(runs, key=lambda n: runs[n].data.metrics["test_norm/abs_rel"])
     assert best == "eval-folder-elsewhere"

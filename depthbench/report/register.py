@@ -31,7 +31,8 @@ def register_best(uri: str, report: Path, name: str, metric: str = DEFAULT_METRI
     # a training run's model only: an evaluation logs the same test metrics but no model (a folder has none at all)
     complete = runs[(runs["status"] == "FINISHED") & runs[column].notna() & training_runs(runs)]
     if complete.empty:
-        raise DepthbenchError(f"no FINISHED training run with {metric} in the selection, so nothing to register as {name!r}: "
+        raise DepthbenchError(f"no FINISHED training run with {metric} in the selection, so nothing to register as "
+                              f"{name!r}: "
                               f"select runs that finished (the report lists the others under failed runs).")
     higher = higher_is_better(metric)
     best = complete[column].idxmax() if higher else complete[column].idxmin()

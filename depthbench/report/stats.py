@@ -52,8 +52,8 @@ def factor_name(factor: str, value) -> str:
 
 def comparisons(runs: pd.DataFrame, per_image: pd.DataFrame, metrics=("abs_rel", "rmse"), unit: str = "norm",
                 n_boot: int = 10_000) -> pd.DataFrame:
-    """Every pair of configurations that differ in exactly one factor (not the protocol), per metric: B − A with a 95 %
-    interval.
+    """Every pair of configurations that differ in exactly one factor (not the protocol), per metric: B − A with a
+    95 % interval.
 
     A configuration's per-image value is the mean over its seeds; pairs are matched by test-image index.
     The interval covers test-image sampling, not seed-to-seed spread (Table 2's std shows that).
