@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol
@@ -26,7 +26,7 @@ from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import Phase, phase_at
 
-__all__ = ["Tracker", "TrainSettings", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
+__all__ = ["Tracker", "TrainSettings", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
            "training_inputs", "fast_forward"]
 
 log = logging.getLogger(__name__)
@@ -81,6 +81,15 @@ class LoopState:
     epoch_loss: float = 0.0  # sum of loss × batch size over ``epoch``'s batches so far
     order: torch.Tensor | None = None  # batch-order generator state at the start of ``epoch``
     final: dict = field(default_factory=dict)  # the latest test metrics
+
+
+@contextmanager
+def timed(tracker: Tracker, name: str, step: int = 0):
+    """Logs the block's wall time as ``time/<name>_seconds`` at ``step``: the parts of a run besides its training
+    epochs (``train/epoch_seconds``), which ``python -m depthbench.bench runs`` sets against their FLOPs."""
+    tic = time.perf_counter()
+    yield
+    tracker.log_metrics({f"time/{name}_seconds": time.perf_counter() - tic}, step=step)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -213,7 +222,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
     state = LoopState(order=gen.get_state()) if resume is None else _restore(resume, model, optimizer)
     # before the feature cache: it is computed from the restored (frozen) stems
-    forward, train_x, test_x = training_inputs(model, train_set, test_set, s)
+    with timed(tracker, "inputs"):  # the frozen stems' features, where they are cached
+        forward, train_x, test_x = training_inputs(model, train_set, test_set, s)
     forward = fast_forward(forward, model, s)
     _check_output_size(forward, model, train_x[:1], target, train_set, s)
 
@@ -223,10 +233,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
         if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
             log.error("not writing a checkpoint: the model has non-finite weights")  # the last good one stays
             return
-        tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
-        save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last},
-              **({"cuda_rng": torch.cuda.get_rng_state_all()} if s.device.type == "cuda" else {})})
+        with timed(tracker, "checkpoint", state.step):
+            tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
+            save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
+                  "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last},
+                  **({"cuda_rng": torch.cuda.get_rng_state_all()} if s.device.type == "cuda" else {})})
 
     def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
         if stop():
@@ -251,7 +262,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
                     f"loss {state.epoch_loss / n:.5f}")
             # evaluate every eval_every epochs, at every snapshot and at the end
             if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
-                state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, s)
+                with timed(tracker, "eval", state.step):
+                    state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, s)
                 line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
                          f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
                 if snapshot is not None and done in s.snapshot_epochs:

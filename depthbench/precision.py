@@ -37,7 +37,7 @@ import torch
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds", "check_paths"]
+__all__ = ["Choice", "probe_batch_size", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds", "check_paths"]
 
 log = logging.getLogger(__name__)
 # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing. Low on purpose: it only spares CPUs
@@ -50,6 +50,9 @@ SLOWDOWN_WARNING = 1.5  # an explicit choice this much slower than the other pre
 # a path's gradient must point where plain fp32's does: bf16 autocast gives 0.976–0.998 on Model 1 (tiny to full inputs), a broken
 # kernel NaN or noise
 AGREEMENT = 0.9
+# the gradient check's batch: the probe batch's first images. A broken kernel showed at every size tried (1-4
+# images at the tests' sizes, 4 and 32 at full size), and the child's five steps at batch 32 took ~10 s of Model 1's
+CHECKED_IMAGES = 4
 
 
 @dataclass
@@ -116,6 +119,16 @@ def _kernels(device: torch.device, n: int = 1024) -> dict[str, float]:
     once = best_seconds(lambda: b @ b, device, reps=0)
     out["matmul_bf16"] = once if once > 10 * out["matmul_fp32"] else min(once, best_seconds(lambda: b @ b, device))
     return out
+
+
+def probe_batch_size(phases) -> int:
+    """The batch size the probe times: the one the schedule trains the most images at (each epoch sees every image
+    once, so the most epochs; a tie goes to the larger). The quick schedule's first 5 epochs are at batch 4, its
+    last 20 at batch 32, where Model 2 (on cached stems) was 5 % faster channels_last and 10 % slower at batch 4."""
+    epochs: dict[int, int] = {}
+    for p in phases:
+        epochs[p.batch_size] = epochs.get(p.batch_size, 0) + p.end - p.start
+    return max(epochs, key=lambda b: (epochs[b], b))
 
 
 def path_name(precision: str, channels_last: bool) -> str:
@@ -185,13 +198,14 @@ def check_child() -> None:
 
 def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, paths: list[str],
                 cache_stems: bool) -> dict[str, str]:
-    """The paths among ``paths`` (``fp32-nhwc``, ``bf16``, ``bf16-nhwc``) whose gradients on ``x`` are not finite,
+    """The paths among ``paths`` (``fp32-nhwc``, ``bf16``, ``bf16-nhwc``) whose gradients on ``x``'s first
+    ``CHECKED_IMAGES`` are not finite,
     disagree with plain fp32's, or crash the process, each with why. Run in a child process so that a kernel that
     segfaults costs the child, not the run; a child that dies is restarted on the paths it had not reached."""
     broken: dict[str, str] = {}
     todo = list(paths)
     while todo:
-        payload = pickle.dumps((copy.deepcopy(model).cpu(), x.cpu(), device, todo, cache_stems, torch.get_num_threads()))
+        payload = pickle.dumps((copy.deepcopy(model).cpu(), x[:CHECKED_IMAGES].cpu(), device, todo, cache_stems, torch.get_num_threads()))
         child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; check_child()"],
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         out, err = child.communicate(payload, timeout=600)

@@ -13,10 +13,10 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from depthbench import precision, slurm, stale, tracking
+from depthbench import allocator, precision, slurm, stale, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.data import load_splits
-from depthbench.engine import TrainSettings, resolve_device, train
+from depthbench.engine import TrainSettings, resolve_device, timed, train
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
@@ -252,6 +252,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
     check(cfg)  # every value and the rules between them, before any store or run exists
     if cfg.trainer.get("threads"):
         torch.set_num_threads(int(cfg.trainer.threads))
+    kept = bool(cfg.trainer.get("keep_freed_memory")) and allocator.keep_freed_memory()
     uri = tracking.resolve_uri(cfg.tracking)
     tracking.check_store(uri)
     resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))  # params, config.yaml, final.pt: no password
@@ -286,10 +287,14 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
         phases = parse_phases(cfg.schedule)
         settings = train_settings(cfg, phases[-1].end)
         ckpts.check_writable()
-        tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
-        train_set, test_set = _load_data(cfg, tracker, new_run)
+        tracker.set_tags({"device": str(settings.device), "allocator.keeps_freed": str(kept).lower(),
+                          **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
+        with timed(tracker, "data"):
+            train_set, test_set = _load_data(cfg, tracker, new_run)
         model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
-        settings = _settings_for(cfg, settings, model, train_set, phases[0].batch_size, start.checkpoint, tracker)
+        with timed(tracker, "probe"):  # ~0 when cached
+            settings = _settings_for(cfg, settings, model, train_set, precision.probe_batch_size(phases), start.checkpoint,
+                                     tracker)
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
                  f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
         signals.deferring = True
@@ -315,9 +320,10 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
                             "resume=true to continue it.", tracker.run_id, ckpts.path)
             raise
         signals.deferring = False
-        _log_models(cfg, tracker, model, snapshots, test_set, phases[-1].end)
-        tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
-                          "checkpoints/final.pt")
+        with timed(tracker, "log_models"):
+            _log_models(cfg, tracker, model, snapshots, test_set, phases[-1].end)
+            tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
+                              "checkpoints/final.pt")
         final["run_id"] = tracker.run_id
     ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)
     return final

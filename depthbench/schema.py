@@ -123,6 +123,7 @@ class Trainer:
     feature_cache_gb: Optional[float] = _v(gt=0)  # null: half the RAM available at the start
     checkpoint_every: int = _v(min=0)  # 0: only on Ctrl-C/SIGTERM
     checkpoint_dir: Optional[str] = MISSING
+    keep_freed_memory: bool = MISSING
     threads: Optional[int] = _v(min=1)
     compile: bool = MISSING
     # Open, not typed: its keys are the keyword arguments of whatever class ``_target_`` names (SGD has no

@@ -12,6 +12,7 @@ cache_features: true       # frozen stems (model.net.freeze_backbone): compute t
 feature_cache_gb: null     # RAM for those features (null: half of what is available at the start); beyond it they spill to a file
 checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only on Ctrl-C/SIGTERM); resume=true continues one
 checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
+keep_freed_memory: true   # glibc keeps freed buffers for the next step instead of unmapping them (depthbench/allocator.py): 1.3x on a 2-core EPYC
 threads: null              # torch intra-op threads; null = torch's default
 compile: false             # torch.compile the trained forward: faster steps after a ~30-60 s compile (needs gcc on CPU)
 optimizer:
