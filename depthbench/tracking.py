@@ -52,6 +52,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run",
+           "only_run", "metric_histories",
            "child_runs",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
            "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin",
@@ -325,6 +326,22 @@ def child_runs(uri: str, parent_id: str):
     client = MlflowClient(uri)
     return client.search_runs([client.get_run(parent_id).info.experiment_id],
                               filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
+
+
+def only_run(uri: str):
+    """The one run of a store that holds one (a benchmark's fresh store)."""
+    client = MlflowClient(uri)
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    if len(runs) != 1:
+        raise DepthbenchError(f"expected one run in {uri}, found {len(runs)}")
+    return runs[0]
+
+
+def metric_histories(uri: str, run_id: str, keys: list[str]) -> dict[str, list[tuple[int, float]]]:
+    """Each key's logged (step, value) pairs in step order; a key never logged is absent."""
+    client = MlflowClient(uri)
+    out = {k: sorted((m.step, m.value) for m in client.get_metric_history(run_id, k)) for k in keys}
+    return {k: v for k, v in out.items() if v}
 
 
 def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) -> str:

@@ -4,8 +4,9 @@
     python -m depthbench.bench precision …  bf16 vs fp32 final test metrics over seeds
     python -m depthbench.bench report …     how long a report of a large store takes
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
+    python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
 
-``training``, ``report`` and ``launchers`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
+``training``, ``report``, ``launchers`` and ``runs`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
 shaped like depthbench's own.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ __all__ = ["main"]
 
 
 SUBCOMMANDS = (("training", ["speed", "--help"]), ("training", ["precision", "--help"]), ("report", ["--help"]),
-               ("launchers", ["--help"]))
+               ("launchers", ["--help"]), ("runs", ["--help"]))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -39,6 +40,10 @@ def main(argv: list[str] | None = None) -> None:
         from depthbench.bench import launchers
 
         launchers.main(argv[1:])
+    elif argv[:1] == ["runs"]:
+        from depthbench.bench import runs
+
+        runs.main(argv[1:])
     else:
         from depthbench.bench import training
 
