@@ -9,10 +9,12 @@ helps one model and slows another. So a probe decides, once per (machine, torch,
 2. each candidate path's gradients, in a child process, against plain fp32's (``check_paths``): a path
    whose gradients are not finite, disagree, or crash the child is never timed nor trained (on an AMD EPYC
    with AVX-512 bf16, torch 2.13's bf16 channels_last backward of a dilated conv gave NaN or a segfault);
-3. one training step (forward + backward, on a copy of the model and a batch of the
-   run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept only
-   when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
-   fp32 final metrics agree within seed spread, ``reports/bench/precision.md``).
+3. one training step (forward + backward, on a copy of the model and the first ``CHECKED_IMAGES`` of a
+   batch of the run's own images) in fp32 and in bf16 autocast, each in both memory layouts; bf16 is kept
+   only when it is ``CLEARLY_FASTER`` and the model's bf16 check passed (``model.bf16_checked``: bf16 and
+   fp32 final metrics agree within seed spread, ``reports/bench/precision.md``);
+4. the chosen precision's two layouts again on the whole batch, whose size is the one the schedule trains
+   the most images at (``probe_batch_size``).
 
 The answer is cached as JSON under ``<trainer.cache_dir>/probes`` and logged on every run as tags
 (``precision.chosen``, ``precision.probe``, ``channels_last.chosen``).
@@ -247,12 +249,23 @@ def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cach
     seconds = _kernels(device)
     bf16 = seconds["matmul_fp32"] / seconds["matmul_bf16"] >= KERNEL_GATE
     x = _probe_input(model, rgb, device, cache_stems)
+    small = x[:CHECKED_IMAGES]
     paths = [path_name(p, nhwc) for p in (("fp32", "bf16") if bf16 else ("fp32",)) for nhwc in layouts]
     broken = check_paths(model, x, device, [p for p in paths if p != "fp32"], cache_stems)
     for p in paths:
         if p not in broken:
-            seconds[p] = _step_seconds(model, x, device, p, cache_stems)
-    return decide(seconds, layouts, bf16_checked, broken)
+            seconds[p] = _step_seconds(model, small, device, p, cache_stems)
+    choice = decide(seconds, layouts, bf16_checked, broken)
+    timed = [path_name(choice.precision, nhwc) for nhwc in layouts if path_name(choice.precision, nhwc) in seconds]
+    if len(timed) < 2 or len(x) <= len(small):
+        return choice
+    # the precision's speed ratio holds across batch sizes (Model 1: bf16 1.49x fp32 at batch 4, 1.62x at 32), the
+    # layout's does not (Model 2: NHWC 10 % slower at batch 4, 5 % faster at 32): it is timed at the batch trained
+    # most, and only for the chosen precision (at batch 32 each step costs seconds)
+    seconds.update({f"{p} batch {len(x)}": _step_seconds(model, x, device, p, cache_stems) for p in timed})
+    nhwc = best_layout(seconds, choice.precision, layouts)
+    return replace(choice, channels_last=nhwc, why=f"{choice.why}; {'channels_last' if nhwc else 'contiguous'} at "
+                   f"batch {len(x)}")
 
 
 def best_layout(seconds: dict[str, float], precision: str, layouts: tuple[bool, ...]) -> bool | None:
@@ -261,7 +274,9 @@ def best_layout(seconds: dict[str, float], precision: str, layouts: tuple[bool, 
     timed = [nhwc for nhwc in layouts if path_name(precision, nhwc) in seconds]
     if len(timed) < 2:
         return timed[0] if timed else None
-    return seconds[precision] / seconds[precision + "-nhwc"] >= LAYOUT_GAIN
+    whole = [k for k in seconds if k.startswith(precision + " batch ")]  # ``choose``'s second timing, when it ran
+    suffix = whole[0].removeprefix(precision) if whole else ""
+    return seconds[precision + suffix] / seconds[precision + "-nhwc" + suffix] >= LAYOUT_GAIN
 
 
 def decide(seconds: dict[str, float], layouts: tuple[bool, ...], bf16_checked: bool,
@@ -329,7 +344,7 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
         return s, Choice(s.precision, bool(s.channels_last), "set in the config", seconds, broken)
     layouts = (False, True) if s.channels_last is None else (bool(s.channels_last),)
     key = {"machine": machine(s.device), "model": model_cfg, "input": list(rgb.shape), "cache_stems": cache_stems,
-           "layouts": layouts, "bf16_checked": bf16_checked, "version": 3}  # 2: the 1024³ gate, 3: check_paths
+           "layouts": layouts, "bf16_checked": bf16_checked, "version": 4}  # 2: the 1024³ gate, 3: check_paths, 4: layout at the batch
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = Path(os.path.expanduser(probe_dir)) / f"{digest}.json"
     choice = None
