@@ -42,6 +42,8 @@ def runs(cwd):
 # -- configs a process runs, and its environment ---------------------------------------------------
 
 # 12 epochs of 2 steps (24 steps), a checkpoint after every epoch: long enough to kill after the first
+# Model 1 at width 4: a full-size image through a model that costs next to nothing
+TINY_PURE = ["model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4"]
 LONG = [*TINY, "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
         "trainer.eval_every=4", "trainer.checkpoint_every=1", "trainer.threads=1"]
 ONE_EPOCH = ["schedule.phases=[{start:0,end:1,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]"]

@@ -5,8 +5,8 @@ from torch import nn
 
 from depthbench.bench import main
 from depthbench.bench.training import train_flops
+from tests.helpers import TINY_PURE
 
-TINY_PURE = ["model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4"]
 
 
 def test_train_flops_counts_forward_and_backward_of_trainable_layers():

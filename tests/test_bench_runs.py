@@ -7,7 +7,7 @@ from depthbench.bench.runs import breakdown, flops_per_image
 from depthbench.bench.training import train_flops
 from depthbench.models.pure import PureCNN
 from depthbench.models.transfer import TransferCNN
-from tests.test_bench import TINY_PURE
+from tests.helpers import TINY_PURE
 
 
 def test_flop_counter_agrees_with_the_layer_count_and_a_step_is_under_three_forwards():
