@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -18,6 +19,7 @@ from omegaconf import open_dict
 from depthbench import engine
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.config import compose_config
+from depthbench.data import load_splits
 from depthbench.metrics import METRICS
 from depthbench.runner import run, run_name
 from depthbench.tracking import RunTracker, resolve_uri
@@ -284,3 +286,16 @@ def assert_report_lists(readme, children):
     assert sorted(pd.read_csv(readme.parent / "runs.csv", index_col=0).index) == sorted(r.info.run_id for r in children)
     figures = {p.name for p in (readme.parent / "figures").iterdir()}
     assert "qualitative_epoch_00001.png" in figures, figures  # drawn from predictions/*.pt, downloaded
+
+
+def wobbled_predictions(cfg, folder):
+    """A folder of predictions made from the test frames' ground truth (no training): the filled depth on the output
+    grid, off by a smooth per-pixel factor between 0.8 and 1.2. Returns the test split."""
+    _, _, test = load_splits(cfg.data, 1, 0)
+    h, w = test.filled.shape[-2:]
+    wobble = 1 + 0.2 * np.sin(np.linspace(0, 7, h * w)).reshape(h, w)
+    folder.mkdir()
+    for k, i in enumerate(test.indices):
+        gt = test.filled[k, 0].numpy()
+        np.save(folder / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
+    return test

@@ -19,20 +19,7 @@ from depthbench.evaluate import evaluate
 from depthbench.evaluate.__main__ import main
 from depthbench.evaluate.variants import GTS, parse
 from depthbench.metrics import ALIGNMENTS, METRICS
-from tests.helpers import SMALL, small_cfg, same_metrics
-
-
-def wobbled_predictions(cfg, folder):
-    """A folder of predictions made from the test frames' ground truth (no training): the filled depth on the output
-    grid, off by a smooth per-pixel factor between 0.8 and 1.2. Returns the test split."""
-    _, _, test = load_splits(cfg.data, 1, 0)
-    h, w = test.filled.shape[-2:]
-    wobble = 1 + 0.2 * np.sin(np.linspace(0, 7, h * w)).reshape(h, w)
-    folder.mkdir()
-    for k, i in enumerate(test.indices):
-        gt = test.filled[k, 0].numpy()
-        np.save(folder / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
-    return test
+from tests.helpers import SMALL, small_cfg, same_metrics, wobbled_predictions
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,7 @@ from depthbench.report import build
 from depthbench.report.__main__ import main as report_main
 from depthbench.report.published import PUBLISHED_CSV, SHOWN, load_published
 from tests.conftest import TINY
-from tests.test_cli import depthbench
-from tests.test_evaluate import SMALL, small_cfg, wobbled_predictions
+from tests.helpers import SMALL, depthbench, small_cfg, wobbled_predictions
 
 PROTOCOLS = {  # gt, crop, resolution, cap, alignment, averaging, metres
     "sweep": ("filled", "none", "output", "10", "none", "per image", "predicted"),
