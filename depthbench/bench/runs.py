@@ -123,12 +123,34 @@ def one_model(name: str, overrides: list[str], workdir: Path, cache: Path) -> di
             "parts": breakdown(int(run.data.tags["n_train"]), histories, wall)}
 
 
+def isa() -> str:
+    """The CPU's matrix and vector extensions that decide fp32 vs bf16 speed (from /proc/cpuinfo's flags)."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return "flags unknown"
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+    return ", ".join(f if f in flags else f"no {f}" for f in wanted)
+
+
+def bound(r: dict) -> str:
+    """What stops training short of the peak: the loop around the step, or the step's kernels themselves."""
+    train = [p for p in r["parts"] if p.get("alone")]
+    images, seconds = sum(p["images"] for p in train), sum(p["seconds"] for p in train)
+    alone = sum(p["images"] * statistics.median(p["alone"]) for p in train)  # the same images at the step-alone speed
+    return (f"Training: {100 * sum(p['limit'] for p in train) / seconds:.0f} % of the FLOP limit; the loop runs at "
+            f"{100 * alone / seconds:.0f} % of the step alone ({images} images in {seconds:.1f} s against "
+            f"{alone:.1f} s), and the step alone reaches {100 * sum(p['limit'] for p in train) / alone:.0f} % of the "
+            f"{r['precision']} matmul peak: " + ("the bound is the kernels' own speed on this model's layers."
+                                                 if alone / seconds > 0.9 else "the loop around the step costs the rest."))
+
+
 def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps: int) -> str:
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# Whole runs against their FLOP-limited time", "",
              f"- command: `python -m depthbench.bench runs {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
              f"commit `{tracking.git_info()[tracking.MLFLOW_GIT_COMMIT][:7]}`, torch {torch.__version__}",
-             f"- CPU: {cpu_name()}, {os.cpu_count()} logical cores; load average (1, 5, 15 min) at the end: {load}",
+             f"- CPU: {cpu_name()} ({isa()}), {os.cpu_count()} logical cores; load average (1, 5, 15 min) at the end: {load}",
              f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
              f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}",
              "- FLOP-limited time = the part's FLOPs (FlopCounterMode) / the matmul peak of the precision the run "
@@ -150,7 +172,8 @@ def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps:
                      f"{p['images'] / seconds:.1f}" if p.get("images") else ""]
             lines.append("| " + " | ".join(cells) + " |")
         limit = sum(p.get("limit") or 0 for p in r["parts"])
-        lines += [f"| **whole run** | | **{r['wall']:.1f}** | **{limit:.1f}** | **{100 * limit / r['wall']:.0f} %** | | |", ""]
+        lines += [f"| **whole run** | | **{r['wall']:.1f}** | **{limit:.1f}** | **{100 * limit / r['wall']:.0f} %** | | |", "",
+                  bound(r), ""]
     lines += [f"Step alone: {steps} training steps of the same model, precision, layout and batch size in this process "
               "(Adam, a mean-square loss, two warm-ups first), nothing else around them.", ""]
     return "\n".join(lines)
