@@ -5,7 +5,8 @@ back with ``munmap`` when freed. A training step allocates and frees the same ac
 every step (tens of MB each at batch 32), so each step re-faults and zeroes them page by page: on a 2-core AMD
 EPYC, Model 1 in fp32 took 3.7 million minor page faults and 6.2 s of kernel time in 6 steps of batch 32, and
 trained 14.0 img/s against 19.4 with this on (batch 4: 15.3 against 19.4); a whole quick run of Model 2 took 17.3
-million faults and trained in 84 s, 61 s with this (``reports/bench/runs.md`` has the run part by part).
+million faults and trained in 84 s before, 1.7 million and 61 s with this and its layout timed at batch 32
+(``reports/bench/runs.md`` has such a run part by part).
 Serving them from the heap and never trimming it keeps them mapped: same numbers, fewer faults; what the
 process holds stays at its peak until it exits (which a training process reaches every step anyway).
 """
