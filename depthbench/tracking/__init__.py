@@ -1,0 +1,34 @@
+"""Every MLflow call of depthbench lives in this package, one module per topic:
+
+- ``store``: where runs go, whether the store answers, its experiment, its errors and credentials;
+- ``runs``: one job's run (``RunTracker``), and what is added to a run after it ended;
+- ``models``: a run's models (logged with torch.export, registered, loaded, traced to their run);
+- ``parent``: a sweep's parent run;
+- ``heartbeat``: whether a run's process lives, and what ending a stale run writes;
+- ``spool``: what a run could not write to its store, replayed later;
+- ``provenance``: the commit, command and config a run records;
+- ``history``: metric histories read back (the report's curves, a resume's last steps);
+- ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only.
+
+``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules.
+"""
+from depthbench.redaction import redact, redact_files
+from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
+                                           running_runs)
+from depthbench.tracking.models import load_model, model_origin, register_model
+from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, set_parent,
+                                        start_parent_run)
+from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
+from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, PRUNED_TAG, RunTracker, attach, find_finished_run,
+                                      is_pruned)
+from depthbench.tracking.store import (CREDENTIAL_ENV, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT, STORE_ERRORS,
+                                       auth_error, check_store, ensure_experiment, global_uri, logged_value,
+                                       resolve_uri, sqlite_path, store_error, user_tags)
+
+__all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
+           "flatten", "source_tags", "git_info", "PARENT_ENV", "PARENT_TAG", "find_finished_run", "set_parent",
+           "start_parent_run", "end_parent_run", "child_runs", "register_model", "load_model", "attach", "global_uri",
+           "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
+           "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG", "Heartbeat",
+           "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY", "STORE_ERRORS",
+           "HTTP_DEFAULTS", "PARAM_LIMIT"]

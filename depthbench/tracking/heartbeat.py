@@ -1,0 +1,128 @@
+"""Whether a run's process still lives: its ``process.heartbeat`` tag (``Heartbeat``), and what ``depthbench.stale``
+writes when it is gone (``running_runs``, ``end_stale_run``, ``mark_replaced``) or was judged gone by mistake
+(``revive``)."""
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+
+from mlflow.tracking import MlflowClient
+
+from depthbench import process
+from depthbench.redaction import redact
+from depthbench.tracking.store import HTTP_DEFAULTS, STORE_ERRORS, sqlite_path
+
+__all__ = ["STALE_REASON", "REPLACED_BY", "Heartbeat", "revive", "running_runs", "end_stale_run", "mark_replaced"]
+
+log = logging.getLogger(__name__)
+STALE_REASON = "stale.reason"  # on a run ended KILLED because its process was gone: why (depthbench.stale)
+REPLACED_BY = "stale.replaced_by"  # ... and the run of the same configuration (or sweep) that came after it
+
+
+class Heartbeat:
+    """A daemon thread that rewrites a run's ``process.heartbeat`` tag (epoch ms) every ``interval`` seconds while its
+    process lives: how a process on another host tells that this run is still being run (``depthbench.process``).
+    One tag write a beat (milliseconds); a store that does not answer costs a missed beat, never the run."""
+
+    def __init__(self, uri: str, run_id: str, interval: float) -> None:
+        self.uri, self.run_id, self.interval = uri, run_id, float(interval)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name=f"heartbeat-{run_id[:8]}", daemon=True)
+
+    def start(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        client = MlflowClient(self.uri)
+        while not self._stop.wait(self.interval):
+            try:
+                client.set_tag(self.run_id, process.HEARTBEAT, str(int(time.time() * 1000)))
+                revive(client, self.run_id)
+            except Exception as e:  # the store is down or refuses: the run's own writes say so; keep beating
+                log.debug("heartbeat of run %s not written: %s", self.run_id, e)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=15)  # a beat in flight: a store that hangs is left to its own timeout
+
+
+def revive(client: MlflowClient, run_id: str, reopen: bool = True) -> None:
+    """A run that was ended as stale while its process lived on (another host judged it by a heartbeat that a long
+    store outage held back) is this process' again: the mistake is kept as ``stale.mistaken``, ``stale.reason`` and
+    its ``error`` go, and (``reopen``) it is RUNNING again."""
+    run = client.get_run(run_id)
+    reason = run.data.tags.get(STALE_REASON)
+    if reason is None:
+        return
+    client.set_tag(run_id, "stale.mistaken", f"ended as stale ({reason}) while its process still ran")
+    client.delete_tag(run_id, STALE_REASON)
+    if run.data.tags.get("error", "").startswith("stale: "):
+        client.delete_tag(run_id, "error")
+    if reopen and run.info.status == "KILLED":
+        client.update_run(run_id, status="RUNNING")
+    log.warning("run %s had been ended as stale (%s), but its process still runs it: %s", run_id, reason,
+                "reopened as RUNNING" if reopen else "its own end stands")
+
+
+def running_runs(uri: str, experiment: str | None = None) -> list:
+    """The RUNNING runs of ``experiment`` (every experiment when None) in the store; none when the store or the
+    experiment does not exist yet (a SQLite file is never created here)."""
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():
+        return []
+    for k, v in HTTP_DEFAULTS.items():  # a server that is down costs seconds here, not MLflow's two minutes of retries
+        os.environ.setdefault(k, v)
+    client = MlflowClient(uri)
+    if experiment is None:
+        ids = [e.experiment_id for e in client.search_experiments()]
+    else:
+        exp = client.get_experiment_by_name(experiment)
+        ids = [exp.experiment_id] if exp is not None and exp.lifecycle_stage == "active" else []
+    runs, token = [], None
+    while ids:
+        page = client.search_runs(ids, "attributes.status = 'RUNNING'", max_results=1000, page_token=token)
+        runs += page
+        token = page.token
+        if not token:
+            break
+    return runs
+
+
+def end_stale_run(uri: str, run_id: str, reason: str, end_ms: int, by: str) -> bool:
+    """Ends a RUNNING run whose process is gone as KILLED, at ``end_ms`` (its last sign of life), tagged why
+    (``stale.reason``, and ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``).
+    Read again first: a process that ended its run and exited between the listing and the pid check is gone, but
+    its run's end stands (False)."""
+    client = MlflowClient(uri)
+    run = client.get_run(run_id)
+    if run.info.status != "RUNNING":
+        return False
+    tags = {STALE_REASON: reason, "stale.ended_by": by}
+    if "error" not in run.data.tags:
+        tags["error"] = f"stale: {reason}"
+    for k, v in redact(tags).items():
+        client.set_tag(run_id, k, v)
+    client.set_terminated(run_id, "KILLED", end_time=int(end_ms))
+    return True
+
+
+def mark_replaced(uri: str, experiment_id: str, key: str, value: str, run_id: str) -> list[str]:
+    """Tags ``stale.replaced_by=run_id`` on the runs with tag ``key == value`` that were ended as stale and name no
+    replacement yet (a configuration's ``config_digest``, a sweep's ``sweep_digest``); returns their ids."""
+    client = MlflowClient(uri)
+    try:
+        found = client.search_runs([experiment_id], f"tags.{key} = '{value}' and attributes.status = 'KILLED'")
+        replaced = [r.info.run_id for r in found if r.info.run_id != run_id and STALE_REASON in r.data.tags
+                    and REPLACED_BY not in r.data.tags]
+        for old in replaced:
+            client.set_tag(old, REPLACED_BY, run_id)
+    except STORE_ERRORS as e:  # a pointer between two records: not worth failing the new run for
+        log.warning("could not name run %s as the replacement of this configuration's stale runs (%s: %s)", run_id,
+                    type(e).__name__, str(e)[:200])
+        return []
+    return replaced
+

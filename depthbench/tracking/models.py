@@ -1,0 +1,201 @@
+"""A run's models in MLflow: logged (``log_models``: torch.export's ``pt2``, and each snapshot's weights in a copy
+of it), registered with an alias (``register_model``), loaded back (``load_model``) and traced to the run that logged
+them (``model_origin``)."""
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import mlflow
+import mlflow.artifacts
+import mlflow.models
+import mlflow.pytorch
+import numpy as np
+import torch
+from mlflow.exceptions import MlflowException
+from mlflow.models import infer_signature
+from mlflow.tracking import MlflowClient
+
+from depthbench.errors import DepthbenchError
+from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, global_uri, sqlite_path
+
+__all__ = ["log_models", "register_model", "load_model", "model_origin"]
+
+log = logging.getLogger(__name__)
+
+
+def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int,
+               snapshots: list[tuple[str, int, dict]] = ()) -> str | None:
+    """``model`` as the run's MLflow LoggedModel ``model`` at ``step``, and each ``(name, step, weights)`` of
+    ``snapshots`` as one more at its step (the run's metrics at a model's step are linked to it, so
+    ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
+    refused it (the run goes on: final.pt has the weights).
+
+    The final model goes through ``mlflow.pytorch.log_model`` with torch.export (``pt2``: a graph of aten
+    operators and the weights, so loading it needs torch and mlflow but not depthbench), its signature and
+    ``example`` (≥ 2 frames, so the batch size stays dynamic) as its input example. A snapshot is the same
+    exported graph holding the snapshot's weights, in a copy of the final model's folder (same flavors,
+    signature and requirements) without the input example: one export per run instead of one per model, and no
+    multi-MB JSON example per snapshot (scripts/model_logging_cost.py measures it). Each is a CPU, fp32 copy, so
+    it loads on any machine. MLflow's serving check is skipped: it reloads and reruns the model, doubling the
+    cost, and the tests load the models in a fresh process instead.
+    """
+    tracker.flush(force=True)  # the metrics at each step must be in the store to be linked to its model
+    if tracker.store_down():  # a model is not spooled: too large
+        log.warning("the store is down: the models of run %s are not logged (checkpoints/final.pt, spooled, keeps "
+                    "the final weights)", tracker.run_id)
+        return None
+    tic = time.perf_counter()
+    model = copy.deepcopy(model).to("cpu", torch.float32, memory_format=torch.contiguous_format).eval()
+    example = example.detach().to("cpu", torch.float32)
+    name = "model"
+    try:
+        with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
+            out = copy.deepcopy(model).to("meta")(example.to("meta"))
+        signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
+        # every model of the run carries its params (as the run holds them: within MLflow's cap)
+        params = {k: v[:PARAM_LIMIT] for k, v in tracker.client.get_run(tracker.run_id).data.params.items()}
+        final = _log_model(tracker, name, step, params, mlflow.pytorch.log_model, pytorch_model=model,
+                           signature=signature, input_example=example.numpy(), serialization_format="pt2",
+                           validate_serving_input=False, pip_requirements=[
+                               f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+        if snapshots:
+            program = torch.export.export(model, (example,), dynamic_shapes=({0: torch.export.Dim.AUTO},))
+            with tempfile.TemporaryDirectory() as tmp, global_uri(tracker.uri):
+                saved = mlflow.artifacts.download_artifacts(artifact_uri=final.artifact_path, dst_path=tmp)
+                for name, snap_step, weights in snapshots:
+                    _log_model(tracker, name, snap_step, params, mlflow.models.Model.log, artifact_path=None,
+                               flavor=_Reweighted(saved, program, weights))
+    except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
+        if (refused := auth_error(tracker.uri, e, tracker.experiment)) is not None:
+            raise refused from None
+        log.warning("could not log model %s of run %s (%s: %s); its weights are in the run's checkpoints/final.pt",
+                    name, tracker.run_id, type(e).__name__, str(e)[:200])
+        if not isinstance(e, STORE_ERRORS):  # the store answers: say on the run why it has no model
+            tracker.set_tags({f"model_error.{name}": f"{type(e).__name__}: {e}"[:5000]})
+        return None
+    finally:
+        tracker.model_seconds += time.perf_counter() - tic
+    return final.model_uri
+
+
+def _log_model(tracker, name: str, step: int, params: dict[str, str], log_model, **kwargs):
+    """``log_model`` (``mlflow.pytorch.log_model``, or the ``Model.log`` it calls) of one LoggedModel of this run
+    at ``step``, with the run's ``params``."""
+    # created here: Model.log alone would file it under the global active experiment (Default), not the run's
+    logged = tracker.client.create_logged_model(tracker.experiment_id, name, source_run_id=tracker.run_id, params=params)
+    with global_uri(tracker.uri):
+        return log_model(name=name, model_id=logged.model_id, run_id=tracker.run_id, step=int(step), **kwargs)
+
+
+def register_model(uri: str, run_id: str, name: str, description: str, alias: str = "best") -> int:
+    """Registers the run's logged model ``model`` as a new version of ``name`` and points ``alias`` at it
+    (aliases, not the deprecated stages); returns the version number."""
+    client = MlflowClient(uri)
+    try:
+        client.get_registered_model(name)
+    except MlflowException as e:
+        if e.error_code != "RESOURCE_DOES_NOT_EXIST":
+            raise
+        client.create_registered_model(name, description="depthbench depth models: RGB (B,3,228,304) in [0,1] "
+                                                          "→ depth (B,1,55,74) in the run's units")
+    models = client.search_logged_models([client.get_run(run_id).info.experiment_id],
+                                         filter_string=f"source_run_id = '{run_id}' AND name = 'model'")
+    if not models:
+        raise DepthbenchError(f"run {run_id} has no logged model named 'model' (runs before models were logged have "
+                              f"only checkpoints/final.pt): rerun its configuration, or pick another run.")
+    with global_uri(uri):
+        version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
+                                              model_id=models[0].model_id)
+    client.set_registered_model_alias(name, alias, version.version)
+    return int(version.version)
+
+
+def load_model(model_uri: str, uri: str):
+    """``mlflow.pytorch.load_model(model_uri)`` against the store ``uri`` (a torch.export module, exported in eval
+    mode: BatchNorm uses its running statistics); a DepthbenchError naming the URI when it does not resolve."""
+    db = sqlite_path(uri)
+    if db is not None and not db.is_file():  # MLflow would create an empty store and then not find the model
+        raise DepthbenchError(f"no MLflow store at {uri} to resolve {model_uri} in: run from the directory the runs "
+                              f"were made in, or pass --tracking-uri sqlite:////abs/path/mlflow.db (or a server URL).")
+    try:
+        with global_uri(uri):
+            return mlflow.pytorch.load_model(model_uri)
+    except Exception as e:  # MlflowException, OSError, a wrong flavor: all mean "not a model this store holds"
+        first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+        raise DepthbenchError(
+            f"cannot load the model {model_uri} from {uri} ({type(e).__name__}: {first}): pass runs:/<run id>/model "
+            f"of a FINISHED run (the UI's run page shows its id), models:/<name>@best after python -m "
+            f"depthbench.report --register <name>, and --tracking-uri when the store is not ./mlflow.db."
+        ) from None
+
+
+def model_origin(model_uri: str, uri: str) -> dict:
+    """Where a model URI that ``load_model`` resolved comes from: ``model_id`` (its LoggedModel), ``run_id`` (the run
+    that logged it), and that run's ``params`` and ``tags`` (empty when unknown). ``runs:/<id>/<name>``,
+    ``models:/<model id>``, ``models:/<name>@<alias>`` and ``models:/<name>/<version>`` are understood."""
+    client = MlflowClient(uri)
+    model_id = run_id = None
+    try:
+        if model_uri.startswith("runs:/"):
+            run_id, _, name = model_uri[len("runs:/"):].partition("/")
+            found = client.search_logged_models([client.get_run(run_id).info.experiment_id],
+                                                filter_string=f"source_run_id = '{run_id}' AND name = '{name}'")
+            model_id = found[0].model_id if found else None
+        elif model_uri.startswith("models:/"):
+            ref = model_uri[len("models:/"):]
+            if "@" in ref:
+                version = client.get_model_version_by_alias(*ref.split("@", 1))
+            elif "/" in ref:
+                version = client.get_model_version(*ref.split("/", 1))
+            else:
+                version = None
+                logged = client.get_logged_model(ref)
+                model_id, run_id = logged.model_id, logged.source_run_id
+            if version is not None:  # a version made from a LoggedModel has source models:/<model id> (model_id may be unset)
+                source = str(version.source or "")
+                model_id = getattr(version, "model_id", None) or (source[len("models:/"):] if source.startswith(
+                    "models:/m-") else None)
+                run_id = version.run_id
+        run = client.get_run(run_id) if run_id else None
+    except STORE_ERRORS as e:  # the model loaded, so its origin is a record, not a reason to stop
+        log.warning("cannot trace %s to the run that logged it (%s: %s)", model_uri, type(e).__name__, str(e)[:200])
+        return {"model_id": model_id, "run_id": run_id, "params": {}, "tags": {}}
+    return {"model_id": model_id, "run_id": run_id, "params": dict(run.data.params) if run else {},
+            "tags": dict(run.data.tags) if run else {}}
+
+
+class _Reweighted:
+    """The ``flavor`` ``Model.log`` saves a snapshot model with: the run's final model as MLflow saved it
+    (``saved``: its folder, downloaded), with ``weights`` put into ``program``, the final model's torch.export
+    graph, as ``data/model.pt2``, and without the final model's input example. The graph of an exported program
+    does not depend on its weights (parameters and buffers are its inputs), so this is what exporting the
+    snapshot would write, at the cost of a file write."""
+
+    __name__ = "mlflow.pytorch"  # the flavor the MLmodel names; Model.log reads it
+
+    def __init__(self, saved: str, program, weights: dict[str, torch.Tensor]) -> None:
+        self.saved, self.program, self.weights = Path(saved), program, weights
+        if set(weights) != set(program.state_dict):  # e.g. tied weights: refused rather than half swapped
+            raise ValueError(f"the snapshot's weights ({len(weights)}) are not the exported program's "
+                             f"({len(program.state_dict)})")
+
+    def save_model(self, path: str, mlflow_model: mlflow.models.Model) -> None:
+        template = mlflow.models.Model.load(self.saved / "MLmodel")
+        example = (template.saved_input_example_info or {}).get("artifact_path")
+        skip = {"MLmodel", "model.pt2", example, "serving_input_example.json"}
+        shutil.copytree(self.saved, path, ignore=lambda _, names: [n for n in names if n in skip])
+        state = self.program.state_dict
+        for k, v in self.weights.items():
+            v = v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype).contiguous()
+            state[k] = torch.nn.Parameter(v, requires_grad=False) if isinstance(state[k], torch.nn.Parameter) else v
+        torch.export.save(self.program, os.path.join(path, "data", "model.pt2"))
+        mlflow_model.flavors, mlflow_model.signature = template.flavors, template.signature
+        mlflow_model.model_size_bytes = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+        mlflow_model.save(os.path.join(path, "MLmodel"))
+

@@ -1,0 +1,58 @@
+"""A sweep's parent run: made in the launching process (``create_run``: no fluent run to leak), its id handed to each
+job by ``PARENT_ENV``, its children listed and it ended by the sweep callback (``depthbench.sweep``)."""
+from __future__ import annotations
+
+import os
+
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
+
+from depthbench import process
+from depthbench.redaction import redact
+from depthbench.tracking.provenance import source_tags
+from depthbench.tracking.store import STORE_ERRORS, store_error
+
+__all__ = ["PARENT_ENV", "PARENT_TAG", "parent_from_env", "set_parent", "start_parent_run", "child_runs",
+           "end_parent_run"]
+
+PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
+PARENT_TAG = MLFLOW_PARENT_RUN_ID  # the tag that nests a run under its parent in MLflow's UI
+
+
+def parent_from_env() -> dict[str, str]:
+    """The parent tag of a job a sweep launched (``PARENT_ENV``), or none."""
+    parent = os.environ.get(PARENT_ENV)
+    return {PARENT_TAG: parent} if parent else {}
+
+
+def set_parent(uri: str, run_id: str, parent_id: str) -> None:
+    """Nests a run under a sweep's parent run."""
+    MlflowClient(uri).set_tag(run_id, MLFLOW_PARENT_RUN_ID, parent_id)
+
+
+def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, str],
+                     experiment: str | None = None) -> str:
+    """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags)."""
+    tags = redact({**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags,
+                   **process.identity_tags()})  # who runs it: depthbench.stale ends it once that process is gone
+    try:
+        return MlflowClient(uri).create_run(experiment_id, run_name=name, tags=tags).info.run_id
+    except STORE_ERRORS as e:  # a READ user's sweep stops here, before any run exists
+        raise store_error(uri, e, experiment) from None
+
+
+def child_runs(uri: str, parent_id: str):
+    """The runs nested under ``parent_id``."""
+    client = MlflowClient(uri)
+    return client.search_runs([client.get_run(parent_id).info.experiment_id],
+                              filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
+
+
+def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) -> str:
+    """Sets ``tags`` and ends the parent run with ``status``; returns its name."""
+    client = MlflowClient(uri)
+    for k, v in redact(tags).items():
+        client.set_tag(parent_id, k, v)
+    client.set_terminated(parent_id, status)
+    return client.get_run(parent_id).info.run_name
+
