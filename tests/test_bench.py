@@ -1,4 +1,4 @@
-"""The benchmark command at tiny sizes, and its FLOP counting convention."""
+"""The benchmark command at tiny sizes, and how it counts FLOPs."""
 import pytest
 import torch
 from torch import nn
@@ -9,12 +9,17 @@ from depthbench.bench.training import train_flops
 TINY_PURE = ["model.net.stem_channels=4", "model.net.width=4", "model.net.mix_channels=4"]
 
 
-def test_train_flops_counts_forward_and_backward_of_trainable_layers():
+def test_train_flops_counts_what_autograd_runs():
+    """2·MACs per image, FlopCounterMode's count: a trained layer's backward is a weight gradient, plus an input
+    gradient only where a trained layer lies below it; a frozen layer below everything trained costs its forward."""
     net = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.Flatten(), nn.Linear(4 * 8 * 8, 2))
-    net[0].weight.requires_grad_(False)  # frozen: forward only
     conv, linear = 2 * 4 * 8 * 8 * 3 * 9, 2 * 2 * 256
-    fwd, step = train_flops(net, net, torch.zeros(1, 3, 8, 8))
-    assert (fwd, step) == (conv + linear, conv + 3 * linear)
+    x = torch.zeros(1, 3, 8, 8)
+    assert train_flops(net, net, x) == (conv + linear, conv + conv + 3 * linear)  # conv: no gradient for the image
+    net[0].weight.requires_grad_(False)
+    net[0].bias.requires_grad_(False)  # frozen: forward only, and the linear needs no input gradient either
+    assert train_flops(net, net, x) == (conv + linear, conv + 2 * linear)
+    assert [p.grad for p in net.parameters()] == [None] * 4  # counted without touching the model's gradients
 
 
 def test_bench_smoke_writes_the_table(tmp_path, frame_cache, monkeypatch):

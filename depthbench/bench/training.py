@@ -13,9 +13,10 @@
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
    forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
 
-FLOPs are counted from the layers: forward hooks on Conv2d/Linear give 2·MACs per image; a train
-step counts forward + backward ≈ 3× forward for layers with trainable weights, forward only for
-frozen layers, and nothing for stems whose features are cached.
+FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2·MACs of every convolution and matmul torch
+runs, per image): the forward, and a train step's forward and backward as autograd runs it — a weight gradient
+for every trained layer, an input gradient only where something below needs one (not for the first layer, nor
+for frozen stems, which cost their forward only), and nothing for stems whose features are cached.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
+from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import engine, tracking
 from depthbench.data import load_splits
@@ -69,29 +71,26 @@ def machine_peaks(reps: int = 3, n: int = 1024, device: torch.device = torch.dev
 
 
 # -- FLOPs ---------------------------------------------------------------------------------------
-@torch.no_grad()
 def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, float]:
-    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``: see the module docstring."""
-    counts = []  # (flops, trainable)
-
-    def hook(m, _inp, out):
-        if isinstance(m, nn.Conv2d):
-            macs = out.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
-        else:
-            macs = out.numel() * m.in_features
-        counts.append((2.0 * macs, m.weight.requires_grad))
-
-    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``, as
+    ``torch.utils.flop_counter.FlopCounterMode`` counts the operators torch runs (convolutions and matmuls): see the
+    module docstring. Eval mode (BatchNorm's statistics stay as they are); the step's gradients are taken with
+    ``torch.autograd.grad``, so the model's ``.grad`` are left as they were."""
+    trainable = [p for p in model.parameters() if p.requires_grad]
     was_training = model.training
     model.eval()
     try:
-        forward(x[:1])
+        with torch.no_grad(), FlopCounterMode(display=False) as counted:
+            forward(x[:1])
+        fwd = counted.get_total_flops()
+        with FlopCounterMode(display=False) as counted:
+            out = forward(x[:1])
+            if trainable:  # a model with nothing to train has a forward-only step
+                torch.autograd.grad(out.float().sum(), trainable)
+        step = counted.get_total_flops()
     finally:
         model.train(was_training)
-        for h in hooks:
-            h.remove()
-    fwd = sum(f for f, _ in counts)
-    return fwd, sum(3 * f if trainable else f for f, trainable in counts)
+    return float(fwd), float(step)
 
 
 # -- one configuration, the harness's way and the textbook way ----------------------------------
@@ -126,7 +125,7 @@ def harness(cfg, store: str, data) -> dict:
     tic = time.perf_counter()
     plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
     setup = time.perf_counter() - tic
-    # hooks on the eager fp32 forward (bf16 runs cache their stem features in bf16)
+    # counted on the eager fp32 forward (bf16 runs cache their stem features in bf16)
     fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device).float())
     forward = engine.fast_forward(plain, model, s)
     engine.predict(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)

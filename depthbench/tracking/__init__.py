@@ -19,8 +19,8 @@ from depthbench.tracking.models import load_model, model_origin, register_model
 from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, set_parent,
                                         start_parent_run)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
-from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, PRUNED_TAG, RunTracker, attach, find_finished_run,
-                                      is_pruned)
+from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
+                                      find_finished_run, is_pruned)
 from depthbench.tracking.store import (CREDENTIAL_ENV, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT, STORE_ERRORS,
                                        auth_error, check_store, ensure_experiment, global_uri, logged_value,
                                        resolve_uri, sqlite_path, store_error, user_tags)
@@ -29,6 +29,6 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "flatten", "source_tags", "git_info", "PARENT_ENV", "PARENT_TAG", "find_finished_run", "set_parent",
            "start_parent_run", "end_parent_run", "child_runs", "register_model", "load_model", "attach", "global_uri",
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
-           "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG", "Heartbeat",
-           "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY", "STORE_ERRORS",
-           "HTTP_DEFAULTS", "PARAM_LIMIT"]
+           "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
+           "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
+           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT"]

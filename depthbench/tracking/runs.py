@@ -35,13 +35,14 @@ from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
 from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, store_error
 
-__all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "is_pruned", "find_finished_run", "attach", "RunTracker"]
+__all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "find_finished_run", "attach", "RunTracker"]
 
 log = logging.getLogger(__name__)
 KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
 PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as a run's (or a model version's) description
 RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
+LONG_PARAMS = "params_whole.json"  # the whole value of each param longer than MLflow keeps (RunTracker.log_params)
 SAMPLING_ENV = "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"  # tracking.system_metrics_interval's default (conf/tracking)
 
 
@@ -248,8 +249,22 @@ class RunTracker:
 
     # -- what a run logs -------------------------------------------------------------------------
     def log_params(self, params: dict[str, str]) -> None:
-        items = [Param(k, redact(str(v))[:6000]) for k, v in params.items()]  # MLflow caps a param at 6000 chars
-        for i in range(0, len(items), 100):  # and a batch at 100 params
+        """``params`` in ``log_batch`` calls of 100 (MLflow's cap per call). MLflow would cut a value longer than
+        ``PARAM_LIMIT`` with only a warning; here such a value is kept whole in the artifact ``LONG_PARAMS``, its
+        param says that it was cut and where the whole is, the run's tag ``params_cut`` lists the keys, and the log
+        says so."""
+        values = {k: redact(str(v)) for k, v in params.items()}
+        long = {k: v for k, v in values.items() if len(v) > PARAM_LIMIT}
+        if long:
+            for k, v in long.items():
+                note = f" … [cut: {len(v)} characters; the whole value is in the run's artifact {LONG_PARAMS}]"
+                values[k] = v[: PARAM_LIMIT - len(note)] + note
+            self.log_dict(long, LONG_PARAMS)
+            self.set_tags({"params_cut": ",".join(sorted(long))})
+            log.warning("params %s of run %s are longer than MLflow's %d characters: each param holds its start, "
+                        "the artifact %s the whole value", ", ".join(sorted(long)), self.run_id, PARAM_LIMIT, LONG_PARAMS)
+        items = [Param(k, v) for k, v in values.items()]
+        for i in range(0, len(items), 100):
             self._timed(self.client.log_batch, self.run_id, params=items[i : i + 100])
 
     def set_tags(self, tags: dict[str, str]) -> None:
