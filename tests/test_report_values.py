@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.report import build, plots, tables
 from depthbench.bench.fake_store import fake_run, fake_sweep
-from depthbench.report.query import read_curves, select
+from depthbench.report.query import CURVE_KEYS, read_curves, select
 from depthbench.report.stats import comparisons
 
 # fake_run logs epoch e at step 8 e; its evaluations at epochs 5 and 10
@@ -59,6 +59,26 @@ def test_nan_and_inf_read_back_as_logged_on_the_sqlite_and_the_client_path(nan_s
     assert runs.at[broken, "metric.test_m/rmse"] == float("inf")  # a final value, from the run itself
     assert runs.at[fine, "metric.test_m/rmse"] == pytest.approx(4 * 0.15)
 
+
+
+def test_a_sqlite_store_whose_metrics_table_differs_is_read_through_the_client(nan_store, monkeypatch, caplog):
+    """The SQL reads MLflow's metrics table by its column names: a store of a later MLflow without one of them (here
+    a column this MLflow does not have) is read through get_metric_history instead, with a warning, to the same
+    curves; a store whose schema fits makes no client call."""
+    from depthbench.tracking import history
+
+    uri, broken, fine = nan_store
+    calls = []
+    real = MlflowClient.get_metric_history
+    monkeypatch.setattr(MlflowClient, "get_metric_history", lambda self, *a: (calls.append(a), real(self, *a))[1])
+    fast = read_curves(MlflowClient(uri), uri, [broken, fine], workers=2)
+    assert calls == [] and "read through MLflow's client" not in caplog.text
+    monkeypatch.setattr(history, "METRICS_COLUMNS", (*history.METRICS_COLUMNS, "dataset_uuid"))
+    slow = read_curves(MlflowClient(uri), uri, [broken, fine], workers=2)
+    assert len(calls) == 2 * len(CURVE_KEYS)
+    assert "read through MLflow's client" in caplog.text and "no column dataset_uuid" in caplog.text
+    key = ["run_id", "key", "step"]
+    assert fast.sort_values(key).reset_index(drop=True).equals(slow.sort_values(key).reset_index(drop=True))
 
 def test_a_nan_curve_is_drawn_as_a_gap_with_a_mark_never_as_zero(nan_store):
     uri, broken, _ = nan_store

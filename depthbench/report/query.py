@@ -8,9 +8,7 @@ from __future__ import annotations
 import ast
 import logging
 import os
-import sqlite3
 import tempfile
-from contextlib import closing
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +21,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
 from depthbench.tracking import HTTP_DEFAULTS, auth_error, logged_value, sqlite_path
+from depthbench.tracking.history import histories
 from depthbench.report.tables import representatives
 
 __all__ = ["Selection", "select", "read_curves", "CURVE_KEYS"]
@@ -123,28 +122,12 @@ def _runs_frame(runs) -> pd.DataFrame:
 
 
 def read_curves(client: MlflowClient, uri: str, run_ids: list[str], workers: int) -> pd.DataFrame:
-    """The ``CURVE_KEYS`` histories of ``run_ids``: one SQL query on a SQLite store (MLflow's ``metrics``
-    table), else one ``get_metric_history`` call per run and key (a server). Both give NaN and ±inf as logged."""
-    columns = ["run_id", "key", "step", "value", "timestamp"]
-    if (db_file := sqlite_path(uri)) is not None:
-        keys = ",".join("?" * len(CURVE_KEYS))
-        rows = []
-        with closing(sqlite3.connect(f"file:{db_file}?mode=ro", uri=True)) as db:
-            for i in range(0, len(run_ids), 500):  # SQLite caps the variables of one statement
-                chunk = run_ids[i : i + 500]
-                found = db.execute(f"SELECT run_uuid, key, step, value, timestamp, is_nan FROM metrics WHERE key IN "
-                                   f"({keys}) AND run_uuid IN ({','.join('?' * len(chunk))})", [*CURVE_KEYS, *chunk])
-                rows += [(r, k, step, logged_value(v, bool(nan)), t) for r, k, step, v, t, nan in found]
-    else:
-        def history(job):
-            run_id, key = job
-            return [(run_id, key, m.step, logged_value(m.value), m.timestamp)
-                    for m in client.get_metric_history(run_id, key)]
-
-        with ThreadPoolExecutor(workers) as pool:
-            rows = [row for rows in pool.map(history, [(r, k) for r in run_ids for k in CURVE_KEYS]) for row in rows]
+    """The ``CURVE_KEYS`` histories of ``run_ids`` (``tracking.history.histories``: SQL on a SQLite store whose
+    schema it knows, else the client), NaN and ±inf as logged."""
+    rows = histories(uri, run_ids, CURVE_KEYS, workers, client=client)
     # a step written twice (a resumed run, a replayed spool) counts once: its latest value
-    frame = pd.DataFrame(rows, columns=columns).astype({"step": "int64", "value": "float64", "timestamp": "int64"})
+    frame = pd.DataFrame(rows, columns=["run_id", "key", "step", "value", "timestamp"]).astype(
+        {"step": "int64", "value": "float64", "timestamp": "int64"})
     frame = frame.sort_values("timestamp", kind="stable")  # typed even when empty: NaN tests need float values
     return frame.drop_duplicates(["run_id", "key", "step"], keep="last").drop(columns="timestamp")
 
