@@ -13,17 +13,20 @@ import dataclasses
 import importlib
 import math
 import operator
+import os
+import re
 
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import InterpolationValidationError
 
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import final_metric_problem
 from depthbench.ranges import spec
 from depthbench.schema import bounds
 
-__all__ = ["check", "problems", "kwarg_bounds", "option_class"]
+__all__ = ["check", "problems", "kwarg_bounds", "option_class", "env_problem"]
 
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
@@ -67,7 +70,11 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
         if OmegaConf.is_missing(node, f.name):
             out.append(f"{key} has no value: set it (e.g. {key}=… on the command line, or in its YAML option).")
             continue
-        value = node[f.name]
+        try:
+            value = node[f.name]
+        except InterpolationValidationError as e:  # ${oc.env:VAR,default} whose variable holds a wrong type
+            out.append(env_problem(OmegaConf.to_container(node, resolve=False)[f.name], f.type, key, e))
+            continue
         if f.metadata.get("open"):  # keyword arguments of a class: typed by its signature, or checked by a rule
             continue
         if isinstance(value, DictConfig):
@@ -78,6 +85,20 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
         else:
             out += _range(key, value, bounds(f.metadata))
     return out
+
+
+def env_problem(raw, kind, key: str, error: Exception) -> str:
+    """The sentence for ``key`` (of type ``kind``) whose value ``raw`` is ``${oc.env:VAR,default}`` (as
+    ``tracking.system_metrics`` reads $MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING) and the variable holds a wrong value."""
+    found = re.fullmatch(r"\$\{oc\.env:([^,}]+)(?:,(.*))?\}", str(raw).strip())
+    if found is None:
+        return f"{key} cannot be read ({' '.join(str(error).split())}): give it a value of its type on the command line."
+    var, default = found.group(1).strip(), (found.group(2) or "").strip().strip("'\"")
+    name = getattr(kind, "__name__", str(kind)).removesuffix(" | None")
+    what = {"bool": "true or false", "float": "a number", "int": "a whole number"}.get(name, f"a {name}")
+    fix = f"set it to {what}" + (f" (e.g. {default}) or unset it: its default is {default}" if default else "")
+    return (f"${var}={os.environ.get(var, '')!r} is not {what}, and {key} takes its value from it: {fix}; or give "
+            f"{key}=… on the command line, which wins over the variable.")
 
 
 def _range(key: str, value, rule: dict, example=None) -> list[str]:

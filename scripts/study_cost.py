@@ -10,7 +10,7 @@ evaluations (every eval_every epochs, each snapshot, the end) × the test split.
 ``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
 reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged models: seconds
 to a minute) are left out of the Xeon's numbers; they are small next to hours. A model option measured
-nowhere (a newcomer's) is estimated from its own forward FLOP count, every layer trained, at pure's measured
+nowhere (a newcomer's) is estimated from its own FLOP count (a train step's, as the benchmark counts it), at pure's measured
 seconds per GFLOP on each machine (marked * in the table).
 """
 from __future__ import annotations
@@ -18,13 +18,13 @@ from __future__ import annotations
 import argparse
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
+from depthbench.bench.training import train_flops
 from depthbench.config import CONF_DIR, SWEEPS_DIR
 from depthbench.runner import build
 from depthbench.sweep import is_basic, job_overrides
@@ -38,7 +38,7 @@ from hydra_plugins.depthbench_search.search_sweeper import studies
 # Model 0 (eigen2014, fp32: not bf16-checked): an Adam step of batch 4 timed beside pure's on the Xeon (fp32,
 # 2 threads, best of 5; `python scripts/step_time.py pure eigen2014`): 0.824 s vs 0.529 s; the EPYC's is
 # pure's scaled by that ratio (not measured there).
-FINETUNED_FLOPS = 3 * 43.04 / 49.70
+FINETUNED_FLOPS = 128.55 / 43.31  # fine-tuned over frozen-stem train GFLOP per image (TRAIN_GFLOP)
 MACHINES = {
     "2-core AMD EPYC, fp32": {"pure": 0.266, "transfer": 0.632, "finetuned": 0.632 * FINETUNED_FLOPS,
                               "eigen2014": 0.266 * 0.824 / 0.529},
@@ -46,24 +46,24 @@ MACHINES = {
                                                 "finetuned": FINETUNED_FLOPS / 7.65, "eigen2014": 0.824 / 4},
 }
 EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
-# GFLOP per image (2·MACs of every conv, reports/bench/README.md): a train step counts 3× forward for trained
-# layers, frozen stems 0 (cached); fine-tuned stems are trained too, so 3× the whole forward (43.04)
-TRAIN_GFLOP = {"pure": 17.89, "transfer": 49.70, "finetuned": 3 * 43.04, "eigen2014": 3 * 4.4}
-EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.4}  # eigen2014: ≈ 2.2 GMAC (docs/models.md)
-ESTIMATED: dict[str, float] = {}  # forward GFLOP per image of the variants measured nowhere, counted here
+# GFLOP per image at 228×304, as the benchmark counts them (depthbench.bench.training.train_flops: torch's
+# FlopCounterMode over the forward, and over a step's forward and autograd backward): frozen stems cost nothing in
+# transfer's step and evaluation (cached features), fine-tuned stems are trained too. Eval: the forward.
+TRAIN_GFLOP = {"pure": 17.77, "transfer": 43.31, "finetuned": 128.55, "eigen2014": 12.40}
+EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.39}
+ESTIMATED: dict[str, tuple[float, float]] = {}  # (train, eval) GFLOP per image of the variants measured nowhere
 
 
-def forward_gflop(cfg) -> float:
-    """GFLOP of one image through ``cfg``'s model, as torch counts them (pure: 5.96, as measured)."""
-    model = build(cfg.model.net).eval()
-    with FlopCounterMode(display=False) as flops, torch.no_grad():
-        model(torch.rand(1, 3, *cfg.data.input_size))
-    return flops.get_total_flops() / 1e9
+def counted_gflop(cfg) -> tuple[float, float]:
+    """(train step, forward) GFLOP of one image through ``cfg``'s model, counted as TRAIN_GFLOP's are."""
+    model = build(cfg.model.net)
+    fwd, step = train_flops(model, model, torch.rand(1, 3, *cfg.data.input_size))
+    return step / 1e9, fwd / 1e9
 
 
 def gflop(v: str) -> tuple[float, float]:
-    """(train, eval) GFLOP per image: measured, or a newcomer's forward count with every layer trained (3×)."""
-    return (TRAIN_GFLOP[v], EVAL_GFLOP[v]) if v in TRAIN_GFLOP else (3 * ESTIMATED[v], ESTIMATED[v])
+    """(train, eval) GFLOP per image: from the table, or counted for a newcomer's model."""
+    return (TRAIN_GFLOP[v], EVAL_GFLOP[v]) if v in TRAIN_GFLOP else ESTIMATED[v]
 
 
 def train_seconds(machine: dict[str, float], v: str) -> float:
@@ -102,7 +102,7 @@ def study_images(study: str) -> tuple[int, dict[str, tuple[int, int]]]:
         cfg = loader.load_sweep_config(sweep, list(job))
         train, test = job_images(cfg)
         if variant(cfg) not in TRAIN_GFLOP and variant(cfg) not in ESTIMATED:
-            ESTIMATED[variant(cfg)] = forward_gflop(cfg)
+            ESTIMATED[variant(cfg)] = counted_gflop(cfg)
         a, b = by.get(variant(cfg), (0, 0))
         by[variant(cfg)] = (a + train, b + test)
     return len(jobs), by
@@ -138,8 +138,9 @@ def main() -> None:
             print(f"| `{study}` | {n} | {images} | {pflop:.1f} | "
                   f"{' | '.join(human(seconds(by, m)) for m in machines.values())} |")
     if ESTIMATED:
-        print(f"\n\\* measured nowhere: {', '.join(f'{v} {g:.2f} GFLOP forward' for v, g in sorted(ESTIMATED.items()))}, "
-              f"costed at pure's seconds per GFLOP with every layer trained.")
+        counted = ", ".join(f"{v} {e:.2f} GFLOP forward, {t:.2f} a train step" for v, (t, e) in sorted(ESTIMATED.items()))
+        print(f"\n\\* measured nowhere: {counted}, "
+              f"costed at pure's seconds per train GFLOP.")
 
 
 if __name__ == "__main__":

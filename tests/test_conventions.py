@@ -4,8 +4,11 @@ the monitor uses."""
 import os
 import time
 
+import pytest
 from mlflow.tracking import MlflowClient
 
+from depthbench.errors import DepthbenchError
+from depthbench.rules import check
 from depthbench.runner import run
 from depthbench.sweep import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
@@ -41,6 +44,21 @@ def test_mlflows_system_metrics_variables_are_the_defaults(make_cfg, monkeypatch
     assert (cfg.tracking.system_metrics, cfg.tracking.system_metrics_interval) == (False, 2.5)
     cfg = make_cfg("tracking.system_metrics=true", "tracking.system_metrics_interval=4")
     assert (cfg.tracking.system_metrics, cfg.tracking.system_metrics_interval) == (True, 4.0)
+
+
+def test_a_wrong_mlflow_variable_is_refused_naming_the_variable_and_its_fix(make_cfg, monkeypatch):
+    """A value of $MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING / $MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL of the wrong type is
+    a DepthbenchError naming the variable, its value, the key and what works (it was Hydra's interpolation error);
+    the command line still wins over the variable."""
+    monkeypatch.setenv("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "maybe")
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "ten")
+    with pytest.raises(DepthbenchError) as refused:
+        check(make_cfg())
+    message = str(refused.value)
+    assert "$MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING='maybe' is not true or false" in message
+    assert "tracking.system_metrics takes its value from it" in message and "its default is true" in message
+    assert "$MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL='ten' is not a number" in message and "(e.g. 10)" in message
+    check(make_cfg("tracking.system_metrics=false", "tracking.system_metrics_interval=5"))
 
 
 def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, monkeypatch):
