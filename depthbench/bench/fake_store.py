@@ -12,8 +12,6 @@ import zlib
 import numpy as np
 import pandas as pd
 import torch
-from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
 from depthbench import tracking
 from depthbench.metrics import METRICS
@@ -25,13 +23,11 @@ METRES_PER_UNIT = 4.0  # a fake per-image depth scale
 
 
 def fake_sweep(uri: str, experiment: str = "depthbench", command: str = "python -m depthbench -m fake") -> str:
-    """A sweep's parent run, as the sweep callback makes it; returns its id."""
-    client = MlflowClient(uri)
+    """A sweep's parent run, made and ended FINISHED as the sweep callback makes and ends one; returns its id."""
     exp_id = tracking.ensure_experiment(uri, experiment)
     name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}-{np.random.default_rng().integers(1 << 30)}"
-    tags = {MLFLOW_RUN_NAME: name, "sweep": "true", "command": command}
-    run_id = client.create_run(exp_id, run_name=name, tags=tags).info.run_id
-    client.set_terminated(run_id, "FINISHED")
+    run_id = tracking.start_parent_run(uri, exp_id, name, {"sweep": "true", "command": command}, experiment)
+    tracking.end_parent_run(uri, run_id, "FINISHED", {})
     return run_id
 
 
@@ -71,7 +67,7 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
     tags = {"data_source": data_source, "n_test": str(n_test), **PROTOCOL,
             "backbone_weights": backbone_weights or ("none" if model == "pure" else "random")}
     if parent:
-        tags[MLFLOW_PARENT_RUN_ID] = parent
+        tags[tracking.PARENT_TAG] = parent
     tracker = tracking.RunTracker(uri, experiment, name, tags, heartbeat=None)
     tracker.__enter__()
     try:

@@ -21,7 +21,6 @@ for frozen stems, which cost their forward only), and nothing for stems whose fe
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import os
 import statistics
@@ -30,10 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import mlflow
 import torch
 from hydra.utils import instantiate
-from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
@@ -121,7 +118,7 @@ def harness(cfg, store: str, data) -> dict:
         engine.train(model, loss_fn, train_set, test_set, phases=phases,
                      optimizer_factory=instantiate(cfg.trainer.optimizer), settings=s, tracker=tracker)
     wall = time.perf_counter() - tic
-    epochs = [m.value for m in MlflowClient(store).get_metric_history(tracker.run_id, "train/epoch_seconds")]
+    epochs = tracking.history.series(store, tracker.run_id, "train/epoch_seconds")
     tic = time.perf_counter()
     plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
     setup = time.perf_counter() - tic
@@ -138,14 +135,6 @@ def harness(cfg, store: str, data) -> dict:
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
 
 
-@contextlib.contextmanager
-def _textbook_run():
-    """The tutorial's fluent run, in the store ``tracking.global_uri`` points MLflow at for the duration."""
-    mlflow.set_experiment("bench-textbook")
-    with mlflow.start_run():
-        yield
-
-
 def textbook(cfg, store: str, data) -> dict:
     """The loop a tutorial writes: fp32, a DataLoader over float tensors, log_metric every step."""
     _, train_set, test_set = data
@@ -158,7 +147,7 @@ def textbook(cfg, store: str, data) -> dict:
     test_loader = DataLoader(TensorDataset(test_set.rgb.float() / 255), batch_size=len(train_set) * 2)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     times, step = [], 0
-    with tracking.global_uri(store), _textbook_run():
+    with tracking.fluent.fluent_run(store, "bench-textbook") as log_metric:  # the tutorial's mlflow.log_metric
         model.train()
         for _ in range(int(cfg.schedule.phases[0].end)):
             tic = time.perf_counter()
@@ -169,7 +158,7 @@ def textbook(cfg, store: str, data) -> dict:
                 loss.backward()
                 optimizer.step()
                 step += 1
-                mlflow.log_metric("loss", loss.item(), step=step)  # .item() waits for the device: the step is timed whole
+                log_metric("loss", loss.item(), step=step)  # .item() waits for the device: the step is timed whole
             times.append(time.perf_counter() - tic)
     model.eval()
     with torch.no_grad():
@@ -197,10 +186,10 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
                 tracker.flush(force=True)
         tracker.flush(force=True)
         harness = (time.perf_counter() - tic) / steps
-    with tracking.global_uri(store), _textbook_run():
+    with tracking.fluent.fluent_run(store, "bench-textbook") as log_metric:
         tic = time.perf_counter()
         for step in range(steps):
-            mlflow.log_metric("loss", 0.5, step=step)
+            log_metric("loss", 0.5, step=step)
         textbook = (time.perf_counter() - tic) / steps
     return {"harness": harness, "textbook": textbook}
 
@@ -382,15 +371,11 @@ def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, po
 
 def _finished(store: str, model: str, precision: str, seed: int, overrides: list[str]):
     """The final test metrics of a FINISHED run of (model, precision, seed) and the overrides in ``store``, if any."""
-    client = MlflowClient(store)
-    exp = client.get_experiment_by_name("depthbench")
-    if exp is None:
-        return None
     cfg = compose_config([*overrides, f"model={model}"])
     where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'", f"params.`trainer.seed` = '{seed}'",
              f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'", "attributes.status = 'FINISHED'"]
     phases = tracking.flatten({"p": OmegaConf.to_container(cfg.schedule.phases)})["p"]  # as the runs logged them
-    runs = [r for r in client.search_runs([exp.experiment_id], " and ".join(where), order_by=["attributes.end_time DESC"])
+    runs = [r for r in tracking.search_runs(store, "depthbench", " and ".join(where), order_by=["attributes.end_time DESC"])
             if r.data.params.get("schedule.phases") == phases]
     if not runs:
         return None

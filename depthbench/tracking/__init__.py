@@ -13,6 +13,7 @@
 ``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules.
 """
 from depthbench.redaction import redact, redact_files
+from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)
 from depthbench.tracking.models import load_model, model_origin, register_model
@@ -20,7 +21,7 @@ from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_
                                         start_parent_run)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
 from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
-                                      find_finished_run, is_pruned)
+                                      find_finished_run, is_pruned, search_runs)
 from depthbench.tracking.store import (CREDENTIAL_ENV, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT, STORE_ERRORS,
                                        auth_error, check_store, ensure_experiment, global_uri, logged_value,
                                        resolve_uri, sqlite_path, store_error, user_tags)
@@ -31,4 +32,4 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
-           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT"]
+           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "fluent", "history"]

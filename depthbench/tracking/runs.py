@@ -35,7 +35,8 @@ from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
 from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, store_error
 
-__all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "find_finished_run", "attach", "RunTracker"]
+__all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "search_runs", "find_finished_run",
+           "attach", "RunTracker"]
 
 log = logging.getLogger(__name__)
 KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
@@ -51,14 +52,20 @@ def is_pruned(run) -> bool:
     return run.data.tags.get(PRUNED_TAG) == "true"
 
 
-def find_finished_run(uri: str, experiment: str, digest: str):
-    """The latest FINISHED run of this configuration (tag ``config_digest``) in the store, or None."""
+def search_runs(uri: str, experiment: str, filter_string: str = "", order_by: list[str] | None = None,
+                max_results: int = 1000) -> list:
+    """The runs of ``experiment`` that match ``filter_string`` (MLflow's syntax); none when it does not exist."""
     client = MlflowClient(uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
-        return None
-    runs = client.search_runs([exp.experiment_id], max_results=1, order_by=["attributes.end_time DESC"],
-                              filter_string=f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'")
+        return []
+    return list(client.search_runs([exp.experiment_id], filter_string, max_results=max_results, order_by=order_by))
+
+
+def find_finished_run(uri: str, experiment: str, digest: str):
+    """The latest FINISHED run of this configuration (tag ``config_digest``) in the store, or None."""
+    runs = search_runs(uri, experiment, f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'",
+                       order_by=["attributes.end_time DESC"], max_results=1)
     return runs[0] if runs else None
 
 
