@@ -178,47 +178,18 @@ def start(args: argparse.Namespace) -> int:
     return proc.wait()
 
 
-def _auth_client(uri: str):
-    from mlflow.server import get_app_client
-
-    return get_app_client("basic-auth", tracking_uri=uri)
-
-
 def grant(uri: str, experiment: str, owners: list[str], readers: list[str], passwords_dir: Path) -> dict[str, str]:
-    """Creates ``experiment`` and the users that do not exist yet (password in ``passwords_dir/<user>``, 0600), then
-    gives EDIT on it to ``owners`` and READ to ``readers``; returns {user: permission}. Needs an admin's credentials
-    in the environment."""
-    from mlflow.exceptions import MlflowException
+    """``tracking.access.grant``: EDIT on ``experiment`` to ``owners``, READ to ``readers``; a user made here gets a
+    password in ``passwords_dir/<user>`` (0600). Returns {user: permission}."""
+    from depthbench.tracking import access
 
-    from depthbench import tracking
+    def new_password(user: str) -> str:
+        file = Path(passwords_dir) / user
+        password = _secret(file)
+        print(f"creating user {user!r}; password in {file} (mode 0600): hand it over, then delete the file")
+        return password
 
-    tracking.check_store(uri)
-    exp_id = tracking.ensure_experiment(uri, experiment)  # as a job would make it (tags included)
-    client, done = _auth_client(uri), {}
-    try:
-        for user, permission in [*((u, "EDIT") for u in owners), *((u, "READ") for u in readers if u not in owners)]:
-            try:
-                client.get_user(user)
-            except MlflowException as e:
-                if e.error_code != "RESOURCE_DOES_NOT_EXIST":
-                    raise
-                file = Path(passwords_dir) / user
-                client.create_user(user, _secret(file))
-                print(f"created user {user!r}; password in {file} (mode 0600): hand it over, then delete the file")
-            try:
-                client.grant_user_permission(user, "experiment", exp_id, permission)
-            except MlflowException as e:  # one grant per user and resource: replace it
-                if e.error_code != "RESOURCE_ALREADY_EXISTS":
-                    raise
-                client.revoke_user_permission(user, "experiment", exp_id)
-                client.grant_user_permission(user, "experiment", exp_id, permission)
-            done[user] = permission
-    except MlflowException as e:
-        if (refused := tracking.auth_error(uri, e, experiment)) is not None:
-            raise DepthbenchError(f"{refused} (grant needs the server's admin: MLFLOW_TRACKING_USERNAME={{admin user}} "
-                                  f"and its password in MLFLOW_TRACKING_PASSWORD.)") from None
-        raise DepthbenchError(f"granting on {tracking.redact(uri)} failed: {e.message}") from None
-    return done
+    return access.grant(uri, experiment, owners, readers, new_password)
 
 
 def _users(text: str) -> list[str]:
