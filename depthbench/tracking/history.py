@@ -70,7 +70,8 @@ def histories(uri: str, run_ids: list[str], keys: tuple[str, ...], workers: int 
 
     def history(job):
         run_id, key = job
-        return [(run_id, key, m.step, logged_value(m.value), m.timestamp) for m in client.get_metric_history(run_id, key)]
+        return [(run_id, key, m.step, logged_value(m.value), m.timestamp)
+                for m in client.get_metric_history(run_id, key)]
 
     with ThreadPoolExecutor(workers) as pool:
         return [row for rows in pool.map(history, [(r, k) for r in run_ids for k in keys]) for row in rows]

@@ -31,9 +31,9 @@ log = logging.getLogger(__name__)
 
 def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int,
                snapshots: list[tuple[str, int, dict]] = ()) -> str | None:
-    """``model`` as the run's MLflow LoggedModel ``model`` at ``step``, and each ``(name, step, weights)`` of
-    ``snapshots`` as one more at its step (the run's metrics at a model's step are linked to it, so
-    ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
+    """``model`` as the MLflow LoggedModel ``model`` at ``step`` of ``tracker``'s run (an open ``RunTracker``), and
+    each ``(name, step, weights)`` of ``snapshots`` as one more at its step (the run's metrics at a model's step are
+    linked to it, so ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
     refused it (the run goes on: final.pt has the weights).
 
     The final model goes through ``mlflow.pytorch.log_model`` with torch.export (``pt2``: a graph of aten

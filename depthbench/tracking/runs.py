@@ -129,7 +129,7 @@ class RunTracker:
         self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
         # who runs it (host, pid, start time, heartbeat): depthbench.stale ends it KILLED once that process is gone
         tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags, **process.identity_tags()})
-        tags.update(parent_from_env())  # a resumed run moves to the sweep that continues it: that parent lists every job
+        tags.update(parent_from_env())  # a resumed run moves to the sweep that continues it: it lists every job
         try:
             if self.resumed:
                 self._reopen(tags)

@@ -21,8 +21,9 @@ from depthbench.errors import DepthbenchError
 from depthbench.files import probe_writable
 from depthbench.redaction import redact
 
-__all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "PARAM_LIMIT", "auth_error", "sqlite_path",
-           "logged_value", "resolve_uri", "user_tags", "check_store", "store_error", "ensure_experiment", "global_uri"]
+__all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "PARAM_LIMIT", "auth_error",
+           "sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "store_error", "ensure_experiment",
+           "global_uri"]
 
 log = logging.getLogger(__name__)
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
