@@ -2,8 +2,9 @@
 
     python scripts/study_cost.py                     # sweeps/README.md's jobs, CPU times and PFLOP
     python scripts/study_cost.py --train pure=0.03 --train transfer=0.09 --train finetuned=0.3
+    python scripts/study_cost.py --count             # the GFLOP per image the table uses, counted again
 
-Also each study's floating-point work (PFLOP, from the per-image counts of reports/bench/README.md), which
+Also each study's floating-point work (PFLOP, from the per-image counts TRAIN_GFLOP / EVAL_GFLOP; ``--count``), which
 a GPU's measured throughput turns into time. Each job is composed as the sweep will launch it
 (``depthbench.sweep.job_overrides``). Training images = Σ over phases of epochs × subset; test images =
 evaluations (every eval_every epochs, each snapshot, the end) × the test split. A test image costs
@@ -59,6 +60,29 @@ def counted_gflop(cfg) -> tuple[float, float]:
     model = build(cfg.model.net)
     fwd, step = train_flops(model, model, torch.rand(1, 3, *cfg.data.input_size))
     return step / 1e9, fwd / 1e9
+
+
+VARIANTS = {"pure": ["model=pure"], "transfer": ["model=transfer"],
+            "finetuned": ["model=transfer", "model.net.freeze_backbone=false"], "eigen2014": ["model=eigen2014"]}
+
+
+def count_table() -> None:
+    """TRAIN_GFLOP and EVAL_GFLOP counted again (``--count``): transfer's through its cached stems' features."""
+    from depthbench.config import compose_config
+
+    print("| variant | train GFLOP per image (table / counted) | eval GFLOP (table / counted) |\n|---|---:|---:|")
+    for v, overrides in VARIANTS.items():
+        cfg = compose_config(overrides)
+        if "pretrained" in cfg.model.net:
+            cfg.model.net.pretrained = "none"  # random stems: the count does not depend on the weights
+        model, x = build(cfg.model.net), torch.rand(1, 3, *cfg.data.input_size)
+        if v == "transfer":
+            with torch.no_grad():
+                stems = model.forward_stems(x)
+            fwd, step = train_flops(model.forward_from_stems, model, stems)
+        else:
+            fwd, step = train_flops(model, model, x)
+        print(f"| {v} | {TRAIN_GFLOP[v]:.2f} / {step / 1e9:.2f} | {EVAL_GFLOP[v]:.2f} / {fwd / 1e9:.2f} |")
 
 
 def gflop(v: str) -> tuple[float, float]:
@@ -123,7 +147,11 @@ def main() -> None:
     ap.add_argument("--train", action="append", default=[], metavar="VARIANT=S",
                     help="your machine's train seconds per image for pure / transfer (frozen stems) / finetuned: "
                          "one more column")
+    ap.add_argument("--count", action="store_true", help="count TRAIN_GFLOP and EVAL_GFLOP again and print them")
     args = ap.parse_args()
+    if args.count:
+        count_table()
+        return
     machines = dict(MACHINES)
     if args.train:
         machines["given"] = {**MACHINES["2-core AMD EPYC, fp32"], **{k: float(v) for k, v in (a.split("=") for a in args.train)}}
