@@ -9,8 +9,9 @@
 - ``provenance``: the commit, command and config a run records;
 - ``history``: metric histories read back (the report's curves, a resume's last steps);
 - ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only.
+- ``access``: users and permissions on a basic-auth server (``python -m depthbench.server grant``).
 
-``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules.
+``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules but ``access``'s.
 """
 from depthbench.redaction import redact, redact_files
 from depthbench.tracking import fluent, history
