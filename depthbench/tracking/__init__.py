@@ -1,4 +1,5 @@
-"""Every MLflow call of depthbench lives in this package, one module per topic:
+"""Every MLflow call of depthbench lives in this package (but the report's selection of runs and artifacts, in
+``report/query.py``), one module per topic:
 
 - ``store``: where runs go, whether the store answers, its experiment, its errors and credentials;
 - ``runs``: one job's run (``RunTracker``), and what is added to a run after it ended;
@@ -7,8 +8,8 @@
 - ``heartbeat``: whether a run's process lives, and what ending a stale run writes;
 - ``spool``: what a run could not write to its store, replayed later;
 - ``provenance``: the commit, command and config a run records;
-- ``history``: metric histories read back (the report's curves, a resume's last steps);
-- ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only.
+- ``history``: metric histories read back (the report's curves, the benchmark's epoch times);
+- ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only;
 - ``access``: users and permissions on a basic-auth server (``python -m depthbench.server grant``).
 
 ``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules but ``access``'s.
