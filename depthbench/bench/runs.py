@@ -118,7 +118,10 @@ def one_model(name: str, overrides: list[str], workdir: Path, cache: Path) -> di
     uri = f"sqlite:///{workdir / 'mlflow.db'}"
     run = tracking.only_run(uri)
     keys = ["train/epoch_seconds", "train/batch_size", *(f"time/{p}_seconds" for p in PARTS)]
-    histories = tracking.metric_histories(uri, run.info.run_id, keys)
+    histories: dict[str, list[tuple[int, float]]] = {}
+    for _, key, step, value, _ in tracking.history.histories(uri, [run.info.run_id], tuple(keys)):
+        histories.setdefault(key, []).append((step, value))
+    histories = {k: sorted(v) for k, v in histories.items()}
     return {"model": name, "command": " ".join(["python -m depthbench", *command[3:]]), "wall": wall, "run": run,
             "parts": breakdown(int(run.data.tags["n_train"]), histories, wall)}
 

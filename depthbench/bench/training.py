@@ -13,14 +13,14 @@
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
    forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
 
-FLOPs are counted from the layers: forward hooks on Conv2d/Linear give 2·MACs per image; a train
-step counts forward + backward ≈ 3× forward for layers with trainable weights, forward only for
-frozen layers, and nothing for stems whose features are cached.
+FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2·MACs of every convolution and matmul torch
+runs, per image): the forward, and a train step's forward and backward as autograd runs it — a weight gradient
+for every trained layer, an input gradient only where something below needs one (not for the first layer, nor
+for frozen stems, which cost their forward only), and nothing for stems whose features are cached.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import os
 import statistics
@@ -29,13 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import mlflow
 import torch
 from hydra.utils import instantiate
-from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
+from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import engine, tracking
 from depthbench.data import load_splits
@@ -71,29 +70,26 @@ def machine_peaks(reps: int = 3, n: int = 1024, device: torch.device = torch.dev
 
 
 # -- FLOPs ---------------------------------------------------------------------------------------
-@torch.no_grad()
 def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, float]:
-    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``: see the module docstring."""
-    counts = []  # (flops, trainable)
-
-    def hook(m, _inp, out):
-        if isinstance(m, nn.Conv2d):
-            macs = out.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1]
-        else:
-            macs = out.numel() * m.in_features
-        counts.append((2.0 * macs, m.weight.requires_grad))
-
-    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``, as
+    ``torch.utils.flop_counter.FlopCounterMode`` counts the operators torch runs (convolutions and matmuls): see the
+    module docstring. Eval mode (BatchNorm's statistics stay as they are); the step's gradients are taken with
+    ``torch.autograd.grad``, so the model's ``.grad`` are left as they were."""
+    trainable = [p for p in model.parameters() if p.requires_grad]
     was_training = model.training
     model.eval()
     try:
-        forward(x[:1])
+        with torch.no_grad(), FlopCounterMode(display=False) as counted:
+            forward(x[:1])
+        fwd = counted.get_total_flops()
+        with FlopCounterMode(display=False) as counted:
+            out = forward(x[:1])
+            if trainable:  # a model with nothing to train has a forward-only step
+                torch.autograd.grad(out.float().sum(), trainable)
+        step = counted.get_total_flops()
     finally:
         model.train(was_training)
-        for h in hooks:
-            h.remove()
-    fwd = sum(f for f, _ in counts)
-    return fwd, sum(3 * f if trainable else f for f, trainable in counts)
+    return float(fwd), float(step)
 
 
 # -- one configuration, the harness's way and the textbook way ----------------------------------
@@ -124,11 +120,11 @@ def harness(cfg, store: str, data) -> dict:
         engine.train(model, loss_fn, train_set, test_set, phases=phases,
                      optimizer_factory=instantiate(cfg.trainer.optimizer), settings=s, tracker=tracker)
     wall = time.perf_counter() - tic
-    epochs = [m.value for m in MlflowClient(store).get_metric_history(tracker.run_id, "train/epoch_seconds")]
+    epochs = tracking.history.series(store, tracker.run_id, "train/epoch_seconds")
     tic = time.perf_counter()
     plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
     setup = time.perf_counter() - tic
-    # hooks on the eager fp32 forward (bf16 runs cache their stem features in bf16)
+    # counted on the eager fp32 forward (bf16 runs cache their stem features in bf16)
     fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device).float())
     forward = engine.fast_forward(plain, model, s)
     engine.predict(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
@@ -139,14 +135,6 @@ def harness(cfg, store: str, data) -> dict:
     return {"precision": s.precision, "channels_last": s.channels_last, "train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
             "logging": tracker.logging_seconds / wall, "wall": wall, "fwd_flops": fwd, "step_flops": step,
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
-
-
-@contextlib.contextmanager
-def _textbook_run():
-    """The tutorial's fluent run, in the store ``tracking.global_uri`` points MLflow at for the duration."""
-    mlflow.set_experiment("bench-textbook")
-    with mlflow.start_run():
-        yield
 
 
 def textbook(cfg, store: str, data) -> dict:
@@ -161,7 +149,7 @@ def textbook(cfg, store: str, data) -> dict:
     test_loader = DataLoader(TensorDataset(test_set.rgb.float() / 255), batch_size=len(train_set) * 2)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     times, step = [], 0
-    with tracking.global_uri(store), _textbook_run():
+    with tracking.fluent.fluent_run(store, "bench-textbook") as log_metric:  # the tutorial's mlflow.log_metric
         model.train()
         for _ in range(int(cfg.schedule.phases[0].end)):
             tic = time.perf_counter()
@@ -172,7 +160,7 @@ def textbook(cfg, store: str, data) -> dict:
                 loss.backward()
                 optimizer.step()
                 step += 1
-                mlflow.log_metric("loss", loss.item(), step=step)  # .item() waits for the device: the step is timed whole
+                log_metric("loss", loss.item(), step=step)  # .item() waits for the device: the step is timed whole
             times.append(time.perf_counter() - tic)
     model.eval()
     with torch.no_grad():
@@ -200,10 +188,10 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
                 tracker.flush(force=True)
         tracker.flush(force=True)
         harness = (time.perf_counter() - tic) / steps
-    with tracking.global_uri(store), _textbook_run():
+    with tracking.fluent.fluent_run(store, "bench-textbook") as log_metric:
         tic = time.perf_counter()
         for step in range(steps):
-            mlflow.log_metric("loss", 0.5, step=step)
+            log_metric("loss", 0.5, step=step)
         textbook = (time.perf_counter() - tic) / steps
     return {"harness": harness, "textbook": textbook}
 
@@ -385,15 +373,11 @@ def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, po
 
 def _finished(store: str, model: str, precision: str, seed: int, overrides: list[str]):
     """The final test metrics of a FINISHED run of (model, precision, seed) and the overrides in ``store``, if any."""
-    client = MlflowClient(store)
-    exp = client.get_experiment_by_name("depthbench")
-    if exp is None:
-        return None
     cfg = compose_config([*overrides, f"model={model}"])
     where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'", f"params.`trainer.seed` = '{seed}'",
              f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'", "attributes.status = 'FINISHED'"]
     phases = tracking.flatten({"p": OmegaConf.to_container(cfg.schedule.phases)})["p"]  # as the runs logged them
-    runs = [r for r in client.search_runs([exp.experiment_id], " and ".join(where), order_by=["attributes.end_time DESC"])
+    runs = [r for r in tracking.search_runs(store, "depthbench", " and ".join(where), order_by=["attributes.end_time DESC"])
             if r.data.params.get("schedule.phases") == phases]
     if not runs:
         return None
