@@ -37,7 +37,8 @@ import torch
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds", "check_paths"]
+__all__ = ["Choice", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds", "check_paths",
+           "time_step"]
 
 log = logging.getLogger(__name__)
 # bf16 matmul must beat fp32 by this much before a bf16 step is worth timing. Low on purpose: it only spares CPUs
@@ -224,6 +225,12 @@ def _probe_input(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device
     every path (on a copy: the run's model stays in train mode)."""
     x = rgb.to(device).float().div_(255)
     return copy.deepcopy(model).to(device).eval().forward_stems(x) if cache_stems else x
+
+
+def time_step(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, path: str, cache_stems: bool) -> float:
+    """Seconds of one training step of ``path`` on the uint8 batch ``rgb``, timed as the probe times it (the sweep's
+    estimate on a machine nothing measured before)."""
+    return _step_seconds(model, _probe_input(model, rgb, device, cache_stems), device, path, cache_stems)
 
 
 def choose(model: torch.nn.Module, rgb: torch.Tensor, device: torch.device, cache_stems: bool, bf16_checked: bool,

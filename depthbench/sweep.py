@@ -33,7 +33,7 @@ from depthbench.errors import DepthbenchError
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
 __all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "search_space", "search_tags",
-           "search_trials", "sweep_digest"]
+           "search_trials", "sweep_digest", "estimate", "estimate_line"]
 
 log = logging.getLogger("depthbench.sweep")
 
@@ -124,16 +124,50 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
                               f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
 
 
+def estimate(config: DictConfig) -> tuple[list, list[float], dict[str, str]] | None:
+    """(each job's ``cost.JobCost``, its estimated seconds on this machine, the parent's ``estimate.*`` tags) of the
+    sweep ``config``, from ``cost.rates``; None, with a warning, when it cannot be made (the sweep runs without)."""
+    from depthbench import cost
+    from depthbench.precision import cpu_name
+
+    try:
+        jobs = cost.job_costs(config)
+        found, where = cost.rates(jobs, str(config.trainer.cache_dir))
+    except Exception as e:  # an estimate never stops a sweep
+        log.warning("no time estimate for this sweep (%s: %s)", type(e).__name__, e)
+        return None
+    seconds = [found[j.key] * j.images() for j in jobs]
+    tags = {"estimate.jobs": str(len(jobs)), "estimate.seconds": f"{sum(seconds):.0f}",
+            "estimate.machine": f"{cpu_name()} · {os.cpu_count()} cores",
+            "estimate.source": "; ".join(f"{k}: {found[k]:.3f} s per training image, from {where[k]}" for k in found)}
+    return jobs, seconds, tags
+
+
+def estimate_line(tags: dict[str, str]) -> str:
+    """The estimate as the log and the parent's first description say it."""
+    from depthbench.cost import clock, human
+
+    s = float(tags["estimate.seconds"])
+    return (f"{tags['estimate.jobs']} jobs, estimated {human(s)} ({clock(s)}) on this CPU ({tags['estimate.machine']}"
+            f", one job after another): {tags['estimate.source']}")
+
+
 class SweepCallback(Callback):
     def __init__(self) -> None:
         self.uri: str | None = None
         self.parent_id: str | None = None
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
+        self.progress = None  # the sweep's progress.SweepProgress, and its Watcher where jobs run in other processes
+        self.watcher = None
+        self.jobs = None  # each job's cost.JobCost, for the measured seconds per image at the end
+        self.ended = 0  # jobs ended in this process (the basic launcher)
+        self.pid = os.getpid()
 
     def __getstate__(self) -> dict:
-        # joblib and submitit pickle the callbacks with every job: the heartbeat's thread stays in this process
-        return {**self.__dict__, "heartbeat": None}
+        # joblib and submitit pickle the callbacks with every job: the heartbeat's thread, the progress bar and its
+        # watcher stay in this process
+        return {**self.__dict__, "heartbeat": None, "progress": None, "watcher": None, "jobs": None}
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
@@ -154,9 +188,11 @@ class SweepCallback(Callback):
             stale.end_stale(self.uri, config.tracking.experiment, float(config.tracking.stale_after))
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config)
+            found = estimate(config)
+            timing = {} if found is None else {**found[2], tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search_tags(config)}, config.tracking.experiment)
+                "sweep": "true", "sweep_digest": digest, **search_tags(config), **timing}, config.tracking.experiment)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
@@ -167,6 +203,65 @@ class SweepCallback(Callback):
         self.started = time.perf_counter()
         atexit.register(self._close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
         log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
+        if found is not None:
+            self._start_progress(config, name, *found)
+
+    def _start_progress(self, config: DictConfig, name: str, jobs: list, seconds: list[float], tags: dict) -> None:
+        """The estimate in the log and as the parent's metric at step 0, then a progress line after each job."""
+        from depthbench import progress, tracking
+
+        log.info("sweep: %s", estimate_line(tags))
+        uri, parent_id, total = self.uri, self.parent_id, sum(seconds)
+        tracking.sweep_progress(uri, parent_id, {"sweep_estimate_s": total, "sweep_remaining_s": total,
+                                                 "sweep_elapsed_s": 0.0}, step=0)
+
+        def report(done: int, elapsed: float, remaining: float, line: str) -> None:
+            tracking.sweep_progress(uri, parent_id, {"sweep_elapsed_s": elapsed, "sweep_remaining_s": remaining}, done,
+                                    description=f"Sweep {name}: {line[len('sweep: '):]} (estimated "
+                                                f"{float(tags['estimate.seconds']):.0f} s at the start)",
+                                    tags={"progress": f"{done}/{len(seconds)}"})
+
+        self.jobs, self.ended = jobs, 0
+        self.progress = progress.SweepProgress(seconds, report)
+        if not str(config.hydra.launcher.get("_target_", "")).endswith("BasicLauncher"):  # jobs in other processes
+            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id),
+                                            min(float(config.tracking.heartbeat_interval), progress.WATCH_SECONDS)).start()
+
+    def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
+        if self.progress is not None and os.getpid() == self.pid:  # a worker's copy (joblib, submitit) has none
+            self.ended += 1
+            self.progress.advance(self.ended)
+
+    def _finish_progress(self, parent_id: str, name: str, runs, sweep_config: DictConfig) -> str | None:
+        """The last progress line, this machine's measured seconds per image cached for the next sweep's estimate, and
+        the measured wall time beside the estimate on the parent; returns the line for the parent's description."""
+        from depthbench import cost, tracking
+
+        if self.watcher is not None:
+            self.watcher.stop()
+            self.progress.advance(sum(r.info.status != "RUNNING" for r in runs))
+        self.watcher = None
+        wall, estimated = self.progress.close(), sum(self.progress.estimates)
+        self.progress = None
+        walls = {r.data.tags.get("overrides", ""): (r.info.end_time - r.info.start_time) / 1000 for r in runs
+                 if r.info.status == "FINISHED" and r.info.end_time}
+        try:
+            measured = cost.record(self.jobs or [], walls, str(sweep_config.trainer.cache_dir), name)
+        except OSError as e:
+            log.warning("the measured seconds per image were not cached (%s)", e)
+            measured = {}
+        line = (f"{len(runs)} jobs in {cost.clock(wall)} (estimated {cost.clock(estimated)} at the start, "
+                f"measured/estimated {wall / estimated:.2f})" if estimated > 0 else f"{len(runs)} jobs in {cost.clock(wall)}")
+        log.info("sweep: %s%s", line, "".join(f"; {k} measured {s:.3f} s per training image" for k, s in measured.items()))
+        try:
+            # the report's summary stays the description where there is one; else the last line is it
+            tracking.sweep_progress(self.uri, parent_id, {"sweep_wall_s": wall}, step=len(runs),
+                                    description=None if sweep_config.report.auto else f"Sweep {name}: {line}", tags={
+                "estimate.measured_seconds": f"{wall:.0f}",
+                **({"estimate.ratio": f"{wall / estimated:.3f}"} if estimated > 0 else {})})
+        except Exception as e:
+            log.warning("the sweep's wall time was not recorded on its parent run (%s: %s)", type(e).__name__, e)
+        return line
 
     def _close_if_open(self) -> None:
         """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
@@ -177,6 +272,10 @@ class SweepCallback(Callback):
 
         if self.heartbeat:
             self.heartbeat.stop()
+        if self.watcher is not None:
+            self.watcher.stop()
+        if self.progress is not None:
+            self.progress.close()
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         error = "the sweep stopped before all its jobs ended" + (
             " (interrupted)" if interrupted else " (see the launching process' output)")
@@ -230,6 +329,8 @@ class SweepCallback(Callback):
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
         if config.report.auto:
             self._report(config, parent_id, name)
+        if self.progress is not None:  # after the report: the wall time is the whole wait
+            self._finish_progress(parent_id, name, runs, config)
         if refused:
             log.error("%d of the search's %d trials were refused before a run opened (each job's error above says why; "
                       "Optuna was told FAIL): narrow the search space or the fixed values that clash.", refused,

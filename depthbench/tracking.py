@@ -52,7 +52,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run",
-           "child_runs",
+           "child_runs", "sweep_progress", "ended_children",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
            "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin",
            "KIND_TAG", "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON",
@@ -334,6 +334,23 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
         client.set_tag(parent_id, k, v)
     client.set_terminated(parent_id, status)
     return client.get_run(parent_id).info.run_name
+
+
+def sweep_progress(uri: str, parent_id: str, metrics: dict[str, float], step: int, description: str | None = None,
+                   tags: dict[str, str] | None = None) -> None:
+    """A sweep's progress on its parent run: ``metrics`` at ``step`` (jobs done), its ``tags``, and its description
+    (what the UI shows first) replaced by ``description``."""
+    client = MlflowClient(uri)
+    now = int(time.time() * 1000)
+    for k, v in metrics.items():
+        client.log_metric(parent_id, k, float(v), timestamp=now, step=step)
+    for k, v in redact({**(tags or {}), **({} if description is None else {DESCRIPTION_TAG: description})}).items():
+        client.set_tag(parent_id, k, v)
+
+
+def ended_children(uri: str, parent_id: str) -> int:
+    """How many of the runs nested under ``parent_id`` have ended (FINISHED, FAILED or KILLED)."""
+    return sum(r.info.status != "RUNNING" for r in child_runs(uri, parent_id))
 
 
 class Heartbeat:

@@ -17,105 +17,26 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-from torch.utils.flop_counter import FlopCounterMode
-
 from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
-from hydra.utils import instantiate
 
 import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
 from depthbench.config import CONF_DIR, SWEEPS_DIR
-from depthbench.runner import build
-from depthbench.sweep import is_basic, job_overrides
-from hydra_plugins.depthbench_search.search_sweeper import studies
+from depthbench.cost import ESTIMATED, MACHINES, TRAIN_GFLOP, forward_gflop, gflop, human, job_costs, seconds
 
-# Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time
-# (reports/quick-2x2-synthetic/README.md), their evaluations taken out at EVAL_RATIO (fixed costs stay in);
-# fine-tuned there was not measured: the frozen-stem time scaled by the FLOP ratio. Xeon: the harness's
-# `auto` rows of reports/bench/README.md (pure 9.40, transfer with cached stems 7.65 train img/s; steps only, no
-# fixed costs); fine-tuned: transfer's scaled by the FLOP ratio (not measured).
-# Model 0 (eigen2014, fp32: not bf16-checked): an Adam step of batch 4 timed beside pure's on the Xeon (fp32,
-# 2 threads, best of 5; `python scripts/step_time.py pure eigen2014`): 0.824 s vs 0.529 s; the EPYC's is
-# pure's scaled by that ratio (not measured there).
-FINETUNED_FLOPS = 3 * 43.04 / 49.70
-MACHINES = {
-    "2-core AMD EPYC, fp32": {"pure": 0.266, "transfer": 0.632, "finetuned": 0.632 * FINETUNED_FLOPS,
-                              "eigen2014": 0.266 * 0.824 / 0.529},
-    "2-core Intel Xeon (AMX), precision=auto": {"pure": 1 / 9.40, "transfer": 1 / 7.65,
-                                                "finetuned": FINETUNED_FLOPS / 7.65, "eigen2014": 0.824 / 4},
-}
-EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
-# GFLOP per image (2·MACs of every conv, reports/bench/README.md): a train step counts 3× forward for trained
-# layers, frozen stems 0 (cached); fine-tuned stems are trained too, so 3× the whole forward (43.04)
-TRAIN_GFLOP = {"pure": 17.89, "transfer": 49.70, "finetuned": 3 * 43.04, "eigen2014": 3 * 4.4}
-EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.4}  # eigen2014: ≈ 2.2 GMAC (docs/models.md)
-ESTIMATED: dict[str, float] = {}  # forward GFLOP per image of the variants measured nowhere, counted here
-
-
-def forward_gflop(cfg) -> float:
-    """GFLOP of one image through ``cfg``'s model, as torch counts them (pure: 5.96, as measured)."""
-    model = build(cfg.model.net).eval()
-    with FlopCounterMode(display=False) as flops, torch.no_grad():
-        model(torch.rand(1, 3, *cfg.data.input_size))
-    return flops.get_total_flops() / 1e9
-
-
-def gflop(v: str) -> tuple[float, float]:
-    """(train, eval) GFLOP per image: measured, or a newcomer's forward count with every layer trained (3×)."""
-    return (TRAIN_GFLOP[v], EVAL_GFLOP[v]) if v in TRAIN_GFLOP else (3 * ESTIMATED[v], ESTIMATED[v])
-
-
-def train_seconds(machine: dict[str, float], v: str) -> float:
-    return machine[v] if v in machine else machine["pure"] / TRAIN_GFLOP["pure"] * gflop(v)[0]
-
-
-def variant(cfg) -> str:
-    if cfg.model.name != "transfer":
-        return cfg.model.name
-    return "transfer" if cfg.model.net.freeze_backbone else "finetuned"
-
-
-def job_images(cfg) -> tuple[int, int]:
-    """(training images, test images) one job processes."""
-    phases, end = cfg.schedule.phases, cfg.schedule.phases[-1].end
-    train = sum((p.end - p.start) * cfg.subset for p in phases)
-    every = cfg.trainer.eval_every
-    evals = {e for e in range(1, end + 1) if e % every == 0} | {e for e in cfg.schedule.snapshot_epochs if e <= end} | {end}
-    n_test = instantiate(cfg.data.source).size("test")
-    if cfg.data.get("test_limit"):
-        n_test = min(n_test, cfg.data.test_limit)
-    return train, len(evals) * n_test
+# the cost model and where its seconds per image come from: depthbench/cost.py (the sweep prints it at its start)
 
 
 def study_images(study: str) -> tuple[int, dict[str, tuple[int, int]]]:
     """(jobs, {model variant: (training images, test images)}) of the whole study."""
     sweep = compose("config", overrides=[f"experiment={study}"], return_hydra_config=True)
-    loader, by = GlobalHydra.instance().config_loader(), {}
-    # a search: each trial of each study trains subset × epochs images whatever values it draws (an upper bound: a
-    # pruned trial stops early)
-    jobs = job_overrides(sweep) if is_basic(sweep) else [
-        [*sweep.hydra.overrides.task, *(f"{k}={v}" for k, v in apart.items())]
-        for _, apart in studies(sweep.hydra.sweeper.study_name, sweep.hydra.sweeper.get("per"))
-        for _ in range(sweep.hydra.sweeper.n_trials)]
+    by: dict[str, tuple[int, int]] = {}
+    jobs = job_costs(sweep)
     for job in jobs:
-        cfg = loader.load_sweep_config(sweep, list(job))
-        train, test = job_images(cfg)
-        if variant(cfg) not in TRAIN_GFLOP and variant(cfg) not in ESTIMATED:
-            ESTIMATED[variant(cfg)] = forward_gflop(cfg)
-        a, b = by.get(variant(cfg), (0, 0))
-        by[variant(cfg)] = (a + train, b + test)
+        if job.variant not in TRAIN_GFLOP and job.variant not in ESTIMATED:
+            ESTIMATED[job.variant] = forward_gflop(job.cfg)
+        a, b = by.get(job.variant, (0, 0))
+        by[job.variant] = (a + job.train, b + job.test)
     return len(jobs), by
-
-
-def seconds(by: dict[str, tuple[int, int]], train_s: dict[str, float]) -> float:
-    return sum(train_seconds(train_s, v) * (train + EVAL_RATIO.get(v, EVAL_RATIO["pure"]) * test)
-               for v, (train, test) in by.items())
-
-
-def human(seconds: float) -> str:
-    hours = seconds / 3600
-    return f"{seconds / 60:.0f} min" if hours < 1 else f"{hours:.1f} h" if hours < 48 else f"{hours / 24:.1f} days"
 
 
 def main() -> None:

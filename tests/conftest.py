@@ -37,6 +37,15 @@ TINY = [
 ]
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """``-n 2 --dist loadfile`` unless the command line says otherwise, where pytest-xdist is installed; without it (or
+    with ``-p no:xdist``) a plain ``pytest`` runs the tests in one process. Before xdist's own hook, which reads them."""
+    if config.pluginmanager.hasplugin("xdist") and not hasattr(config, "workerinput") \
+            and config.option.numprocesses is None and config.option.dist == "no":
+        config.option.numprocesses, config.option.dist = 2, "loadfile"
+
+
 def diverge_at_call(monkeypatch, n: int) -> None:
     """The RMSE loss turns NaN at its n-th call (a training step), as a diverging run's does."""
     from depthbench import losses

@@ -1,0 +1,256 @@
+"""How long a job or a sweep takes on a CPU: each job's training and test images × measured seconds per image.
+
+Training images = Σ over phases of epochs × subset; test images = evaluations (every eval_every epochs, each
+snapshot, the end) × the test split. A test image costs ``EVAL_RATIO`` of a training image (forward only: the ratio
+of eval to train images/s in reports/bench/README.md). ``scripts/study_cost.py`` prints this model for every study
+and machine of ``MACHINES``; the sweep callback prints it for its own jobs on this machine at its start
+(``rates``: where the seconds per image come from is said beside the estimate). A model option measured nowhere
+(a newcomer's) is costed from its own forward FLOP count, every layer trained, at pure's seconds per GFLOP.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+from hydra.core.global_hydra import GlobalHydra
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+__all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "forward_gflop", "gflop",
+           "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "rates",
+           "record", "JobCost", "job_costs"]
+
+log = logging.getLogger(__name__)
+
+# Train seconds per image, where they come from: sweeps/README.md. EPYC: whole runs' wall time
+# (reports/quick-2x2-synthetic/README.md), their evaluations taken out at EVAL_RATIO (fixed costs stay in);
+# fine-tuned there was not measured: the frozen-stem time scaled by the FLOP ratio. Xeon: the harness's
+# `auto` rows of reports/bench/README.md (pure 9.40, transfer with cached stems 7.65 train img/s; steps only, no
+# fixed costs); fine-tuned: transfer's scaled by the FLOP ratio (not measured).
+# Model 0 (eigen2014, fp32: not bf16-checked): an Adam step of batch 4 timed beside pure's on the Xeon (fp32,
+# 2 threads, best of 5; `python scripts/step_time.py pure eigen2014`): 0.824 s vs 0.529 s; the EPYC's is
+# pure's scaled by that ratio (not measured there).
+FINETUNED_FLOPS = 3 * 43.04 / 49.70
+MACHINES = {
+    "2-core AMD EPYC, fp32": {"pure": 0.266, "transfer": 0.632, "finetuned": 0.632 * FINETUNED_FLOPS,
+                              "eigen2014": 0.266 * 0.824 / 0.529},
+    "2-core Intel Xeon (AMX), precision=auto": {"pure": 1 / 9.40, "transfer": 1 / 7.65,
+                                                "finetuned": FINETUNED_FLOPS / 7.65, "eigen2014": 0.824 / 4},
+}
+# which processor each row was measured on (/proc/cpuinfo's model name contains it, and its core count): a sweep
+# on such a machine costs its jobs with that row
+MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2)}
+EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
+# GFLOP per image (2·MACs of every conv, reports/bench/README.md): a train step counts 3× forward for trained
+# layers, frozen stems 0 (cached); fine-tuned stems are trained too, so 3× the whole forward (43.04)
+TRAIN_GFLOP = {"pure": 17.89, "transfer": 49.70, "finetuned": 3 * 43.04, "eigen2014": 3 * 4.4}
+EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.4}  # eigen2014: ≈ 2.2 GMAC (docs/models.md)
+ESTIMATED: dict[str, float] = {}  # forward GFLOP per image of the variants measured nowhere, counted here
+
+
+def forward_gflop(cfg) -> float:
+    """GFLOP of one image through ``cfg``'s model, as torch counts them (pure: 5.96, as measured)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from depthbench.runner import build
+
+    model = build(cfg.model.net).eval()
+    with FlopCounterMode(display=False) as flops, torch.no_grad():
+        model(torch.rand(1, 3, *cfg.data.input_size))
+    return flops.get_total_flops() / 1e9
+
+
+def gflop(v: str) -> tuple[float, float]:
+    """(train, eval) GFLOP per image: measured, or a newcomer's forward count with every layer trained (3×)."""
+    return (TRAIN_GFLOP[v], EVAL_GFLOP[v]) if v in TRAIN_GFLOP else (3 * ESTIMATED[v], ESTIMATED[v])
+
+
+def train_seconds(machine: dict[str, float], v: str) -> float:
+    return machine[v] if v in machine else machine["pure"] / TRAIN_GFLOP["pure"] * gflop(v)[0]
+
+
+def variant(cfg) -> str:
+    if cfg.model.name != "transfer":
+        return cfg.model.name
+    return "transfer" if cfg.model.net.freeze_backbone else "finetuned"
+
+
+def job_images(cfg) -> tuple[int, int]:
+    """(training images, test images) one job processes."""
+    phases, end = cfg.schedule.phases, cfg.schedule.phases[-1].end
+    train = sum((p.end - p.start) * cfg.subset for p in phases)
+    every = cfg.trainer.eval_every
+    evals = {e for e in range(1, end + 1) if e % every == 0} | {e for e in cfg.schedule.snapshot_epochs if e <= end} | {end}
+    n_test = instantiate(cfg.data.source).size("test")
+    if cfg.data.get("test_limit"):
+        n_test = min(n_test, cfg.data.test_limit)
+    return train, len(evals) * n_test
+
+
+def seconds(by: dict[str, tuple[int, int]], train_s: dict[str, float]) -> float:
+    return sum(train_seconds(train_s, v) * (train + EVAL_RATIO.get(v, EVAL_RATIO["pure"]) * test)
+               for v, (train, test) in by.items())
+
+
+def human(seconds: float) -> str:
+    hours = seconds / 3600
+    return f"{seconds / 60:.0f} min" if hours < 1 else f"{hours:.1f} h" if hours < 48 else f"{hours / 24:.1f} days"
+
+
+def clock(seconds: float) -> str:
+    """``1:02:03`` or ``2:03`` (minutes:seconds): a progress line's elapsed and remaining times."""
+    s = int(round(max(seconds, 0)))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+def sweep_jobs(sweep: DictConfig) -> list[list[str]]:
+    """Each job's overrides: the grid's jobs (``sweep.job_overrides``) or, for a search, each trial of each study with
+    the command line's values (whatever values it draws, a trial trains subset × epochs images: an upper bound, as a
+    pruned trial stops early)."""
+    from depthbench.sweep import is_basic, job_overrides
+    from hydra_plugins.depthbench_search.search_sweeper import studies
+
+    if is_basic(sweep):
+        return job_overrides(sweep)
+    return [[*sweep.hydra.overrides.task, *(f"{k}={v}" for k, v in apart.items())]
+            for _, apart in studies(sweep.hydra.sweeper.study_name, sweep.hydra.sweeper.get("per"))
+            for _ in range(sweep.hydra.sweeper.n_trials)]
+
+
+class JobCost:
+    """One job's model variant, images and input size (what its seconds are estimated from)."""
+
+    def __init__(self, cfg, overrides: list[str]) -> None:
+        self.overrides = " ".join(overrides)
+        self.variant = variant(cfg)
+        self.train, self.test = job_images(cfg)
+        self.key = f"{self.variant}@{'x'.join(map(str, cfg.data.input_size))}"
+        self.cfg = cfg
+
+    def images(self) -> float:
+        """Training-image equivalents: test images at ``EVAL_RATIO`` of a training image."""
+        return self.train + EVAL_RATIO.get(self.variant, EVAL_RATIO["pure"]) * self.test
+
+
+def job_costs(sweep: DictConfig, jobs: list[list[str]] | None = None) -> list[JobCost]:
+    """Each job of ``sweep`` composed as it will be launched, with its images."""
+    loader = GlobalHydra.instance().config_loader()
+    return [JobCost(loader.load_sweep_config(sweep, list(job)), job) for job in (jobs or sweep_jobs(sweep))]
+
+
+def table_row(cpu: str, cores: int | None) -> str | None:
+    """The ``MACHINES`` row measured on this processor (its name and core count), if any."""
+    return next((row for row, (name, n) in MACHINE_CPUS.items() if name in cpu and cores == n), None)
+
+
+def _cache_file(cache_dir: str, machine: str) -> Path:
+    digest = hashlib.sha256(machine.encode()).hexdigest()[:16]
+    return Path(os.path.expanduser(cache_dir)) / "costs" / f"{digest}.json"
+
+
+def _read(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text()).get("rates", {}) if path.exists() else {}
+    except (OSError, ValueError, AttributeError):
+        log.warning("ignoring an unreadable cost cache %s", path)
+        return {}
+
+
+def _write(path: Path, machine: str, found: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"machine": machine, "rates": {**_read(path), **found}}, indent=1))
+    os.replace(tmp, path)
+
+
+def _device(cfg):
+    import torch
+
+    wanted = str(cfg.trainer.device)
+    return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if wanted == "auto" else wanted)
+
+
+def _timed_step(job: JobCost) -> float:
+    """Seconds per image of one fp32 training step of the job's model on random images at its first phase's batch
+    (``precision.time_step``, as the precision probe times it)."""
+    import torch
+
+    from depthbench import precision
+    from depthbench.models import has_frozen_stems
+    from depthbench.runner import build
+
+    cfg = job.cfg
+    torch.manual_seed(0)
+    model = build(cfg.model.net)
+    batch = int(cfg.schedule.phases[0].batch_size)
+    rgb = torch.randint(0, 256, (batch, 3, *cfg.data.input_size), dtype=torch.uint8,
+                        generator=torch.Generator().manual_seed(0))
+    cache_stems = bool(cfg.trainer.cache_features) and has_frozen_stems(model)
+    return precision.time_step(model, rgb, _device(cfg), "fp32", cache_stems) / batch
+
+
+def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[str, str]]:
+    """({job key: train seconds per image on this machine}, {job key: where that number comes from}). In order:
+    this machine's earlier sweeps (whole runs, cached under ``<cache_dir>/costs/`` by ``record``), the ``MACHINES``
+    row measured on this processor, else one fp32 training step timed now and cached (steps only: start-up,
+    evaluation and larger batches are not in it)."""
+    from depthbench.precision import cpu_name, machine
+
+    import torch
+
+    here = machine(torch.device("cpu"))
+    path = _cache_file(cache_dir, here)
+    cached, row = _read(path), table_row(cpu_name(), os.cpu_count())
+    found: dict[str, float] = {}
+    where: dict[str, str] = {}
+    timed: dict[str, dict] = {}
+    for job in jobs:
+        k = job.key
+        if k in found:
+            continue
+        if k in cached:
+            found[k], where[k] = float(cached[k]["train_s"]), cached[k]["source"]
+        elif row is not None and list(job.cfg.data.input_size) == [228, 304]:  # the size the rows were measured at
+            if job.variant not in MACHINES[row] and job.variant not in TRAIN_GFLOP and job.variant not in ESTIMATED:
+                ESTIMATED[job.variant] = forward_gflop(job.cfg)
+            found[k] = train_seconds(MACHINES[row], job.variant)
+            where[k] = (f"scripts/study_cost.py's row '{row}'" +
+                        ("" if job.variant in MACHINES[row] else ", scaled by the model's FLOP count"))
+        else:
+            tic = time.perf_counter()
+            found[k] = _timed_step(job)
+            where[k] = (f"one fp32 training step timed on this machine at {time.strftime('%Y-%m-%d %H:%M')} "
+                        f"(steps only)")
+            timed[k] = {"train_s": found[k], "source": where[k]}
+            log.info("timed a %s training step for the sweep's estimate in %.1f s", k, time.perf_counter() - tic)
+    if timed:
+        _write(path, here, timed)
+    return found, where
+
+
+def record(jobs: list[JobCost], walls: dict[str, float], cache_dir: str, sweep: str) -> dict[str, float]:
+    """Caches this machine's measured train seconds per image (whole runs' wall time over their training-image
+    equivalents) of each job key with finished runs, ``walls`` being {a job's overrides: its run's wall seconds}; the
+    next sweep here estimates from them. Returns them."""
+    import torch
+
+    from depthbench.precision import machine
+
+    total: dict[str, list[float]] = {}
+    for job in jobs:
+        if job.overrides in walls and job.images() > 0:
+            wall, images = total.setdefault(job.key, [0.0, 0.0])
+            total[job.key] = [wall + walls[job.overrides], images + job.images()]
+    measured = {k: wall / images for k, (wall, images) in total.items()}
+    if measured:
+        here = machine(torch.device("cpu"))
+        n = {k: sum(j.key == k and j.overrides in walls for j in jobs) for k in measured}
+        _write(_cache_file(cache_dir, here), here, {
+            k: {"train_s": s, "source": f"{n[k]} whole run(s) of sweep {sweep} on this machine "
+                                        f"({time.strftime('%Y-%m-%d %H:%M')})"} for k, s in measured.items()})
+    return measured
