@@ -52,7 +52,7 @@ from depthbench.spool import BATCH_LIMIT, Spool, replay
 
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "PARENT_ENV", "find_finished_run", "set_parent", "start_parent_run", "end_parent_run",
-           "child_runs", "sweep_progress", "ended_children",
+           "child_runs", "sweep_progress", "ended_children", "sweep_parents",
            "register_model", "load_model", "attach", "global_uri", "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact",
            "redact_files", "auth_error", "CREDENTIAL_ENV", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin",
            "KIND_TAG", "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON",
@@ -346,6 +346,14 @@ def sweep_progress(uri: str, parent_id: str, metrics: dict[str, float], step: in
         client.log_metric(parent_id, k, float(v), timestamp=now, step=step)
     for k, v in redact({**(tags or {}), **({} if description is None else {DESCRIPTION_TAG: description})}).items():
         client.set_tag(parent_id, k, v)
+
+
+def sweep_parents(uri: str, experiment: str) -> list:
+    """The sweeps' parent runs of ``experiment``, newest first (none when it does not exist)."""
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    return [] if exp is None else client.search_runs([exp.experiment_id], "tags.sweep = 'true'",
+                                                     order_by=["attributes.start_time DESC"])
 
 
 def ended_children(uri: str, parent_id: str) -> int:

@@ -63,6 +63,8 @@ def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_
     children = [r for r in runs if r is not parent]
     assert len(runs) == 5 and parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "4"
     assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in children)
+    # the jobs ran in loky's workers: the sweep's progress came from their runs in the store (progress.Watcher)
+    assert "sweep: 4 jobs, estimated" in out and "sweep: job 4 of 4 done" in out and parent.data.tags["progress"] == "4/4"
     assert sorted(r.data.params["trainer.seed"] for r in children) == ["0", "1", "2", "3"]
     # every key of the job's config logged, in every job; the same tags and the same metrics in each
     expected = flatten(OmegaConf.to_container(compose_config([*job, "trainer.threads=1"]), resolve=True)).keys()
