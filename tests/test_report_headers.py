@@ -18,18 +18,21 @@ COMMAND = re.compile(r"`((?:python -m depthbench|python scripts/)[^`]*)`")
 REPORTS = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "reports").rglob("*.md")
                  if p.name != "README.md" or p.parent.name != "reports")
 # reports whose header command cannot regenerate them as they stand: rerun the command shown, then drop the line
-STALE = {
-    "reports/bench/precision.md": "its --out is /work/timing/precision.md (it was copied here): rerun it with "
-                                  "--out reports/bench/precision.md",
-    "reports/bench/report.md": "python -m depthbench.report.bench is now python -m depthbench.bench report",
-    "reports/quick-2x2-synthetic/README.md": "its --out is the sweep's own folder name (reports/sweep-20261214-014812)",
+STALE = {  # report: (what the check finds, why)
+    "reports/bench/precision.md": ("writes /work/timing/precision.md", "it was copied here: rerun it with "
+                                   "--out reports/bench/precision.md"),
+    "reports/bench/report.md": ("No module named depthbench.report.bench",
+                                "python -m depthbench.report.bench is now python -m depthbench.bench report"),
+    "reports/quick-2x2-synthetic/README.md": ("writes reports/sweep-20261214-014812",
+                                              "its --out is the sweep's own folder name; the copy was renamed"),
 }
 NOT_PYTHON = {"reports/tests/mutation.md": "scripts/mutation.sh", "reports/tests/suite-time.md": "bash .ci/run"}
 
 
 class Parsed(Exception):
-    def __init__(self, args: argparse.Namespace) -> None:
-        self.args = args
+    def __init__(self, namespace: argparse.Namespace) -> None:
+        super().__init__()
+        self.namespace = namespace
 
 
 def header_command(path: Path) -> str | None:
@@ -55,9 +58,10 @@ def parse(command: str, monkeypatch) -> argparse.Namespace:
             runpy.run_module(words[2], run_name="__main__", alter_sys=False)
         else:
             monkeypatch.setattr(sys, "argv", words[1:])
+            monkeypatch.syspath_prepend(str(REPO / "scripts"))  # as `python scripts/x.py` has it: x imports its siblings
             runpy.run_path(str(REPO / words[1]), run_name="__main__")
     except Parsed as parsed:
-        return parsed.args
+        return parsed.namespace
     raise AssertionError(f"{command}: its writer never parsed its arguments")
 
 
@@ -83,6 +87,7 @@ def test_a_committed_reports_header_command_regenerates_it(report, monkeypatch):
     wrong = regenerates(report, monkeypatch)
     if report in STALE:
         assert wrong is not None, f"{report} regenerates now: drop it from STALE"
+        assert STALE[report][0] in wrong, wrong
     else:
         assert wrong is None, wrong
 
