@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "forward_gflop", "gflop",
            "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "rates",
-           "record", "JobCost", "job_costs"]
+           "record", "JobCost", "job_costs", "MIN_RECORDED_IMAGES"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,9 @@ EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.
 TRAIN_GFLOP = {"pure": 17.89, "transfer": 49.70, "finetuned": 3 * 43.04, "eigen2014": 3 * 4.4}
 EVAL_GFLOP = {"pure": 5.96, "transfer": 16.57, "finetuned": 43.04, "eigen2014": 4.4}  # eigen2014: ≈ 2.2 GMAC (docs/models.md)
 ESTIMATED: dict[str, float] = {}  # forward GFLOP per image of the variants measured nowhere, counted here
+# a run's fixed costs (start-up, probe, stem cache: ~10 s) are ≤ 5 % of its time at 0.266 s per image from here on: only
+# such runs are cached as this machine's measured cost per image (a quick job of pure is ~1,240)
+MIN_RECORDED_IMAGES = 500
 
 
 def forward_gflop(cfg) -> float:
@@ -236,20 +239,22 @@ def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[s
 def record(jobs: list[JobCost], walls: dict[str, float], cache_dir: str, sweep: str) -> dict[str, float]:
     """Caches this machine's measured train seconds per image (whole runs' wall time over their training-image
     equivalents) of each job key with finished runs, ``walls`` being {a job's overrides: its run's wall seconds}; the
-    next sweep here estimates from them. Returns them."""
+    next sweep here estimates from them. Returns them. Runs of fewer than ``MIN_RECORDED_IMAGES`` are left out: their
+    start-up (~10 s a run) would pass for a cost per image."""
     import torch
 
     from depthbench.precision import machine
 
     total: dict[str, list[float]] = {}
     for job in jobs:
-        if job.overrides in walls and job.images() > 0:
+        if job.overrides in walls and job.images() >= MIN_RECORDED_IMAGES:
             wall, images = total.setdefault(job.key, [0.0, 0.0])
             total[job.key] = [wall + walls[job.overrides], images + job.images()]
     measured = {k: wall / images for k, (wall, images) in total.items()}
     if measured:
         here = machine(torch.device("cpu"))
-        n = {k: sum(j.key == k and j.overrides in walls for j in jobs) for k in measured}
+        n = {k: sum(j.key == k and j.overrides in walls and j.images() >= MIN_RECORDED_IMAGES for j in jobs)
+             for k in measured}
         _write(_cache_file(cache_dir, here), here, {
             k: {"train_s": s, "source": f"{n[k]} whole run(s) of sweep {sweep} on this machine "
                                         f"({time.strftime('%Y-%m-%d %H:%M')})"} for k, s in measured.items()})

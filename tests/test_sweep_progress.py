@@ -50,11 +50,24 @@ def test_the_parent_holds_the_estimate_then_each_jobs_progress_then_the_wall_tim
     wall = run.data.metrics["sweep_wall_s"]
     assert float(run.data.tags["estimate.ratio"]) == pytest.approx(wall / run.data.metrics["sweep_estimate_s"], rel=0.01)
     assert run.data.tags[DESCRIPTION_TAG].startswith(f"Sweep {run.info.run_name}: 2 jobs in ")
-    # the runs' own wall times are this machine's measured cost now: the next sweep here estimates from them
+    # TINY's runs are start-up mostly: not taken for this machine's cost per image
     with hydra_app():
-        found, where = cost.rates(cost.job_costs(cfg), cfg.trainer.cache_dir)
-    assert where == {"pure@228x304": f"2 whole run(s) of sweep {run.info.run_name} on this machine "
-                                     f"({where['pure@228x304'].rsplit('(', 1)[1]}"}
+        jobs = cost.job_costs(cfg)
+    assert cost.rates(jobs, cfg.trainer.cache_dir)[1] == {"pure@228x304": tags["estimate.source"].split(", from ", 1)[1]}
+
+
+def test_finished_runs_are_the_next_estimates_cost_per_image(make_cfg, tmp_path):
+    cfg = make_cfg(hydra_config=True)
+    with open_dict(cfg):
+        cfg.hydra.overrides.task = ["schedule=quick", "trainer.seed=0,1"]  # 1,120 training images a job
+    with hydra_app():
+        jobs = cost.job_costs(cfg)
+    assert all(j.images() >= cost.MIN_RECORDED_IMAGES for j in jobs)
+    walls = {jobs[0].overrides: 300.0, jobs[1].overrides: 340.0}  # two runs' wall times, as the store has them
+    measured = cost.record(jobs, walls, str(tmp_path), "sweep-x")
+    assert measured == {"pure@228x304": pytest.approx(640.0 / (jobs[0].images() + jobs[1].images()))}
+    found, where = cost.rates(jobs, str(tmp_path))
+    assert found == measured and where["pure@228x304"].startswith("2 whole run(s) of sweep sweep-x on this machine (")
 
 
 def test_an_input_size_measured_nowhere_is_timed_once_and_cached(make_cfg, tmp_path):
