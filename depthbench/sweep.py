@@ -137,7 +137,7 @@ def estimate(config: DictConfig) -> tuple[list, list[float], dict[str, str]] | N
         log.warning("no time estimate for this sweep (%s: %s)", type(e).__name__, e)
         return None
     seconds = [found[j.key] * j.images() for j in jobs]
-    tags = {"estimate.jobs": str(len(jobs)), "estimate.seconds": f"{sum(seconds):.0f}",
+    tags = {"estimate.jobs": str(len(jobs)), "estimate.seconds": f"{sum(seconds):.1f}",
             "estimate.machine": f"{cpu_name()} · {os.cpu_count()} cores",
             "estimate.source": "; ".join(f"{k}: {found[k]:.3f} s per training image, from {where[k]}" for k in found)}
     return jobs, seconds, tags
@@ -257,7 +257,7 @@ class SweepCallback(Callback):
             # the report's summary stays the description where there is one; else the last line is it
             tracking.sweep_progress(self.uri, parent_id, {"sweep_wall_s": wall}, step=len(runs),
                                     description=None if sweep_config.report.auto else f"Sweep {name}: {line}", tags={
-                "estimate.measured_seconds": f"{wall:.0f}",
+                "estimate.measured_seconds": f"{wall:.1f}",
                 **({"estimate.ratio": f"{wall / estimated:.3f}"} if estimated > 0 else {})})
         except Exception as e:
             log.warning("the sweep's wall time was not recorded on its parent run (%s: %s)", type(e).__name__, e)

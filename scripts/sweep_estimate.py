@@ -27,7 +27,7 @@ def main() -> None:
     for p in parents[:args.last]:
         t = p.data.tags
         estimated, measured = float(t["estimate.seconds"]), t.get("estimate.measured_seconds")
-        ratio = None if measured is None else float(measured) / estimated
+        ratio = None if measured is None else float(t.get("estimate.ratio") or float(measured) / estimated)
         within = "–" if ratio is None else "yes" if abs(ratio - 1) <= args.within else "no"
         print(f"| {p.info.run_name} | {p.info.status} | {t['estimate.jobs']} | {clock(estimated)} | "
               f"{'–' if measured is None else clock(float(measured))} | {'–' if ratio is None else f'{ratio:.2f}'} | "
