@@ -6,8 +6,8 @@
 Also each study's floating-point work (PFLOP, from the per-image counts of reports/bench/README.md), which
 a GPU's measured throughput turns into time. Each job is composed as the sweep will launch it
 (``depthbench.cost.job_costs``: the cost model lives there, and a sweep prints it for its own jobs at its start).
-Training images = Σ over phases of epochs × subset; test images = evaluations (every eval_every epochs, each snapshot, the end) × the test split. A test image costs
-``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
+Training images = Σ over phases of epochs × subset; test images = evaluations (every eval_every epochs, each
+snapshot, the end) × the test split. A test image costs ``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
 reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged models: seconds
 to a minute) are left out of the Xeon's numbers; they are small next to hours. A model option measured
 nowhere (a newcomer's) is estimated from its own forward FLOP count, every layer trained, at pure's measured
