@@ -30,8 +30,8 @@ def bar_disabled() -> bool | None:
 
 
 class SweepProgress:
-    """``estimates``: each job's estimated seconds, in launch order. ``report(done, elapsed, remaining, line)`` is called
-    after each job ends (the parent run's metrics and description)."""
+    """``estimates``: each job's estimated seconds, in launch order. ``report(done, elapsed, remaining, line)`` is
+    called after each job ends (the parent run's metrics and description)."""
 
     def __init__(self, estimates: list[float], report: Callable[[int, float, float, str], None] | None = None) -> None:
         self.estimates, self.n, self.done = list(estimates), len(estimates), 0

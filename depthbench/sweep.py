@@ -5,7 +5,9 @@ SQLite store from being migrated by several jobs at once. Before any of it, ever
 composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the parent's id in
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
-non-zero after listing the failures if there were any.
+non-zero after listing the failures if there were any. It also says how long: the jobs' estimated time on this CPU at
+the start (``depthbench.cost``), job k of N with elapsed and remaining time after each (``depthbench.progress``), and
+the measured wall time beside the estimate at the end, each in the log and on the parent run.
 """
 from __future__ import annotations
 
@@ -189,7 +191,8 @@ class SweepCallback(Callback):
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config)
             found = estimate(config)
-            timing = {} if found is None else {**found[2], tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
+            timing = {} if found is None else {**found[2],
+                                               tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
                 "sweep": "true", "sweep_digest": digest, **search_tags(config), **timing}, config.tracking.experiment)
@@ -224,8 +227,8 @@ class SweepCallback(Callback):
         self.jobs, self.ended = jobs, 0
         self.progress = progress.SweepProgress(seconds, report)
         if not str(config.hydra.launcher.get("_target_", "")).endswith("BasicLauncher"):  # jobs in other processes
-            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id),
-                                            min(float(config.tracking.heartbeat_interval), progress.WATCH_SECONDS)).start()
+            every = min(float(config.tracking.heartbeat_interval), progress.WATCH_SECONDS)
+            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id), every).start()
 
     def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
         if self.progress is not None and os.getpid() == self.pid:  # a worker's copy (joblib, submitit) has none
@@ -250,9 +253,11 @@ class SweepCallback(Callback):
         except OSError as e:
             log.warning("the measured seconds per image were not cached (%s)", e)
             measured = {}
-        line = (f"{len(runs)} jobs in {cost.clock(wall)} (estimated {cost.clock(estimated)} at the start, "
-                f"measured/estimated {wall / estimated:.2f})" if estimated > 0 else f"{len(runs)} jobs in {cost.clock(wall)}")
-        log.info("sweep: %s%s", line, "".join(f"; {k} measured {s:.3f} s per training image" for k, s in measured.items()))
+        line = f"{len(runs)} jobs in {cost.clock(wall)}" + (
+            f" (estimated {cost.clock(estimated)} at the start, measured/estimated {wall / estimated:.2f})"
+            if estimated > 0 else "")
+        log.info("sweep: %s%s", line, "".join(f"; {k} measured {s:.3f} s per training image"
+                                             for k, s in measured.items()))
         try:
             # the report's summary stays the description where there is one; else the last line is it
             tracking.sweep_progress(self.uri, parent_id, {"sweep_wall_s": wall}, step=len(runs),

@@ -2,6 +2,7 @@
 parent run's description kept current; the estimate and the measured wall time both land on the parent."""
 import logging
 import os
+import pickle
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -34,6 +35,8 @@ def test_the_parent_holds_the_estimate_then_each_jobs_progress_then_the_wall_tim
     assert "pure@228x304:" in tags["estimate.source"] and "s per training image, from" in tags["estimate.source"]
     assert "2 jobs, estimated" in tags[DESCRIPTION_TAG] and "on this CPU" in tags[DESCRIPTION_TAG]
     assert "sweep: 2 jobs, estimated" in caplog.text
+    copy = pickle.loads(pickle.dumps(cb))  # as joblib and submitit ship it to each job: no bar, no thread, no jobs
+    assert copy.progress is None and copy.watcher is None and copy.jobs is None and copy.pid == os.getpid()
     jobs = [j.overrides for j in cb.jobs]
     for k, overrides in enumerate(jobs, 1):  # each job's run, nested under the parent, then Hydra's on_job_end
         with RunTracker(uri, "depthbench", f"job{k}", {"overrides": overrides}):
@@ -48,7 +51,7 @@ def test_the_parent_holds_the_estimate_then_each_jobs_progress_then_the_wall_tim
     assert client.get_metric_history(parent, "sweep_remaining_s")[-1].value == 0
     assert run.data.metrics["sweep_estimate_s"] == pytest.approx(float(tags["estimate.seconds"]), abs=1)
     wall = run.data.metrics["sweep_wall_s"]
-    assert float(run.data.tags["estimate.ratio"]) == pytest.approx(wall / run.data.metrics["sweep_estimate_s"], rel=0.01)
+    assert float(run.data.tags["estimate.ratio"]) == pytest.approx(wall / run.data.metrics["sweep_estimate_s"], abs=1e-3)
     assert run.data.tags[DESCRIPTION_TAG].startswith(f"Sweep {run.info.run_name}: 2 jobs in ")
     # TINY's runs are start-up mostly: not taken for this machine's cost per image
     with hydra_app():
