@@ -204,11 +204,11 @@ def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[s
     evaluation and larger batches are not in it)."""
     from depthbench.precision import cpu_name, machine
 
-    import torch
-
-    here = machine(torch.device("cpu"))
+    device = _device(jobs[0].cfg) if jobs else None
+    here = machine(device) if device is not None else ""
     path = _cache_file(cache_dir, here)
-    cached, row = _read(path), table_row(cpu_name(), os.cpu_count())
+    # the rows are CPU times: a job on a GPU is costed from this GPU's own runs or a step timed on it
+    cached, row = _read(path), table_row(cpu_name(), os.cpu_count()) if device and device.type == "cpu" else None
     found: dict[str, float] = {}
     where: dict[str, str] = {}
     timed: dict[str, dict] = {}
@@ -241,21 +241,17 @@ def record(jobs: list[JobCost], walls: dict[str, float], cache_dir: str, sweep: 
     equivalents) of each job key with finished runs, ``walls`` being {a job's overrides: its run's wall seconds}; the
     next sweep here estimates from them. Returns them. Runs of fewer than ``MIN_RECORDED_IMAGES`` are left out: their
     start-up (~10 s a run) would pass for a cost per image."""
-    import torch
-
     from depthbench.precision import machine
 
-    total: dict[str, list[float]] = {}
+    total: dict[str, list[float]] = {}  # job key: [Σ wall seconds, Σ images, runs]
     for job in jobs:
         if job.overrides in walls and job.images() >= MIN_RECORDED_IMAGES:
-            wall, images = total.setdefault(job.key, [0.0, 0.0])
-            total[job.key] = [wall + walls[job.overrides], images + job.images()]
-    measured = {k: wall / images for k, (wall, images) in total.items()}
-    if measured:
-        here = machine(torch.device("cpu"))
-        n = {k: sum(j.key == k and j.overrides in walls and j.images() >= MIN_RECORDED_IMAGES for j in jobs)
-             for k in measured}
+            wall, images, n = total.get(job.key, [0.0, 0.0, 0])
+            total[job.key] = [wall + walls[job.overrides], images + job.images(), n + 1]
+    if total:
+        here = machine(_device(jobs[0].cfg))
         _write(_cache_file(cache_dir, here), here, {
-            k: {"train_s": s, "source": f"{n[k]} whole run(s) of sweep {sweep} on this machine "
-                                        f"({time.strftime('%Y-%m-%d %H:%M')})"} for k, s in measured.items()})
-    return measured
+            k: {"train_s": wall / images, "source": f"{n} whole run(s) of sweep {sweep} on this machine "
+                                                    f"({time.strftime('%Y-%m-%d %H:%M')})"}
+            for k, (wall, images, n) in total.items()})
+    return {k: wall / images for k, (wall, images, _) in total.items()}

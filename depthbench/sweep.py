@@ -213,15 +213,20 @@ class SweepCallback(Callback):
         """The estimate in the log and as the parent's metric at step 0, then a progress line after each job."""
         from depthbench import progress, tracking
 
+        from depthbench.cost import clock
+
         log.info("sweep: %s", estimate_line(tags))
         uri, parent_id, total = self.uri, self.parent_id, sum(seconds)
-        tracking.sweep_progress(uri, parent_id, {"sweep_estimate_s": total, "sweep_remaining_s": total,
-                                                 "sweep_elapsed_s": 0.0}, step=0)
+        try:
+            tracking.sweep_progress(uri, parent_id, {"sweep_estimate_s": total, "sweep_remaining_s": total,
+                                                     "sweep_elapsed_s": 0.0}, step=0)
+        except Exception as e:  # the estimate is in the parent's tags already; a store that fails here fails the jobs
+            log.warning("the sweep's estimate was not logged as a metric (%s: %s)", type(e).__name__, e)
 
         def report(done: int, elapsed: float, remaining: float, line: str) -> None:
             tracking.sweep_progress(uri, parent_id, {"sweep_elapsed_s": elapsed, "sweep_remaining_s": remaining}, done,
-                                    description=f"Sweep {name}: {line[len('sweep: '):]} (estimated "
-                                                f"{float(tags['estimate.seconds']):.0f} s at the start)",
+                                    description=f"Sweep {name}: {line[len('sweep: '):]} (estimated {clock(total)} "
+                                                f"at the start)",
                                     tags={"progress": f"{done}/{len(seconds)}"})
 
         self.jobs, self.ended = jobs, 0
@@ -235,9 +240,9 @@ class SweepCallback(Callback):
             self.ended += 1
             self.progress.advance(self.ended)
 
-    def _finish_progress(self, parent_id: str, name: str, runs, sweep_config: DictConfig) -> str | None:
+    def _finish_progress(self, parent_id: str, name: str, runs, sweep_config: DictConfig) -> None:
         """The last progress line, this machine's measured seconds per image cached for the next sweep's estimate, and
-        the measured wall time beside the estimate on the parent; returns the line for the parent's description."""
+        the measured wall time beside the estimate on the parent."""
         from depthbench import cost, tracking
 
         if self.watcher is not None:
@@ -266,7 +271,6 @@ class SweepCallback(Callback):
                 **({"estimate.ratio": f"{wall / estimated:.3f}"} if estimated > 0 else {})})
         except Exception as e:
             log.warning("the sweep's wall time was not recorded on its parent run (%s: %s)", type(e).__name__, e)
-        return line
 
     def _close_if_open(self) -> None:
         """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
