@@ -1,8 +1,15 @@
 """A sweep says how long: its estimate at the start, job k of N with elapsed and remaining after each job, and the
 parent run's description kept current; the estimate and the measured wall time both land on the parent."""
+import contextlib
+import fcntl
 import logging
 import os
 import pickle
+import pty
+import struct
+import subprocess
+import sys
+import termios
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -116,3 +123,19 @@ def test_a_sweeps_log_has_its_estimate_then_the_remaining_time_after_each_job(tm
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     assert parent.data.tags["progress"] == "2/2" and "estimate.ratio" in parent.data.tags
     assert parent.data.tags[DESCRIPTION_TAG].startswith(f"Sweep {parent.info.run_name}: 2 jobs in ")
+
+
+@pytest.mark.parametrize("disable,shown", [(None, True), ("1", False)])
+def test_a_terminal_gets_a_bar_unless_tqdm_disable_says_no(disable, shown):
+    code = "from depthbench.progress import SweepProgress; p = SweepProgress([1.0, 1.0]); p.advance(2); p.close()"
+    env = {k: v for k, v in os.environ.items() if k != "TQDM_DISABLE"} | ({"TQDM_DISABLE": disable} if disable else {})
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal 100 columns wide
+    subprocess.run([sys.executable, "-c", code], stdout=slave, stderr=slave, env=env, timeout=120, check=True)
+    os.close(slave)
+    out = b""
+    with contextlib.suppress(OSError):  # EIO once the child's side is closed and read empty
+        while chunk := os.read(master, 4096):
+            out += chunk
+    os.close(master)
+    assert (b"sweep: 100%" in out and b"2/2" in out) is shown, out[-300:]
