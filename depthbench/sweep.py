@@ -5,7 +5,9 @@ SQLite store from being migrated by several jobs at once. Before any of it, ever
 composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the parent's id in
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
-non-zero after listing the failures if there were any.
+non-zero after listing the failures if there were any. It also says how long: the jobs' estimated time on this CPU at
+the start (``depthbench.cost``), job k of N with elapsed and remaining time after each (``depthbench.progress``), and
+the measured wall time beside the estimate at the end, each in the log and on the parent run.
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ from depthbench.search.sweeper import parent_tags, trial_count
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
-__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "sweep_digest"]
+__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "sweep_digest", "estimate", "estimate_line"]
 
 log = logging.getLogger("depthbench.sweep")
 
@@ -85,16 +87,50 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
                               f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
 
 
+def estimate(config: DictConfig) -> tuple[list, list[float], dict[str, str]] | None:
+    """(each job's ``cost.JobCost``, its estimated seconds on this machine, the parent's ``estimate.*`` tags) of the
+    sweep ``config``, from ``cost.rates``; None, with a warning, when it cannot be made (the sweep runs without)."""
+    from depthbench import cost
+    from depthbench.precision import cpu_name
+
+    try:
+        jobs = cost.job_costs(config)
+        found, where = cost.rates(jobs, str(config.trainer.cache_dir))
+    except Exception as e:  # an estimate never stops a sweep
+        log.warning("no time estimate for this sweep (%s: %s)", type(e).__name__, e)
+        return None
+    seconds = [found[j.key] * j.images() for j in jobs]
+    tags = {"estimate.jobs": str(len(jobs)), "estimate.seconds": f"{sum(seconds):.1f}",
+            "estimate.machine": f"{cpu_name()} · {os.cpu_count()} cores",
+            "estimate.source": "; ".join(f"{k}: {found[k]:.3f} s per training image, from {where[k]}" for k in found)}
+    return jobs, seconds, tags
+
+
+def estimate_line(tags: dict[str, str]) -> str:
+    """The estimate as the log and the parent's first description say it."""
+    from depthbench.cost import clock, human
+
+    s = float(tags["estimate.seconds"])
+    return (f"{tags['estimate.jobs']} jobs, estimated {human(s)} ({clock(s)}) on this CPU ({tags['estimate.machine']}"
+            f", one job after another): {tags['estimate.source']}")
+
+
 class SweepCallback(Callback):
     def __init__(self) -> None:
         self.uri: str | None = None
         self.parent_id: str | None = None
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
+        self.progress = None  # the sweep's progress.SweepProgress, and its Watcher where jobs run in other processes
+        self.watcher = None
+        self.jobs = None  # each job's cost.JobCost, for the measured seconds per image at the end
+        self.ended = 0  # jobs ended in this process (the basic launcher)
+        self.pid = os.getpid()
 
     def __getstate__(self) -> dict:
-        # joblib and submitit pickle the callbacks with every job: the heartbeat's thread stays in this process
-        return {**self.__dict__, "heartbeat": None}
+        # joblib and submitit pickle the callbacks with every job: the heartbeat's thread, the progress bar and its
+        # watcher stay in this process
+        return {**self.__dict__, "heartbeat": None, "progress": None, "watcher": None, "jobs": None}
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
@@ -116,9 +152,12 @@ class SweepCallback(Callback):
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config)
             search = {} if is_basic(config) else parent_tags(config)
+            found = estimate(config)
+            timing = {} if found is None else {**found[2],
+                                               tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search}, config.tracking.experiment)
+                "sweep": "true", "sweep_digest": digest, **search, **timing}, config.tracking.experiment)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
@@ -129,6 +168,71 @@ class SweepCallback(Callback):
         self.started = time.perf_counter()
         atexit.register(self.close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
         log.info("sweep parent run %s (%s) in %s", name, self.parent_id, self.uri)
+        if found is not None:
+            self._start_progress(config, name, *found)
+
+    def _start_progress(self, config: DictConfig, name: str, jobs: list, seconds: list[float], tags: dict) -> None:
+        """The estimate in the log and as the parent's metric at step 0, then a progress line after each job."""
+        from depthbench import progress, tracking
+
+        from depthbench.cost import clock
+
+        log.info("sweep: %s", estimate_line(tags))
+        uri, parent_id, total = self.uri, self.parent_id, sum(seconds)
+        try:
+            tracking.sweep_progress(uri, parent_id, {"sweep_estimate_s": total, "sweep_remaining_s": total,
+                                                     "sweep_elapsed_s": 0.0}, step=0)
+        except Exception as e:  # the estimate is in the parent's tags already; a store that fails here fails the jobs
+            log.warning("the sweep's estimate was not logged as a metric (%s: %s)", type(e).__name__, e)
+
+        def report(done: int, elapsed: float, remaining: float, line: str) -> None:
+            tracking.sweep_progress(uri, parent_id, {"sweep_elapsed_s": elapsed, "sweep_remaining_s": remaining}, done,
+                                    description=f"Sweep {name}: {line[len('sweep: '):]} (estimated {clock(total)} "
+                                                f"at the start)",
+                                    tags={"progress": f"{done}/{len(seconds)}"})
+
+        self.jobs, self.ended = jobs, 0
+        self.progress = progress.SweepProgress(seconds, report)
+        if not str(config.hydra.launcher.get("_target_", "")).endswith("BasicLauncher"):  # jobs in other processes
+            every = min(float(config.tracking.heartbeat_interval), progress.WATCH_SECONDS)
+            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id), every).start()
+
+    def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
+        if self.progress is not None and os.getpid() == self.pid:  # a worker's copy (joblib, submitit) has none
+            self.ended += 1
+            self.progress.advance(self.ended)
+
+    def _finish_progress(self, parent_id: str, name: str, runs, sweep_config: DictConfig) -> None:
+        """The last progress line, this machine's measured seconds per image cached for the next sweep's estimate, and
+        the measured wall time beside the estimate on the parent."""
+        from depthbench import cost, tracking
+
+        if self.watcher is not None:
+            self.watcher.stop()
+            self.progress.advance(sum(r.info.status != "RUNNING" for r in runs))
+        self.watcher = None
+        wall, estimated = self.progress.close(), sum(self.progress.estimates)
+        self.progress = None
+        walls = {r.data.tags.get("overrides", ""): (r.info.end_time - r.info.start_time) / 1000 for r in runs
+                 if r.info.status == "FINISHED" and r.info.end_time}
+        try:
+            measured = cost.record(self.jobs or [], walls, str(sweep_config.trainer.cache_dir), name)
+        except OSError as e:
+            log.warning("the measured seconds per image were not cached (%s)", e)
+            measured = {}
+        line = f"{len(runs)} jobs in {cost.clock(wall)}" + (
+            f" (estimated {cost.clock(estimated)} at the start, measured/estimated {wall / estimated:.2f})"
+            if estimated > 0 else "")
+        log.info("sweep: %s%s", line, "".join(f"; {k} measured {s:.3f} s per training image"
+                                             for k, s in measured.items()))
+        try:
+            # the report's summary stays the description where there is one; else the last line is it
+            tracking.sweep_progress(self.uri, parent_id, {"sweep_wall_s": wall}, step=len(runs),
+                                    description=None if sweep_config.report.auto else f"Sweep {name}: {line}", tags={
+                "estimate.measured_seconds": f"{wall:.1f}",
+                **({"estimate.ratio": f"{wall / estimated:.3f}"} if estimated > 0 else {})})
+        except Exception as e:
+            log.warning("the sweep's wall time was not recorded on its parent run (%s: %s)", type(e).__name__, e)
 
     def close_if_open(self) -> None:
         """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
@@ -139,6 +243,10 @@ class SweepCallback(Callback):
 
         if self.heartbeat:
             self.heartbeat.stop()
+        if self.watcher is not None:
+            self.watcher.stop()
+        if self.progress is not None:
+            self.progress.close()
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         error = "the sweep stopped before all its jobs ended" + (
             " (interrupted)" if interrupted else " (see the launching process' output)")
@@ -192,6 +300,8 @@ class SweepCallback(Callback):
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
         if config.report.auto:
             self._report(config, parent_id, name)
+        if self.progress is not None:  # after the report: the wall time is the whole wait
+            self._finish_progress(parent_id, name, runs, config)
         if refused:
             log.error("%d of the search's %d trials were refused before a run opened (each job's error above says why; "
                       "Optuna was told FAIL): narrow the search space or the fixed values that clash.", refused,

@@ -19,8 +19,8 @@ from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)
 from depthbench.tracking.models import load_model, model_origin, register_model
-from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, set_parent,
-                                        start_parent_run)
+from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
+                                        set_parent, start_parent_run, sweep_parents, sweep_progress)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
 from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
                                       find_finished_run, is_pruned, only_run, search_runs)
@@ -34,4 +34,5 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
-           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history"]
+           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history",
+           "sweep_progress", "sweep_parents", "ended_children"]

@@ -3,9 +3,10 @@ job by ``PARENT_ENV``, its children listed and it ended by the sweep callback (`
 from __future__ import annotations
 
 import os
+import time
 
 from mlflow.tracking import MlflowClient
-from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_SOURCE_NAME
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_RUN_NOTE, MLFLOW_SOURCE_NAME
 
 from depthbench import process
 from depthbench.redaction import redact
@@ -13,7 +14,7 @@ from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.store import STORE_ERRORS, store_error
 
 __all__ = ["PARENT_ENV", "PARENT_TAG", "parent_from_env", "set_parent", "start_parent_run", "child_runs",
-           "end_parent_run"]
+           "end_parent_run", "sweep_progress", "sweep_parents", "ended_children"]
 
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
 PARENT_TAG = MLFLOW_PARENT_RUN_ID  # the tag that nests a run under its parent in MLflow's UI
@@ -56,3 +57,27 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
     client.set_terminated(parent_id, status)
     return client.get_run(parent_id).info.run_name
 
+
+def sweep_progress(uri: str, parent_id: str, metrics: dict[str, float], step: int, description: str | None = None,
+                   tags: dict[str, str] | None = None) -> None:
+    """A sweep's progress on its parent run: ``metrics`` at ``step`` (jobs done), its ``tags``, and its description
+    (what the UI shows first) replaced by ``description``."""
+    client = MlflowClient(uri)
+    now = int(time.time() * 1000)
+    for k, v in metrics.items():
+        client.log_metric(parent_id, k, float(v), timestamp=now, step=step)
+    for k, v in redact({**(tags or {}), **({} if description is None else {MLFLOW_RUN_NOTE: description})}).items():
+        client.set_tag(parent_id, k, v)
+
+
+def sweep_parents(uri: str, experiment: str) -> list:
+    """The sweeps' parent runs of ``experiment``, newest first (none when it does not exist)."""
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name(experiment)
+    return [] if exp is None else client.search_runs([exp.experiment_id], "tags.sweep = 'true'",
+                                                     order_by=["attributes.start_time DESC"])
+
+
+def ended_children(uri: str, parent_id: str) -> int:
+    """How many of the runs nested under ``parent_id`` have ended (FINISHED, FAILED or KILLED)."""
+    return sum(r.info.status != "RUNNING" for r in child_runs(uri, parent_id))
