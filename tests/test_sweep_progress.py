@@ -20,7 +20,7 @@ from depthbench.progress import SweepProgress, bar_disabled
 from depthbench.sweep import SweepCallback
 from depthbench.tracking import DESCRIPTION_TAG, PARENT_ENV, RunTracker, resolve_uri
 from tests.conftest import TINY, hydra_app
-from tests.test_cli import depthbench, runs
+from tests.helpers import depthbench, runs
 
 JOBS = [*TINY, "trainer.precision=fp32", "model.channels_last=false", "trainer.seed=0,1"]
 
