@@ -44,7 +44,7 @@ def config_digest(resolved: dict, uri: str) -> str:
 
 def checkpoint_dir(trainer_cfg, uri: str) -> Path:
     """``trainer.checkpoint_dir``, or ``checkpoints/`` beside a SQLite store (the launch dir for a server)."""
-    if trainer_cfg.get("checkpoint_dir"):
+    if trainer_cfg.checkpoint_dir:
         return Path(os.path.expanduser(str(trainer_cfg.checkpoint_dir))).resolve()
     if (db := sqlite_path(uri)) is not None:
         return db.parent / "checkpoints"

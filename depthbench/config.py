@@ -1,5 +1,6 @@
-"""The project's config composed outside a Hydra app (what tests and benchmarks build their runs from), and the
-resolvers the YAML groups use."""
+"""The project's config composed outside a Hydra app (what tests and benchmarks build their runs from), the resolvers
+the YAML groups use, and ``checked``: a composed config checked once and converted once into the typed record every
+job runs on."""
 from __future__ import annotations
 
 import os
@@ -12,9 +13,11 @@ from omegaconf import DictConfig, OmegaConf
 import depthbench.schema  # noqa: F401  registers the groups' schemas before Hydra composes
 from depthbench.config_roots import CONF_DIR, SWEEPS_DIR
 from depthbench.metric_names import direction
+from depthbench.rules import check
 from depthbench.schedule import phase_end
+from depthbench.schema import Config
 
-__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job"]
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked"]
 
 
 def threads_per_job(n_jobs) -> int:
@@ -51,3 +54,12 @@ def compose_config(overrides=(), return_hydra_config: bool = False) -> DictConfi
             return compose("config", overrides=list(overrides), return_hydra_config=return_hydra_config)
     finally:
         GlobalHydra.instance().clear()
+
+
+def checked(cfg: DictConfig) -> Config:
+    """``cfg`` checked (``rules.check``: every bad value refused with its sentence, before any store or run opens) and
+    converted, once, into the schema's dataclasses (``OmegaConf.to_object``): a ``schema.Config`` whose groups the
+    runner, the engine and the evaluator read as they are. ``model.net``, ``loss.fn``, ``data.source`` and
+    ``trainer.optimizer`` stay dicts of a ``_target_`` and its keyword arguments, which ``instantiate`` builds."""
+    check(cfg)
+    return OmegaConf.to_object(cfg)

@@ -2,11 +2,14 @@
 
 Every metric carries the optimizer step as its x-axis (per-step values also log ``epoch`` so curves
 can be redrawn per epoch). ``train`` is the loop; ``evaluate`` scores, logs and snapshots the test split.
+The loop reads the run's settings from the typed config (``schema.Config``, from ``config.checked``) as it is;
+its own record, ``Machine``, holds only what this machine decides.
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
@@ -19,14 +22,15 @@ from tqdm.auto import tqdm
 from depthbench.data.preprocess import normalize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError, TrialPruned
-from depthbench.evaluation import EvalProtocol, Evaluator
+from depthbench.evaluation import Evaluator
 from depthbench.feature_cache import SpilledFeatures
 from depthbench.figures import prediction_grid
 from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
-from depthbench.schedule import Phase, phase_at
+from depthbench.schedule import phase_at, snapshot_epochs
+from depthbench.schema import Config, Phase, Trainer
 
-__all__ = ["Tracker", "TrainSettings", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
+__all__ = ["Tracker", "Machine", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
            "training_inputs", "fast_forward"]
 
 log = logging.getLogger(__name__)
@@ -42,34 +46,20 @@ class Tracker(Protocol):
     def flush(self, force: bool = True) -> None: ...  # buffered metrics out (force: now, else when due)
 
 
-@dataclass
-class TrainSettings:
-    device: torch.device
-    precision: str  # fp32 | bf16 (| auto until precision.resolve measured it)
-    seed: int
-    eval_every: int  # epochs
-    eval_batch_size: int
-    snapshot_epochs: list[int]
-    snapshot_images: int
-    cache_features: bool  # frozen stems: compute their features once per image, train the rest on them
-    depth_norm: str
-    min_depth: float
-    max_depth: float
-    train_depth: str  # raw | filled
-    eval_gt: str  # raw | filled
-    eval_crop: str  # none | eigen | bts
-    eval_full: bool  # upsample predictions to the frame size instead of scoring at the output grid
-    median_scaling: bool
-    checkpoint_every: int = 0  # epochs between checkpoints; 0 = only when interrupted
-    compile: bool = False  # torch.compile the trained forward (trainer.compile)
-    channels_last: bool | None = False  # NHWC weights and inputs (model.channels_last; None until measured)
-    feature_budget: int | None = None  # bytes of cached stem features kept in RAM; beyond it they spill to a file
-    spill_dir: str = "."  # where a spilled feature cache's (unlinked) file lives
+@dataclass(frozen=True)
+class Machine:
+    """What this machine decides for a run, where the config leaves it open; everything else the loop reads from the
+    typed config. ``runner.fast_path`` makes it: ``precision.resolve`` measures what ``trainer.precision=auto`` and
+    ``model.channels_last=null`` leave open (a resumed run takes its checkpoint's)."""
+    device: torch.device  # trainer.device (auto: cuda when there is one)
+    precision: str  # fp32 | bf16
+    channels_last: bool  # NHWC weights and inputs
+    feature_budget: int  # bytes of cached stem features kept in RAM; beyond it they spill to a file (feature_cache)
 
-    @property
-    def protocol(self) -> EvalProtocol:
-        return EvalProtocol(self.depth_norm, self.min_depth, self.max_depth, self.eval_gt, self.eval_crop,
-                            self.eval_full, self.median_scaling)
+    def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16") or not isinstance(self.channels_last, bool):
+            raise ValueError(f"precision {self.precision!r}, channels_last {self.channels_last!r}: resolve them first "
+                             f"(precision.resolve measures auto on this machine)")
 
 
 @dataclass
@@ -90,8 +80,8 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def autocast(s: TrainSettings):
-    return torch.autocast(s.device.type, dtype=torch.bfloat16) if s.precision == "bf16" else nullcontext()
+def autocast(m: Machine):
+    return torch.autocast(m.device.type, dtype=torch.bfloat16) if m.precision == "bf16" else nullcontext()
 
 
 def as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
@@ -101,14 +91,15 @@ def as_input(x: torch.Tensor, device: torch.device) -> torch.Tensor:
 
 
 @torch.no_grad()
-def predict(fn, model: torch.nn.Module, inputs, s: TrainSettings, out=None):
-    """``fn`` over ``inputs`` in eval-mode batches, results on the CPU as float32, or written into ``out``."""
+def predict(fn, model: torch.nn.Module, inputs, m: Machine, batch_size: int, out=None):
+    """``fn`` over ``inputs`` in eval-mode batches (``trainer.eval_batch_size``), results on the CPU as float32, or
+    written into ``out``."""
     was_training = model.training
     model.eval()
     parts = []
-    for i in range(0, len(inputs), s.eval_batch_size):
-        with autocast(s):
-            y = fn(as_input(inputs[i : i + s.eval_batch_size], s.device)).float().cpu()
+    for i in range(0, len(inputs), batch_size):
+        with autocast(m):
+            y = fn(as_input(inputs[i : i + batch_size], m.device)).float().cpu()
         if out is None:
             parts.append(y)
         else:
@@ -117,50 +108,52 @@ def predict(fn, model: torch.nn.Module, inputs, s: TrainSettings, out=None):
     return torch.cat(parts) if out is None else out
 
 
-def training_inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, s: TrainSettings):
-    """(forward, train inputs, test inputs): RGB through the whole model, or cached frozen-stem features.
+def training_inputs(model: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, trainer: Trainer, m: Machine):
+    """(forward, train inputs, test inputs): RGB through the whole model, or (``trainer.cache_features``) cached
+    frozen-stem features.
 
     With frozen stems and no augmentation a stem sees the same image every epoch, so its output is
     computed once; the trainable rest is then all a step costs. The features are kept in the dtype the
-    head reads and, past ``s.feature_budget`` bytes, in a file (``feature_cache``).
+    head reads and, past ``m.feature_budget`` bytes, in a file under ``trainer.cache_dir`` (``feature_cache``).
     """
-    if not (s.cache_features and has_frozen_stems(model)):
-        return model, _pinned(train_set.rgb, s), test_set.rgb
+    if not (trainer.cache_features and has_frozen_stems(model)):
+        return model, _pinned(train_set.rgb, m), test_set.rgb
     tic = time.perf_counter()
-    dtype = torch.bfloat16 if s.precision == "bf16" else torch.float32  # bf16 autocast rounds the head's input anyway
-    shape = predict(model.forward_stems, model, train_set.rgb[:1], s).shape[1:]
+    dtype = torch.bfloat16 if m.precision == "bf16" else torch.float32  # bf16 autocast rounds the head's input anyway
+    shape = predict(model.forward_stems, model, train_set.rgb[:1], m, trainer.eval_batch_size).shape[1:]
     size = (len(train_set) + len(test_set)) * shape.numel() * torch.empty((), dtype=dtype).element_size()
-    spill = s.feature_budget is not None and size > s.feature_budget
+    spill = size > m.feature_budget
+    spill_dir = Path(os.path.expanduser(trainer.cache_dir)) / "features"  # where a spilled cache's unlinked file lives
     cached = []
     for rgb in (train_set.rgb, test_set.rgb):
         if spill:
-            out = SpilledFeatures(Path(s.spill_dir), (len(rgb), *shape), dtype)
+            out = SpilledFeatures(spill_dir, (len(rgb), *shape), dtype)
         else:
             out = torch.empty((len(rgb), *shape), dtype=dtype)
-        cached.append(predict(model.forward_stems, model, rgb, s, out=out))
-    where = f"spilled to a file in {s.spill_dir} (budget {s.feature_budget / 2**20:.0f} MB)" if spill else "in memory"
+        cached.append(predict(model.forward_stems, model, rgb, m, trainer.eval_batch_size, out=out))
+    where = f"spilled to a file in {spill_dir} (budget {m.feature_budget / 2**20:.0f} MB)" if spill else "in memory"
     log.info("cached frozen-stem features of %d images in %.1f s: %.0f MB of %s, %s", len(train_set) + len(test_set),
              time.perf_counter() - tic, size / 2**20, str(dtype).removeprefix("torch."), where)
-    return model.forward_from_stems, cached[0] if spill else _pinned(cached[0], s), cached[1]
+    return model.forward_from_stems, cached[0] if spill else _pinned(cached[0], m), cached[1]
 
 
-def _pinned(x: torch.Tensor, s: TrainSettings) -> torch.Tensor:
+def _pinned(x: torch.Tensor, m: Machine) -> torch.Tensor:
     """Page-locked on a CUDA run, so each batch's copy to the GPU is asynchronous (``as_input``'s non_blocking)."""
-    return x.pin_memory() if s.device.type == "cuda" else x
+    return x.pin_memory() if m.device.type == "cuda" else x
 
 
-def fast_forward(forward, model: torch.nn.Module, s: TrainSettings):
-    """The trained forward in the memory layout and compilation the settings ask for.
+def fast_forward(forward, model: torch.nn.Module, m: Machine, compile: bool):
+    """The trained forward in the machine's memory layout, compiled with ``trainer.compile``.
 
     channels_last converts the weights once and each batch (RGB or cached features) as it enters.
     torch.compile compiles at the first call of each new graph (eval, train, new batch shape), so
     its failures surface there; they are re-raised as a DepthbenchError that says what to set.
     """
-    if s.channels_last:
+    if m.channels_last:
         model.to(memory_format=torch.channels_last)
         plain = forward
         forward = lambda x: plain(x.contiguous(memory_format=torch.channels_last))  # noqa: E731
-    if not s.compile:
+    if not compile:
         return forward
     compiled = torch.compile(forward)
 
@@ -179,12 +172,15 @@ def fast_forward(forward, model: torch.nn.Module, s: TrainSettings):
 
 
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
-          phases: list[Phase], optimizer_factory, settings: TrainSettings, tracker: Tracker,
+          cfg: Config, machine: Machine, optimizer_factory, tracker: Tracker,
           resume: dict | None = None, save: Callable[[dict], None] | None = None,
           stop: Callable[[], bool] = lambda: False,
           snapshot: Callable[[int, int], None] | None = None,
           after_eval: Callable[[dict, int, int], bool] | None = None) -> dict[str, float]:
-    """Trains through all phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
+    """Trains through ``cfg.schedule``'s phases; returns the final test metrics (keys ``test_m/*``, ``test_norm/*``).
+
+    ``cfg``: the run's typed config (``config.checked``), read as it is (``trainer``, ``schedule``, ``data``);
+    ``machine``: what this machine decided (``runner.fast_path``).
 
     ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
     ``checkpoint_every`` epochs, and when ``stop()`` turns true, checked between steps; then the
@@ -194,28 +190,26 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     ``after_eval(metrics, epoch, step)`` is asked after each evaluation before the last (a search's pruner:
     ``search.trial``); true stops training there with ``TrialPruned``.
     """
-    s = settings
-    if s.precision not in ("fp32", "bf16") or s.channels_last is None:
-        raise ValueError(f"precision {s.precision!r}, channels_last {s.channels_last!r}: resolve them first "
-                         f"(precision.resolve measures auto on this machine)")
-    if s.device.type == "cuda":  # fp32 matmuls and convs on tensor cores (TF32): the field's default for training
+    m, t, data, phases = machine, cfg.trainer, cfg.data, cfg.schedule.phases
+    snapshots = snapshot_epochs(cfg.schedule)
+    if m.device.type == "cuda":  # fp32 matmuls and convs on tensor cores (TF32): the field's default for training
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
         torch.backends.cudnn.benchmark = True  # the input sizes are fixed: pick the fastest conv algorithm once
-    torch.manual_seed(s.seed)
-    model.to(s.device)
+    torch.manual_seed(t.seed)
+    model.to(m.device)
     optimizer = optimizer_factory([p for p in model.parameters() if p.requires_grad], lr=phases[0].lr)
-    target, _ = normalize_depth(train_set.depth(s.train_depth), s.depth_norm, s.max_depth)
+    target, _ = normalize_depth(train_set.depth(data.train_depth), data.depth_norm, data.max_depth)
     measured = valid_mask(target).flatten(1).any(1)  # per training image: does its loss see any pixel
     if not measured.any():
-        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={s.train_depth} "
+        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={data.train_depth} "
                               f"pixel, so no loss can be computed: use data.train_depth=filled, or check the data.")
-    evaluator = Evaluator(test_set, s.protocol)
-    gen = torch.Generator().manual_seed(s.seed)  # own stream: batch order does not depend on model init draws
+    evaluator = Evaluator(test_set, data)
+    gen = torch.Generator().manual_seed(t.seed)  # own stream: batch order does not depend on model init draws
     state = LoopState(order=gen.get_state()) if resume is None else _restore(resume, model, optimizer)
     # before the feature cache: it is computed from the restored (frozen) stems
-    forward, train_x, test_x = training_inputs(model, train_set, test_set, s)
-    forward = fast_forward(forward, model, s)
-    _check_output_size(forward, model, train_x[:1], target, train_set, s)
+    forward, train_x, test_x = training_inputs(model, train_set, test_set, t, m)
+    forward = fast_forward(forward, model, m, t.compile)
+    _check_output_size(forward, model, train_x[:1], target, train_set, m)
 
     def checkpoint() -> None:
         if save is None:
@@ -225,8 +219,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             return
         tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
         save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": s.precision, "channels_last": s.channels_last},
-              **({"cuda_rng": torch.cuda.get_rng_state_all()} if s.device.type == "cuda" else {})})
+              "torch_rng": torch.get_rng_state(), "fast_path": {"precision": m.precision, "channels_last": m.channels_last},
+              **({"cuda_rng": torch.cuda.get_rng_state_all()} if m.device.type == "cuda" else {})})
 
     def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
         if stop():
@@ -234,7 +228,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             return True
         return False
 
-    _log_references(tracker, evaluator, target, test_set, s)
+    _log_references(tracker, evaluator, target, test_set, t.snapshot_images)
     total_epochs = phases[-1].end
     steps_total = sum(math.ceil(len(train_set) / p.batch_size) * (p.end - p.start) for p in phases)
     model.train()
@@ -243,18 +237,18 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             tic = time.perf_counter()
             phase = phase_at(phases, state.epoch)
             _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, train_set.indices, phase, gen, state,
-                         tracker, bar, s, stopped)
+                         tracker, bar, m, data.train_depth, stopped)
             done, n = state.epoch + 1, len(train_set)
             tracker.log_metrics({"train/epoch_loss": state.epoch_loss / n,
                                  "train/epoch_seconds": time.perf_counter() - tic}, step=state.step)
             line = (f"epoch {done}/{total_epochs} step {state.step} lr {phase.lr:g} batch {phase.batch_size} "
                     f"loss {state.epoch_loss / n:.5f}")
             # evaluate every eval_every epochs, at every snapshot and at the end
-            if done % s.eval_every == 0 or done in s.snapshot_epochs or done == total_epochs:
-                state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, s)
+            if done % t.eval_every == 0 or done in snapshots or done == total_epochs:
+                state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, cfg, m)
                 line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
                          f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
-                if snapshot is not None and done in s.snapshot_epochs:
+                if snapshot is not None and done in snapshots:
                     snapshot(done, state.step)
                 if after_eval is not None and done < total_epochs and after_eval(state.final, done, state.step):
                     log.info(line + " | pruned")
@@ -263,7 +257,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             tracker.flush(force=False)  # at most every few seconds: the UI follows the run
             # the epoch is complete: the state now points at the next one
             state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
-            if s.checkpoint_every and done % s.checkpoint_every == 0 and done < total_epochs:
+            if t.checkpoint_every and done % t.checkpoint_every == 0 and done < total_epochs:
                 checkpoint()
             if stopped():
                 raise KeyboardInterrupt("stopped by signal; checkpoint written")
@@ -281,8 +275,8 @@ def _restore(resume: dict, model: torch.nn.Module, optimizer) -> LoopState:
     return state
 
 
-def _check_output_size(forward, model, x, target, train_set, s: TrainSettings) -> None:
-    out = predict(forward, model, x, s).shape[-2:]
+def _check_output_size(forward, model, x, target, train_set, m: Machine) -> None:
+    out = predict(forward, model, x, m, len(x)).shape[-2:]
     if out != target.shape[-2:]:
         raise DepthbenchError(
             f"the model predicts {tuple(out)} depth maps for {tuple(train_set.rgb.shape[-2:])} images but "
@@ -292,19 +286,20 @@ def _check_output_size(forward, model, x, target, train_set, s: TrainSettings) -
 
 
 def _log_references(tracker: Tracker, evaluator: Evaluator, target: torch.Tensor, test_set: DepthSplit,
-                    s: TrainSettings) -> None:
+                    snapshot_images: int) -> None:
     """What "no model" scores (every pixel the mean valid training depth, at step 0), and what the
     snapshot predictions are of (once per run; a resume rewrites it)."""
     valid = valid_mask(target)
     baseline = torch.full((len(test_set), 1, *target.shape[-2:]), float(target[valid].mean()))
     tracker.log_metrics(evaluator.summary(baseline, "baseline")[0], step=0)
-    k = min(s.snapshot_images, len(test_set))
+    k = min(snapshot_images, len(test_set))
     tracker.log_state({"rgb": test_set.rgb[:k], "gt": evaluator.gt_grid_n[:k],
                        "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
 
 
 def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices, phase: Phase, gen: torch.Generator,
-                 state: LoopState, tracker: Tracker, bar, s: TrainSettings, stopped: Callable[[], bool]) -> None:
+                 state: LoopState, tracker: Tracker, bar, m: Machine, train_depth: str,
+                 stopped: Callable[[], bool]) -> None:
     """The batches of ``state.epoch`` not trained yet, at the phase's LR and batch size (the schedule's alone).
 
     ``stopped()`` is asked before each step; true (it has written a checkpoint) ends the loop.
@@ -320,11 +315,11 @@ def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices
         if not measured[idx].any():  # a zero loss would still move Adam's weights, on no evidence
             raise DepthbenchError(
                 f"the training batch at step {state.step + 1} (epoch {state.epoch}, images {indices[idx.numpy()].tolist()}) "
-                f"has no valid data.train_depth={s.train_depth} pixel, so its loss measures nothing: use "
+                f"has no valid data.train_depth={train_depth} pixel, so its loss measures nothing: use "
                 f"data.train_depth=filled, a larger batch, or drop those images from the data.")
-        with autocast(s):
-            pred = forward(as_input(train_x[idx], s.device))
-        loss = loss_fn(pred.float(), target[idx].to(s.device))
+        with autocast(m):
+            pred = forward(as_input(train_x[idx], m.device))
+        loss = loss_fn(pred.float(), target[idx].to(m.device))
         if not torch.isfinite(loss):  # stop at once: later steps would only spread the NaN
             raise DepthbenchError(
                 f"the {type(loss_fn).__name__} became {loss.item()} at step {state.step + 1} (epoch {state.epoch}, "
@@ -346,10 +341,10 @@ def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices
 
 @torch.no_grad()
 def evaluate(forward, model: torch.nn.Module, test_x: torch.Tensor, test_set: DepthSplit, evaluator: Evaluator,
-             tracker: Tracker, epoch: int, step: int, s: TrainSettings) -> dict[str, float]:
+             tracker: Tracker, epoch: int, step: int, cfg: Config, m: Machine) -> dict[str, float]:
     """Scores the test split after ``epoch`` (``test_m/*``, ``test_norm/*`` at ``step``) with its per-image rows,
     and at a snapshot epoch logs the prediction grid and its array; returns the metrics."""
-    pred = predict(forward, model, test_x, s)
+    pred = predict(forward, model, test_x, m, cfg.trainer.eval_batch_size)
     final, per_image = evaluator.summary(pred, "test")
     not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
     if not_finite:  # a run never finishes with NaN metrics
@@ -360,8 +355,8 @@ def evaluate(forward, model: torch.nn.Module, test_x: torch.Tensor, test_set: De
     tracker.log_metrics(final, step=step)
     # per-image rows: what paired bootstrap comparisons between runs need
     tracker.log_text(per_image.to_csv(index=False), f"metrics/per_image_epoch_{epoch:05d}.csv")
-    if epoch in s.snapshot_epochs:
-        k = min(s.snapshot_images, len(test_set))
+    if epoch in snapshot_epochs(cfg.schedule):
+        k = min(cfg.trainer.snapshot_images, len(test_set))
         fig = prediction_grid(test_set.rgb[:k], evaluator.gt_grid_n[:k], [("prediction", pred[:k])], f"epoch {epoch}")
         tracker.log_figure(fig, f"predictions/epoch_{epoch:05d}.png")
         # the array too, so the report redraws every run's snapshots on one shared depth scale

@@ -9,10 +9,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-import depthbench.config  # noqa: F401  its resolvers, in a launcher's worker process too (joblib's loky)
+from depthbench.config import checked  # and its resolvers, in a launcher's worker process too (joblib's loky)
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.redaction import redact, redact_files
-from depthbench.rules import check
 
 log = logging.getLogger("depthbench")
 
@@ -31,10 +30,10 @@ def run_job(cfg: DictConfig) -> dict | None:
     redact_files([out / ".hydra", *([out.parent / "multirun.yaml"] if multirun else [])])
     runs: list[str] = []  # the job's run, once it exists: FINISHED or not, it gets Hydra's job log
     try:
-        check(cfg)  # before importing torch and MLflow: a bad value is refused in about a second
+        typed = checked(cfg)  # the job's one check, before importing torch and MLflow: a bad value is refused in a second
         from depthbench.runner import run
 
-        result = run(cfg, overrides=list(hc.overrides.task), opened=runs.append)
+        result = run(cfg, overrides=list(hc.overrides.task), opened=runs.append, typed=typed)
         runs.append(result["run_id"])  # resume=true that found the run FINISHED opens none
         return result
     except TrialPruned as e:  # its run is KILLED and tagged search.pruned; the sweeper tells Optuna PRUNED

@@ -295,29 +295,29 @@ def slowdown(seconds: dict[str, float]) -> str | None:
             f"training will be slower too. trainer.precision=auto measures both and picks the faster.")
 
 
-def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: dict,
-            bf16_checked: bool, probe_dir: str):
-    """(``settings`` with ``precision="auto"`` and ``channels_last=None`` replaced by the probe's choice, the
-    ``Choice``). The probe's answer is cached per machine, model and input. An explicit ``bf16`` costs only the
-    kernel probe, and is warned about where bf16 matmuls are slower than fp32's; an explicit fp32 with an explicit
-    layout costs nothing."""
-    s = settings
-    cache_stems = s.cache_features and has_frozen_stems(model)
-    if s.precision != "auto" and s.channels_last is not None:
+def resolve(trainer, model_cfg, device: torch.device, model: torch.nn.Module, rgb: torch.Tensor) -> Choice:
+    """The ``Choice`` a run trains with: ``trainer.precision`` and ``model.channels_last`` (the typed ``trainer`` and
+    ``model`` groups), ``auto`` and null replaced by the probe's answer. The probe's answer is cached per machine,
+    model and input, under ``trainer.cache_dir``. An explicit ``bf16`` costs only the kernel probe, and is warned about
+    where bf16 matmuls are slower than fp32's; an explicit fp32 with an explicit layout costs nothing."""
+    requested, layout = trainer.precision, model_cfg.channels_last
+    cache_stems = trainer.cache_features and has_frozen_stems(model)
+    if requested != "auto" and layout is not None:
         seconds, broken = ({}, {})
-        if s.precision == "bf16":  # a bf16 kernel may be wrong here: checked before the run trusts it
-            seconds = _kernels(s.device)
+        if requested == "bf16":  # a bf16 kernel may be wrong here: checked before the run trusts it
+            seconds = _kernels(device)
             if warning := slowdown(seconds):
-                log.warning("%s (%s)", warning, machine(s.device))
-            x = _probe_input(model, rgb, s.device, cache_stems)
-            broken = check_paths(model, x, s.device, [path_name("bf16", bool(s.channels_last))], cache_stems)
-            _refuse_broken(broken, "bf16", bool(s.channels_last))
-        return s, Choice(s.precision, bool(s.channels_last), "set in the config", seconds, broken)
-    layouts = (False, True) if s.channels_last is None else (bool(s.channels_last),)
-    key = {"machine": machine(s.device), "model": model_cfg, "input": list(rgb.shape), "cache_stems": cache_stems,
+                log.warning("%s (%s)", warning, machine(device))
+            x = _probe_input(model, rgb, device, cache_stems)
+            broken = check_paths(model, x, device, [path_name("bf16", layout)], cache_stems)
+            _refuse_broken(broken, "bf16", layout)
+        return Choice(requested, layout, "set in the config", seconds, broken)
+    layouts = (False, True) if layout is None else (layout,)
+    bf16_checked = model_cfg.bf16_checked
+    key = {"machine": machine(device), "model": asdict(model_cfg), "input": list(rgb.shape), "cache_stems": cache_stems,
            "layouts": layouts, "bf16_checked": bf16_checked, "version": 3}  # 2: the 1024³ gate, 3: check_paths
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    path = Path(os.path.expanduser(probe_dir)) / f"{digest}.json"
+    path = Path(os.path.expanduser(trainer.cache_dir)) / "probes" / f"{digest}.json"
     choice = None
     if path.exists():
         try:
@@ -326,30 +326,29 @@ def resolve(settings, model: torch.nn.Module, rgb: torch.Tensor, *, model_cfg: d
             log.warning("ignoring an unreadable probe cache %s", path)
     if choice is None:
         tic = time.perf_counter()
-        choice = choose(model, rgb, s.device, cache_stems, bf16_checked, layouts)
+        choice = choose(model, rgb, device, cache_stems, bf16_checked, layouts)
         log.info("precision probe (%.1f s, cached in %s): %s", time.perf_counter() - tic, path, choice.why)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(json.dumps({"key": key, "choice": asdict(choice)}, indent=1))
         os.replace(tmp, path)  # parallel jobs probing at once: the last complete answer wins, none is half-read
-    precision = choice.precision if s.precision == "auto" else s.precision
+    precision = choice.precision if requested == "auto" else requested
     # an explicit precision takes its own best layout (bf16's NHWC may be broken where fp32's is fine); untimed
     # (bf16 without bf16 hardware): fp32's
-    channels_last = choice.channels_last if s.precision == "auto" else best_layout(choice.seconds, precision, layouts)
+    channels_last = choice.channels_last if requested == "auto" else best_layout(choice.seconds, precision, layouts)
     if channels_last is None:
         _refuse_broken(choice.broken, precision, layouts[0] if len(layouts) == 1 else None)
         channels_last = bool(choice.channels_last)
-    if getattr(s, "compile", False) and precision == "bf16" and "bf16-nhwc" in choice.broken:
+    if trainer.compile and precision == "bf16" and "bf16-nhwc" in choice.broken:
         # inductor lays convolutions out channels_last by itself, whatever the eager layout: a broken bf16 NHWC kernel
         # breaks the compiled bf16 path too (NaN at step 2 on the EPYC with AVX-512 bf16)
-        if s.precision == "bf16":
+        if requested == "bf16":
             _refuse_broken({"bf16": "trainer.compile runs it channels_last, " + choice.broken["bf16-nhwc"]}, "bf16", False)
         precision, channels_last = "fp32", bool(best_layout(choice.seconds, "fp32", layouts))
         choice = replace(choice, precision="fp32", channels_last=channels_last,
                          why=choice.why + "; compiled, bf16 runs channels_last, which is broken here: fp32")
-    if s.precision != "auto":  # the probe chose the layout only: the tags say what the run trains with
-        if s.precision == "bf16" and (warning := slowdown(choice.seconds)):
-            log.warning("%s (%s)", warning, machine(s.device))
-        choice = replace(choice, precision=precision, channels_last=channels_last,
-                         why=f"precision {precision} set in the config; the probe alone would pick: {choice.why}")
-    return replace(s, precision=precision, channels_last=channels_last), choice
+    if requested != "auto":  # the probe chose the layout only: the tags say what the run trains with
+        if requested == "bf16" and (warning := slowdown(choice.seconds)):
+            log.warning("%s (%s)", warning, machine(device))
+        choice = replace(choice, why=f"precision {precision} set in the config; the probe alone would pick: {choice.why}")
+    return replace(choice, precision=precision, channels_last=channels_last)

@@ -1,4 +1,9 @@
-"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra."""
+"""One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra.
+
+The composed config is checked and converted once (``config.checked``); the runner, the engine and the evaluator
+read that typed ``schema.Config`` as it is. The ``DictConfig`` itself is kept for what is about the config as
+written: its resolved text (params, ``config.yaml``, the digest) and the tracking group ``tracking`` reads.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -15,23 +20,23 @@ from omegaconf import DictConfig, OmegaConf
 
 from depthbench import precision, slurm, stale, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
+from depthbench.config import checked
 from depthbench.data import load_splits
-from depthbench.engine import TrainSettings, resolve_device, train
+from depthbench.engine import Machine, resolve_device, train
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import protocol_tags
-from depthbench.rules import check
-from depthbench.schedule import parse_phases, snapshot_epochs
+from depthbench.schema import Config
 from depthbench.search.trial import pruning_hook
 
-__all__ = ["run", "run_name", "build", "train_settings", "fast_path", "describe"]
+__all__ = ["run", "run_name", "build", "fast_path", "describe"]
 
 log = logging.getLogger(__name__)
 GROUPS = ("model", "loss", "schedule", "data")  # config groups whose choice is logged by name
 
 
-def run_name(cfg: DictConfig) -> str:
+def run_name(cfg: DictConfig | Config) -> str:
     return f"{cfg.model.name}-{cfg.loss.name}-{cfg.schedule.name}-n{cfg.subset}-seed{cfg.trainer.seed}"
 
 
@@ -85,7 +90,7 @@ def _handle_signals():
             signal.signal(sig, old)
 
 
-def build(node: DictConfig):
+def build(node: DictConfig | dict):
     """``instantiate``, with our own errors unwrapped from Hydra's InstantiationException."""
     try:
         return instantiate(node)
@@ -105,22 +110,6 @@ def _missing_depth(*splits) -> dict[str, str]:
     return out
 
 
-def train_settings(cfg: DictConfig, total_epochs: int) -> TrainSettings:
-    """The loop's settings from a config ``rules.check`` has passed."""
-    t, d = cfg.trainer, cfg.data
-    return TrainSettings(
-        device=resolve_device(t.device), precision=t.precision, seed=int(t.seed),
-        eval_every=int(t.eval_every), eval_batch_size=int(t.eval_batch_size),
-        snapshot_epochs=snapshot_epochs(cfg.schedule, total_epochs),
-        snapshot_images=int(t.snapshot_images), cache_features=bool(t.cache_features),
-        depth_norm=d.depth_norm, min_depth=float(d.min_depth), max_depth=float(d.max_depth),
-        train_depth=d.train_depth, eval_gt=d.eval.gt, eval_crop=d.eval.crop, eval_full=d.eval.resolution == "full",
-        median_scaling=bool(d.eval.median_scaling), checkpoint_every=int(t.checkpoint_every),
-        compile=t.compile, channels_last=cfg.model.channels_last,
-        feature_budget=budget_bytes(t.get("feature_cache_gb")), spill_dir=os.path.join(os.path.expanduser(t.cache_dir), "features"),
-    )
-
-
 @dataclasses.dataclass
 class _Start:
     """Where ``resume`` says a job starts: a checkpoint's run, a FINISHED run's metrics, or a new run."""
@@ -130,8 +119,8 @@ class _Start:
     finished: dict | None = None  # nothing to do: this configuration's FINISHED run's test metrics
 
 
-def _start(cfg: DictConfig, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
-    resume = cfg.get("resume")
+def _start(c: Config, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
+    resume = c.resume
     if (resume or slurm.restart_count()) and ckpts.exists():
         try:
             checkpoint = ckpts.load()
@@ -146,11 +135,11 @@ def _start(cfg: DictConfig, uri: str, digest: str, ckpts: Checkpoints) -> _Start
         if resume:
             return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
     if resume:
-        done = tracking.find_finished_run(uri, cfg.tracking.experiment, digest)
+        done = tracking.find_finished_run(uri, c.tracking.experiment, digest)
         if done is not None:
             if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
                 tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
-            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(cfg), done.info.run_id)
+            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(c), done.info.run_id)
             return _Start(finished={**{k: tracking.logged_value(v) for k, v in done.data.metrics.items()
                                        if k.startswith("test")}, "run_id": done.info.run_id})
         log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
@@ -160,11 +149,11 @@ def _start(cfg: DictConfig, uri: str, digest: str, ckpts: Checkpoints) -> _Start
     return _Start()
 
 
-def _load_data(cfg: DictConfig, tracker, new_run: bool):
+def _load_data(c: Config, tracker, new_run: bool):
     """The train subset and the test split, with their identity and holes as tags and (new runs) lineage."""
-    source, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    source, train_set, test_set = load_splits(c.data, c.subset, c.subset_seed)
     tracker.set_tags({"data_identity": source.identity, "n_train": len(train_set), "n_test": len(test_set),
-                      "data.test_limit": str(cfg.data.test_limit), **_missing_depth(train_set, test_set)})
+                      "data.test_limit": str(c.data.test_limit), **_missing_depth(train_set, test_set)})
     if new_run:
         tracker.log_text("\n".join(str(int(i)) for i in train_set.indices), "data/train_indices.txt")
         for split, part in (("train", train_set), ("test", test_set)):
@@ -172,7 +161,7 @@ def _load_data(cfg: DictConfig, tracker, new_run: bool):
     return train_set, test_set
 
 
-def describe(cfg: DictConfig, backbone_weights: str) -> str:
+def describe(cfg: DictConfig | Config, backbone_weights: str) -> str:
     """A run's description (the UI's "Description"): its configuration and what its numbers do not show."""
     lines = [f"**{run_name(cfg)}**: model `{cfg.model.name}`, loss `{cfg.loss.name}`, schedule `{cfg.schedule.name}`, "
              f"{cfg.subset} training images (subset_seed {cfg.subset_seed}), seed {cfg.trainer.seed}, data "
@@ -192,10 +181,10 @@ def describe(cfg: DictConfig, backbone_weights: str) -> str:
     return "\n".join(lines)
 
 
-def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
+def _log_models(c: Config, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
     """The final model as ``model`` and (``tracking.log_models=snapshots``) each snapshot epoch's as
     ``model-epoch-NNNNN``, each at its step, after training: never inside the loop."""
-    mode = cfg.tracking.get("log_models", "snapshots")
+    mode = c.tracking.log_models
     if mode == "none":
         return
     example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
@@ -209,99 +198,98 @@ def _log_models(cfg: DictConfig, tracker, model, snapshots: list, test_set, tota
     log.info("logged %d model(s) in %.1f s", 1 + len(others), tracker.model_seconds)
 
 
-def _build_model(cfg: DictConfig, tracker, seed: int, new_run: bool):
+def _build_model(c: Config, tracker, new_run: bool):
     """The model (initial weights from ``trainer.seed`` alone) and the loss, with the stems' and counts' records."""
-    torch.manual_seed(seed)
-    model = check_model(build(cfg.model.net), cfg.model.net._target_)
+    torch.manual_seed(c.trainer.seed)
+    model = check_model(build(c.model.net), c.model.net["_target_"])
     tracker.set_tags({"backbone_weights": model.backbone_weights,
-                      tracking.DESCRIPTION_TAG: describe(cfg, model.backbone_weights)})
-    loss_fn = build(cfg.loss.fn)
+                      tracking.DESCRIPTION_TAG: describe(c, model.backbone_weights)})
+    loss_fn = build(c.loss.fn)
     if new_run:
         tracker.log_params({"n_parameters": str(count_parameters(model)),
                             "n_trainable": str(sum(p.numel() for p in model.parameters() if p.requires_grad))})
     return model, loss_fn
 
 
-def fast_path(cfg: DictConfig, settings: TrainSettings, model, train_set, batch_size: int):
-    """(``settings`` with ``trainer.precision=auto`` and ``model.channels_last=null`` measured on this machine for
-    this model and a batch of its own images, the ``precision.Choice`` with the probe's timings)."""
-    b = min(len(train_set), batch_size)
-    return precision.resolve(
-        settings, model, train_set.rgb[:b],
-        model_cfg=OmegaConf.to_container(cfg.model, resolve=True), bf16_checked=bool(cfg.model.get("bf16_checked", False)),
-        probe_dir=os.path.join(cfg.trainer.cache_dir, "probes"))
+def fast_path(c: Config, model, train_set, batch_size: int) -> tuple[Machine, precision.Choice]:
+    """(the ``Machine`` this run trains on: its device, the precision and layout ``trainer.precision=auto`` and
+    ``model.channels_last=null`` leave to a probe of this model on a batch of its own images, the feature cache's
+    budget; the ``precision.Choice`` with the probe's timings)."""
+    device = resolve_device(c.trainer.device)
+    choice = precision.resolve(c.trainer, c.model, device, model, train_set.rgb[:min(len(train_set), batch_size)])
+    return Machine(device, choice.precision, choice.channels_last, budget_bytes(c.trainer.feature_cache_gb)), choice
 
 
-def _settings_for(cfg: DictConfig, settings: TrainSettings, model, train_set, batch_size: int,
-                  checkpoint: dict | None, tracker) -> TrainSettings:
+def _machine_for(c: Config, model, train_set, checkpoint: dict | None, tracker) -> Machine:
     """The fast path measured for this run (tagged), or, for a resumed run, the one its checkpoint was trained with."""
     if checkpoint is not None and "fast_path" in checkpoint:
-        return dataclasses.replace(settings, **checkpoint["fast_path"])
-    settings, choice = fast_path(cfg, settings, model, train_set, batch_size)
+        return Machine(resolve_device(c.trainer.device), **checkpoint["fast_path"],
+                       feature_budget=budget_bytes(c.trainer.feature_cache_gb))
+    machine, choice = fast_path(c, model, train_set, c.schedule.phases[0].batch_size)
     tracker.set_tags(choice.tags())
-    return settings
+    return machine
 
 
-def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dict[str, float]:
+def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed: Config | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
     of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
-    called once the run exists (a job attaches its log to it even when it fails).
+    called once the run exists (a job attaches its log to it even when it fails). ``typed``: ``config.checked(cfg)``
+    when the caller has made the job's one check already (``job.run_job``); else it is made here.
     """
-    check(cfg)  # every value and the rules between them, before any store or run exists
-    if cfg.trainer.get("threads"):
-        torch.set_num_threads(int(cfg.trainer.threads))
+    c = checked(cfg) if typed is None else typed  # every value and the rules between them, before any store or run
+    if c.trainer.threads:
+        torch.set_num_threads(c.trainer.threads)
     uri = tracking.resolve_uri(cfg.tracking)
     tracking.check_store(uri)
     resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))  # params, config.yaml, final.pt: no password
     digest = config_digest(resolved, uri)
-    ckpts = Checkpoints(checkpoint_dir(cfg.trainer, uri), run_name(cfg), digest)
+    ckpts = Checkpoints(checkpoint_dir(c.trainer, uri), run_name(c), digest)
     # runs a killed process left RUNNING end KILLED first: a rerun of one of them never shows beside it as a 2nd live run
-    stale.end_stale(uri, cfg.tracking.experiment, float(cfg.tracking.stale_after))
-    start = _start(cfg, uri, digest, ckpts)
+    stale.end_stale(uri, c.tracking.experiment, c.tracking.stale_after)
+    start = _start(c, uri, digest, ckpts)
     if start.finished is not None:
         return start.finished
-    tags = {**tracking.user_tags(cfg.tracking), "overrides": " ".join(overrides or []), "data_source": cfg.data.name,
+    tags = {**tracking.user_tags(cfg.tracking), "overrides": " ".join(overrides or []), "data_source": c.data.name,
             "host": socket.gethostname(), "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
     new_run = start.checkpoint is None
-    system = float(cfg.tracking.system_metrics_interval) if cfg.tracking.get("system_metrics") else None
-    with _handle_signals() as signals, tracking.RunTracker(uri, cfg.tracking.experiment, run_name(cfg), tags,
+    system = c.tracking.system_metrics_interval if c.tracking.system_metrics else None
+    total = c.schedule.phases[-1].end
+    with _handle_signals() as signals, tracking.RunTracker(uri, c.tracking.experiment, run_name(c), tags,
                                                             run_id=start.run_id, spool_dir=ckpts.folder,
                                                             system_metrics=system,
-                                                            heartbeat=float(cfg.tracking.heartbeat_interval)) as tracker:
+                                                            heartbeat=c.tracking.heartbeat_interval) as tracker:
         if opened is not None:
             opened(tracker.run_id)
         for old in tracking.mark_replaced(uri, tracker.experiment_id, "config_digest", digest, tracker.run_id):
             log.info("run %s continues the configuration of the stale run %s (tagged %s)", tracker.run_id, old,
                      tracking.REPLACED_BY)
         if new_run:  # a resumed run has its params already (and MLflow params cannot change)
-            tracker.log_params({**tracking.flatten(resolved), **{g: str(cfg[g].name) for g in GROUPS}})
+            tracker.log_params({**tracking.flatten(resolved), **{g: str(getattr(c, g).name) for g in GROUPS}})
             tracker.log_dict(resolved, "config.yaml")
         else:
             loop = start.checkpoint["loop"]
             tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
         if start.unreadable is not None:
             raise start.unreadable
-        phases = parse_phases(cfg.schedule)
-        settings = train_settings(cfg, phases[-1].end)
         ckpts.check_writable()
-        tracker.set_tags({"device": str(settings.device), **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size)})
-        train_set, test_set = _load_data(cfg, tracker, new_run)
-        model, loss_fn = _build_model(cfg, tracker, settings.seed, new_run)
-        settings = _settings_for(cfg, settings, model, train_set, phases[0].batch_size, start.checkpoint, tracker)
-        log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(cfg),
-                 f"{count_parameters(model):,}", len(train_set), len(test_set), phases[-1].end, settings.device)
+        tracker.set_tags({"device": str(resolve_device(c.trainer.device)), **protocol_tags(c.data)})
+        train_set, test_set = _load_data(c, tracker, new_run)
+        model, loss_fn = _build_model(c, tracker, new_run)
+        machine = _machine_for(c, model, train_set, start.checkpoint, tracker)
+        log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(c),
+                 f"{count_parameters(model):,}", len(train_set), len(test_set), total, machine.device)
         signals.deferring = True
         snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
-        mode = cfg.tracking.get("log_models", "snapshots")
+        mode = c.tracking.log_models
 
         def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
-            if mode == "snapshots" or (mode == "final" and epoch == phases[-1].end):
+            if mode == "snapshots" or (mode == "final" and epoch == total):
                 snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
         try:
-            final = train(model, loss_fn, train_set, test_set, phases=phases,
-                          optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker,
+            final = train(model, loss_fn, train_set, test_set, cfg=c, machine=machine,
+                          optimizer_factory=instantiate(c.trainer.optimizer), tracker=tracker,
                           resume=start.checkpoint,
                           save=lambda state: ckpts.save({**state, "run_id": tracker.run_id, **slurm.job_stamp()}),
                           stop=signals.requested,
@@ -315,8 +303,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None) -> dic
                             "resume=true to continue it.", tracker.run_id, ckpts.path)
             raise
         signals.deferring = False
-        _log_models(cfg, tracker, model, snapshots, test_set, phases[-1].end)
-        tracker.log_state({"model": model.state_dict(), "epochs": phases[-1].end, "config": resolved},
+        _log_models(c, tracker, model, snapshots, test_set, total)
+        tracker.log_state({"model": model.state_dict(), "epochs": total, "config": resolved},
                           "checkpoints/final.pt")
         final["run_id"] = tracker.run_id
     ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)

@@ -8,8 +8,10 @@ comments stay in ``depthbench/conf/`` and no field here has a default. A field's
 takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for a list on each element; ``choices``;
 ``length`` of a list; ``open`` for a node whose keys are a class's keyword arguments, ``signature`` when they are
 checked against that class's signature); ``depthbench.rules`` checks them with the rules between keys, before
-any store or run is created. Importing this module registers the schemas: ``depthbench.__main__`` and the tests'
-compose fixture do it before composing.
+any store or run is created. ``config.checked`` then converts a job's config into these dataclasses once: the record
+the runner, the engine (``engine.train``) and the evaluator (``evaluation.Evaluator``) read, with no second copy of
+any value. Importing this module registers the schemas: ``depthbench.__main__`` and the tests' compose fixture do it
+before composing.
 """
 from __future__ import annotations
 
@@ -19,7 +21,8 @@ from typing import Any, Dict, List, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
-__all__ = ["register", "bounds"]
+__all__ = ["register", "bounds", "Config", "Model", "Loss", "Phase", "Schedule", "SearchedSchedule", "Eval", "Data",
+           "Trainer", "SQLiteTracking", "ServerTracking", "Report", "Search", "SearchTrial"]
 
 
 def _v(**rule) -> Any:

@@ -40,11 +40,10 @@ from torch.utils.data import DataLoader, TensorDataset
 from depthbench import engine, tracking
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
-from depthbench.config import compose_config
+from depthbench.config import checked, compose_config
 from depthbench.models import has_frozen_stems
 from depthbench.precision import best_seconds, cpu_name
-from depthbench.runner import build, fast_path, train_settings
-from depthbench.schedule import parse_phases
+from depthbench.runner import build, fast_path
 
 __all__ = ["main", "machine_peaks", "train_flops", "speed", "peak_target", "precision_check", "paired_summary"]
 
@@ -113,27 +112,27 @@ def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, com
 def harness(cfg, store: str, data) -> dict:
     """One short ``engine.train`` run (one step per epoch) into ``store``, then a timed evaluation pass."""
     _, train_set, test_set = data
-    phases = parse_phases(cfg.schedule)
+    c = checked(cfg)
     torch.manual_seed(0)
-    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    s, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, int(cfg.subset))
+    model, loss_fn = build(c.model.net), build(c.loss.fn)
+    s, _ = fast_path(c, model, train_set, c.subset)
     tic = time.perf_counter()
     with tracking.RunTracker(store, "bench", "bench") as tracker:
-        engine.train(model, loss_fn, train_set, test_set, phases=phases,
-                     optimizer_factory=instantiate(cfg.trainer.optimizer), settings=s, tracker=tracker)
+        engine.train(model, loss_fn, train_set, test_set, cfg=c, machine=s,
+                     optimizer_factory=instantiate(c.trainer.optimizer), tracker=tracker)
     wall = time.perf_counter() - tic
     epochs = [m.value for m in MlflowClient(store).get_metric_history(tracker.run_id, "train/epoch_seconds")]
     tic = time.perf_counter()
-    plain, _, test_x = engine.training_inputs(model, train_set, test_set, s)
+    plain, _, test_x = engine.training_inputs(model, train_set, test_set, c.trainer, s)
     setup = time.perf_counter() - tic
     # hooks on the eager fp32 forward (bf16 runs cache their stem features in bf16)
     fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device).float())
-    forward = engine.fast_forward(plain, model, s)
-    engine.predict(forward, model, test_x, s)  # warm-up (and compilation, with trainer.compile)
+    forward = engine.fast_forward(plain, model, s, c.trainer.compile)
+    engine.predict(forward, model, test_x, s, c.trainer.eval_batch_size)  # warm-up (and compilation, with trainer.compile)
     tic = time.perf_counter()
-    engine.predict(forward, model, test_x, s)
+    engine.predict(forward, model, test_x, s, c.trainer.eval_batch_size)
     eval_s = time.perf_counter() - tic
-    cached = s.cache_features and has_frozen_stems(model)
+    cached = c.trainer.cache_features and has_frozen_stems(model)
     return {"precision": s.precision, "channels_last": s.channels_last, "train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
             "logging": tracker.logging_seconds / wall, "wall": wall, "fwd_flops": fwd, "step_flops": step,
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
@@ -238,7 +237,7 @@ def speed(args) -> str:
             variants = [("auto", True, None, False), ("fp32", True, None, False)]
             config_layout = base.model.get("channels_last")
             if config_layout is None:  # the layout the precision probe picks for fp32 on this machine
-                s, _ = fast_path(base, train_settings(base, 1), build(base.model.net), data[1], int(base.subset))
+                s, _ = fast_path(checked(base), build(base.model.net), data[1], int(base.subset))
                 config_layout = s.channels_last
             if "fp32" in args.precisions:
                 variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence

@@ -35,7 +35,7 @@ class DataSource(Protocol):
 
 def n_test_frames(data_cfg, source: DataSource) -> int:
     """How many test frames a run scores: the split's, or its first ``data.test_limit``."""
-    limit = data_cfg.get("test_limit")  # ≥ 1 or null (rules.check)
+    limit = data_cfg.test_limit  # ≥ 1 or null (rules.check)
     return source.size("test") if limit is None else min(source.size("test"), int(limit))
 
 

@@ -95,7 +95,8 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
         known = test.filled[torch.isfinite(test.filled) & (test.filled > 0)]
         pred_m = folder.read(Path(src.text), test.indices, out_grid, frame, float(known.median()), relative)
     timed, speed_tags = speed.measure(src.model, test.rgb) if src.model is not None and timing else ({}, {})
-    means, per_image = score(pred_m, splits, variants, cfg.data, cfg.data.depth_norm, units_max)
+    # the typed data group (in the model's units) the Evaluator reads: converted once, after check and units are settled
+    means, per_image = score(pred_m, splits, variants, OmegaConf.to_object(cfg.data), cfg.data.depth_norm, units_max)
     final = default_keys(means, default)
     not_finite = sorted(k for k, v in final.items() if not math.isfinite(v))
     if not_finite:
@@ -113,7 +114,7 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     tags = {tracking.KIND_TAG: KIND, "eval.source": src.text, "eval.source_kind": src.kind,
             "data_source": cfg.data.name, "data_identity": data.identity, "n_test": n,
             "data.test_limit": str(cfg.data.test_limit), "overrides": " ".join(overrides),
-            **protocol_tags(cfg.data.eval, cfg.data, cfg.data.output_size),
+            **protocol_tags(cfg.data),
             "eval.default_variant": default.name, "eval.variant_keys": KEY_GRAMMAR,
             "eval.caps": ", ".join(sorted({f"{v.cap:g}" for v in variants})),
             tracking.DESCRIPTION_TAG: _description(src, cfg, default, n), **speed_tags}

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import fnmatch
 import itertools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -21,9 +21,10 @@ import torch
 from depthbench.data.preprocess import normalize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
-from depthbench.evaluation import CROPS, RESOLUTIONS, EvalProtocol, Evaluator
+from depthbench.evaluation import CROPS, RESOLUTIONS, Evaluator
 from depthbench.metric_names import FINAL_PREFIXES
 from depthbench.metrics import ALIGNMENTS, METRICS, average
+from depthbench.schema import Data, Eval
 
 __all__ = ["GTS", "Variant", "grid", "default_variant", "parse", "score", "metres_scale", "default_keys", "PREFIXES",
            "KEY_GRAMMAR"]
@@ -93,14 +94,15 @@ def _part(split: DepthSplit, i: int, j: int) -> DepthSplit:
                       None if split.full is None else split.full[i:j])
 
 
-def score(pred_m: torch.Tensor, splits: dict[str, DepthSplit], variants: list[Variant], data_cfg, depth_norm: str,
+def score(pred_m: torch.Tensor, splits: dict[str, DepthSplit], variants: list[Variant], data: Data, depth_norm: str,
           units_max: float) -> tuple[dict[str, float], dict[str, dict[str, np.ndarray]]]:
     """Every variant's mean metrics (``eval_m/<variant>/*``, ``eval_norm/<variant>/*``) of ``pred_m`` (N,1,h,w metres, on
     the output grid or at the frame's size), and each variant's per-image rows (``<metric>_m``, ``<metric>_norm``).
 
     ``splits[gt]`` is the test split holding that ground truth at the frame's size. Each variant is scored by the one
-    ``Evaluator``: the prediction goes into the units of ``depth_norm`` with that variant's ground-truth scale, and
-    the Evaluator scores it in those units and in metres, as a training run's evaluation does.
+    ``Evaluator``, given ``data`` (the typed ``data`` group) with the variant's protocol in place of ``data.eval`` and
+    the model's units (``depth_norm``, ``units_max``): the prediction goes into those units with that variant's
+    ground-truth scale, and the Evaluator scores it in them and in metres, as a training run's evaluation does.
     """
     rows: dict[str, dict[str, list]] = {v.name: {} for v in variants}
     n = len(pred_m)
@@ -108,10 +110,10 @@ def score(pred_m: torch.Tensor, splits: dict[str, DepthSplit], variants: list[Va
         j = min(n, i + CHUNK)
         parts = {gt: _part(split, i, j) for gt, split in splits.items()}
         for v in variants:
-            protocol = EvalProtocol(depth_norm, float(data_cfg.min_depth), units_max, v.gt, v.crop,
-                                    v.resolution == "full", False, v.alignment, v.cap)
+            protocol = replace(data, depth_norm=depth_norm, max_depth=units_max,
+                               eval=Eval(gt=v.gt, crop=v.crop, resolution=v.resolution, median_scaling=False))
             try:
-                ev = Evaluator(parts[v.gt], protocol)
+                ev = Evaluator(parts[v.gt], protocol, v.alignment, v.cap)
             except DepthbenchError:  # no valid pixel in these images under this variant: NaN rows, as metrics gives
                 nan = np.full(j - i, np.nan)
                 metres = norm = {k: nan for k in METRICS}
