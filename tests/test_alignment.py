@@ -92,16 +92,18 @@ def test_training_units_are_the_metres_metrics_rescaled(alignment, full):
     computation in normalised units (to the float32 rounding of the maps), under every alignment, on the grid and at
     the frame's size."""
     from depthbench.data.split import DepthSplit
-    from depthbench.evaluation import EvalProtocol, Evaluator
+    from depthbench.evaluation import Evaluator
     from depthbench.metrics import per_image_metrics
+    from depthbench.schema import Data, Eval
 
     gen = torch.Generator().manual_seed(0)
     grid = torch.rand(3, 1, 6, 8, generator=gen) * 8 + 0.5
     grid[0, 0, 0, :3] = 0  # holes
     frame = torch.rand(3, 1, 24, 32, generator=gen) * 8 + 0.5
     split = DepthSplit(torch.zeros(3, 3, 6, 8, dtype=torch.uint8), grid, grid, np.arange(3), frame if full else None)
-    p = EvalProtocol("per_image_max", 1e-3, 10.0, "filled", "eigen", full, False, alignment, 7.0)
-    ev = Evaluator(split, p)
+    data = Data(depth_norm="per_image_max", min_depth=1e-3, max_depth=10.0,
+                eval=Eval(gt="filled", crop="eigen", resolution="full" if full else "output", median_scaling=False))
+    ev = Evaluator(split, data, alignment, cap=7.0)
     pred_n = torch.rand(3, 1, 6, 8, generator=gen) + 0.2
     _, norm = ev.scores(pred_n)
     if full:

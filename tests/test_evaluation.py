@@ -56,12 +56,12 @@ def test_a_perfect_prediction_costs_only_the_upsampling(make_cfg, gt):
     perfect 55x74 map onto the 480x640 ground truth costs, in metres and in training units alike."""
     from depthbench.data import load_splits
     from depthbench.evaluation import Evaluator
-    from depthbench.runner import train_settings
+    from depthbench.config import checked
 
     def evaluator(resolution):
         cfg = make_cfg(f"data.eval.gt={gt}", f"data.eval.resolution={resolution}")
         _, _, test = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-        return Evaluator(test, train_settings(cfg, 2).protocol), test
+        return Evaluator(test, checked(cfg).data), test
 
     small, test = evaluator("output")
     metres, norm = small.scores(small.gt_grid_n)

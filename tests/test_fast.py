@@ -5,10 +5,10 @@ from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
 
 from depthbench import engine
+from depthbench.config import checked
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
-from depthbench.runner import build, fast_path, run, train_settings
-from depthbench.schedule import parse_phases
+from depthbench.runner import build, fast_path, run
 
 
 class ListTracker(engine.Tracker):
@@ -35,14 +35,14 @@ class ListTracker(engine.Tracker):
 
 
 def _losses(cfg) -> list[float]:
-    phases = parse_phases(cfg.schedule)
-    _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
+    c = checked(cfg)
+    _, train_set, test_set = load_splits(c.data, c.subset, c.subset_seed)
     torch.manual_seed(0)
     tracker = ListTracker()
-    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, 2)
-    engine.train(model, loss_fn, train_set, test_set, phases=phases,
-                 optimizer_factory=instantiate(cfg.trainer.optimizer), settings=settings, tracker=tracker)
+    model, loss_fn = build(c.model.net), build(c.loss.fn)
+    machine, _ = fast_path(c, model, train_set, 2)
+    engine.train(model, loss_fn, train_set, test_set, cfg=c, machine=machine,
+                 optimizer_factory=instantiate(c.trainer.optimizer), tracker=tracker)
     return [m["train/loss"] for _, m in tracker.metrics if "train/loss" in m]
 
 
@@ -77,8 +77,8 @@ def test_compile_failure_is_a_readable_error(make_cfg, monkeypatch):
         return call
 
     monkeypatch.setattr(torch, "compile", broken_compile)
-    s = train_settings(make_cfg("trainer.compile=true"), 2)
-    forward = engine.fast_forward(torch.nn.Identity(), torch.nn.Identity(), s)
+    machine = engine.Machine(torch.device("cpu"), "fp32", False, 2**30)
+    forward = engine.fast_forward(torch.nn.Identity(), torch.nn.Identity(), machine, compile=True)
     with pytest.raises(DepthbenchError, match=r"trainer.compile=true but torch.compile failed.*no C\+\+ compiler"):
         forward(torch.zeros(1))
 

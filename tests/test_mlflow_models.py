@@ -23,8 +23,8 @@ from depthbench.data import load_splits
 from depthbench.evaluation import Evaluator
 from depthbench.report.__main__ import main as report_main
 from depthbench.report.register import register_best
-from depthbench.runner import run, train_settings
-from depthbench.schedule import parse_phases
+from depthbench.config import checked
+from depthbench.runner import run
 from depthbench.runner import build
 from tests.conftest import CONF, TINY
 
@@ -88,8 +88,7 @@ def test_logged_model_loads_without_depthbench_and_reproduces_the_final_metrics(
     # the run's own evaluation of those predictions, on the test split rebuilt from the config
     _, _, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     assert loaded["index"].tolist() == list(test_set.indices)
-    settings = train_settings(cfg, parse_phases(cfg.schedule)[-1].end)
-    scores, _ = Evaluator(test_set, settings.protocol).summary(loaded["pred"], "test")
+    scores, _ = Evaluator(test_set, checked(cfg).data).summary(loaded["pred"], "test")
     logged = r.data.metrics
     for key in ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1", "test_m/abs_rel", "test_m/rmse"):
         assert scores[key] == pytest.approx(logged[key], rel=1e-4, abs=1e-6), key
@@ -122,8 +121,7 @@ def test_a_snapshot_model_reproduces_its_epochs_metrics(finished, tmp_path):
     with torch.no_grad():
         pred = tracking.load_model(f"models:/{snap.model_id}", uri)(inputs["rgb"].float() / 255)
     _, _, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    settings = train_settings(cfg, parse_phases(cfg.schedule)[-1].end)
-    scores, _ = Evaluator(test_set, settings.protocol).summary(pred, "test")
+    scores, _ = Evaluator(test_set, checked(cfg).data).summary(pred, "test")
     logged = {m.step: m.value for m in client.get_metric_history(r.info.run_id, "test_norm/abs_rel")}
     assert scores["test_norm/abs_rel"] == pytest.approx(logged[2], rel=1e-4) and logged[2] != logged[4]
     (final,) = client.search_logged_models([r.info.experiment_id],

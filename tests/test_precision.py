@@ -8,10 +8,10 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from depthbench import engine, precision
+from depthbench.config import checked
 from depthbench.data import load_splits
 from depthbench.models import PureCNN
-from depthbench.runner import build, fast_path, run, train_settings
-from depthbench.schedule import parse_phases
+from depthbench.runner import build, fast_path, run
 from depthbench.tracking import resolve_uri
 
 NO_AMX = {"matmul_fp32": 1.0, "matmul_bf16": 95.0, "fp32": 0.10, "fp32-nhwc": 0.087}  # bf16 never timed
@@ -56,7 +56,7 @@ def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path
     model = build(cfg.model.net)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     rng = torch.get_rng_state()
-    first, choice = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    first, choice = fast_path(checked(cfg), model, train_set, 2)
     assert first.precision in ("fp32", "bf16") and isinstance(first.channels_last, bool)
     assert {"matmul_fp32", "matmul_bf16", "fp32", "fp32-nhwc"} <= set(choice.seconds)
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in state.items())  # timed on a copy
@@ -64,7 +64,7 @@ def test_the_real_probe_runs_once_then_answers_from_its_cache(make_cfg, tmp_path
     files = list((tmp_path / "probes").glob("*.json"))
     assert len(files) == 1 and json.loads(files[0].read_text())["key"]["machine"] == precision.machine(first.device)
     files[0].write_text(files[0].read_text().replace(f'"precision": "{first.precision}"', '"precision": "bf16"'))
-    again, _ = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    again, _ = fast_path(checked(cfg), model, train_set, 2)
     assert again.precision == "bf16"  # read back from the cache, not measured again
 
 
@@ -72,7 +72,7 @@ def test_explicit_values_skip_the_probe(make_cfg, tmp_path):
     cfg = make_cfg("model=pure", "trainer.precision=fp32", "model.channels_last=false")
     cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    s, choice = fast_path(cfg, train_settings(cfg, 2), PureCNN(), train_set, 2)
+    s, choice = fast_path(checked(cfg), PureCNN(), train_set, 2)
     assert (s.precision, s.channels_last, choice.why) == ("fp32", False, "set in the config")
     assert not (tmp_path / "probes").exists()
 
@@ -83,11 +83,11 @@ def test_an_explicit_precision_with_a_probed_layout_is_what_the_tags_say(make_cf
     cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
     model = build(cfg.model.net)
-    fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    fast_path(checked(cfg), model, train_set, 2)
     (cached,) = (tmp_path / "probes").glob("*.json")
     cached.write_text(re.sub(r'"precision": "\w+"', '"precision": "bf16"', cached.read_text()))
     cfg.trainer.precision = "fp32"
-    s, choice = fast_path(cfg, train_settings(cfg, 2), model, train_set, 2)
+    s, choice = fast_path(checked(cfg), model, train_set, 2)
     assert s.precision == choice.tags()["precision.chosen"] == "fp32"
     assert choice.why.startswith("precision fp32 set in the config")
 
@@ -101,23 +101,20 @@ def test_a_run_records_the_choice(make_cfg):
 
 
 def test_checkpoints_hold_the_path_they_were_trained_with(make_cfg):
-    cfg = make_cfg("trainer.precision=fp32", "model.channels_last=true", "trainer.checkpoint_every=1")
-    phases = parse_phases(cfg.schedule)
-    _, train_set, test_set = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    model, loss_fn = build(cfg.model.net), build(cfg.loss.fn)
-    settings, _ = fast_path(cfg, train_settings(cfg, phases[-1].end), model, train_set, 2)
+    c = checked(make_cfg("trainer.precision=fp32", "model.channels_last=true", "trainer.checkpoint_every=1"))
+    _, train_set, test_set = load_splits(c.data, c.subset, c.subset_seed)
+    model, loss_fn = build(c.model.net), build(c.loss.fn)
+    machine, _ = fast_path(c, model, train_set, 2)
     saved = []
     from tests.test_fast import ListTracker
 
-    engine.train(model, loss_fn, train_set, test_set, phases=phases, settings=settings, tracker=ListTracker(),
+    engine.train(model, loss_fn, train_set, test_set, cfg=c, machine=machine, tracker=ListTracker(),
                  optimizer_factory=torch.optim.Adam, save=saved.append)
     assert saved and saved[0]["fast_path"] == {"precision": "fp32", "channels_last": True}
 
 
 def test_the_engine_refuses_an_unresolved_path(make_cfg):
-    cfg = make_cfg()
-    s = train_settings(cfg, 2)
-    assert (s.precision, s.channels_last) == ("auto", None)  # the defaults leave both to the probe
+    c = checked(make_cfg())
+    assert (c.trainer.precision, c.model.channels_last) == ("auto", None)  # the defaults leave both to the probe
     with pytest.raises(ValueError, match="resolve them first"):
-        engine.train(PureCNN(), build(cfg.loss.fn), None, None, phases=parse_phases(cfg.schedule),
-                     optimizer_factory=torch.optim.Adam, settings=s, tracker=None)
+        engine.Machine(torch.device("cpu"), c.trainer.precision, c.model.channels_last, 2**30)

@@ -1,12 +1,11 @@
 """The probe checks each candidate path's gradients in a child process before timing or training it: a path whose
 kernels give NaN, noise or a crash is never used (torch 2.13's bf16 channels_last backward of a dilated conv did all
 of this on an AMD EPYC with AVX-512 bf16)."""
-from dataclasses import dataclass
-
 import pytest
 import torch
 
 from depthbench import precision
+from depthbench.config import checked
 from depthbench.errors import DepthbenchError
 from tests.broken_kernels import BrokenPath
 
@@ -42,16 +41,9 @@ def test_the_probe_never_times_a_crashing_path_in_the_run_process():
     assert (c.precision, c.channels_last) != ("bf16", True)
 
 
-@dataclass
-class Settings:  # the fields of the engine's settings that the probe reads
-    precision: str = "bf16"
-    channels_last: bool | None = True
-    device: torch.device = CPU
-    cache_features: bool = False
-
-
-def test_an_explicit_broken_path_is_refused_with_what_to_use():
+def test_an_explicit_broken_path_is_refused_with_what_to_use(make_cfg):
+    c = checked(make_cfg("trainer.precision=bf16", "model.channels_last=true", "model.bf16_checked=true",
+                         "trainer.cache_features=false", "trainer.cache_dir=/nonexistent"))
     with pytest.raises(DepthbenchError, match="trainer.precision=bf16 with model.channels_last=true computes this "
                                               "model's gradients wrongly.*trainer.precision=auto"):
-        precision.resolve(Settings(), BrokenPath("nan", "bf16-nhwc"), (X * 255).to(torch.uint8), model_cfg={},
-                          bf16_checked=True, probe_dir="/nonexistent")
+        precision.resolve(c.trainer, c.model, CPU, BrokenPath("nan", "bf16-nhwc"), (X * 255).to(torch.uint8))

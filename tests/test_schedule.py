@@ -1,22 +1,28 @@
 """Schedules: the pure LR/batch function, and the rules that refuse bad phases before a run."""
 import pytest
-from omegaconf import OmegaConf
-
+from depthbench.config import checked
 from depthbench.errors import DepthbenchError
 from depthbench.rules import check
-from depthbench.schedule import Phase, parse_phases, phase_at, snapshot_epochs
+from depthbench.schedule import phase_at, snapshot_epochs
+from depthbench.schema import Phase, Schedule
 
 
-def sched(*phases, name="t", snapshots=()):
-    return OmegaConf.create({"name": name, "snapshot_epochs": list(snapshots),
-                             "phases": [dict(start=a, end=b, lr=lr, batch_size=bs) for a, b, lr, bs in phases]})
+def sched(*phases, name="t", snapshots=(), eval_every=1):
+    return Schedule(name=name, snapshot_epochs=list(snapshots), eval_every=eval_every,
+                    phases=[Phase(start=a, end=b, lr=lr, batch_size=bs) for a, b, lr, bs in phases])
 
 
 TABLE1 = sched((0, 250, 1e-3, 4), (250, 750, 1e-3, 16), (750, 1750, 1e-4, 32), snapshots=(250, 750, 1000))
 
 
+def test_the_typed_schedule_is_the_one_the_yaml_says(make_cfg):
+    assert checked(make_cfg("schedule=table1", tiny=False)).schedule == sched(
+        (0, 250, 1e-3, 4), (250, 750, 1e-3, 16), (750, 1750, 1e-4, 32), name="table1", snapshots=(250, 750, 1000),
+        eval_every=50)
+
+
 def test_phase_at_follows_table1():
-    phases = parse_phases(TABLE1)
+    phases = TABLE1.phases
     assert phase_at(phases, 0) == Phase(0, 250, 1e-3, 4)
     assert phase_at(phases, 249).batch_size == 4 and phase_at(phases, 250).batch_size == 16
     assert phase_at(phases, 750).lr == 1e-4 and phase_at(phases, 1749).batch_size == 32
@@ -25,8 +31,8 @@ def test_phase_at_follows_table1():
 
 
 def test_snapshot_epochs_add_the_end_and_drop_what_is_past_it():
-    assert snapshot_epochs(TABLE1, 1750) == [250, 750, 1000, 1750]
-    assert snapshot_epochs(TABLE1, 800) == [250, 750, 800]
+    assert snapshot_epochs(TABLE1) == [250, 750, 1000, 1750]
+    assert snapshot_epochs(sched((0, 800, 1e-3, 4), snapshots=(250, 750, 1000))) == [250, 750, 800]
 
 
 @pytest.mark.parametrize("phases,match", [
