@@ -210,3 +210,24 @@ def test_a_failed_final_write_fails_the_run(make_cfg, monkeypatch):
             monkeypatch.setattr(tracker.client, "log_batch", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
     r = MlflowClient(resolve_uri(cfg.tracking)).get_run(tracker.run_id)
     assert r.info.status == "FAILED" and "disk full" in r.data.tags["error"]
+
+
+def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg, monkeypatch):
+    """``config.checked`` is the job's one check and one conversion (``job.run_job`` passes its result on): ``run``
+    does not check again, and the engine and the evaluator read that very ``schema.Config``, not a copy."""
+    import depthbench.config as config
+    import depthbench.engine as engine
+    import depthbench.runner as runner
+    from depthbench.schema import Config, Data
+
+    checks, seen = [], {}
+    real_check, real_train, real_evaluator = config.check, runner.train, engine.Evaluator
+    monkeypatch.setattr(config, "check", lambda cfg: checks.append(cfg) or real_check(cfg))
+    monkeypatch.setattr(runner, "train", lambda *a, **k: seen.update(k) or real_train(*a, **k))
+    monkeypatch.setattr(engine, "Evaluator", lambda test, data: seen.update(data=data) or real_evaluator(test, data))
+    cfg = make_cfg("trainer.precision=fp32", "model.channels_last=false")
+    typed = config.checked(cfg)
+    run(cfg, typed=typed)
+    assert len(checks) == 1 and isinstance(typed, Config) and isinstance(typed.data, Data)
+    assert seen["cfg"] is typed and seen["data"] is typed.data
+    assert (seen["machine"].precision, seen["machine"].channels_last) == ("fp32", False)
