@@ -1,9 +1,9 @@
 """The evaluation protocol's pure parts, exactly: crop boxes on any grid, the checks, the tags a run records."""
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from depthbench.evaluation import CROPS, crop_mask, protocol_tags
+from depthbench.schema import Data, Eval
 
 
 def test_crops_on_the_frame_are_inclusive_boxes():
@@ -24,17 +24,17 @@ def test_crops_on_a_coarse_grid_keep_the_cells_whose_centre_is_inside():
     assert edge[45, 41] and edge[470, 600] and not edge[44, 41] and not edge[45, 40] and not edge[471, 600]
 
 
-def _eval(**kw):
-    return OmegaConf.create({"gt": "filled", "crop": "none", "resolution": "output", "median_scaling": False, **kw})
+def _data(norm, **kw):
+    return Data(min_depth=0.001, max_depth=10.0, depth_norm=norm, output_size=[55, 74],
+                eval=Eval(**{"gt": "filled", "crop": "none", "resolution": "output", "median_scaling": False, **kw}))
 
 
 @pytest.mark.parametrize("norm,scale", [("per_image_max", "each test image's own ground-truth max (oracle scale)"),
                                         ("max_depth", "fixed 10.0 m"), ("none", "metres throughout")])
 def test_tags_record_the_whole_protocol(norm, scale):
-    data = OmegaConf.create({"min_depth": 0.001, "max_depth": 10.0, "depth_norm": norm})
-    tags = protocol_tags(_eval(gt="raw", crop="eigen", median_scaling=True), data, (55, 74))
+    tags = protocol_tags(_data(norm, gt="raw", crop="eigen", median_scaling=True))
     assert tags == {"eval.gt": "raw", "eval.crop": "eigen", "eval.resolution": "55x74",
                     "eval.depth_range": "(0.001, 10.0) m", "eval.median_scaling": "true",
                     "eval.averaging": "per image, then mean over images", "eval.metres_scale": scale}
-    full = protocol_tags(_eval(resolution="full"), data, (55, 74))
+    full = protocol_tags(_data(norm, resolution="full"))
     assert full["eval.resolution"] == "480x640 (bilinear upsampling)" and full["eval.median_scaling"] == "false"

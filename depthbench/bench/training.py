@@ -98,7 +98,7 @@ def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, com
     steps = args.bf16_steps if precision == "bf16" else args.steps  # auto picks bf16 only where it is fast
     overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}", f"trainer.cache_features={str(cache).lower()}",
                  f"trainer.compile={str(compiled).lower()}", "schedule=constant",
-                 f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]",
+                 f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]", "schedule.snapshot_epochs=[]",
                  f"subset={args.batch}", f"data.test_limit={args.test_images}", "trainer.eval_every=1000000",
                  f"trainer.eval_batch_size={args.batch * 2}", *QUIET]
     if layout is not None:
