@@ -18,10 +18,10 @@ from pathlib import Path
 
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, open_dict
 
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "counted_gflop", "gflop",
-           "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "rates",
+           "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "bf16_hardware", "rates",
            "record", "JobCost", "job_costs", "MIN_RECORDED_IMAGES"]
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,8 @@ MACHINES = {
 }
 # which processor each row was measured on (/proc/cpuinfo's model name contains it, and its core count): a sweep
 # on such a machine costs its jobs with that row
-MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2)}
+# (and the bf16 hardware it had: another EPYC with AVX-512 bf16 trains Model 1 in bf16 5-7x faster than the row's)
+MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2, False), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2, True)}
 EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
 # GFLOP per image at 228×304, as the benchmark counts them (depthbench.bench.training.train_flops: torch's
 # FlopCounterMode over the forward, and over a step's forward and autograd backward): frozen stems cost nothing in
@@ -147,9 +148,18 @@ def job_costs(sweep: DictConfig, jobs: list[list[str]] | None = None) -> list[Jo
     return [JobCost(loader.load_sweep_config(sweep, list(job)), job) for job in (jobs or sweep_jobs(sweep))]
 
 
-def table_row(cpu: str, cores: int | None) -> str | None:
-    """The ``MACHINES`` row measured on this processor (its name and core count), if any."""
-    return next((row for row, (name, n) in MACHINE_CPUS.items() if name in cpu and cores == n), None)
+def bf16_hardware() -> bool:
+    """Whether this CPU has bf16 instructions (AVX-512 bf16 or AMX): what makes ``precision=auto`` train in bf16."""
+    try:
+        flags = next(l for l in Path("/proc/cpuinfo").read_text().splitlines() if l.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def table_row(cpu: str, cores: int | None, bf16: bool) -> str | None:
+    """The ``MACHINES`` row measured on this processor (its name, core count and bf16 hardware), if any."""
+    return next((row for row, (name, n, b) in MACHINE_CPUS.items() if name in cpu and cores == n and bf16 == b), None)
 
 
 def _cache_file(cache_dir: str, machine: str) -> Path:
@@ -179,29 +189,41 @@ def _device(cfg):
     return torch.device(("cuda" if torch.cuda.is_available() else "cpu") if wanted == "auto" else wanted)
 
 
-def _timed_step(job: JobCost) -> float:
-    """Seconds per image of one fp32 training step of the job's model on random images at its first phase's batch
-    (``precision.time_step``, as the precision probe times it)."""
+def _timed_step(job: JobCost) -> tuple[float, str]:
+    """(seconds per image of the job's training step on this machine, the path it was timed on): the precision
+    probe's own step (``precision.resolve`` on random images of the job's probe batch: its answer is cached where the
+    job's probe finds it, so the job does not probe again), else, where the config fixes precision and layout, one
+    step of that path (``precision.time_step``)."""
     import torch
 
     from depthbench import precision
+    from depthbench.config import checked
     from depthbench.models import has_frozen_stems
     from depthbench.runner import build
 
-    cfg = job.cfg
+    plain = job.cfg.copy()  # the job as it will run, less the sweep's own Hydra node (resolved at launch only)
+    with open_dict(plain):
+        plain.pop("hydra", None)
+    c = checked(plain)
     torch.manual_seed(0)
-    model = build(cfg.model.net)
-    batch = int(cfg.schedule.phases[0].batch_size)
-    rgb = torch.randint(0, 256, (batch, 3, *cfg.data.input_size), dtype=torch.uint8,
+    model = build(job.cfg.model.net)
+    batch = min(int(c.subset), precision.probe_batch_size(c.schedule.phases))
+    rgb = torch.randint(0, 256, (batch, 3, *c.data.input_size), dtype=torch.uint8,
                         generator=torch.Generator().manual_seed(0))
-    cache_stems = bool(cfg.trainer.cache_features) and has_frozen_stems(model)
-    return precision.time_step(model, rgb, _device(cfg), "fp32", cache_stems) / batch
+    device = _device(job.cfg)
+    choice = precision.resolve(c.trainer, c.model, device, model, rgb)
+    path = precision.path_name(choice.precision, choice.channels_last)
+    for key, images in ((f"{path} batch {batch}", batch), (path, min(batch, precision.CHECKED_IMAGES))):
+        if key in choice.seconds:
+            return choice.seconds[key] / images, f"{key}, the precision probe's step"
+    cache_stems = c.trainer.cache_features and has_frozen_stems(model)
+    return precision.time_step(model, rgb, device, path, cache_stems) / batch, f"{path} batch {batch}"
 
 
 def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[str, str]]:
     """({job key: train seconds per image on this machine}, {job key: where that number comes from}). In order:
     this machine's earlier sweeps (whole runs, cached under ``<cache_dir>/costs/`` by ``record``), the ``MACHINES``
-    row measured on this processor, else one fp32 training step timed now and cached (steps only: start-up,
+    row measured on this processor, else the precision probe's training step, timed now and cached (steps only: start-up,
     evaluation and larger batches are not in it)."""
     from depthbench.precision import cpu_name, machine
 
@@ -209,7 +231,7 @@ def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[s
     here = machine(device) if device is not None else ""
     path = _cache_file(cache_dir, here)
     # the rows are CPU times: a job on a GPU is costed from this GPU's own runs or a step timed on it
-    cached, row = _read(path), table_row(cpu_name(), os.cpu_count()) if device and device.type == "cpu" else None
+    cached, row = _read(path), table_row(cpu_name(), os.cpu_count(), bf16_hardware()) if device and device.type == "cpu" else None
     found: dict[str, float] = {}
     where: dict[str, str] = {}
     timed: dict[str, dict] = {}
@@ -227,8 +249,8 @@ def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[s
                         ("" if job.variant in MACHINES[row] else ", scaled by the model's FLOP count"))
         else:
             tic = time.perf_counter()
-            found[k] = _timed_step(job)
-            where[k] = (f"one fp32 training step timed on this machine at {time.strftime('%Y-%m-%d %H:%M')} "
+            found[k], timed_on = _timed_step(job)
+            where[k] = (f"a training step ({timed_on}) timed on this machine at {time.strftime('%Y-%m-%d %H:%M')} "
                         f"(steps only)")
             timed[k] = {"train_s": found[k], "source": where[k]}
             log.info("timed a %s training step for the sweep's estimate in %.1f s", k, time.perf_counter() - tic)

@@ -39,7 +39,7 @@ import torch
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "probe_batch_size", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
+__all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
            "check_paths", "time_step"]
 
 log = logging.getLogger(__name__)

@@ -90,7 +90,7 @@ def test_an_input_size_measured_nowhere_is_timed_once_and_cached(make_cfg, tmp_p
         (job,) = cost.job_costs(cfg)
     found, where = cost.rates([job], str(tmp_path))
     assert job.key == "pure@57x76" and found[job.key] > 0
-    assert where[job.key].startswith("one fp32 training step timed on this machine at ") and "(steps only)" in where[job.key]
+    assert where[job.key].startswith("a training step (") and "(steps only)" in where[job.key]
     assert cost.rates([job], str(tmp_path)) == (found, where)  # cached: the second estimate times nothing
 
 
