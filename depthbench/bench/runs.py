@@ -152,10 +152,11 @@ def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps:
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# Whole runs against their FLOP-limited time", "",
              f"- command: `python -m depthbench.bench runs {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"commit `{tracking.git_info()[tracking.MLFLOW_GIT_COMMIT][:7]}`, torch {torch.__version__}",
+             f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}",
              f"- CPU: {cpu_name()} ({isa()}), {os.cpu_count()} logical cores; load average (1, 5, 15 min) at the end: {load}",
              f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
-             f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}",
+             f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}; after the runs: matmul fp32 "
+             f"{peaks['matmul_fp32 after']:.0f}, bf16 {peaks['matmul_bf16 after']:.0f} (the limits use the first)",
              "- FLOP-limited time = the part's FLOPs (FlopCounterMode) / the matmul peak of the precision the run "
              "trained in; efficiency = FLOP-limited / wall (the target: 85 %)", ""]
     for r in results:
@@ -210,6 +211,8 @@ def main(argv: list[str] | None = None) -> None:
             tags = r["run"].data.tags
             r["precision"], r["channels_last"] = tags["precision.chosen"], tags["channels_last.chosen"] == "true"
             r["abs_rel"] = r["run"].data.metrics.get("test_m/abs_rel", float("nan"))
+            if "pretrained" in cfg.model.net:
+                cfg.model.net.pretrained = "none"  # random stems: FLOPs and step times do not depend on the weights
             model = build(cfg.model.net)
             cached = bool(cfg.trainer.cache_features) and has_frozen_stems(model)
             r["flops"] = f = flops_per_image(model, cached)
@@ -233,6 +236,8 @@ def main(argv: list[str] | None = None) -> None:
                     p["limit"] = None if p["part"] != "other" else 0.0
             print(f"{name}: {r['wall']:.1f} s", file=sys.stderr)
             results.append(r)
+        after = machine_peaks()  # the same machine, minutes later: a shared VM's speed drifts, and this shows by how much
+        peaks = {**peaks, **{f"{k} after": v for k, v in after.items()}}
     text = report(results, peaks, argv, args.steps)
     print(text)
     if str(args.out) != "-":
