@@ -18,7 +18,7 @@ from pathlib import Path
 
 from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "counted_gflop", "gflop",
            "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "bf16_hardware", "rates",
@@ -201,10 +201,23 @@ def _timed_step(job: JobCost) -> tuple[float, str]:
     from depthbench.models import has_frozen_stems
     from depthbench.runner import build
 
-    plain = job.cfg.copy()  # the job as it will run, less the sweep's own Hydra node (resolved at launch only)
-    with open_dict(plain):
-        plain.pop("hydra", None)
-    c = checked(plain)
+    from hydra.core.hydra_config import HydraConfig
+
+    # the job as its launcher runs it: its Hydra node set (a launcher's keys interpolate it, e.g. joblib's threads
+    # per job), then the task alone resolved and checked
+    hydra_node = job.cfg.copy()
+    with open_dict(hydra_node):
+        hydra_node.hydra.job.num = 0
+    before = HydraConfig.instance().cfg
+    HydraConfig.instance().set_config(hydra_node)
+    try:
+        task = job.cfg.copy()
+        with open_dict(task):
+            task.pop("hydra", None)
+        OmegaConf.resolve(task)
+    finally:
+        HydraConfig.instance().cfg = before
+    c = checked(task)
     torch.manual_seed(0)
     model = build(job.cfg.model.net)
     batch = min(int(c.subset), precision.probe_batch_size(c.schedule.phases))
