@@ -25,11 +25,11 @@ class _Handler(BaseHTTPRequestHandler):
         if rng:
             start = int(rng.split("=")[1].split("-")[0])
         chunk = self.body[start:]
+        type(self).served.append(len(chunk))  # before sending: the client may read it all and assert first
         self.send_response(206 if rng else 200)
         self.send_header("Content-Length", str(len(chunk)))
         self.end_headers()
         self.wfile.write(chunk)
-        type(self).served.append(len(chunk))
 
     def log_message(self, *args):
         pass
