@@ -150,11 +150,9 @@ def job_costs(sweep: DictConfig, jobs: list[list[str]] | None = None) -> list[Jo
 
 def bf16_hardware() -> bool:
     """Whether this CPU has bf16 instructions (AVX-512 bf16 or AMX): what makes ``precision=auto`` train in bf16."""
-    try:
-        flags = next(l for l in Path("/proc/cpuinfo").read_text().splitlines() if l.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+    from depthbench.precision import cpu_flags
+
+    return bool({"avx512_bf16", "amx_bf16"} & cpu_flags())
 
 
 def table_row(cpu: str, cores: int | None, bf16: bool) -> str | None:

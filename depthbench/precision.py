@@ -39,7 +39,7 @@ import torch
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
+__all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "cpu_flags", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
            "check_paths", "time_step"]
 
 log = logging.getLogger(__name__)
@@ -84,6 +84,15 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def cpu_flags() -> set[str]:
+    """The processor's instruction-set flags (/proc/cpuinfo), empty where unknown: which bf16 hardware it has."""
+    try:
+        line = next(l for l in Path("/proc/cpuinfo").read_text().splitlines() if l.startswith("flags"))
+    except (OSError, StopIteration):
+        return set()
+    return set(line.split(":", 1)[1].split())
 
 
 def machine(device: torch.device) -> str:

@@ -26,12 +26,12 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, tracking
-from depthbench.bench.training import machine_peaks
+from depthbench.bench.training import machine_peaks, train_flops
 from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
-from depthbench.precision import cpu_name
+from depthbench.precision import cpu_flags, cpu_name
 from depthbench.runner import build
 
 __all__ = ["main", "flops_per_image", "step_alone", "breakdown"]
@@ -43,24 +43,18 @@ NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; c
 
 
 def flops_per_image(model: torch.nn.Module, cache_stems: bool) -> dict[str, float]:
-    """FLOPs per image: ``train`` (a step, forward and backward, of what is trained: on cached stem features where
-    ``cache_stems``), ``forward`` (the whole model, as an evaluation runs it... on features where cached) and
-    ``stems`` (the frozen stems' forward, once per image where cached, else 0)."""
-    m = model.train()
+    """FLOPs per image (``bench.training.train_flops``): ``train`` (a step of what is trained: on cached stem features
+    where ``cache_stems``), ``forward`` (as an evaluation runs it, on features where cached) and ``stems`` (the frozen
+    stems' forward, once per image where cached, else 0)."""
     x = torch.rand(1, 3, 228, 304)
     stems = 0.0
-    if cache_stems:
-        with torch.no_grad(), FlopCounterMode(display=False) as fc:
-            x = m.forward_stems(x)
-        stems = fc.get_total_flops()
-    forward = m.forward_from_stems if cache_stems else m
-    with torch.no_grad(), FlopCounterMode(display=False) as fc:
-        forward(x)
-    fwd = fc.get_total_flops()
-    with FlopCounterMode(display=False) as fc:
-        forward(x).square().mean().backward()
-    m.zero_grad(set_to_none=True)
-    return {"train": fc.get_total_flops(), "forward": fwd, "stems": stems}
+    if cache_stems:  # a forward only (train_flops would also take gradients of the head, which the stems do not reach)
+        with torch.no_grad(), FlopCounterMode(display=False) as counted:
+            x = model.eval().forward_stems(x)
+        stems = float(counted.get_total_flops())
+    forward = model.forward_from_stems if cache_stems else model
+    fwd, step = train_flops(forward, model, x)
+    return {"train": step, "forward": fwd, "stems": stems}
 
 
 def step_alone(model: torch.nn.Module, x: torch.Tensor, bf16: bool, channels_last: bool, steps: int) -> list[float]:
@@ -127,13 +121,11 @@ def one_model(name: str, overrides: list[str], workdir: Path, cache: Path) -> di
 
 
 def isa() -> str:
-    """The CPU's matrix and vector extensions that decide fp32 vs bf16 speed (from /proc/cpuinfo's flags)."""
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
-    except (OSError, StopIteration):
+    """The CPU's vector and matrix extensions that decide fp32 vs bf16 speed."""
+    flags = cpu_flags()
+    if not flags:
         return "flags unknown"
-    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
-    return ", ".join(f if f in flags else f"no {f}" for f in wanted)
+    return ", ".join(f if f in flags else f"no {f}" for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16"))
 
 
 def bound(r: dict) -> str:
