@@ -13,7 +13,7 @@ def main(cfg: DictConfig) -> float | None:
     """Returns the run's final ``search.metric``: what hydra/sweeper=search tells Optuna (other sweepers ignore it).
     A failed or pruned job returns None: the sweeper tells Optuna FAIL, or PRUNED when the job's trial says it was.
     """
-    from depthbench.job import run_job  # imported late: --help stays fast
+    from depthbench.hydra_job import run_job  # imported late: --help stays fast
 
     result = run_job(cfg)
     value = result.get(cfg.search.metric) if result else None

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import load_tensors, probe_writable
+from depthbench.safe_io import load_tensors, probe_writable
 from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]

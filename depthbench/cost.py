@@ -46,7 +46,7 @@ MACHINES = {
 # (and the bf16 hardware it had: another EPYC with AVX-512 bf16 trains Model 1 in bf16 5-7x faster than the row's)
 MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2, False), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2, True)}
 EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
-# GFLOP per image at 228×304, as the benchmark counts them (depthbench.bench.training.train_flops: torch's
+# GFLOP per image at 228×304, as the benchmark counts them (depthbench.flops.train_flops: torch's
 # FlopCounterMode over the forward, and over a step's forward and autograd backward): frozen stems cost nothing in
 # transfer's step and evaluation (cached features), fine-tuned stems are trained too. Eval: the forward.
 # ``python scripts/study_cost.py --count`` counts them again.
@@ -62,7 +62,7 @@ def counted_gflop(cfg) -> tuple[float, float]:
     """(train step, forward) GFLOP of one image through ``cfg``'s model, counted as TRAIN_GFLOP's are."""
     import torch
 
-    from depthbench.bench.training import train_flops
+    from depthbench.flops import train_flops
     from depthbench.runner import build
 
     model = build(cfg.model.net)

@@ -23,12 +23,12 @@ from depthbench.data.preprocess import normalize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.evaluation import Evaluator
-from depthbench.feature_cache import SpilledFeatures
+from depthbench.data.feature_cache import SpilledFeatures
 from depthbench.figures import prediction_grid
 from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import phase_at, snapshot_epochs
-from depthbench.schema import Config, Phase, Trainer
+from depthbench.config.schema import Config, Phase, Trainer
 
 __all__ = ["Tracker", "Machine", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
            "training_inputs", "fast_forward"]

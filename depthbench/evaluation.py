@@ -17,7 +17,7 @@ from depthbench.data.preprocess import normalize_depth, resize_depth
 from depthbench.data.split import DepthSplit
 from depthbench.errors import DepthbenchError
 from depthbench.metrics import average, per_image_metrics
-from depthbench.schema import Data
+from depthbench.config.schema import Data
 
 __all__ = ["CROPS", "RESOLUTIONS", "crop_mask", "protocol_tags", "Evaluator"]
 

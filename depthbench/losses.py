@@ -11,7 +11,7 @@ from typing import Annotated
 import torch
 from torch import nn
 
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 __all__ = ["RMSELoss", "RMSLELoss", "SILogLoss", "valid_mask"]
 

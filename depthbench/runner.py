@@ -24,10 +24,10 @@ from depthbench.config import checked
 from depthbench.data import load_splits
 from depthbench.engine import Machine, resolve_device, timed, train
 from depthbench.errors import DepthbenchError, TrialPruned
-from depthbench.feature_cache import budget_bytes
+from depthbench.data.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import protocol_tags
-from depthbench.schema import Config
+from depthbench.config.schema import Config
 from depthbench.search.trial import pruning_hook
 
 __all__ = ["run", "run_name", "build", "fast_path", "describe"]

@@ -6,7 +6,10 @@ the same schedule gives the same learning rate and batch size on every run and a
 """
 from __future__ import annotations
 
-from depthbench.schema import Phase, Schedule
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only: importing depthbench.config here would be a circle (it imports phase_end)
+    from depthbench.config.schema import Phase, Schedule
 
 __all__ = ["phase_at", "snapshot_epochs", "phase_end"]
 

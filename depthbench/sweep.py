@@ -28,7 +28,8 @@ from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from depthbench import rules, slurm
+from depthbench import slurm
+from depthbench.config import rules
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import check_sweep
 from depthbench.search.sweeper import parent_tags, trial_count

@@ -1,7 +1,7 @@
 """Expected CPU time of every study in sweeps/: each job's training and test images × measured seconds per image.
 
     python scripts/study_cost.py                     # sweeps/README.md's jobs, CPU times and PFLOP
-    python scripts/study_cost.py --readme            # and write them into its table (depthbench.studies)
+    python scripts/study_cost.py --readme            # and write them into its table (depthbench.config.studies)
     python scripts/study_cost.py --train pure=0.03 --train transfer=0.09 --train finetuned=0.3
     python scripts/study_cost.py --count             # the GFLOP per image the table uses, counted again
 
@@ -23,12 +23,12 @@ import torch
 
 from hydra import compose, initialize_config_dir
 
-import depthbench.schema  # noqa: F401  registers the schemas before Hydra composes
-from depthbench.bench.training import train_flops
+import depthbench.config.schema  # noqa: F401  registers the schemas before Hydra composes
+from depthbench.flops import train_flops
 from depthbench.config import CONF_DIR, compose_config
 from depthbench.cost import ESTIMATED, EVAL_GFLOP, MACHINES, TRAIN_GFLOP, counted_gflop, gflop, human, job_costs, seconds
 from depthbench.runner import build
-from depthbench.studies import README, names, row, with_table
+from depthbench.config.studies import README, names, row, with_table
 
 # the cost model and where its seconds per image come from: depthbench/cost.py (the sweep prints it at its start)
 VARIANTS = {"pure": ["model=pure"], "transfer": ["model=transfer"],

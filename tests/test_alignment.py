@@ -94,7 +94,7 @@ def test_training_units_are_the_metres_metrics_rescaled(alignment, full):
     from depthbench.data.split import DepthSplit
     from depthbench.evaluation import Evaluator
     from depthbench.metrics import per_image_metrics
-    from depthbench.schema import Data, Eval
+    from depthbench.config.schema import Data, Eval
 
     gen = torch.Generator().manual_seed(0)
     grid = torch.rand(3, 1, 6, 8, generator=gen) * 8 + 0.5

@@ -4,7 +4,7 @@ import torch
 from torch import nn
 
 from depthbench.bench import main
-from depthbench.bench.training import train_flops
+from depthbench.flops import train_flops
 from tests.helpers import TINY_PURE
 
 

@@ -4,7 +4,7 @@ import torch
 
 from depthbench.bench import main
 from depthbench.bench.runs import breakdown, flops_per_image
-from depthbench.bench.training import train_flops
+from depthbench.flops import train_flops
 from depthbench.models.pure import PureCNN
 from depthbench.models.transfer import TransferCNN
 from tests.helpers import TINY_PURE

@@ -8,7 +8,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.rules import check
+from depthbench.config.rules import check
 from depthbench.runner import run
 from depthbench.sweep import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri

@@ -11,7 +11,7 @@ import torch
 from depthbench.errors import DepthbenchError
 from depthbench.models import EigenCoarseFine, count_parameters
 from depthbench.models.summary import layer_table, markdown_table
-from depthbench.rules import check
+from depthbench.config.rules import check
 from tests.helpers import EIGEN2014_FAST
 
 # The paper's layers (Fig. 1): (name, kernel, in, out) for convs, (name, in, out) for fully connected.

@@ -5,7 +5,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from depthbench.feature_cache import SpilledFeatures, budget_bytes
+from depthbench.data.feature_cache import SpilledFeatures, budget_bytes
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 

@@ -50,7 +50,7 @@ import torch
 from torch import nn
 
 from depthbench.losses import valid_mask
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 
 class NewcomerL1Loss(nn.Module):

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from depthbench.evaluation import CROPS, crop_mask, protocol_tags
-from depthbench.schema import Data, Eval
+from depthbench.config.schema import Data, Eval
 
 
 def test_crops_on_the_frame_are_inclusive_boxes():

@@ -1,7 +1,7 @@
 """Every key of every composed config is typed and range-checked before a run opens; runs that measure nothing fail.
 
-The walk below finds its keys in the composed configs and their ranges in depthbench/schema.py, or for
-model.net, loss.fn and data.source in the signature of the class their _target_ names (depthbench.ranges),
+The walk below finds its keys in the composed configs and their ranges in depthbench/config/schema.py, or for
+model.net, loss.fn and data.source in the signature of the class their _target_ names (depthbench.config.ranges),
 so a key added to a YAML option (and to its schema or its class) is covered without a new test.
 """
 from __future__ import annotations
@@ -21,11 +21,11 @@ from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.nodes import AnyNode, BooleanNode, FloatNode, IntegerNode, StringNode
 
-from depthbench import schema
+from depthbench.config import schema
 from depthbench.config_roots import group_dir
 from depthbench.errors import DepthbenchError
-from depthbench.ranges import spec
-from depthbench.rules import HYDRA_KEYS, check, kwarg_bounds, option_class, problems
+from depthbench.config.ranges import spec
+from depthbench.config.rules import HYDRA_KEYS, check, kwarg_bounds, option_class, problems
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
 from tests.conftest import TINY
@@ -244,7 +244,7 @@ def test_a_bad_schema_key_is_refused_without_importing_torch(make_cfg):
     import subprocess
     import sys
 
-    code = ("import sys; from depthbench.config import compose_config; from depthbench.rules import problems; "
+    code = ("import sys; from depthbench.config import compose_config; from depthbench.config.rules import problems; "
             "assert problems(compose_config(['data.max_depth=-1'])); print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False", out.stderr[-2000:]

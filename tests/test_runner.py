@@ -218,7 +218,7 @@ def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg,
     import depthbench.config as config
     import depthbench.engine as engine
     import depthbench.runner as runner
-    from depthbench.schema import Config, Data
+    from depthbench.config.schema import Config, Data
 
     checks, seen = [], {}
     real_check, real_train, real_evaluator = config.check, runner.train, engine.Evaluator

@@ -74,7 +74,7 @@ def test_a_crafted_checkpoint_is_refused_on_resume_and_nothing_in_it_runs(make_c
 
 
 def test_a_crafted_coarse_from_is_refused_with_a_failed_run(make_cfg, tmp_path, how="torch.save"):
-    """Read by the same function as checkpoints (depthbench.files.load_tensors): one way of writing the pickle."""
+    """Read by the same function as checkpoints (depthbench.safe_io.load_tensors): one way of writing the pickle."""
     weights, marker = tmp_path / "final.pt", tmp_path / "marker"
     write_crafted(weights, marker, {"model": {"coarse.conv1.weight": torch.zeros(1)}, "epochs": 1}, how)
     cfg = make_cfg(*EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={weights}")

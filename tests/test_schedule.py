@@ -2,9 +2,9 @@
 import pytest
 from depthbench.config import checked
 from depthbench.errors import DepthbenchError
-from depthbench.rules import check
+from depthbench.config.rules import check
 from depthbench.schedule import phase_at, snapshot_epochs
-from depthbench.schema import Phase, Schedule
+from depthbench.config.schema import Phase, Schedule
 
 
 def sched(*phases, name="t", snapshots=(), eval_every=1):

@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.config import compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import direction
-from depthbench.rules import check
+from depthbench.config.rules import check
 from depthbench.schedule import phase_end
 from depthbench.search.space import read
 from tests.helpers import SEARCH_TINY, depthbench, runs

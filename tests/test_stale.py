@@ -13,7 +13,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench import process, stale, tracking
 from depthbench.bench.fake_store import fake_run
-from depthbench.rules import problems
+from depthbench.config.rules import problems
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY
 from tests.servers import wait_for

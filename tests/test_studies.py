@@ -9,7 +9,7 @@ import torch
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf, open_dict
 
-from depthbench import studies
+from depthbench.config import studies
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import sweep_lines
 from depthbench.sweep import check_jobs, is_basic, job_overrides

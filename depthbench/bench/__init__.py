@@ -6,8 +6,8 @@
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
     python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
 
-``training``, ``report``, ``launchers`` and ``runs`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
-shaped like depthbench's own.
+``speed``, ``precision_check``, ``report``, ``launchers`` and ``runs`` hold one benchmark each, ``header`` the lines every
+report opens with; ``fake_store`` fills an MLflow store with runs shaped like depthbench's own.
 """
 from __future__ import annotations
 
@@ -16,35 +16,24 @@ import sys
 __all__ = ["main"]
 
 
-SUBCOMMANDS = (("training", ["speed", "--help"]), ("training", ["precision", "--help"]), ("report", ["--help"]),
-               ("launchers", ["--help"]), ("runs", ["--help"]))
+# subcommand: the module that runs it (speed is also what no subcommand runs)
+SUBCOMMANDS = {"speed": "speed", "precision": "precision_check", "report": "report", "launchers": "launchers",
+               "runs": "runs"}
 
 
 def main(argv: list[str] | None = None) -> None:
+    import importlib
+
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] in (["-h"], ["--help"]):  # every subcommand with its options and their defaults, not only speed's
-        import importlib
-
         print(__doc__.split("\n\n")[1].rstrip(), end="\n\n")
-        for module, args in SUBCOMMANDS:
+        for module in SUBCOMMANDS.values():
             try:
-                importlib.import_module(f"depthbench.bench.{module}").main(args)
+                importlib.import_module(f"depthbench.bench.{module}").main(["--help"])
             except SystemExit:  # argparse's --help exits after printing
                 print()
         return
-    if argv[:1] == ["report"]:
-        from depthbench.bench import report
-
-        report.main(argv[1:])
-    elif argv[:1] == ["launchers"]:
-        from depthbench.bench import launchers
-
-        launchers.main(argv[1:])
-    elif argv[:1] == ["runs"]:
-        from depthbench.bench import runs
-
-        runs.main(argv[1:])
+    if argv[:1] and argv[0] in SUBCOMMANDS:
+        importlib.import_module(f"depthbench.bench.{SUBCOMMANDS[argv[0]]}").main(argv[1:])
     else:
-        from depthbench.bench import training
-
-        training.main(argv)
+        importlib.import_module("depthbench.bench.speed").main(argv)

@@ -26,7 +26,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, tracking
-from depthbench.bench.training import machine_peaks, train_flops
+from depthbench.flops import machine_peaks, train_flops
 from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
@@ -43,7 +43,7 @@ NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; c
 
 
 def flops_per_image(model: torch.nn.Module, cache_stems: bool) -> dict[str, float]:
-    """FLOPs per image (``bench.training.train_flops``): ``train`` (a step of what is trained: on cached stem features
+    """FLOPs per image (``flops.train_flops``): ``train`` (a step of what is trained: on cached stem features
     where ``cache_stems``), ``forward`` (as an evaluation runs it, on features where cached) and ``stems`` (the frozen
     stems' forward, once per image where cached, else 0)."""
     x = torch.rand(1, 3, 228, 304)

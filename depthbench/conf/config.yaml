@@ -4,7 +4,7 @@
 # A group's options are the files of its folder (depthbench/conf/<group>/; sweeps/<group>/ for experiment and
 # launcher), each saying in its first lines what it is; `python -m depthbench --help` lists them all.
 defaults:
-  - schema                 # every key's type and range (depthbench/schema.py), checked before a run opens
+  - schema                 # every key's type and range (depthbench/config/schema.py), checked before a run opens
   - _self_
   - model: pure            # the paper's Model 1 (Model 2: transfer)
   - loss: rmse             # the paper's first loss

@@ -23,7 +23,7 @@ import numpy as np
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 __all__ = ["read_labeled", "official_split", "NYULabeledSource", "NYU_URL", "NYU_BYTES", "NYU_SHA256"]
 

@@ -15,7 +15,7 @@ import numpy as np
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.data.render import render_scene
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 __all__ = ["SyntheticSource"]
 

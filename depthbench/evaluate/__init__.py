@@ -26,7 +26,7 @@ from depthbench.evaluate.sources import Source, open_source, predict
 from depthbench.evaluate.variants import (GTS, KEY_GRAMMAR, default_keys, default_variant, grid, metres_scale,
                                           score)
 from depthbench.evaluation import protocol_tags
-from depthbench.rules import check
+from depthbench.config.rules import check
 
 __all__ = ["evaluate", "run_name", "KIND"]
 

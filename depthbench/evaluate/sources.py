@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 
 from depthbench import tracking
 from depthbench.errors import DepthbenchError
-from depthbench.files import load_tensors
+from depthbench.safe_io import load_tensors
 from depthbench.models import check_model
 
 __all__ = ["Source", "open_source", "predict", "KINDS"]

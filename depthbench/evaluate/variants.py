@@ -24,7 +24,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.evaluation import CROPS, RESOLUTIONS, Evaluator
 from depthbench.metric_names import FINAL_PREFIXES
 from depthbench.metrics import ALIGNMENTS, METRICS, average
-from depthbench.schema import Data, Eval
+from depthbench.config.schema import Data, Eval
 
 __all__ = ["GTS", "Variant", "grid", "default_variant", "parse", "score", "metres_scale", "default_keys", "PREFIXES",
            "KEY_GRAMMAR"]

@@ -26,9 +26,9 @@ import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import load_tensors
+from depthbench.safe_io import load_tensors
 from depthbench.models.layers import ImageNetNormalize
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 __all__ = ["EigenCoarseFine", "STAGES", "coarse_shapes"]
 

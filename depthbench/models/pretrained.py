@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import load_tensors
+from depthbench.safe_io import load_tensors
 
 __all__ = ["CHECKPOINTS", "Pretrained", "load_stem", "apply_pretrained"]
 

@@ -18,7 +18,7 @@ from typing import Annotated, Sequence
 import torch
 from torch import nn
 
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 from depthbench.models.layers import DepthHead, ImageNetNormalize, conv_bn_relu
 
 __all__ = ["PureCNN"]

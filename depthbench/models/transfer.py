@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from depthbench.models.layers import DepthHead, ImageNetNormalize, conv_bn_relu
 from depthbench.models.pretrained import Pretrained, apply_pretrained
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
-from depthbench.ranges import Range
+from depthbench.config.ranges import Range
 
 __all__ = ["TransferCNN"]
 

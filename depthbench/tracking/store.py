@@ -18,7 +18,7 @@ from mlflow.exceptions import MlflowException, RestException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.files import probe_writable
+from depthbench.safe_io import probe_writable
 from depthbench.redaction import redact
 
 __all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "PARAM_LIMIT", "auth_error",

@@ -1,6 +1,6 @@
 # One phase: fixed LR and batch, e.g. the paper's section 7 comparisons (250/750/1000 iterations).
 defaults:
-  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - /schema_schedule   # types and ranges: depthbench/config/schema.py
   - _self_
 name: constant
 phases:

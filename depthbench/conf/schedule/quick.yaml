@@ -1,6 +1,6 @@
 # Table 1's shape at 1/50 of its epochs: a CPU demo in minutes.
 defaults:
-  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - /schema_schedule   # types and ranges: depthbench/config/schema.py
   - _self_
 name: quick
 phases:

@@ -1,7 +1,7 @@
 # Table 1's three phases inside a fixed epoch budget, their lengths set by two shares so that a search
 # (sweeps/experiment/search_schedule.yaml) can move them and they stay contiguous; the defaults are quick's 5/10/20.
 defaults:
-  - /schema_schedule_searched   # types and ranges: depthbench/schema.py
+  - /schema_schedule_searched   # types and ranges: depthbench/config/schema.py
   - _self_
 name: searched
 epochs: 35                 # the budget all phases share

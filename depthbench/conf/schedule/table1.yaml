@@ -1,6 +1,6 @@
 # The paper's Table 1 exactly. An epoch is one pass over the training subset.
 defaults:
-  - /schema_schedule   # types and ranges: depthbench/schema.py
+  - /schema_schedule   # types and ranges: depthbench/config/schema.py
   - _self_
 name: table1
 phases:

@@ -1,6 +1,6 @@
 # A shared MLflow tracking server (several machines, or many parallel writers).
 defaults:
-  - /schema_tracking_server   # types and ranges: depthbench/schema.py
+  - /schema_tracking_server   # types and ranges: depthbench/config/schema.py
   - _self_
 uri: ${oc.env:MLFLOW_TRACKING_URI,http://127.0.0.1:5000}
 experiment: ${oc.env:MLFLOW_EXPERIMENT_NAME,depthbench}  # MLflow's variable, as its fluent API reads it

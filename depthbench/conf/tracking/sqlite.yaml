@@ -1,6 +1,6 @@
 # A SQLite file; the default sits in the directory you launch from, so `mlflow ui` there finds it.
 defaults:
-  - /schema_tracking_sqlite   # types and ranges: depthbench/schema.py
+  - /schema_tracking_sqlite   # types and ranges: depthbench/config/schema.py
   - _self_
 uri: null                  # null = $MLFLOW_TRACKING_URI when set, else sqlite:///<absolute launch dir>/${tracking.db_file}
 db_file: mlflow.db

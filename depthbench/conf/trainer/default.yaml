@@ -1,5 +1,5 @@
 defaults:
-  - /schema_trainer   # types and ranges: depthbench/schema.py
+  - /schema_trainer   # types and ranges: depthbench/config/schema.py
   - _self_
 device: auto               # auto (cuda if available) | cpu | cuda
 precision: auto            # auto: bf16 autocast where a probe on this machine finds it clearly faster and the model's bf16 check passed, else fp32 | fp32 | bf16

@@ -1,9 +1,8 @@
 """Speed of the harness against a textbook PyTorch loop, read against this machine's measured peak.
 
-    python -m depthbench.bench [--steps 6 --batch 4 --models pure,transfer --precisions fp32,bf16]
-    python -m depthbench.bench precision [hydra overrides]    # bf16 vs fp32 final metrics over seeds
+    python -m depthbench.bench [speed] [--steps 6 --batch 4 --models pure,transfer --precisions fp32,bf16]
 
-``speed`` (the default) measures, in one process:
+It measures, in one process:
 
 1. the machine: fp32 and bf16 matmul and 3×3 conv throughput (GFLOP/s, best of a few repeats);
 2. the harness: ``engine.train`` with the real ``RunTracker`` into a temp SQLite store, configured by
@@ -13,15 +12,11 @@
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
    forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
 
-FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2·MACs of every convolution and matmul torch
-runs, per image): the forward, and a train step's forward and backward as autograd runs it — a weight gradient
-for every trained layer, an input gradient only where something below needs one (not for the first layer, nor
-for frozen stems, which cost their forward only), and nothing for stems whose features are cached.
+FLOPs per image are counted by ``depthbench.flops.train_flops``.
 """
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import statistics
 import sys
@@ -31,64 +26,20 @@ from pathlib import Path
 
 import torch
 from hydra.utils import instantiate
-from omegaconf import OmegaConf
-from torch import nn
 from torch.utils.data import DataLoader, TensorDataset
-from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import engine, tracking
+from depthbench.bench.header import REPORT, csv, fmt, header, write
+from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
-from depthbench.config import checked, compose_config
+from depthbench.flops import machine_peaks, train_flops
 from depthbench.models import has_frozen_stems
-from depthbench.precision import best_seconds, cpu_name
 from depthbench.runner import build, fast_path
 
-__all__ = ["main", "machine_peaks", "train_flops", "speed", "peak_target", "precision_check", "paired_summary"]
+__all__ = ["main", "speed", "peak_target"]
 
-# relative to the folder the command runs in (from a checkout's root: the committed reports/bench/); never the
-# package's own folder, which in an installed wheel is site-packages
-REPORT = Path("reports") / "bench"
 QUIET = ["trainer.snapshot_images=2"]
-
-
-# -- the machine ---------------------------------------------------------------------------------
-@torch.no_grad()
-def machine_peaks(reps: int = 3, n: int = 1024, device: torch.device = torch.device("cpu")) -> dict[str, float]:
-    """GFLOP/s of an n×n×n matmul and of a 3×3 conv (n/8 → n/8 channels, one image on the models' 57×76 grid)."""
-    out = {}
-    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
-        out[f"matmul_{name}"] = 2 * n**3 / best_seconds(lambda: a @ b, device, reps) / 1e9
-        c = max(n // 8, 1)
-        conv = nn.Conv2d(c, c, 3, padding=1, bias=False).to(device, dtype)
-        x = torch.randn(1, c, 57, 76, dtype=dtype, device=device)
-        flops = 2 * c * c * 9 * 57 * 76
-        out[f"conv_{name}"] = flops / best_seconds(lambda: conv(x), device, reps) / 1e9
-    return out
-
-
-# -- FLOPs ---------------------------------------------------------------------------------------
-def train_flops(forward, model: nn.Module, x: torch.Tensor) -> tuple[float, float]:
-    """(forward, train-step) FLOPs per image of ``forward`` on a one-image ``x``, as
-    ``torch.utils.flop_counter.FlopCounterMode`` counts the operators torch runs (convolutions and matmuls): see the
-    module docstring. Eval mode (BatchNorm's statistics stay as they are); the step's gradients are taken with
-    ``torch.autograd.grad``, so the model's ``.grad`` are left as they were."""
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad(), FlopCounterMode(display=False) as counted:
-            forward(x[:1])
-        fwd = counted.get_total_flops()
-        with FlopCounterMode(display=False) as counted:
-            out = forward(x[:1])
-            if trainable:  # a model with nothing to train has a forward-only step
-                torch.autograd.grad(out.float().sum(), trainable)
-        step = counted.get_total_flops()
-    finally:
-        model.train(was_training)
-    return float(fwd), float(step)
 
 
 # -- one configuration, the harness's way and the textbook way ----------------------------------
@@ -196,24 +147,13 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
 
 
 # -- the report ----------------------------------------------------------------------------------
-def _header(command: str) -> list[str]:
-    return [f"- command: `{command}`",
-            f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC; git commit "
-            f"`{tracking.git_info()['mlflow.source.git.commit'][:10]}` (dirty: {tracking.git_info()['git_dirty']})",
-            f"- torch {torch.__version__}, {torch.get_num_threads()} threads; CPU: {cpu_name()}, "
-            f"{os.cpu_count()} logical cores",
-            f"- load average (1, 5, 15 min) at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}"]
 
 
-def _fmt(v, spec=".1f", pct=False) -> str:
-    if v is None:
-        return "–"
-    return f"{100 * v:{spec}} %" if pct else f"{v:{spec}}"
 
 
 def speed(args) -> str:
     command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
-    lines = ["# Benchmark: harness vs textbook loop", "", *_header(command)]
+    lines = ["# Benchmark: harness vs textbook loop", "", *header(command)]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
     rows, targets, fp32_rows, bf16_rows = [], [], {}, {}
@@ -298,9 +238,9 @@ def _row(model, path, precision, stems, layout, compiled, r, tb, peaks) -> str:
     gflops = r["step_flops"] * r["train"] / 1e9
     return (f"| {model} | {path} | {precision} | {stems} | {'channels_last' if layout else 'contiguous'} "
             f"| {'yes' if compiled else 'no'} | {r['train']:.2f} | {r['eval']:.2f} | {r['fwd_flops'] / 1e9:.2f} "
-            f"| {r['step_flops'] / 1e9:.2f} | {gflops:.1f} | {_fmt(gflops / peaks['matmul_fp32'], '.0f', True)} "
-            f"| {_fmt(gflops / peaks['matmul_bf16'], '.0f', True)} | {r['train'] / tb['train']:.2f}× "
-            f"| {_fmt(r['logging'], '.2f', True)} | {_fmt(r['cache_s'], '.3f')} |")
+            f"| {r['step_flops'] / 1e9:.2f} | {gflops:.1f} | {fmt(gflops / peaks['matmul_fp32'], '.0f', True)} "
+            f"| {fmt(gflops / peaks['matmul_bf16'], '.0f', True)} | {r['train'] / tb['train']:.2f}× "
+            f"| {fmt(r['logging'], '.2f', True)} | {fmt(r['cache_s'], '.3f')} |")
 
 
 def peak_target(model: str, gflops: dict[str, float | None], peaks: dict[str, float], want: float = 0.5) -> str:
@@ -349,123 +289,18 @@ def _targets(targets, fp32_rows, bf16_rows, peaks, args) -> list[str]:
     return out
 
 
-# -- bf16 against fp32, final metrics over seeds ------------------------------------------------
-METRICS = ("test_norm/abs_rel", "test_norm/rmse", "test_norm/delta1")
-
-
-def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, power: float = 0.8) -> dict:
-    """bf16 − fp32 paired by seed (same init and batch order: only the rounding differs), with its t interval
-    and the minimum detectable difference: the true |Δ| a two-sided paired t-test at ``1 - level`` finds with
-    probability ``power``, (t_{1-α/2, n-1} + t_{power, n-1}) · sd(Δ) / √n."""
-    from scipy import stats
-
-    diffs = [b - a for a, b in zip(fp32, bf16, strict=True)]
-    n = len(diffs)
-    if n < 2:
-        raise ValueError("a paired comparison needs at least 2 seeds")
-    sd = statistics.stdev(diffs)
-    se, t = sd / n ** 0.5, stats.t.ppf((1 + level) / 2, n - 1)
-    mean = statistics.mean(diffs)
-    return {"n": n, "delta": mean, "sd": sd, "lo": mean - t * se, "hi": mean + t * se,
-            "mdd": (t + stats.t.ppf(power, n - 1)) * se}
-
-
-def _finished(store: str, model: str, precision: str, seed: int, overrides: list[str]):
-    """The final test metrics of a FINISHED run of (model, precision, seed) and the overrides in ``store``, if any."""
-    cfg = compose_config([*overrides, f"model={model}"])
-    where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'", f"params.`trainer.seed` = '{seed}'",
-             f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'", "attributes.status = 'FINISHED'"]
-    phases = tracking.flatten({"p": OmegaConf.to_container(cfg.schedule.phases)})["p"]  # as the runs logged them
-    runs = [r for r in tracking.search_runs(store, "depthbench", " and ".join(where), order_by=["attributes.end_time DESC"])
-            if r.data.params.get("schedule.phases") == phases]
-    if not runs:
-        return None
-    r = runs[0]
-    return {**{k: tracking.logged_value(v) for k, v in r.data.metrics.items()}, "run_id": r.info.run_id,
-            "seconds": (r.info.end_time - r.info.start_time) / 1000,
-            "commit": r.data.tags.get("mlflow.source.git.commit", "unknown")[:10]}
-
-
-def precision_check(args) -> str:
-    """For each model, every (seed, precision) trained with ``runner.run`` (or found FINISHED in ``--store``), and
-    bf16 − fp32 compared paired by seed: same init and batch order, only the rounding differs."""
-    from depthbench.runner import run
-
-    lines = ["# bf16 vs fp32: final test metrics over seeds", "",
-             *_header("python -m depthbench.bench " + " ".join(sys.argv[1:])),
-             f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
-             f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
-             f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]
-    with tempfile.TemporaryDirectory() as tmp:
-        store = args.store or f"sqlite:///{tmp}/mlflow.db"
-        for model in args.models:
-            results = {p: [] for p in ("fp32", "bf16")}
-            for seed in args.seeds:
-                for precision in results:  # interleaved, so load drift affects both alike
-                    final = _finished(store, model, precision, seed, args.overrides)
-                    if final is None:
-                        cfg = compose_config([*args.overrides, f"model={model}", f"trainer.precision={precision}",
-                                              f"trainer.seed={seed}"])
-                        cfg.tracking.uri = store
-                        tic = time.perf_counter()
-                        final = {**run(cfg), "seconds": time.perf_counter() - tic,
-                                 "commit": tracking.git_info()["mlflow.source.git.commit"][:10]}
-                    results[precision].append(final)
-                    print(f"{model} {precision} seed {seed}: " + ", ".join(f"{k} {final[k]:.4f}" for k in METRICS)
-                          + f" ({final['seconds']:.0f} s, run {final['run_id']})", flush=True)
-            lines += _precision_table(model, results, args)
-    text = "\n".join(lines)
-    print(text)
-    return text
-
-
-def _precision_table(model: str, results: dict[str, list[dict]], args) -> list[str]:
-    """One model's comparison: "agrees within seed spread" when |mean Δ| ≤ the sd of fp32's metric over seeds."""
-    lines = [f"## {model}", "",
-             "| metric | fp32 mean ± sd over seeds | bf16 mean ± sd | Δ (bf16 − fp32, paired by seed) | sd of Δ "
-             f"| 95 % interval | detectable Δ (80 % power) | within seed spread | sees a Δ of {args.matters:g} |",
-             "|---|---:|---:|---:|---:|---|---:|---|---|"]
-    for k in METRICS:
-        a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
-        p, spread = paired_summary(a, b), statistics.stdev(a)
-        lines.append(f"| {k} | {statistics.mean(a):.4f} ± {spread:.4f} | {statistics.mean(b):.4f} ± "
-                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, {p['hi']:+.4f}] "
-                     f"| {p['mdd']:.4f} | {'yes' if abs(p['delta']) <= spread else 'no'} "
-                     f"| {'yes' if p['mdd'] <= args.matters else 'no: add seeds'} |")
-    secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
-    commits = sorted({r["commit"] for rs in results.values() for r in rs})
-    return [*lines, "", f"Trained at commit {', '.join(f'`{c}`' for c in commits)}. "
-            f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s (as the runs ran: a busy "
-            "machine inflates both). Pairing by seed removes the seed-to-seed spread, which dwarfs a rounding effect; "
-            "\"detectable Δ\" is the true difference a paired t-test at 5 % finds 80 % of the time with these seeds.", "",
-            "| seed | " + " | ".join(f"{k} fp32 | bf16" for k in METRICS) + " | runs (fp32, bf16) |",
-            "|---|" + "---:|" * (2 * len(METRICS)) + "---|",
-            *(f"| {seed} | " + " | ".join(f"{results['fp32'][i][k]:.4f} | {results['bf16'][i][k]:.4f}" for k in METRICS)
-              + f" | `{results['fp32'][i]['run_id'][:8]}`, `{results['bf16'][i]['run_id'][:8]}` |"
-              for i, seed in enumerate(args.seeds)), ""]
-
-
-# -- command line ---------------------------------------------------------------------------------
-def _csv(kind=str):
-    return lambda text: [kind(v) for v in text.split(",") if v]
-
-
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in ("speed", "precision", "-h", "--help"):
-        argv.insert(0, "speed")
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    sp = sub.add_parser("speed", help="train/eval images/s: harness vs textbook loop vs machine peak (default)",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    sp = argparse.ArgumentParser(prog="python -m depthbench.bench speed", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     sp.add_argument("overrides", nargs="*", help="Hydra overrides for every configuration (e.g. model.net.width=8)")
     sp.add_argument("--steps", type=int, default=6, help="timed fp32 train steps per configuration (after 1 warm-up)")
     sp.add_argument("--bf16-steps", type=int, default=1, help="timed bf16 steps (bf16 is ~10x slower without AMX)")
     sp.add_argument("--batch", type=int, default=4, help="train batch size (the paper's first phase: 4)")
     sp.add_argument("--test-images", type=int, default=8, help="images in each timed evaluation pass")
-    sp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
-    sp.add_argument("--precisions", type=_csv(), default=["fp32", "bf16"])
-    sp.add_argument("--bf16-models", type=_csv(), default=["pure"],
+    sp.add_argument("--models", type=csv(), default=["pure", "transfer"])
+    sp.add_argument("--precisions", type=csv(), default=["fp32", "bf16"])
+    sp.add_argument("--bf16-models", type=csv(), default=["pure"],
                     help="models with bf16 rows: without AMX, bf16 runs the transfer stems at <1 GFLOP/s (tens of minutes)")
     sp.add_argument("--compile", action="store_true", help="add a trainer.compile=true row per model (slow to compile)")
     sp.add_argument("--repeats", type=int, default=1, help="interleaved repeats; the table shows medians")
@@ -475,26 +310,9 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md",
                     help="markdown report, relative to the current folder ('-': print only)")
-    pp = sub.add_parser("precision", help="bf16 vs fp32 final test metrics over seeds (opt-in: minutes to hours)",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
-                    help="Hydra overrides of each run (default: schedule=quick, the README's quick sweep)")
-    pp.add_argument("--models", type=_csv(), default=["pure", "transfer"])
-    pp.add_argument("--store", default=None, help="MLflow store to train into and reuse FINISHED runs from "
-                    "(e.g. sqlite:////abs/path/mlflow.db of a -m sweep over trainer.precision and trainer.seed)")
-    pp.add_argument("--seeds", type=_csv(int), default=[0, 1, 2],
-                    help="paired seeds (the table says the smallest true |Δ| they detect at 80 %% power)")
-    pp.add_argument("--matters", type=float, default=0.01,
-                    help="the smallest difference that would matter (Abs Rel, normalised RMSE, δ1): is it detectable?")
-    pp.add_argument("--out", type=Path, default=REPORT / "precision.md",
-                    help="markdown report, relative to the current folder ('-': print only)")
-    args = parser.parse_args(argv)
-    if getattr(args, "device", None):
+    args = sp.parse_args(argv)
+    if args.device:
         args.overrides = [*args.overrides, f"trainer.device={args.device}"]
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     os.environ.setdefault("TQDM_DISABLE", "1")
-    text = speed(args) if args.command == "speed" else precision_check(args)
-    if str(args.out) != "-":
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out}")
+    write(speed(args), args.out)

@@ -2,12 +2,12 @@
 
 A model's ``net``, a loss's ``fn`` and a data source's ``source`` are not typed here: their keys are the
 constructor parameters of the class their ``_target_`` names, typed and ranged in its signature
-(``depthbench.ranges``), so a new model, loss or source is its class and its YAML. The schedule, trainer and
+(``depthbench.config.ranges``), so a new model, loss or source is its class and its YAML. The schedule, trainer and
 tracking options name their schema first in their defaults list (``- /schema_trainer``); the values and their
 comments stay in ``depthbench/conf/`` and no field here has a default. A field's metadata says what range of values it
 takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for a list on each element; ``choices``;
 ``length`` of a list; ``open`` for a node whose keys are a class's keyword arguments, ``signature`` when they are
-checked against that class's signature); ``depthbench.rules`` checks them with the rules between keys, before
+checked against that class's signature); ``depthbench.config.rules`` checks them with the rules between keys, before
 any store or run is created. ``config.checked`` then converts a job's config into these dataclasses once: the record
 the runner, the engine (``engine.train``) and the evaluator (``evaluation.Evaluator``) read, with no second copy of
 any value. Importing this module registers the schemas: ``depthbench.__main__`` and the tests' compose fixture do it
@@ -36,7 +36,7 @@ def _list(**rule) -> Any:
 
 def _option() -> Any:
     """An option's class node (``model.net``, ``loss.fn``, ``data.source``): open here, its keys checked by
-    ``depthbench.rules`` against the signature of the class its ``_target_`` names."""
+    ``depthbench.config.rules`` against the signature of the class its ``_target_`` names."""
     return field(default=MISSING, metadata={"open": True, "signature": True})
 
 
@@ -48,7 +48,7 @@ def bounds(metadata) -> dict:
 # -- model --------------------------------------------------------------------------------------------
 @dataclass
 class Model:
-    """What every model option holds beside its ``net``, whose keys are its class's (``depthbench.ranges``)."""
+    """What every model option holds beside its ``net``, whose keys are its class's (``depthbench.config.ranges``)."""
     name: str = MISSING
     net: Dict[str, Any] = _option()
     channels_last: Optional[bool] = MISSING  # null: the precision probe measures it
@@ -99,7 +99,7 @@ class Eval:
 @dataclass
 class Data:
     """The keys every source shares (set in config.yaml); each source's option adds ``name`` and ``source``, whose
-    keys are its class's (``depthbench.ranges``)."""
+    keys are its class's (``depthbench.config.ranges``)."""
     input_size: List[int] = _list(min=1, length=2)
     output_size: List[int] = _list(min=1, length=2)
     depth_norm: str = _v(choices=("none", "per_image_max", "max_depth"))

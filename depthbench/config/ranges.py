@@ -2,7 +2,7 @@
 
 A model, loss or data source types its own keys where they are used: ``width: Annotated[int, Range(min=1)]``,
 ``stage: Literal["joint", "coarse", "fine"]``, ``dilations: Annotated[Sequence[int], Range(min=1)]`` (for a list the
-bounds hold for each value; ``length`` fixes how many). ``depthbench.rules`` checks ``model.net``, ``loss.fn`` and
+bounds hold for each value; ``length`` fixes how many). ``depthbench.config.rules`` checks ``model.net``, ``loss.fn`` and
 ``data.source`` against the class their ``_target_`` names with ``spec``; nothing else repeats the signature.
 """
 from __future__ import annotations

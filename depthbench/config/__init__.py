@@ -10,12 +10,12 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig, OmegaConf
 
-import depthbench.schema  # noqa: F401  registers the groups' schemas before Hydra composes
+import depthbench.config.schema  # noqa: F401  registers the groups' schemas before Hydra composes
 from depthbench.config_roots import CONF_DIR, SWEEPS_DIR
 from depthbench.metric_names import direction
-from depthbench.rules import check
+from depthbench.config.rules import check
 from depthbench.schedule import phase_end
-from depthbench.schema import Config
+from depthbench.config.schema import Config
 
 __all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked"]
 

@@ -1,9 +1,9 @@
 """Every check on a composed config, in one place: ``check(cfg)`` runs before any store or run is created.
 
-Hydra has already refused wrong types and unknown keys of the shared keys (``depthbench.schema``).
+Hydra has already refused wrong types and unknown keys of the shared keys (``depthbench.config.schema``).
 Here come the ranges the schema's fields declare (``min``/``gt``/``max``/``lt``, ``choices``, ``length``),
 the keys of ``model.net``, ``loss.fn`` and ``data.source`` against the signature of the class their
-``_target_`` names (its types and ranges: ``depthbench.ranges``; its own rules between keys: that class's
+``_target_`` names (its types and ranges: ``depthbench.config.ranges``; its own rules between keys: that class's
 ``config_problems``), and the rules between keys of different groups. Each problem is one sentence naming the key, the value, the rule and a
 value that works; all of a config's problems are reported together.
 """
@@ -23,8 +23,8 @@ from omegaconf.errors import InterpolationValidationError
 
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import final_metric_problem
-from depthbench.ranges import spec
-from depthbench.schema import bounds
+from depthbench.config.ranges import spec
+from depthbench.config.schema import bounds
 
 __all__ = ["check", "problems", "kwarg_bounds", "option_class", "env_problem"]
 

@@ -1,5 +1,6 @@
-"""Files a run depends on: the probe that a folder takes new files (SQLite's journal and the checkpoints need one
-before a run starts), and the one way a torch file is read (tensors and plain values, never code)."""
+"""Safe file I/O for a run: the probe that a folder takes new files (SQLite's journal and the checkpoints need one
+before a run starts, so a read-only folder is said before anything is half-written), and the one way a torch file
+is read (tensors and plain values, never code)."""
 from __future__ import annotations
 
 import os
