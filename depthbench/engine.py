@@ -29,6 +29,7 @@ from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import phase_at, snapshot_epochs
 from depthbench.config.schema import Config, Phase, Trainer
+from depthbench.progress import bar_disabled
 
 __all__ = ["Tracker", "Machine", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
            "training_inputs", "fast_forward"]
@@ -243,7 +244,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     total_epochs = phases[-1].end
     steps_total = sum(math.ceil(len(train_set) / p.batch_size) * (p.end - p.start) for p in phases)
     model.train()
-    with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
+    with tqdm(total=steps_total, initial=state.step, desc="train", disable=bar_disabled(), dynamic_ncols=True) as bar:
         while state.epoch < total_epochs:
             tic = time.perf_counter()
             phase = phase_at(phases, state.epoch)

@@ -32,6 +32,7 @@ from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
 from depthbench.tracking import load_model, resolve_uri
+from depthbench.progress import bar_disabled
 
 __all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
 
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         model = load_model(args.model_uri, resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"}))
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
-        for path, rgb in tqdm(images, desc="predict", unit="image", disable=None):
+        for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):
             written.append((path, *_write(predict_depth(model, rgb), args.out, names[path])))
     except DepthbenchError as e:
         print(f"error: {e}", file=sys.stderr)

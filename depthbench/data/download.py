@@ -17,6 +17,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from depthbench.errors import DepthbenchError
+from depthbench.progress import bar_disabled
 
 __all__ = ["fetch", "sha256_of"]
 
@@ -57,7 +58,7 @@ def fetch(url: str, dest, size: int, sha256: str | None = None, timeout: float =
             if have and response.status != 206:  # the server ignored Range: rewrite from the start
                 have = 0
             with open(part, "ab" if have else "wb") as out, tqdm(total=size, initial=have, unit="B", unit_scale=True,
-                                                                 desc=dest.name, disable=None) as bar:
+                                                                 desc=dest.name, disable=bar_disabled()) as bar:
                 try:
                     for block in iter(lambda: response.read(_CHUNK), b""):
                         out.write(block)

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from depthbench.data.split import DepthSplit
 from depthbench.data.preprocess import resize_depth, resize_rgb
+from depthbench.progress import bar_disabled
 
 __all__ = ["load_cached"]
 
@@ -42,7 +43,7 @@ def load_cached(folder: Path, split: str, indices: np.ndarray, input_size, outpu
     missing = [i for i in small if not small[i].exists() or (full and not large[i].exists())]
     if missing:
         log.info("%s %d %s frames into %s", verb, len(missing), split, folder)
-        for i, frame in tqdm(produce(missing), total=len(missing), desc=f"{verb} {split}", disable=None, leave=False):
+        for i, frame in tqdm(produce(missing), total=len(missing), desc=f"{verb} {split}", disable=bar_disabled(), leave=False):
             _save(small[i], rgb=resize_rgb(frame["rgb"][None], input_size)[0].numpy(),
                   raw=resize_depth(frame["raw"][None], output_size)[0].numpy(),
                   filled=resize_depth(frame["filled"][None], output_size)[0].numpy())
