@@ -31,7 +31,7 @@ from depthbench.schedule import phase_at, snapshot_epochs
 from depthbench.schema import Config, Phase, Trainer
 
 __all__ = ["Tracker", "Machine", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
-           "training_inputs", "fast_forward"]
+           "training_inputs", "fast_forward", "total_steps"]
 
 log = logging.getLogger(__name__)
 
@@ -180,6 +180,11 @@ def fast_forward(forward, model: torch.nn.Module, m: Machine, compile: bool):
     return compiled_forward
 
 
+def total_steps(n_train: int, phases) -> int:
+    """Optimizer steps of a whole schedule: the x-axis of what a run logs once training is over."""
+    return sum(math.ceil(n_train / p.batch_size) * (p.end - p.start) for p in phases)
+
+
 def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSplit, test_set: DepthSplit, *,
           cfg: Config, machine: Machine, optimizer_factory, tracker: Tracker,
           resume: dict | None = None, save: Callable[[dict], None] | None = None,
@@ -241,7 +246,7 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
 
     _log_references(tracker, evaluator, target, test_set, t.snapshot_images)
     total_epochs = phases[-1].end
-    steps_total = sum(math.ceil(len(train_set) / p.batch_size) * (p.end - p.start) for p in phases)
+    steps_total = total_steps(len(train_set), phases)
     model.train()
     with tqdm(total=steps_total, initial=state.step, desc="train", disable=None, dynamic_ncols=True) as bar:
         while state.epoch < total_epochs:

@@ -22,7 +22,8 @@ from depthbench import allocator, precision, slurm, stale, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.config import checked
 from depthbench.data import load_splits
-from depthbench.engine import Machine, resolve_device, timed, train
+from depthbench.engine import Machine, resolve_device, timed, total_steps, train
+from depthbench.evaluate import speed
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.feature_cache import budget_bytes
 from depthbench.models import check_model, count_parameters
@@ -211,6 +212,19 @@ def _build_model(c: Config, tracker, new_run: bool):
     return model, loss_fn
 
 
+def _time_inference(tracker, model, test_set, machine: Machine, step: int) -> None:
+    """``speed/*`` (and ``speed.*`` tags) of the trained model on the test frames, in the precision and layout it
+    trained in (``trainer.time_inference``): the whole model, stems included, within ``speed.RUN_BUDGET`` seconds."""
+    why = "the run's (precision.chosen, channels_last.chosen)"
+    with timed(tracker, "speed", step):
+        measured = speed.measure(model, test_set.rgb, machine.device, machine.precision, machine.channels_last, why,
+                                 budget=speed.RUN_BUDGET)
+    tracker.log_metrics(measured.metrics(), step=step)
+    tracker.set_tags(measured.tags())
+    log.info("inference: %.1f ms/image at batch 1, %.1f images/s at batch %d (%s, %s)",
+             *measured.metrics().values(), measured.precision, measured.device)
+
+
 def fast_path(c: Config, model, train_set, batch_size: int) -> tuple[Machine, precision.Choice]:
     """(the ``Machine`` this run trains on: its device, the precision and layout ``trainer.precision=auto`` and
     ``model.channels_last=null`` leave to a probe of this model on a batch of its own images, the feature cache's
@@ -307,6 +321,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
                             "resume=true to continue it.", tracker.run_id, ckpts.path)
             raise
         signals.deferring = False
+        if c.trainer.time_inference:
+            _time_inference(tracker, model, test_set, machine, total_steps(len(train_set), c.schedule.phases))
         with timed(tracker, "log_models"):
             _log_models(c, tracker, model, snapshots, test_set, total)
             tracker.log_state({"model": model.state_dict(), "epochs": total, "config": resolved},

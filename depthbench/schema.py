@@ -129,6 +129,7 @@ class Trainer:
     keep_freed_memory: bool = MISSING
     threads: Optional[int] = _v(min=1)
     compile: bool = MISSING
+    time_inference: bool = MISSING  # speed/* of the trained model at the end of a run (evaluate/speed.py)
     # Open, not typed: its keys are the keyword arguments of whatever class ``_target_`` names (SGD has no
     # betas), so ``~trainer.optimizer.betas`` and ``+trainer.optimizer.momentum=0.9`` work; rules checks them.
     optimizer: Dict[str, Any] = field(default=MISSING, metadata={"open": True})

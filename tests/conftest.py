@@ -35,6 +35,7 @@ TINY = [
     "trainer.eval_every=1",
     "trainer.snapshot_images=2",
     "tracking.log_models=none",  # exporting models costs seconds a run: tests/test_mlflow_models.py turns it on
+    "trainer.time_inference=false",  # up to 3 s of timed forwards a run: tests/test_speed.py turns it on
 ]
 
 

@@ -36,9 +36,9 @@ from depthbench.runner import build
 
 __all__ = ["main", "flops_per_image", "step_alone", "breakdown"]
 
-PARTS = ("data", "probe", "inputs", "eval", "checkpoint", "log_models")
+PARTS = ("data", "probe", "inputs", "eval", "speed", "checkpoint", "log_models")
 NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; cached after)",
-         "inputs": "stem-feature cache", "eval": "evaluations", "checkpoint": "checkpoints",
+         "inputs": "stem-feature cache", "eval": "evaluations", "speed": "inference timing (speed/*)", "checkpoint": "checkpoints",
          "log_models": "model logging + final.pt", "other": "start-up, imports, run open/close"}
 
 

@@ -56,6 +56,18 @@ def _description(src: Source, cfg, default, n: int) -> str:
     return "\n".join(lines)
 
 
+def _speed_path(src: Source) -> tuple[str, bool, str]:
+    """(precision, channels_last, why) an evaluated model is timed in: those its training run chose
+    (``precision.chosen``, ``channels_last.chosen``), so that its speed is the one it was trained and tested at;
+    fp32 in the plain layout for a model no run's tags describe (a weights file). Its accuracy is scored in fp32
+    either way (``sources.predict``)."""
+    chosen, layout = src.tags.get("precision.chosen"), src.tags.get("channels_last.chosen")
+    if chosen in ("fp32", "bf16") and layout in ("true", "false"):
+        return chosen, layout == "true", (f"the source run's (precision.chosen={chosen}, channels_last.chosen={layout}); "
+                                          f"the metrics are scored in fp32")
+    return "fp32", False, "fp32, plain layout: no source run says what it trained in"
+
+
 def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = None, caps=(),
              relative: bool = False, variants=(), timing: bool = True) -> dict[str, float]:
     """Scores ``source`` under every variant and logs one evaluation run; returns its metrics and ``run_id``.
@@ -94,7 +106,10 @@ def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = No
     else:
         known = test.filled[torch.isfinite(test.filled) & (test.filled > 0)]
         pred_m = folder.read(Path(src.text), test.indices, out_grid, frame, float(known.median()), relative)
-    timed, speed_tags = speed.measure(src.model, test.rgb) if src.model is not None and timing else ({}, {})
+    timed, speed_tags = {}, {}
+    if src.model is not None and timing:
+        measured = speed.measure(src.model, test.rgb, "cpu", *_speed_path(src))
+        timed, speed_tags = measured.metrics(), measured.tags()
     # the typed data group (in the model's units) the Evaluator reads: converted once, after check and units are settled
     means, per_image = score(pred_m, splits, variants, OmegaConf.to_object(cfg.data), cfg.data.depth_norm, units_max)
     final = default_keys(means, default)

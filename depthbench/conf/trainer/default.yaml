@@ -14,6 +14,7 @@ checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only o
 checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
 keep_freed_memory: true   # glibc keeps freed buffers for the next step instead of unmapping them (depthbench/allocator.py): 1.3x on a 2-core EPYC
 threads: null              # torch intra-op threads; null = torch's default
+time_inference: true       # at the end: ms/image at batch 1 and images/s at the best batch of the whole model on the test frames, in the run's precision and layout (speed/*, speed.* tags; at most ~3 s)
 compile: false             # torch.compile the trained forward: faster steps after a ~30-60 s compile (needs gcc on CPU)
 optimizer:
   # The paper does not name its optimizer. Adam: Keras' Adam defaults to lr 0.001, exactly Table 1's
