@@ -5,8 +5,9 @@
     python -m depthbench.bench report …     how long a report of a large store takes
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
     python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
+    python -m depthbench.bench latency …    inference latency of Models 0, 1 and 2: fp32, bf16 and what auto picks
 
-``training``, ``report``, ``launchers`` and ``runs`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
+``training``, ``report``, ``launchers``, ``runs`` and ``latency`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
 shaped like depthbench's own.
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ __all__ = ["main"]
 
 
 SUBCOMMANDS = (("training", ["speed", "--help"]), ("training", ["precision", "--help"]), ("report", ["--help"]),
-               ("launchers", ["--help"]), ("runs", ["--help"]))
+               ("launchers", ["--help"]), ("runs", ["--help"]), ("latency", ["--help"]))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -44,6 +45,10 @@ def main(argv: list[str] | None = None) -> None:
         from depthbench.bench import runs
 
         runs.main(argv[1:])
+    elif argv[:1] == ["latency"]:
+        from depthbench.bench import latency
+
+        latency.main(argv[1:])
     else:
         from depthbench.bench import training
 

@@ -56,7 +56,8 @@ def build(uri: str, out: Path | str | None = None, experiment: str = "depthbench
     markdown.render(sel, tables.table1(runs), tables.table2(runs, "norm"), tables.table2(runs, "m"),
                     tables.model_comparison(runs, sel.curves),
                     stats.comparisons(runs, sel.per_image, n_boot=n_boot), tables.incomplete(runs, sel.curves),
-                    figures, out, command, title or f"Report: {sel.sweep.get('name') or experiment}", searched)
+                    figures, out, command, title or f"Report: {sel.sweep.get('name') or experiment}", searched,
+                    tables.speed(runs))
     with open(out / "README.md", "a") as f:  # after the paper's sections: the evaluated runs and published rows
         f.write("\n" + by_protocol)
     done = time.perf_counter()

@@ -104,6 +104,29 @@ def _models(mc: pd.DataFrame) -> str:
                    "loss threshold", "epochs to threshold", "wall min"], rows)
 
 
+def _speed(sp: pd.DataFrame) -> list[str]:
+    """Inference speed beside accuracy: one table per machine, so that no column holds speeds of two machines."""
+    if sp is None or sp.empty:
+        return []
+    parts = ["## Inference speed beside accuracy", "",
+             "Each run times its trained model at the end (`trainer.time_inference`): the whole model (stems included) "
+             "on the test frames, eager, in the precision and layout it trained in, ms per image at batch 1 and images "
+             "per second at the fastest batch it timed (mean ± std over runs; `speed.batches` in `runs.csv` lists each "
+             "batch). One table per machine (`speed.device`): speeds of different machines are never in one column. "
+             "The load average says how busy the machine was.", ""]
+    for device, g in sp.groupby("device", sort=False):
+        def cell(mean, std, digits):
+            return _num(mean, digits) + ("" if math.isnan(std) else f" ± {_num(std, digits)}")
+
+        parts += [f"**{device}**", "",
+                  _table(["configuration", "timed in", "n", "Abs Rel", "RMSE", "ms/image (batch 1)",
+                          "images/s (best batch)", "best batch", "threads", "load"],
+                         [[r.group, r.timed_as, r.n, _num(r.abs_rel), _num(r.rmse), cell(r.ms_batch1, r.ms_batch1_std, 1),
+                           cell(r.images_per_s, r.images_per_s_std, 1), r.best_batch, r.threads or "–", r.load]
+                          for r in g.itertuples()]), ""]
+    return parts
+
+
 def _study(s, study, runs: pd.DataFrame, heading: str) -> list[str]:
     """One study's best trial beside Table 1, its trials (pruned ones marked) and its importances."""
     t = study.trials
@@ -198,7 +221,7 @@ def _search(s, runs: pd.DataFrame) -> list[str]:
 
 
 def render(sel: Selection, t1, t2_norm, t2_m, mc, comparisons, incomplete, figures: list[Path], out: Path,
-           command: str, title: str, search=None) -> str:
+           command: str, title: str, search=None, speed: pd.DataFrame | None = None) -> str:
     provenance, banners = _provenance(sel, command)
     n_done = len(sel.runs) - len(incomplete)
     parts = [f"# {title}", "", provenance, ""]
@@ -221,6 +244,7 @@ def render(sel: Selection, t1, t2_norm, t2_m, mc, comparisons, incomplete, figur
               "Epochs to threshold: the first epoch whose mean training loss is at or below the threshold, "
               "1.1 × the highest final training loss among the configurations with that loss (averaged over seeds).",
               "", _models(mc) if len(mc) else "No complete run.", ""]
+    parts += _speed(speed)
     parts += ["## How sure each comparison is", "",
               "Paired bootstrap over test images (10,000 resamples) of the per-image metric from each run's last "
               "evaluation, averaged over seeds; 95 % interval. It covers which test images were drawn, not seed "

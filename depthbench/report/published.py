@@ -21,6 +21,7 @@ from depthbench.evaluate.variants import GTS, parse
 from depthbench.evaluation import CROPS, RESOLUTIONS
 from depthbench.metric_names import METRIC_NAMES
 from depthbench.metrics import ALIGNMENTS
+from depthbench.report.tables import speed_label
 
 __all__ = ["PUBLISHED_CSV", "PROTOCOL", "load_published", "measurements", "section", "training_runs"]
 
@@ -102,7 +103,9 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
     for run_id, r in runs[runs["status"] == "FINISHED"].iterrows():
         base = {"run_id": run_id, "name": r["name"], "scored": _scored(r, names), "data_source": r.get("data_source"),
                 "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"), "metres": _metres(r.get("eval.metres_scale")),
-                "averaging": "per image", **{k: r.get(f"metric.{k}") for k in SPEED}}
+                "averaging": "per image", **{k: r.get(f"metric.{k}") for k in SPEED},
+                "speed_device": r.get("speed.device"),
+                "speed_on": f"{r['speed.device']}, {speed_label(r)}" if isinstance(r.get("speed.device"), str) else "–"}
         if r.get("kind") == "evaluation":
             prefixes = sorted({c.split("/")[1] for c in r.index if c.startswith("metric.eval_m/")})
             for variant in prefixes:
@@ -116,7 +119,8 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
                         "resolution": res, "cap": _cap(r.get("eval.depth_range")),
                         "alignment": "median" if r.get("eval.median_scaling") == "true" else "none",
                         **{k: r.get(f"metric.test_m/{k}") for k in SHOWN}})
-    return pd.DataFrame(out, columns=["run_id", "name", "kind", "scored", "key", *TEST_SET, *PROTOCOL, *SHOWN, *SPEED])
+    return pd.DataFrame(out, columns=["run_id", "name", "kind", "scored", "key", *TEST_SET, *PROTOCOL, *SHOWN, *SPEED,
+                                      "speed_device", "speed_on"])
 
 
 def _num(v, digits: int = 4) -> str:
@@ -157,8 +161,10 @@ def section(runs: pd.DataFrame, published: Path | str | None = None) -> str:
     measured = measurements(runs)
     header = ["run", "kind", "scored", "keys", *(METRIC_NAMES[k] for k in SHOWN)]
     parts = ["## Trained and evaluated models, by protocol", "",
-             "Metres; inference speed of evaluated models (fp32 on the CPU named in each run's `speed.device`, with the "
-             "machine's load in `speed.load_average`: compare speeds measured on one machine only). Each table holds "
+             "Metres; inference speed of every model that was timed (the whole model, stems included: a trained run's "
+             "in the precision and layout it trained in, an evaluated one's in its source run's, else fp32), with the "
+             "machine and precision it was timed on in `speed on` and the machine's load in `speed.load_average`: a "
+             "table whose rows were timed on different machines says so under it. Each table holds "
              "the numbers measured under one protocol (test set, ground truth, crop, resolution, depth cap, alignment, averaging, where the metres come from): a training run's `test_m/*` "
              "under its `eval.*` tags, an evaluation run's default `test_m/*` (python -m depthbench.evaluate; its "
              "other variants under `eval_m/<variant>/*`, in `runs.csv`). `metres oracle`: the model predicts relative "
@@ -172,9 +178,13 @@ def section(runs: pd.DataFrame, published: Path | str | None = None) -> str:
     else:
         for key, group in defaults.groupby([*TEST_SET, *PROTOCOL], dropna=False, sort=True):
             parts += [f"**Protocol**: {_protocol_text(dict(zip((*TEST_SET, *PROTOCOL), key)))}", ""]
-            parts += _table([*header, *SPEED.values()],  # an evaluation's default is under test_m/* too
+            parts += _table([*header, *SPEED.values(), "speed on"],  # an evaluation's default is under test_m/* too
                             [[g["name"], g["kind"], g["scored"], "`test_m/*`", *(_num(g[k]) for k in SHOWN),
-                              *(_num(g[k], 1) for k in SPEED)] for g in group.to_dict("records")]) + [""]
+                              *(_num(g[k], 1) for k in SPEED), g["speed_on"]] for g in group.to_dict("records")]) + [""]
+            machines = sorted({m for m in group["speed_device"] if isinstance(m, str)})
+            if len(machines) > 1:
+                parts += [f"These speeds were measured on {len(machines)} machines ({'; '.join(machines)}): compare "
+                          f"rows timed on the same one only.", ""]
     where = (f"`depthbench/report/{PUBLISHED_CSV.name}` (values and protocols as ../shared/SPEC.md states them)"
              if path == PUBLISHED_CSV else f"`{path}` (--published)")
     heading = "Published NYU Depth v2 results" if path == PUBLISHED_CSV else "Published results"

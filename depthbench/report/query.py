@@ -51,7 +51,7 @@ class Selection:
     uri: str
     experiment: str
     description: str  # how the runs were selected, for the header
-    runs: pd.DataFrame  # index run_id; PARAMS, TAGS, eval.* tags, status, times, final metrics (metric.<key>)
+    runs: pd.DataFrame  # index run_id; PARAMS, TAGS, eval.* and speed.* tags, status, times, final metrics (metric.<key>)
     curves: pd.DataFrame  # run_id, key, step, value
     per_image: pd.DataFrame  # run_id, epoch, index, <metric>_m, <metric>_norm (each run's last evaluation)
     snapshots: dict[str, dict] = field(default_factory=dict)  # run_id -> {"inputs": {...}, epoch: pred}
@@ -121,7 +121,7 @@ def _row(run) -> dict:
     row["wall_s"] = (run.info.end_time - run.info.start_time) / 1000 if run.info.end_time else float("nan")
     row.update({k: p.get(v) for k, v in PARAMS.items()})
     row.update({k: t.get(v) for k, v in TAGS.items()})
-    row.update({k: v for k, v in t.items() if k.startswith("eval.")})
+    row.update({k: v for k, v in t.items() if k.startswith(("eval.", "speed."))})  # protocol; inference speed's machine
     row["protocol"] = protocol_label(t)
     row.update({f"metric.{k}": logged_value(v) for k, v in run.data.metrics.items()})
     return row

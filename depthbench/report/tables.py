@@ -8,7 +8,7 @@ from depthbench.metrics import METRICS
 from depthbench.report import paper
 
 __all__ = ["FACTORS", "STEM_FACTORS", "ORDER", "complete", "factors", "labelled", "representatives", "epoch_curve",
-           "table1", "table2", "model_comparison", "incomplete"]
+           "table1", "table2", "model_comparison", "speed", "speed_label", "incomplete"]
 
 # what a study varies; "protocol" (query.protocol_label: the eval.* tags) so that no mean mixes two protocols
 FACTORS = ("model", "loss", "schedule", "subset", "data", "precision", "depth_norm", "protocol")
@@ -134,6 +134,39 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
                          "epochs_to_threshold": g["epochs_to_threshold"].mean(),  # over the seeds that reached it
                          "wall_s": g["wall_s"].mean()})
     return pd.DataFrame(rows)
+
+
+def speed_label(r) -> str:
+    """How a run's speed was measured: precision and layout (``speed.*`` tags), e.g. ``bf16 autocast, channels_last``."""
+    precision = "bf16 autocast" if r.get("speed.precision") == "bf16" else str(r.get("speed.precision") or "?")
+    return precision + (", channels_last" if r.get("speed.channels_last") == "true" else "")
+
+
+def speed(runs: pd.DataFrame) -> pd.DataFrame:
+    """Inference speed beside accuracy, per machine (``speed.device``) and configuration (and the precision and layout
+    it was timed in): n runs, Abs Rel and RMSE (normalised, mean), ms/image at batch 1 and images/s at the best batch
+    (mean and std over the runs), the best batches, the machines' load. Runs without ``speed/*`` are left out."""
+    key = "metric.speed/ms_per_image_batch1"
+    if key not in runs or "speed.device" not in runs:
+        return pd.DataFrame()
+    done = labelled(runs[complete(runs) & runs[key].notna()])
+    if done.empty:
+        return pd.DataFrame()
+    done = done.assign(timed_as=[speed_label(r) for _, r in done.iterrows()])
+    rows = []
+    for (device, group, timed_as), g in done.groupby(["speed.device", "group", "timed_as"], sort=False):
+        ms, ips = g[key].astype(float), g["metric.speed/images_per_s"].astype(float)
+        load = pd.to_numeric(g["speed.load_average"], errors="coerce") if "speed.load_average" in g else g[key] * np.nan
+        rows.append({"device": device, "group": group, "timed_as": timed_as, "n": len(g),
+                     "abs_rel": g["metric.test_norm/abs_rel"].mean(), "rmse": g["metric.test_norm/rmse"].mean(),
+                     "ms_batch1": ms.mean(), "ms_batch1_std": ms.std(ddof=1) if len(g) > 1 else np.nan,
+                     "images_per_s": ips.mean(), "images_per_s_std": ips.std(ddof=1) if len(g) > 1 else np.nan,
+                     "best_batch": ", ".join(sorted({f"{int(b)}" for b in g["metric.speed/best_batch"].dropna()},
+                                                    key=int)),
+                     "threads": ", ".join(sorted({str(t) for t in g["speed.threads"].dropna()})) if "speed.threads" in g
+                     else "",
+                     "load": f"{load.min():.2f}–{load.max():.2f}" if len(g) > 1 else f"{load.iloc[0]:.2f}"})
+    return pd.DataFrame(rows).sort_values("device", kind="stable")
 
 
 def incomplete(runs: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
