@@ -45,6 +45,6 @@ def test_bench_rejects_an_unknown_subcommand_option():
 def test_bench_help_lists_every_subcommand_with_its_defaults(capsys):
     main(["--help"])
     out = capsys.readouterr().out
-    for command in ("speed", "precision", "report", "launchers"):
+    for command in ("speed", "precision", "report", "launchers", "runs", "latency"):
         assert f"usage: python -m depthbench.bench {command}" in out
     assert "--steps STEPS" in out and "(default: 6)" in out

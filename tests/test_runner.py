@@ -63,6 +63,11 @@ def test_provenance_tags(finished):
     assert 0 < float(t["data.train_raw_missing"]) < 0.5 and float(t["data.test_filled_missing"]) == 0.0
 
 
+def test_time_inference_false_logs_no_speed(finished):
+    _, _, _, r = finished  # TINY sets trainer.time_inference=false
+    assert not [k for k in r.data.metrics if "speed" in k] and not [k for k in r.data.tags if k.startswith("speed.")]
+
+
 def test_metric_histories_have_steps(finished):
     _, result, client, r = finished
     loss = client.get_metric_history(r.info.run_id, "train/loss")

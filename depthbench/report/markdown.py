@@ -119,7 +119,7 @@ def _speed(sp: pd.DataFrame) -> list[str]:
             return _num(mean, digits) + ("" if math.isnan(std) else f" ± {_num(std, digits)}")
 
         parts += [f"**{device}**", "",
-                  _table(["configuration", "timed in", "n", "Abs Rel", "RMSE", "ms/image (batch 1)",
+                  _table(["configuration", "timed in", "n", "Abs Rel (norm)", "RMSE (norm)", "ms/image (batch 1)",
                           "images/s (best batch)", "best batch", "threads", "load"],
                          [[r.group, r.timed_as, r.n, _num(r.abs_rel), _num(r.rmse), cell(r.ms_batch1, r.ms_batch1_std, 1),
                            cell(r.images_per_s, r.images_per_s_std, 1), r.best_batch, r.threads or "–", r.load]
