@@ -45,6 +45,9 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
     assert ev["speed/ms_per_image_batch1"] > 0 and ev["speed/images_per_s"] >= 1000 / ev["speed/ms_per_image_batch1"]
     assert ev["speed/best_batch"] in (1.0, 2.0) and e.data.tags["speed.device"].startswith("cpu: ")
     assert e.data.tags["speed.batches"].startswith("1: ") and float(e.data.tags["speed.load_average"]) >= 0
+    # timed in the precision and layout its training run chose (its tags), while its metrics are scored in fp32
+    assert (e.data.tags["speed.precision"], e.data.tags["speed.channels_last"]) == (
+        r.data.tags["precision.chosen"], r.data.tags["channels_last.chosen"])
 
 
 def test_round_trip_through_a_folder_is_exact(trained):
@@ -64,6 +67,7 @@ def test_a_final_weights_file_scores_as_its_logged_model(trained, tmp_path):
     same_metrics(trained["evaluated"], got, [k for k in got if k.startswith(("test_", "eval_"))], rel=1e-5, abs_=1e-7)
     tags = MlflowClient(trained["uri"]).get_run(got["run_id"]).data.tags
     assert tags["eval.source_kind"] == "checkpoint" and len(tags["eval.source_digest"]) == 16
+    assert (tags["speed.precision"], tags["speed.channels_last"]) == ("fp32", "false")  # no run says otherwise
 
 
 def test_the_report_shows_evaluations_beside_the_run_by_protocol(trained, tmp_path):
