@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--resolution", type=_size, default=(228, 304), help="input H×W (the models' is 228x304)")
     parser.add_argument("--batches", default="1,2,4,8,16", help="batch sizes to time (1 is always timed)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per batch size, after one warm-up")
-    parser.add_argument("--budget", type=float, default=20.0, help="seconds per model and path")
+    parser.add_argument("--budget", type=float, default=12.0, help="seconds of timed calls per model and path")
     parser.add_argument("--out", type=Path, default=Path("reports/bench/latency.md"), help="markdown ('-': print only)")
     args = parser.parse_args(argv)
     wanted = args.precisions.split(",")
