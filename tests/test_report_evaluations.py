@@ -107,6 +107,7 @@ def test_the_report_shows_the_sweep_and_both_evaluations_with_their_own_numbers(
                                                                         rel=1e-5, abs=1e-7)
     assert rows[folder][4:10] != rows[source][4:10]
     assert float(rows[model][10]) > 0 and rows[folder][10] == rows[source][10] == "–"  # only a model is timed
+    assert rows[model][12].startswith(f"{runs[model].data.tags['speed.device']}, fp32") and rows[folder][12] == "–"
 
 
 @pytest.mark.slow
