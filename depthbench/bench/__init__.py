@@ -5,8 +5,9 @@
     python -m depthbench.bench report …     how long a report of a large store takes
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
     python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
+    python -m depthbench.bench latency …    inference latency of Models 0, 1 and 2: fp32, bf16 and what auto picks
 
-``speed``, ``precision_check``, ``report``, ``launchers`` and ``runs`` hold one benchmark each, ``header`` the lines every
+``speed``, ``precision_check``, ``report``, ``launchers``, ``runs`` and ``latency`` hold one benchmark each, ``header`` the lines every
 report opens with; ``fake_store`` fills an MLflow store with runs shaped like depthbench's own.
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ __all__ = ["main"]
 
 # subcommand: the module that runs it (speed is also what no subcommand runs)
 SUBCOMMANDS = {"speed": "speed", "precision": "precision_check", "report": "report", "launchers": "launchers",
-               "runs": "runs"}
+               "runs": "runs", "latency": "latency"}
 
 
 def main(argv: list[str] | None = None) -> None:
