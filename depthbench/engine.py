@@ -31,7 +31,7 @@ from depthbench.schedule import phase_at, snapshot_epochs
 from depthbench.schema import Config, Phase, Trainer
 
 __all__ = ["Tracker", "Machine", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
-           "training_inputs", "fast_forward"]
+           "training_inputs", "fast_forward", "step_loss"]
 
 log = logging.getLogger(__name__)
 
@@ -309,6 +309,14 @@ def _log_references(tracker: Tracker, evaluator: Evaluator, target: torch.Tensor
                        "index": torch.as_tensor(test_set.indices[:k])}, "predictions/inputs.pt")
 
 
+def step_loss(forward, loss_fn, x: torch.Tensor, target: torch.Tensor, m: Machine) -> torch.Tensor:
+    """A training batch's loss as the loop computes it: the forward under the machine's autocast, the loss in fp32
+    (``bench.bound`` profiles the same step)."""
+    with autocast(m):
+        pred = forward(as_input(x, m.device))
+    return loss_fn(pred.float(), target.to(m.device))
+
+
 def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices, phase: Phase, gen: torch.Generator,
                  state: LoopState, tracker: Tracker, bar, m: Machine, train_depth: str,
                  stopped: Callable[[], bool]) -> None:
@@ -329,9 +337,7 @@ def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices
                 f"the training batch at step {state.step + 1} (epoch {state.epoch}, images {indices[idx.numpy()].tolist()}) "
                 f"has no valid data.train_depth={train_depth} pixel, so its loss measures nothing: use "
                 f"data.train_depth=filled, a larger batch, or drop those images from the data.")
-        with autocast(m):
-            pred = forward(as_input(train_x[idx], m.device))
-        loss = loss_fn(pred.float(), target[idx].to(m.device))
+        loss = step_loss(forward, loss_fn, train_x[idx], target[idx], m)
         if not torch.isfinite(loss):  # stop at once: later steps would only spread the NaN
             raise DepthbenchError(
                 f"the {type(loss_fn).__name__} became {loss.item()} at step {state.step + 1} (epoch {state.epoch}, "

@@ -5,8 +5,9 @@
     python -m depthbench.bench report …     how long a report of a large store takes
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
     python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
+    python -m depthbench.bench bound …      a training step operator class by operator class, and the bound it sets
 
-``training``, ``report``, ``launchers`` and ``runs`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
+``training``, ``report``, ``launchers``, ``runs`` and ``bound`` hold one benchmark each; ``fake_store`` fills an MLflow store with runs
 shaped like depthbench's own.
 """
 from __future__ import annotations
@@ -17,7 +18,8 @@ __all__ = ["main"]
 
 
 SUBCOMMANDS = (("training", ["speed", "--help"]), ("training", ["precision", "--help"]), ("report", ["--help"]),
-               ("launchers", ["--help"]), ("runs", ["--help"]))
+               ("launchers", ["--help"]), ("runs", ["--help"]),
+               ("bound", ["--help"]))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -44,6 +46,10 @@ def main(argv: list[str] | None = None) -> None:
         from depthbench.bench import runs
 
         runs.main(argv[1:])
+    elif argv[:1] == ["bound"]:
+        from depthbench.bench import bound
+
+        bound.main(argv[1:])
     else:
         from depthbench.bench import training
 
