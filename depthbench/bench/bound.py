@@ -19,6 +19,7 @@ and at others, the metrics, and ``engine.evaluate`` as a whole with a real ``Run
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 import statistics
@@ -217,14 +218,14 @@ def median_seconds(fn, reps: int = 3) -> float:
     return statistics.median(out)
 
 
-def evaluation_parts(c, model, forward, test_x, test_set, m: Machine, peaks: dict[str, float], fwd_flops: float) -> dict:
+def evaluation_parts(c, model, forward, test_x, test_set, m: Machine) -> dict:
     """An evaluation taken apart: its forward at the run's batch, precision and layout and at others, the metrics, and
     ``engine.evaluate`` whole at a snapshot epoch and at another (a real ``RunTracker`` into a temp SQLite store)."""
     b = c.trainer.eval_batch_size
     n = len(test_x)
-    out = {"n": n, "batch": b, "limit": n * fwd_flops / (peaks[f"matmul_{m.precision}"] * 1e9)}
+    out = {"n": n, "batch": b}
     forwards = {f"batch {b} (the run's), {m.precision}": (m, b)}
-    for other in sorted({4, 64, n} - {b}):
+    for other in sorted({x for x in (4, 32, n) if x <= n} - {b}):  # n: the whole test split in one batch
         forwards[f"batch {other}, {m.precision}"] = (m, other)
     if m.precision == "bf16":
         forwards[f"batch {b}, fp32"] = (Machine(m.device, "fp32", m.channels_last, m.feature_budget), b)
@@ -233,6 +234,20 @@ def evaluation_parts(c, model, forward, test_x, test_set, m: Machine, peaks: dic
     evaluator = Evaluator(test_set, c.data)
     pred = engine.predict(forward, model, test_x, m, b)
     out["metrics"] = median_seconds(lambda: evaluator.summary(pred, "test"))
+    out["resolution"] = c.data.eval.resolution
+    if c.data.eval.resolution != "full":  # what the field's 480x640 scoring would add: the upsampling and its pixels
+        data = dataclasses.replace(c.data, eval=dataclasses.replace(c.data.eval, resolution="full"))
+        full = Evaluator(load_splits(data, c.subset, c.subset_seed)[2], data)
+        out["metrics full"] = median_seconds(lambda: full.summary(pred, "test"))
+    # the other memory layout, forward only (a layout's backward can be broken where its forward is not)
+    flipped = Machine(m.device, m.precision, not m.channels_last, m.feature_budget)
+    plain = model.forward_from_stems if test_x.shape[1] != 3 else model
+    layout = torch.channels_last if flipped.channels_last else torch.contiguous_format
+    model.to(memory_format=layout)
+    other = lambda x: plain(x.contiguous(memory_format=layout))  # noqa: E731
+    out["forward"][f"batch {b}, {m.precision}, channels_last {str(flipped.channels_last).lower()}"] = median_seconds(
+        lambda: engine.predict(other, model, test_x, flipped, b))
+    model.to(memory_format=torch.channels_last if m.channels_last else torch.contiguous_format)
     snapshot = c.schedule.snapshot_epochs[0] if c.schedule.snapshot_epochs else None
     with tempfile.TemporaryDirectory(prefix="depthbench-bound-") as tmp:
         with tracking.RunTracker(f"sqlite:///{tmp}/mlflow.db", "bound", "bound", heartbeat=None) as tracker:
@@ -244,7 +259,8 @@ def evaluation_parts(c, model, forward, test_x, test_set, m: Machine, peaks: dic
     return out
 
 
-def one_model(name: str, overrides: list[str], peaks: dict[str, float], batch: int | None, steps: int) -> dict:
+def one_model(name: str, overrides: list[str], batch: int | None, steps: int) -> dict:
+    """``name``'s training step profiled and its evaluation taken apart, as the run with ``overrides`` takes them."""
     cfg = compose_config([f"model={name}", *overrides])
     if "pretrained" in cfg.model.net:
         cfg.model.net.pretrained = "none"  # random stems: times do not depend on the weights, and nothing is downloaded
@@ -262,18 +278,17 @@ def one_model(name: str, overrides: list[str], peaks: dict[str, float], batch: i
         model.eval()
         engine.predict(forward, model, test_x[:1], m, 1)
     fwd_flops = float(counted.get_total_flops())
-    evaluation = evaluation_parts(c, model, forward, test_x, test_set, m, peaks, fwd_flops)
+    evaluation = {**evaluation_parts(c, model, forward, test_x, test_set, m), "flops": fwd_flops}
     return {"model": name, "precision": m.precision, "channels_last": m.channels_last, "batch": batch, "flops": flops,
-            "profile": prof, "layers": layers, "bound": step_bound(prof["groups"], flops, peaks, m.precision),
-            "evaluation": evaluation, "cached": train_x.shape[1] != 3}
+            "profile": prof, "layers": layers, "evaluation": evaluation, "cached": train_x.shape[1] != 3}
 
 
 def _gflops(flops: float, seconds: float) -> str:
     return f"{flops / seconds / 1e9:.0f}" if flops and seconds > 0 else ""
 
 
-def model_section(r: dict, peaks: dict[str, float]) -> list[str]:
-    p, f, prec, b = r["profile"], r["flops"], r["precision"], r["batch"]
+def model_section(r: dict) -> list[str]:
+    p, f, prec, b, peaks = r["profile"], r["flops"], r["precision"], r["batch"], r["peaks"]
     measured, profiled = statistics.median(p["alone"]), p["profiled"]
     conv_peak, mm_peak = peaks[f"conv_{prec}"], peaks[f"matmul_{prec}"]
     total_flops = sum(f.values())
@@ -281,7 +296,9 @@ def model_section(r: dict, peaks: dict[str, float]) -> list[str]:
              f"{prec}, channels_last {str(r['channels_last']).lower()} (the precision probe's choice, as the run takes it); "
              f"{total_flops / 1e9:.1f} GFLOP per step ({total_flops / b / 1e9:.2f} per image). Step alone: "
              f"{measured:.3f} s (median of {len(p['alone'])}, {min(p['alone']):.3f}–{max(p['alone']):.3f}); under the "
-             f"profiler {profiled:.3f} s per step ({p['steps']} steps), which the shares below are of.", "",
+             f"profiler {profiled:.3f} s per step ({p['steps']} steps), which the shares below are of. Peaks (GFLOP/s, "
+             "before / after this model): " + "; ".join(
+                 f"{k.replace('_', ' ')} {r['peaks seen'][0][k]:.0f} / {r['peaks seen'][1][k]:.0f}" for k in peaks) + ".", "",
              f"| operator class | s per step | share | GFLOP | GFLOP/s | % of {prec} matmul peak | % of {prec} 3×3 conv peak |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for key, label in GROUPS.items():
@@ -326,10 +343,15 @@ def model_section(r: dict, peaks: dict[str, float]) -> list[str]:
 
 def evaluation_lines(r: dict) -> list[str]:
     e = r["evaluation"]
+    e["limit"] = e["n"] * e["flops"] / (r["peaks"][f"matmul_{r['precision']}"] * 1e9)
     lines = [f"### {r['model']}: one evaluation ({e['n']} test images)", "", "| part | s | img/s |", "|---|---:|---:|"]
     for k, v in e["forward"].items():
         lines.append(f"| forward, {k} | {v:.3f} | {e['n'] / v:.0f} |")
-    lines.append(f"| metrics (Evaluator.summary) | {e['metrics']:.3f} | |")
+    lines.append(f"| metrics (Evaluator.summary), at the {'480×640 frame' if e['resolution'] == 'full' else '55×74 output grid'}"
+                 f" (the run's data.eval.resolution={e['resolution']}) | {e['metrics']:.3f} | |")
+    if "metrics full" in e:
+        lines.append(f"| metrics upsampled to the 480×640 frame (data.eval.resolution=full; not what the run does) | "
+                     f"{e['metrics full']:.3f} | |")
     for k in ("evaluate plain", "evaluate snapshot"):
         if k in e:
             lines.append(f"| engine.evaluate whole, {'a snapshot epoch (grid figure + arrays)' if 'snap' in k else 'another epoch'}"
@@ -342,19 +364,19 @@ def evaluation_lines(r: dict) -> list[str]:
     return lines
 
 
-def report(results: list[dict], peaks: dict[str, float], argv: list[str]) -> str:
+def report(results: list[dict], argv: list[str]) -> str:
     load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# A training step, operator by operator, and the bound it sets", "",
              f"- command: `python -m depthbench.bench bound {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
              f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}",
              f"- CPU: {cpu_name()}, {os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads; load average "
              f"(1, 5, 15 min) at the end: {load}",
-             f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
-             f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f} (`bench.training.machine_peaks`)",
+             "- peaks: `bench.training.machine_peaks` (a 1024³ matmul, a 3×3 conv 128→128 channels on one 57×76 map), "
+             "measured before and after each model; the best of the two is its peak",
              "- classes: each traced operator's self time, classed by the first name in its chain of callers that names "
              "a class (`bench.bound.op_group`); GFLOP by FlopCounterMode over the same step", ""]
     for r in results:
-        lines += model_section(r, peaks)
+        lines += model_section(r)
     return "\n".join(lines)
 
 
@@ -371,9 +393,16 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     allocator.keep_freed_memory()  # as the runs train (trainer.keep_freed_memory's default)
-    peaks = machine_peaks()
-    results = [one_model(name, args.overrides, peaks, args.batch, args.steps) for name in args.models.split(",")]
-    text = report(results, peaks, argv)
+    results = []
+    for name in args.models.split(","):
+        before = machine_peaks()
+        r = one_model(name, args.overrides, args.batch, args.steps)
+        after = machine_peaks()  # a shared VM's speed drifts within minutes: its best in this window is the peak
+        r["peaks"] = {k: max(v, after[k]) for k, v in before.items()}
+        r["peaks seen"] = (before, after)
+        r["bound"] = step_bound(r["profile"]["groups"], r["flops"], r["peaks"], r["precision"])
+        results.append(r)
+    text = report(results, argv)
     print(text)
     if str(args.out) != "-":
         args.out.parent.mkdir(parents=True, exist_ok=True)
