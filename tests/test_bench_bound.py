@@ -57,6 +57,8 @@ def test_a_tiny_steps_classes_add_up_to_it_and_its_convolutions_are_found():
     b = step_bound(groups, flops, peaks, "fp32")
     assert b["kept"] == pytest.approx(sum(v for k, v in groups.items() if k not in FLOP_GROUPS))
     assert b["seconds"] == pytest.approx(b["kept"] + (flops["conv_fwd"] + flops["conv_bwd"]) / 100e9)
+    slower = step_bound(groups, flops, {**peaks, "conv_bwd_fp32": 50.0}, "fp32")  # backward at its own measured speed
+    assert slower["seconds_bwd_alone"] == pytest.approx(b["seconds"] + flops["conv_bwd"] / 50e9 - flops["conv_bwd"] / 100e9)
 
 
 @pytest.mark.slow  # the machine's peaks (1024³ matmuls), a probe-free tiny run, an MLflow store: ~15 s

@@ -41,10 +41,11 @@ from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
 from depthbench.engine import Machine
 from depthbench.evaluation import Evaluator
-from depthbench.precision import cpu_name, probe_batch_size
+from depthbench.precision import best_seconds, cpu_name, probe_batch_size
 from depthbench.runner import build, fast_path
 
-__all__ = ["GROUPS", "op_group", "grouped_seconds", "group_flops", "profile_steps", "step_bound", "main"]
+__all__ = ["GROUPS", "op_group", "grouped_seconds", "group_flops", "profile_steps", "conv_backward_peaks", "step_bound",
+           "main"]
 
 GROUPS = {
     "conv_fwd": "convolution forward",
@@ -135,6 +136,23 @@ def profile_steps(step, steps: int, warmup: int = 2) -> dict:
     return {"alone": alone, "profiled": profiled, "groups": groups, "convs": convs, "steps": steps}
 
 
+def conv_backward_peaks(reps: int = 3, c: int = 128) -> dict[str, float]:
+    """GFLOP/s of the backward (input and weight gradients) of ``machine_peaks``' 3×3 conv (c → c channels, one image
+    on the 57×76 grid): the backward kernels' own speed, measured alone (``conv_bwd_fp32``, ``conv_bwd_bf16``)."""
+    out = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        x = torch.randn(1, c, 57, 76, dtype=dtype)
+        w = torch.randn(c, c, 3, 3, dtype=dtype)
+        grad = torch.randn(1, c, 57, 76, dtype=dtype)
+
+        def backward():
+            torch.ops.aten.convolution_backward(grad, x, w, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1,
+                                                [True, True, False])
+
+        out[f"conv_bwd_{name}"] = 2 * (2 * c * c * 9 * 57 * 76) / best_seconds(backward, torch.device("cpu"), reps) / 1e9
+    return out
+
+
 def step_bound(groups: dict[str, float], flops: dict[str, float], peaks: dict[str, float], precision: str) -> dict:
     """Seconds of a step whose convolutions run at the 3×3 conv peak and matmuls at the matmul peak (GFLOP/s,
     ``machine_peaks``' keys), the other classes at their measured ``groups`` seconds."""
@@ -142,7 +160,11 @@ def step_bound(groups: dict[str, float], flops: dict[str, float], peaks: dict[st
                "conv_bwd": flops["conv_bwd"] / (peaks[f"conv_{precision}"] * 1e9),
                "matmul": flops["matmul"] / (peaks[f"matmul_{precision}"] * 1e9)}
     kept = sum(v for k, v in groups.items() if k not in FLOP_GROUPS)
-    return {"at_peak": at_peak, "kept": kept, "seconds": kept + sum(at_peak.values())}
+    out = {"at_peak": at_peak, "kept": kept, "seconds": kept + sum(at_peak.values())}
+    if f"conv_bwd_{precision}" in peaks:  # the backward at its own kernels' measured speed instead
+        out["bwd_alone"] = flops["conv_bwd"] / (peaks[f"conv_bwd_{precision}"] * 1e9)
+        out["seconds_bwd_alone"] = out["seconds"] - at_peak["conv_bwd"] + out["bwd_alone"]
+    return out
 
 
 def conv_layers(model: nn.Module, forward, x: torch.Tensor, m: Machine) -> list[dict]:
@@ -229,8 +251,9 @@ def evaluation_parts(c, model, forward, test_x, test_set, m: Machine) -> dict:
         forwards[f"batch {other}, {m.precision}"] = (m, other)
     if m.precision == "bf16":
         forwards[f"batch {b}, fp32"] = (Machine(m.device, "fp32", m.channels_last, m.feature_budget), b)
-    out["forward"] = {k: median_seconds(lambda mm=mm, bb=bb: engine.predict(forward, model, test_x, mm, bb))
-                      for k, (mm, bb) in forwards.items()}
+    # fp32 reads cached stem features (kept in bf16 for a bf16 run) as fp32
+    out["forward"] = {k: median_seconds(lambda mm=mm, bb=bb: engine.predict(
+        forward, model, test_x if mm.precision == m.precision else test_x.float(), mm, bb)) for k, (mm, bb) in forwards.items()}
     evaluator = Evaluator(test_set, c.data)
     pred = engine.predict(forward, model, test_x, m, b)
     out["metrics"] = median_seconds(lambda: evaluator.summary(pred, "test"))
@@ -324,7 +347,8 @@ def model_section(r: dict) -> list[str]:
                          f"{layer['cin']} → {c}×{h}×{w} | {layer['fwd_s']:.3f} | {_gflops(layer['flops'], layer['fwd_s'])} | "
                          f"{layer['bwd_s']:.3f} | {_gflops(layer['bwd_flops'], layer['bwd_s'])} |")
     bound = r["bound"]
-    target = total_flops / (mm_peak * 1e9) / 0.85
+    limit = total_flops / (mm_peak * 1e9)
+    target = limit / 0.85
     reach = ("out of reach: even with every convolution at the 3×3 conv peak the step is "
              f"{bound['seconds'] / target:.2f}× what the target allows" if bound["seconds"] > target else
              "within reach of these kernels at their peak")
@@ -335,8 +359,17 @@ def model_section(r: dict) -> list[str]:
               + (f" and every matmul at the {prec} matmul peak ({bound['at_peak']['matmul']:.3f} s)" if f["matmul"] else "")
               + f" and the memory-bound rest kept its measured {bound['kept']:.3f} s. The 85 % target (the step's "
               f"FLOPs at the {prec} matmul peak, {mm_peak:.0f} GFLOP/s, in 85 % of its time) needs {target:.3f} s: "
-              f"{reach}. The convolutions now run at {100 * conv_at / (p['groups']['conv_fwd'] + p['groups']['conv_bwd']):.0f} % "
-              f"of that conv peak.", ""]
+              f"{reach}; at the bound the step would be at {100 * limit / bound['seconds']:.0f} % of its FLOP-limited time "
+              f"(measured alone: {100 * limit / measured:.0f} %). The convolutions now run at "
+              f"{100 * conv_at / (p['groups']['conv_fwd'] + p['groups']['conv_bwd']):.0f} % of that conv peak"]
+    if "bwd_alone" in bound:
+        bwd_peak = peaks[f"conv_bwd_{prec}"]
+        lines[-1] += (f"; the same 3×3 conv's backward measured alone runs at {bwd_peak:.0f} GFLOP/s "
+                      f"({100 * bwd_peak / mm_peak:.0f} % of the matmul peak), and with the step's backward at that speed "
+                      f"the bound is {bound['seconds_bwd_alone']:.3f} s ({100 * limit / bound['seconds_bwd_alone']:.0f} % of "
+                      f"the FLOP-limited time)")
+    lines[-1] += "."
+    lines.append("")
     lines += evaluation_lines(r)
     return lines
 
@@ -395,9 +428,9 @@ def main(argv: list[str] | None = None) -> None:
     allocator.keep_freed_memory()  # as the runs train (trainer.keep_freed_memory's default)
     results = []
     for name in args.models.split(","):
-        before = machine_peaks()
+        before = {**machine_peaks(), **conv_backward_peaks()}
         r = one_model(name, args.overrides, args.batch, args.steps)
-        after = machine_peaks()  # a shared VM's speed drifts within minutes: its best in this window is the peak
+        after = {**machine_peaks(), **conv_backward_peaks()}  # a shared VM's speed drifts within minutes: the best is the peak
         r["peaks"] = {k: max(v, after[k]) for k, v in before.items()}
         r["peaks seen"] = (before, after)
         r["bound"] = step_bound(r["profile"]["groups"], r["flops"], r["peaks"], r["precision"])
