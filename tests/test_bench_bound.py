@@ -71,4 +71,4 @@ def test_bench_bound_writes_its_report_on_a_tiny_run(tmp_path):
     assert "CPU:" in text and "## pure: a training step of 2 images" in text
     assert "| convolution forward |" in text and "**Bound.** pure's step:" in text and "85 % target" in text
     assert "| forward, batch 16 (the run's), fp32 |" in text and "| forward, batch 3, fp32 |" in text
-    assert "engine.evaluate whole" in text and "480×640" in text
+    assert "engine.evaluate whole" in text and "480×640" in text and "## The bound, per model" in text

@@ -35,6 +35,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, engine, tracking
+from depthbench.bench.runs import isa
 from depthbench.bench.training import machine_peaks
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
@@ -316,7 +317,7 @@ def model_section(r: dict) -> list[str]:
     conv_peak, mm_peak = peaks[f"conv_{prec}"], peaks[f"matmul_{prec}"]
     total_flops = sum(f.values())
     lines = [f"## {r['model']}: a training step of {b} images" + (" on cached stem features" if r["cached"] else ""), "",
-             f"{prec}, channels_last {str(r['channels_last']).lower()} (the precision probe's choice, as the run takes it); "
+             f"{prec}, channels_last {str(r['channels_last']).lower()} (as the run with these overrides trains: the precision probe's choice where they leave it open); "
              f"{total_flops / 1e9:.1f} GFLOP per step ({total_flops / b / 1e9:.2f} per image). Step alone: "
              f"{measured:.3f} s (median of {len(p['alone'])}, {min(p['alone']):.3f}–{max(p['alone']):.3f}); under the "
              f"profiler {profiled:.3f} s per step ({p['steps']} steps), which the shares below are of. Peaks (GFLOP/s, "
@@ -376,7 +377,6 @@ def model_section(r: dict) -> list[str]:
 
 def evaluation_lines(r: dict) -> list[str]:
     e = r["evaluation"]
-    e["limit"] = e["n"] * e["flops"] / (r["peaks"][f"matmul_{r['precision']}"] * 1e9)
     lines = [f"### {r['model']}: one evaluation ({e['n']} test images)", "", "| part | s | img/s |", "|---|---:|---:|"]
     for k, v in e["forward"].items():
         lines.append(f"| forward, {k} | {v:.3f} | {e['n'] / v:.0f} |")
@@ -393,8 +393,34 @@ def evaluation_lines(r: dict) -> list[str]:
     lines += ["", f"FLOP-limited forward: {e['limit']:.3f} s; the run's forward is at {100 * e['limit'] / run:.0f} % of it, "
               f"a whole evaluation at {100 * e['limit'] / e['evaluate plain']:.0f} % (another epoch)"
               + (f" and {100 * e['limit'] / e['evaluate snapshot']:.0f} % (a snapshot epoch)" if "evaluate snapshot" in e else "")
-              + ".", ""]
+              + ". " + evaluation_reading(e, r["precision"]), ""]
     return lines
+
+
+def evaluation_reading(e: dict, precision: str) -> str:
+    """What the measured parts of an evaluation say sets its time."""
+    forwards = list(e["forward"].items())
+    run = forwards[0][1]
+    batches = {k: v for k, v in forwards[1:] if k.endswith(f", {precision}")}
+    change = [100 * (v / run - 1) for v in batches.values()]
+    out = [f"The forward is {100 * run / e['evaluate plain']:.0f} % of an evaluation"]
+    if change:
+        out.append(f"batch {', '.join(k.split(',')[0].split()[1] for k in batches)} instead of {e['batch']} change it by "
+                   f"{min(change):+.0f} to {max(change):+.0f} %")
+    for k, v in forwards[1:]:
+        if k not in batches and "channels_last" not in k:
+            out.append(f"{k.split(', ')[1]} takes {v / run:.1f}× as long")
+        elif "channels_last" in k:
+            out.append(f"the other layout ({k.split(', ')[-1]}) takes {100 * (v / run - 1):+.0f} % (forward only: it rounds "
+                       "differently, so it would change the predictions; the run keeps the layout it trains in)")
+    out.append(f"the metrics take {e['metrics']:.3f} s ({100 * e['metrics'] / e['evaluate plain']:.0f} %)")
+    if "metrics full" in e:
+        out.append(f"the run scores at the output grid, so no upsampling (at 480×640 the metrics would take "
+                   f"{e['metrics full']:.3f} s)")
+    if "evaluate snapshot" in e:
+        out.append(f"a snapshot epoch adds {e['evaluate snapshot'] - e['evaluate plain']:+.3f} s (the prediction grid "
+                   "figure and its arrays)")
+    return "; ".join(out) + "."
 
 
 def report(results: list[dict], argv: list[str]) -> str:
@@ -402,15 +428,29 @@ def report(results: list[dict], argv: list[str]) -> str:
     lines = ["# A training step, operator by operator, and the bound it sets", "",
              f"- command: `python -m depthbench.bench bound {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
              f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}",
-             f"- CPU: {cpu_name()}, {os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads; load average "
+             f"- CPU: {cpu_name()} ({isa()}), {os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads; load average "
              f"(1, 5, 15 min) at the end: {load}",
              "- peaks: `bench.training.machine_peaks` (a 1024³ matmul, a 3×3 conv 128→128 channels on one 57×76 map), "
              "measured before and after each model; the best of the two is its peak",
              "- classes: each traced operator's self time, classed by the first name in its chain of callers that names "
              "a class (`bench.bound.op_group`); GFLOP by FlopCounterMode over the same step", ""]
+    lines += ["## The bound, per model", ""] + [summary_line(r) for r in results] + [""]
     for r in results:
         lines += model_section(r)
     return "\n".join(lines)
+
+
+def summary_line(r: dict) -> str:
+    """One line: the step measured, at the bound, and what the 85 % target needs, each against the FLOP limit."""
+    f, prec, peaks, b = r["flops"], r["precision"], r["peaks"], r["bound"]
+    limit = sum(f.values()) / (peaks[f"matmul_{prec}"] * 1e9)
+    measured = statistics.median(r["profile"]["alone"])
+    verdict = "out of reach" if b["seconds"] > limit / 0.85 else "within reach"
+    return (f"- **{r['model']}** ({prec}, batch {r['batch']}): step {measured:.3f} s measured ({100 * limit / measured:.0f} % "
+            f"of its FLOP-limited {limit:.3f} s); {b['seconds']:.3f} s at the bound ({100 * limit / b['seconds']:.0f} %: "
+            f"convolutions at the 3×3 conv peak, the rest as measured); the 85 % target needs {limit / 0.85:.3f} s: "
+            f"{verdict}. Evaluation: {100 * r['evaluation']['limit'] / r['evaluation']['evaluate plain']:.0f} % of its "
+            "FLOP-limited time.")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -434,6 +474,8 @@ def main(argv: list[str] | None = None) -> None:
         r["peaks"] = {k: max(v, after[k]) for k, v in before.items()}
         r["peaks seen"] = (before, after)
         r["bound"] = step_bound(r["profile"]["groups"], r["flops"], r["peaks"], r["precision"])
+        e = r["evaluation"]
+        e["limit"] = e["n"] * e["flops"] / (r["peaks"][f"matmul_{r['precision']}"] * 1e9)
         results.append(r)
     text = report(results, argv)
     print(text)

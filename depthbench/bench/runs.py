@@ -34,7 +34,7 @@ from depthbench.models import has_frozen_stems
 from depthbench.precision import cpu_flags, cpu_name
 from depthbench.runner import build
 
-__all__ = ["main", "flops_per_image", "step_alone", "breakdown"]
+__all__ = ["main", "flops_per_image", "step_alone", "breakdown", "isa"]
 
 PARTS = ("data", "probe", "inputs", "eval", "checkpoint", "log_models")
 NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; cached after)",
