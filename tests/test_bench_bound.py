@@ -4,7 +4,7 @@ import torch
 
 from depthbench.bench import main
 from depthbench.bench.bound import (FLOP_GROUPS, GROUPS, conv_layers, group_flops, op_group, per_layer, profile_steps,
-                                    step_bound)
+                                    step_bound, verdict)
 from depthbench.bench.training import train_flops
 from depthbench.engine import Machine
 from depthbench.models.pure import PureCNN
@@ -72,3 +72,10 @@ def test_bench_bound_writes_its_report_on_a_tiny_run(tmp_path):
     assert "| convolution forward |" in text and "**Bound.** pure's step:" in text and "85 % target" in text
     assert "| forward, batch 16 (the run's), fp32 |" in text and "| forward, batch 3, fp32 |" in text
     assert "engine.evaluate whole" in text and "480×640" in text and "## The bound, per model" in text
+
+
+def test_the_verdict_says_reached_out_of_reach_or_within_reach():
+    assert verdict(1.3, 1.2, 1.0).startswith("out of reach: even with every convolution at the 3×3 conv peak the step is 1.20×")
+    assert verdict(1.1, 0.9, 1.0).startswith("within reach")
+    assert verdict(0.9, 1.05, 1.0).startswith("reached: the step already takes 0.900 s (its convolutions beat")
+    assert verdict(0.9, 0.8, 1.0) == "reached: the step already takes 0.900 s"

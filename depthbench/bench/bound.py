@@ -350,9 +350,7 @@ def model_section(r: dict) -> list[str]:
     bound = r["bound"]
     limit = total_flops / (mm_peak * 1e9)
     target = limit / 0.85
-    reach = ("out of reach: even with every convolution at the 3×3 conv peak the step is "
-             f"{bound['seconds'] / target:.2f}× what the target allows" if bound["seconds"] > target else
-             "within reach of these kernels at their peak")
+    reach = verdict(measured, bound["seconds"], target)
     conv_at = bound["at_peak"]["conv_fwd"] + bound["at_peak"]["conv_bwd"]
     lines += ["", f"**Bound.** {r['model']}'s step: {profiled:.3f} s measured (under the profiler; {measured:.3f} s alone); "
               f"{bound['seconds']:.3f} s if every convolution ran at the {prec} 3×3 conv peak ({conv_peak:.0f} GFLOP/s: "
@@ -440,16 +438,28 @@ def report(results: list[dict], argv: list[str]) -> str:
     return "\n".join(lines)
 
 
+def verdict(measured: float, bound: float, target: float) -> str:
+    """Whether a step of ``measured`` seconds meets the ``target`` seconds, and if not whether the ``bound`` allows it."""
+    if measured <= target:
+        return (f"reached: the step already takes {measured:.3f} s (its convolutions beat the 3×3 conv peak measured on "
+                "one image, so that peak is no ceiling for them)" if bound > target else
+                f"reached: the step already takes {measured:.3f} s")
+    if bound > target:
+        return (f"out of reach: even with every convolution at the 3×3 conv peak the step is {bound / target:.2f}× what "
+                "the target allows")
+    return "within reach of these kernels at their peak, not reached by the step as it runs"
+
+
 def summary_line(r: dict) -> str:
     """One line: the step measured, at the bound, and what the 85 % target needs, each against the FLOP limit."""
     f, prec, peaks, b = r["flops"], r["precision"], r["peaks"], r["bound"]
     limit = sum(f.values()) / (peaks[f"matmul_{prec}"] * 1e9)
     measured = statistics.median(r["profile"]["alone"])
-    verdict = "out of reach" if b["seconds"] > limit / 0.85 else "within reach"
+    reached = verdict(measured, b["seconds"], limit / 0.85).split(":")[0]
     return (f"- **{r['model']}** ({prec}, batch {r['batch']}): step {measured:.3f} s measured ({100 * limit / measured:.0f} % "
             f"of its FLOP-limited {limit:.3f} s); {b['seconds']:.3f} s at the bound ({100 * limit / b['seconds']:.0f} %: "
             f"convolutions at the 3×3 conv peak, the rest as measured); the 85 % target needs {limit / 0.85:.3f} s: "
-            f"{verdict}. Evaluation: {100 * r['evaluation']['limit'] / r['evaluation']['evaluate plain']:.0f} % of its "
+            f"{reached}. Evaluation: {100 * r['evaluation']['limit'] / r['evaluation']['evaluate plain']:.0f} % of its "
             "FLOP-limited time.")
 
 
