@@ -6,8 +6,9 @@
     python -m depthbench.bench launchers …  each Hydra launcher's start-up cost per job (basic, joblib, slurm)
     python -m depthbench.bench runs …       whole runs, part by part, against the time their FLOPs need
     python -m depthbench.bench latency …    inference latency of Models 0, 1 and 2: fp32, bf16 and what auto picks
+    python -m depthbench.bench bound …      a training step operator class by operator class, and the bound it sets
 
-``speed``, ``precision_check``, ``report``, ``launchers``, ``runs`` and ``latency`` hold one benchmark each, ``header`` the lines every
+``speed``, ``precision_check``, ``report``, ``launchers``, ``runs``, ``latency`` and ``bound`` hold one benchmark each, ``header`` the lines every
 report opens with; ``fake_store`` fills an MLflow store with runs shaped like depthbench's own.
 """
 from __future__ import annotations
@@ -19,7 +20,8 @@ __all__ = ["main"]
 
 # subcommand: the module that runs it (speed is also what no subcommand runs)
 SUBCOMMANDS = {"speed": "speed", "precision": "precision_check", "report": "report", "launchers": "launchers",
-               "runs": "runs", "latency": "latency"}
+               "runs": "runs", "latency": "latency",
+               "bound": "bound"}
 
 
 def main(argv: list[str] | None = None) -> None:
