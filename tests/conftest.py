@@ -6,6 +6,7 @@ the rendered-frame cache is shared by the whole session so each frame is rendere
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,9 +23,11 @@ pytest_plugins = ["tests.servers"]  # the real-server fixtures: postgres, postgr
 
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
 # One cache per test session for every run, in-process or a subprocess: rendered frames, and the precision
-# probe's answers, so that two runs a test compares are trained on the same fast path.
-SESSION_CACHE = Path(tempfile.mkdtemp(prefix="depthbench-tests-"))
-os.environ["DEPTHBENCH_CACHE"] = str(SESSION_CACHE)
+# probe's answers, so that two runs a test compares are trained on the same fast path. The xdist workers share the
+# controller's (inherited through the environment: each frame is rendered, each model probed, once a session, not
+# once a worker); the cache writes each file to a temporary name and renames it, so two workers writing one is safe.
+SESSION_CACHE = Path(os.environ.get("DEPTHBENCH_TEST_SESSION_CACHE") or tempfile.mkdtemp(prefix="depthbench-tests-"))
+os.environ["DEPTHBENCH_CACHE"] = os.environ["DEPTHBENCH_TEST_SESSION_CACHE"] = str(SESSION_CACHE)
 CONF = CONF_DIR  # the depthbench/conf/ folder the tests glob
 TINY = [
     "schedule=constant",
@@ -85,14 +88,29 @@ def frame_cache() -> Path:
     return SESSION_CACHE
 
 
+def premade_store(folder: Path) -> str:
+    """``folder/mlflow.db`` as MLflow makes a new SQLite store (its ~130 schema migrations: ≈ 1 s a store), copied
+    from one MLflow made once this session in this process; a store already there is kept. Its URI."""
+    template = SESSION_CACHE / f"empty-store-{os.getpid()}.db"
+    if not template.exists():
+        from mlflow.tracking import MlflowClient
+
+        MlflowClient(f"sqlite:///{template}").search_experiments()  # MLflow creates and migrates it
+    db = folder / "mlflow.db"
+    if not db.exists():
+        shutil.copyfile(template, db)
+    return f"sqlite:///{db}"
+
+
 @pytest.fixture
 def make_cfg(tmp_path, frame_cache):
-    """``make_cfg(*overrides, tiny=True)`` → a composed config writing into this test's tmp dir."""
+    """``make_cfg(*overrides, tiny=True)`` → a composed config writing into this test's tmp dir, whose SQLite store
+    is already made (``premade_store``); ``store=False`` leaves it to the run, for tests of what comes before it."""
 
-    def make(*overrides: str, tiny: bool = True, hydra_config: bool = False):
+    def make(*overrides: str, tiny: bool = True, hydra_config: bool = False, store: bool = True):
         cfg = compose_config([*(TINY if tiny else []), *overrides], return_hydra_config=hydra_config)
         with open_dict(cfg):
-            cfg.tracking.uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+            cfg.tracking.uri = premade_store(tmp_path) if store else f"sqlite:///{tmp_path / 'mlflow.db'}"
             cfg.data.source.cache_dir = str(frame_cache)
             cfg.report.dir = str(tmp_path / "reports")
         return cfg

@@ -23,7 +23,7 @@ from depthbench.data import load_splits
 from depthbench.metrics import METRICS
 from depthbench.runner import run, run_name
 from depthbench.tracking import RunTracker, resolve_uri
-from tests.conftest import TINY
+from tests.conftest import TINY, premade_store
 
 
 # -- the command line, in a subprocess -------------------------------------------------------------
@@ -111,7 +111,7 @@ def uninterrupted(folder, frame_cache, overrides: list[str]):
     (step, value) history (timings and system metrics left out): what an interrupted and resumed run must end with."""
     cfg = compose_config(overrides)
     with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{folder / 'mlflow.db'}"
+        cfg.tracking.uri = premade_store(folder)
         cfg.data.source.cache_dir = str(frame_cache)
     result = run(cfg)
     client = MlflowClient(resolve_uri(cfg.tracking))
@@ -156,7 +156,7 @@ SMALL = ["data.source.frame_size=[120,160]", "data.source.test_size=3", "trainer
 def small_cfg(tmp, *overrides):
     cfg = compose_config([*TINY, *SMALL, *overrides])
     with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.tracking.uri = premade_store(tmp)
         cfg.data.source.cache_dir = str(tmp / "frames")
         cfg.trainer.cache_dir = str(tmp / "frames")
     return cfg

@@ -26,7 +26,7 @@ from depthbench.report.register import register_best
 from depthbench.config import checked
 from depthbench.runner import run
 from depthbench.runner import build
-from tests.conftest import CONF, TINY
+from tests.conftest import CONF, TINY, premade_store
 
 # a fresh interpreter that can import mlflow and torch but not depthbench (nor Hydra's config stack)
 LOADER = textwrap.dedent("""
@@ -68,7 +68,7 @@ def finished(tmp_path_factory):
     cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3", "trainer.precision=fp32",
                           "tracking.log_models=snapshots", "tracking.system_metrics_interval=0.5"])
     with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.tracking.uri = premade_store(tmp)
         cfg.data.source.cache_dir = str(tmp / "frames")
         cfg.trainer.cache_dir = str(tmp / "frames")
     result = run(cfg)

@@ -251,7 +251,7 @@ def test_a_bad_schema_key_is_refused_without_importing_torch(make_cfg):
 
 
 def test_a_bad_value_creates_no_store_and_no_run(make_cfg, tmp_path):
-    cfg = make_cfg("data.max_depth=-1")
+    cfg = make_cfg("data.max_depth=-1", store=False)
     with pytest.raises(DepthbenchError, match="data.max_depth=-1.0"):
         run(cfg)
     assert not (tmp_path / "mlflow.db").exists()

@@ -14,7 +14,7 @@ from depthbench.errors import DepthbenchError
 from depthbench.runner import run
 from depthbench.tracking import PROJECT_ROOT, resolve_uri
 from depthbench.config import compose_config
-from tests.conftest import TINY, diverge_at_call
+from tests.conftest import TINY, diverge_at_call, premade_store
 
 
 def _artifacts(client, run_id, path=""):
@@ -30,7 +30,7 @@ def finished(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("run")
     cfg = compose_config([*TINY, "model=pure", "loss=rmsle"])
     with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.tracking.uri = premade_store(tmp)
         cfg.data.source.cache_dir = str(tmp / "frames")
     result = run(cfg, overrides=["model=pure", "loss=rmsle"])
     client = MlflowClient(resolve_uri(cfg.tracking))
@@ -110,7 +110,7 @@ def test_artifacts(finished, tmp_path):
 
 
 def test_bad_config_is_refused_before_any_store_or_run(make_cfg, tmp_path):
-    cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:8}]")
+    cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:8}]", store=False)
     with pytest.raises(DepthbenchError, match="batch_size=8 but the training subset has 4"):
         run(cfg)
     assert not (tmp_path / "mlflow.db").exists()  # rules.check runs before tracking.check_store creates it
