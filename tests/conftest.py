@@ -41,6 +41,14 @@ TINY = [
 ]
 
 
+# The files that take longest (reports/tests/suite-time.md), started first: --dist loadfile runs a file on one worker,
+# and xdist would otherwise start the files with the most tests first, leaving a few slow tests' files to the end
+# while the other worker idles. The other files follow in their usual order.
+LONGEST_FILES_FIRST = ["test_rules.py", "test_studies.py", "test_runner.py", "test_resume.py", "test_mlflow_models.py",
+                       "test_auth.py", "test_slurm.py", "test_claims.py", "test_report.py", "test_precision_paths.py",
+                       "test_sweep.py", "test_precision.py", "test_evaluate.py", "test_feature_cache.py"]
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_cmdline_main(config):
     """``-n 2 --dist loadfile`` unless the command line says otherwise, where pytest-xdist is installed; without it (or
@@ -48,6 +56,12 @@ def pytest_cmdline_main(config):
     if config.pluginmanager.hasplugin("xdist") and not hasattr(config, "workerinput") \
             and config.option.numprocesses is None and config.option.dist == "no":
         config.option.numprocesses, config.option.dist = 2, "loadfile"
+        config.option.loadscopereorder = False  # the files in collection order: LONGEST_FILES_FIRST's
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's tests keep their order
 
 
 def diverge_at_call(monkeypatch, n: int) -> None:

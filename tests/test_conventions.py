@@ -12,7 +12,7 @@ from depthbench.config.rules import check
 from depthbench.runner import run
 from depthbench.sweep import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
-from tests.conftest import hydra_app
+from tests.conftest import hydra_app, premade_store
 
 TAGS = ["+tracking.tags.team=vision", "+tracking.tags.ticket=DB-12"]
 
@@ -65,7 +65,7 @@ def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, mo
     """MLflow's monitor prefers its variable to its argument: with the variable at 60 s and the config at 0.25 s, a
     1.5 s run still gets several samples, and the variable is left as it was."""
     monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "60")
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     with RunTracker(uri, "depthbench", "sampled", system_metrics=0.25) as tracker:
         time.sleep(1.5)
     assert os.environ["MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"] == "60"
@@ -76,7 +76,7 @@ def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, mo
 def test_a_resumed_runs_system_metrics_continue_its_steps(tmp_path):
     """SystemMetricsMonitor(resume_logging=True) (docs/dependencies.md): the resumed run's samples come after the
     first run's, none written twice at one step."""
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     with RunTracker(uri, "depthbench", "first", system_metrics=0.25) as tracker:
         time.sleep(1.0)
     client, key = MlflowClient(uri), "system/cpu_utilization_percentage"

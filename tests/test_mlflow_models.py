@@ -247,7 +247,7 @@ def test_mlflow_tracking_uri_wins_and_the_log_names_the_store(tmp_path, monkeypa
 
 
 def test_a_failed_runs_error_txt_holds_the_traceback(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
 
     def fails():
         raise ValueError("bad value")
@@ -274,7 +274,7 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
                           f"data.source.cache_dir={frame_cache}", f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
     (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]

@@ -7,10 +7,11 @@ from pathlib import Path
 from mlflow.tracking import MlflowClient
 
 from depthbench.tracking import LONG_PARAMS, PARAM_LIMIT, RunTracker
+from tests.conftest import premade_store
 
 
 def test_params_go_in_batches_and_a_long_value_is_kept_whole_and_said_to_be_cut(tmp_path, monkeypatch, caplog):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     batches = []
     real = MlflowClient.log_batch
     monkeypatch.setattr(MlflowClient, "log_batch", lambda self, run_id, **k: (batches.append(k), real(self, run_id, **k))[1])

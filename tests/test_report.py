@@ -13,6 +13,7 @@ from depthbench.report import build, tables
 from depthbench.bench.fake_store import fake_run, fake_sweep
 from depthbench.report.query import select
 from depthbench.report.stats import comparisons, paired_bootstrap
+from tests.conftest import premade_store
 
 ABS_REL = {("pure", 0): 0.24, ("pure", 1): 0.26, ("transfer", 0): 0.20, ("transfer", 1): 0.21}
 
@@ -21,7 +22,7 @@ ABS_REL = {("pure", 0): 0.24, ("pure", 1): 0.26, ("transfer", 0): 0.20, ("transf
 def store(tmp_path_factory):
     """A sweep of 2 models x 2 losses x 2 seeds, one FAILED and one RUNNING child, and one run outside it."""
     root = tmp_path_factory.mktemp("report")
-    uri = f"sqlite:///{root / 'mlflow.db'}"
+    uri = premade_store(root)
     parent = fake_sweep(uri, command="python -m depthbench -m model=pure,transfer loss=rmse,rmsle")
     for (model, seed), abs_rel in ABS_REL.items():
         for loss in ("rmse", "rmsle"):
@@ -125,7 +126,7 @@ def test_build_writes_the_markdown_figures_and_csv(store, tmp_path):
 
 
 def test_subset_sweep_draws_metric_against_size(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     for subset, abs_rel in ((8, 0.3), (32, 0.2)):
         fake_run(uri, subset=subset, abs_rel=abs_rel, snapshots=False)
     build(uri, tmp_path / "out", n_boot=200)
@@ -161,7 +162,7 @@ def test_cli_exits_nonzero_with_one_paragraph(store, args, message):
 def test_damaged_artifacts_and_rewritten_steps_do_not_break_the_report(tmp_path):
     from mlflow.tracking import MlflowClient
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     good, bad = fake_run(uri, seed=0), fake_run(uri, seed=1)
     client = MlflowClient(uri)
     csv = Path(client.get_run(bad).info.artifact_uri.removeprefix("file://")) / "metrics/per_image_epoch_00010.csv"

@@ -14,7 +14,7 @@ from depthbench.evaluate.__main__ import main as evaluate_main
 from depthbench.report import build
 from depthbench.report.__main__ import main as report_main
 from depthbench.report.published import PUBLISHED_CSV, SHOWN, load_published
-from tests.conftest import TINY
+from tests.conftest import TINY, premade_store
 from tests.helpers import SMALL, depthbench, small_cfg, wobbled_predictions
 
 PROTOCOLS = {  # gt, crop, resolution, cap, alignment, averaging, metres
@@ -66,7 +66,7 @@ def experiment(tmp_path_factory, frame_cache):
     sweep = depthbench(tmp, "-m", "model=pure", "loss=rmse,rmsle", "trainer.seed=0,1", "trainer.precision=fp32",
                        "data.depth_norm=none", "tracking.log_models=final", *tiny.values(), cache=frame_cache)
     assert sweep.returncode == 0, sweep.stderr[-3000:]
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    uri = premade_store(tmp)
     client = MlflowClient(uri)
     exp_id = client.get_experiment_by_name("depthbench").experiment_id
     trained = {r.info.run_name: r for r in client.search_runs([exp_id]) if r.data.tags.get("sweep") != "true"}
@@ -178,7 +178,7 @@ def test_a_published_table_that_no_measurement_could_match_is_refused(tmp_path):
     table.drop(columns=["data_source"]).to_csv(tmp_path / "old.csv", index=False)
     with pytest.raises(DepthbenchError, match="lack the columns data_source"):
         load_published(tmp_path / "old.csv")
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     fake_run(uri, snapshots=False, epochs=2, eval_every=1)
     with pytest.raises(DepthbenchError, match="typos.csv"):
         build(uri, tmp_path / "report", published_csv=tmp_path / "typos.csv")
@@ -189,7 +189,7 @@ def test_a_published_table_that_no_measurement_could_match_is_refused(tmp_path):
 def test_training_runs_under_two_protocols_are_two_rows_of_table_2(tmp_path):
     """Seeds of one configuration tested under two crops (a sweep over data.eval.crop): two rows, never one mean, and
     no 'comparison' of a model with itself under another protocol."""
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     for seed, abs_rel in ((0, 0.2), (1, 0.22)):
         fake_run(uri, seed=seed, abs_rel=abs_rel, snapshots=False, epochs=2, eval_every=1)
     MlflowClient(uri).set_tag(fake_run(uri, seed=0, abs_rel=0.3, snapshots=False, epochs=2, eval_every=1),

@@ -15,6 +15,7 @@ from depthbench.report import build, plots, tables
 from depthbench.bench.fake_store import fake_run, fake_sweep
 from depthbench.report.query import CURVE_KEYS, read_curves, select
 from depthbench.report.stats import comparisons
+from tests.conftest import premade_store
 
 # fake_run logs epoch e at step 8 e; its evaluations at epochs 5 and 10
 BROKEN = [("train/epoch_loss", 24, float("nan")),  # epoch 3
@@ -28,7 +29,7 @@ BROKEN = [("train/epoch_loss", 24, float("nan")),  # epoch 3
 def nan_store(tmp_path_factory):
     """Two finished runs; the first's curves rewritten (later timestamps) with NaN and ±inf values."""
     root = tmp_path_factory.mktemp("nan")
-    uri = f"sqlite:///{root / 'mlflow.db'}"
+    uri = premade_store(root)
     broken, fine = fake_run(uri, seed=0, rmse=0.15, snapshots=False), fake_run(uri, seed=1, rmse=0.15, snapshots=False)
     client, later = MlflowClient(uri), int(time.time() * 1000) + 60_000
     for key, step, value in BROKEN:

@@ -15,7 +15,7 @@ from depthbench import process, stale, tracking
 from depthbench.bench.fake_store import fake_run
 from depthbench.config.rules import problems
 from depthbench.tracking import ensure_experiment
-from tests.conftest import TINY
+from tests.conftest import TINY, premade_store
 from tests.servers import wait_for
 from tests.helpers import finish, start
 
@@ -87,7 +87,7 @@ def test_a_run_without_process_tags_is_left_alone():
 
 
 def test_the_heartbeat_is_rewritten_while_its_process_lives(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     with tracking.RunTracker(uri, "depthbench", "beating", heartbeat=0.2) as tracker:
         client = MlflowClient(uri)
         first = int(client.get_run(tracker.run_id).data.tags[process.HEARTBEAT])
@@ -113,7 +113,7 @@ def test_a_limit_under_three_heartbeats_is_refused(make_cfg):
 
 def test_the_command_lists_first_and_ends_only_with_end(tmp_path, capsys):
     """A RUNNING run whose (real, exited) process is gone, one of this live process, one made by another tool."""
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     dead, alive, foreign = (fake_run(uri, seed=s, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False)
                             for s in (0, 1, 2))
     client = MlflowClient(uri)
@@ -183,7 +183,7 @@ def _killed_and_left_running(tmp_path, uri, *args, cache, text="MLflow run ", co
 
 @pytest.mark.slow
 def test_kill_9_before_the_first_checkpoint_then_resume_leaves_one_finished_run(tmp_path, frame_cache):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     ensure_experiment(uri, "depthbench")
     (killed,) = _killed_and_left_running(tmp_path, uri, *JOB, cache=frame_cache)
 
@@ -202,7 +202,7 @@ def test_kill_9_before_the_first_checkpoint_then_resume_leaves_one_finished_run(
 
 @pytest.mark.slow
 def test_kill_9_then_any_later_job_ends_the_killed_run_as_killed(tmp_path, frame_cache):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     ensure_experiment(uri, "depthbench")
     (killed,) = _killed_and_left_running(tmp_path, uri, *JOB, cache=frame_cache)
 
@@ -224,7 +224,7 @@ def test_kill_9_of_a_sweeps_launcher_then_a_job_then_the_sweep_resumed(tmp_path,
     """The launching ``python -m depthbench -m`` process killed while its first job trains (basic launcher: the
     job dies with it): the next job ends the parent and that job KILLED; the sweep rerun with resume=true names
     the killed parent's replacement and ends FINISHED, with nothing left RUNNING."""
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     ensure_experiment(uri, "depthbench")
     sweep = ["-m", *JOB, "trainer.seed=0,1", "report.auto=false"]
     runs = _killed_and_left_running(tmp_path, uri, *sweep, cache=frame_cache)
@@ -254,7 +254,7 @@ def test_kill_9_of_a_sweeps_launcher_then_a_job_then_the_sweep_resumed(tmp_path,
 def test_the_report_ends_a_stale_run_before_it_reads_the_store(tmp_path, capsys):
     from depthbench.report.__main__ import main as report
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     fake_run(uri, seed=0, epochs=2, eval_every=1, snapshots=False)
     dead = fake_run(uri, seed=1, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False)
     MlflowClient(uri).set_tag(dead, process.PID, str(_exited_pid()))
