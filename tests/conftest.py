@@ -21,6 +21,12 @@ from depthbench.config import CONF_DIR, compose_config
 pytest.register_assert_rewrite("tests.helpers")  # its assert_* helpers say what differed, as a test's asserts do
 pytest_plugins = ["tests.servers"]  # the real-server fixtures: postgres, postgres_db (mlflow_server is a context manager)
 
+# Each xdist worker's torch (and every process it starts) gets its share of the cores, not all of them: two workers of
+# two OpenMP threads each on 2 cores made a tiny run 2-4× slower than one thread each (their threads spin waiting
+# for each other). Set before torch is imported (none of the imports above imports it); a value the caller set wins.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _WORKERS)))
 os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems stay random unless a test writes them)
 # One cache per test session for every run, in-process or a subprocess: rendered frames, and the precision
 # probe's answers, so that two runs a test compares are trained on the same fast path. The xdist workers share the
