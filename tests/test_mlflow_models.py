@@ -26,7 +26,7 @@ from depthbench.report.register import register_best
 from depthbench.config import checked
 from depthbench.runner import run
 from depthbench.runner import build
-from tests.conftest import CONF, TINY
+from tests.conftest import CONF, TINY, premade_store
 
 # a fresh interpreter that can import mlflow and torch but not depthbench (nor Hydra's config stack)
 LOADER = textwrap.dedent("""
@@ -68,7 +68,7 @@ def finished(tmp_path_factory):
     cfg = compose_config([*TINY, "model=pure", "trainer.snapshot_images=3", "trainer.precision=fp32",
                           "tracking.log_models=snapshots", "tracking.system_metrics_interval=0.5"])
     with open_dict(cfg):
-        cfg.tracking.uri = f"sqlite:///{tmp / 'mlflow.db'}"
+        cfg.tracking.uri = premade_store(tmp)
         cfg.data.source.cache_dir = str(tmp / "frames")
         cfg.trainer.cache_dir = str(tmp / "frames")
     result = run(cfg)
@@ -247,7 +247,7 @@ def test_mlflow_tracking_uri_wins_and_the_log_names_the_store(tmp_path, monkeypa
 
 
 def test_a_failed_runs_error_txt_holds_the_traceback(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
 
     def fails():
         raise ValueError("bad value")
@@ -274,7 +274,7 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
                           f"data.source.cache_dir={frame_cache}", f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = premade_store(tmp_path)
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
     (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
