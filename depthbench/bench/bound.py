@@ -35,14 +35,14 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, engine, tracking
-from depthbench.bench.runs import isa
+from depthbench.bench.header import header
 from depthbench.flops import machine_peaks
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
 from depthbench.engine import Machine
 from depthbench.evaluation import Evaluator
-from depthbench.precision import best_seconds, cpu_name, probe_batch_size
+from depthbench.precision import best_seconds, probe_batch_size
 from depthbench.runner import build, fast_path
 
 __all__ = ["GROUPS", "op_group", "grouped_seconds", "group_flops", "profile_steps", "conv_backward_peaks", "step_bound",
@@ -422,12 +422,8 @@ def evaluation_reading(e: dict, precision: str) -> str:
 
 
 def report(results: list[dict], argv: list[str]) -> str:
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# A training step, operator by operator, and the bound it sets", "",
-             f"- command: `python -m depthbench.bench bound {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}",
-             f"- CPU: {cpu_name()} ({isa()}), {os.cpu_count()} logical cores, {torch.get_num_threads()} torch threads; load average "
-             f"(1, 5, 15 min) at the end: {load}",
+             *header(f"python -m depthbench.bench bound {' '.join(argv)}"),
              "- peaks: `flops.machine_peaks` (a 1024³ matmul, a 3×3 conv 128→128 channels on one 57×76 map), "
              "measured before and after each model; the best of the two is its peak",
              "- classes: each traced operator's self time, classed by the first name in its chain of callers that names "

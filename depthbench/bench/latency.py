@@ -19,8 +19,8 @@ from pathlib import Path
 
 import torch
 
-from depthbench import precision, tracking
-from depthbench.bench.runs import isa
+from depthbench import precision
+from depthbench.bench.header import header, load
 from depthbench.config import checked, compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
@@ -82,13 +82,9 @@ def _spread(values: list[float], digits: int = 1) -> str:
 
 def report(results: list[dict], argv: list[str], size: tuple[int, int], repeats: int, budget: float,
            load_start: str, seconds: float) -> str:
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# Inference latency of Models 0, 1 and 2", "",
-             f"- command: `python -m depthbench.bench latency {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}, "
-             f"{seconds:.0f} s in all",
-             f"- CPU: {precision.cpu_name()} ({isa()}), {os.cpu_count()} logical cores, {torch.get_num_threads()} torch "
-             f"threads; load average (1, 5, 15 min) at the start: {load_start}, at the end: {load}",
+             *header(f"python -m depthbench.bench latency {' '.join(argv)}", f"at the start: {load_start}, at the end: "
+                     f"{load()}", f", {seconds:.0f} s in all"),
              f"- input {size[0]}×{size[1]} RGB (H×W; the paper's is 228×304), random pixels; output 55×74 depth at the "
              f"paper's size",
              f"- timed by `depthbench.evaluate.speed.measure` (what every run logs as `speed/*`): the whole model "
@@ -151,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--precisions {args.precisions}: {', '.join(bad)} is none of fp32, bf16, auto.")
     batches = tuple(sorted({1, *(int(b) for b in args.batches.split(","))}))
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    load_start = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    load_start = load()
     tic = time.perf_counter()
     results = []
     with tempfile.TemporaryDirectory(prefix="depthbench-latency-") as tmp:  # a fresh probe cache: auto is measured

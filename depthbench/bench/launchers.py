@@ -83,12 +83,9 @@ def sweep(launcher: str, jobs: int, n_jobs: int, overrides: list[str], workdir: 
 
 
 def table(rows: list[dict], argv: list[str]) -> str:
-    from depthbench.precision import cpu_name
+    from depthbench.bench.header import header  # torch and MLflow: not before the timed start-ups
 
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
-    lines = ["# Launcher start-up cost", "",
-             f"`python -m depthbench.bench launchers {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}; CPU: "
-             f"{cpu_name()}, {os.cpu_count()} logical cores; load average (1, 5, 15 min) at the end: {load}.", "",
+    lines = ["# Launcher start-up cost", "", *header(f"python -m depthbench.bench launchers {' '.join(argv)}"), "",
              "Each sweep: tiny jobs (2 epochs of 2 steps on 4 images, fp32, 1 torch thread, no report) into a fresh "
              "SQLite store. *Runs open*: time with at least one MLflow run open; *overlap*: run time hidden by "
              "another run open at once; *first run opens*: from the command's start; *after the last*: to its exit.", "",

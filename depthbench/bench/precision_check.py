@@ -18,7 +18,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from depthbench import tracking
-from depthbench.bench.header import REPORT, csv, header, write
+from depthbench.bench.header import REPORT, csv, header, load, write
 from depthbench.config import compose_config
 
 __all__ = ["main", "precision_check", "paired_summary"]
@@ -65,7 +65,7 @@ def precision_check(args) -> str:
     from depthbench.runner import run
 
     lines = ["# bf16 vs fp32: final test metrics over seeds", "",
-             *header("python -m depthbench.bench " + " ".join(sys.argv[1:])),
+             *header("python -m depthbench.bench " + " ".join(sys.argv[1:]), f"at the start: {load()}"),
              f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
              f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
              f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]

@@ -8,16 +8,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
-import torch
-
 from depthbench.report import build
 from depthbench.bench.fake_store import fake_run, fake_sweep
+from depthbench.bench.header import header
 
 
 def _fill(uri: str, args) -> None:
@@ -57,12 +54,10 @@ def main(argv: list[str] | None = None) -> None:
         build(uri, Path(tmp) / "report", sweep="latest")
         seconds = time.perf_counter() - tic
         logging.getLogger("depthbench.report").removeHandler(catch)
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     text = "\n".join([
         "# Report benchmark", "",
-        f"`python -m depthbench.bench report --runs {args.runs} --epochs {args.epochs} "
-        f"--test-images {args.test_images}{' --store ' + args.store if args.store else ''}`, {time.strftime('%Y-%m-%d %H:%M')}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, torch {torch.__version__}, load average {load}.", "",
+        *header(f"python -m depthbench.bench report --runs {args.runs} --epochs {args.epochs} --test-images "
+                f"{args.test_images}{' --store ' + args.store if args.store else ''}"), "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
         "|---:|---:|---:|---:|---:|---|",
         f"| {args.runs} | {args.epochs} | {args.test_images} | {fill} | **{seconds:.1f}** | ≤ 15 s for 200 runs |", "",

@@ -26,15 +26,15 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, tracking
+from depthbench.bench.header import header
 from depthbench.flops import machine_peaks, train_flops
 from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
 from depthbench.models import has_frozen_stems
-from depthbench.precision import cpu_flags, cpu_name
 from depthbench.runner import build
 
-__all__ = ["main", "flops_per_image", "step_alone", "breakdown", "isa"]
+__all__ = ["main", "flops_per_image", "step_alone", "breakdown"]
 
 PARTS = ("data", "probe", "inputs", "eval", "speed", "checkpoint", "log_models")
 NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; cached after)",
@@ -120,14 +120,6 @@ def one_model(name: str, overrides: list[str], workdir: Path, cache: Path) -> di
             "parts": breakdown(int(run.data.tags["n_train"]), histories, wall)}
 
 
-def isa() -> str:
-    """The CPU's vector and matrix extensions that decide fp32 vs bf16 speed."""
-    flags = cpu_flags()
-    if not flags:
-        return "flags unknown"
-    return ", ".join(f if f in flags else f"no {f}" for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16"))
-
-
 def bound(r: dict) -> str:
     """What stops training short of the peak: the loop around the step, or the step's kernels themselves."""
     train = [p for p in r["parts"] if p.get("alone")]
@@ -141,11 +133,8 @@ def bound(r: dict) -> str:
 
 
 def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps: int) -> str:
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
     lines = ["# Whole runs against their FLOP-limited time", "",
-             f"- command: `python -m depthbench.bench runs {' '.join(argv)}`, {time.strftime('%Y-%m-%d %H:%M')}, "
-             f"commit `{tracking.git_info()['mlflow.source.git.commit'][:7]}`, torch {torch.__version__}",
-             f"- CPU: {cpu_name()} ({isa()}), {os.cpu_count()} logical cores; load average (1, 5, 15 min) at the end: {load}",
+             *header(f"python -m depthbench.bench runs {' '.join(argv)}"),
              f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
              f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}; after the runs: matmul fp32 "
              f"{peaks['matmul_fp32 after']:.0f}, bf16 {peaks['matmul_bf16 after']:.0f} (the limits use the first)",

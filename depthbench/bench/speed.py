@@ -29,7 +29,7 @@ from hydra.utils import instantiate
 from torch.utils.data import DataLoader, TensorDataset
 
 from depthbench import engine, tracking
-from depthbench.bench.header import REPORT, csv, fmt, header, write
+from depthbench.bench.header import REPORT, csv, fmt, header, load, write
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
@@ -153,7 +153,7 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
 
 def speed(args) -> str:
     command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
-    lines = ["# Benchmark: harness vs textbook loop", "", *header(command)]
+    lines = ["# Benchmark: harness vs textbook loop", "", *header(command, f"at the start: {load()}")]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
     rows, targets, fp32_rows, bf16_rows = [], [], {}, {}
@@ -223,7 +223,7 @@ def speed(args) -> str:
               "whole short run (its fixed costs — run creation, final metrics, a prediction grid — weigh more "
               "here than in a real run of thousands of steps).", "", "## Targets", "",
               *_targets(targets, fp32_rows, bf16_rows, peaks, args), ""]
-    lines.insert(6, f"- load average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    lines.insert(4, f"- load average at the end: {load()}")
     text = "\n".join(lines)
     print(text)
     return text
