@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         names = output_names(args.images)
         images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
-        model = load_model(args.model_uri, resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"}))
+        model = load_model(args.model_uri, resolve_uri(args.tracking_uri))
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
         for path, rgb in tqdm(images, desc="predict", unit="image", disable=None):

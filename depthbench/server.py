@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
             return start(args)
         from depthbench.tracking import resolve_uri
 
-        uri = resolve_uri({"uri": args.tracking_uri})
+        uri = resolve_uri(args.tracking_uri)
         if not uri.startswith(("http://", "https://")):
             raise DepthbenchError("grant needs the server: pass --tracking-uri http://host:port (or set "
                                   "MLFLOW_TRACKING_URI).")

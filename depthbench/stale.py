@@ -82,10 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.stale_after <= 0:
             raise DepthbenchError(f"--stale-after {args.stale_after}: give a number of seconds > 0 (a run on another "
                                   f"host is gone once its heartbeat is this old; default {process.DEFAULT_STALE_AFTER:.0f}).")
-        uri = tracking.resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"})
-        if (db := tracking.sqlite_path(uri)) is not None and not db.is_file():
-            raise DepthbenchError(f"no MLflow store at {uri}: pass --tracking-uri sqlite:////abs/path/mlflow.db (or "
-                                  f"http://host:port for a server), or run from the folder that holds mlflow.db.")
+        uri = tracking.resolve_uri(args.tracking_uri)
+        tracking.existing_store(uri)
         me = process.here()
         found = review(uri, args.experiment, args.stale_after, me)
     except DepthbenchError as e:

@@ -16,8 +16,7 @@ import sys
 import tempfile
 import time
 
-from mlflow.tracking import MlflowClient
-
+from depthbench import tracking
 from depthbench.precision import cpu_name
 
 
@@ -41,9 +40,7 @@ def one_epoch(model: str, subset: int, budget: float | None, store: str, out: st
         sys.exit(f"{' '.join(cmd)} failed:\n{text[-3000:]}")
     cache = next((line.split("features of ", 1)[1] for line in text.splitlines()
                   if "cached frozen-stem features" in line), "none (no frozen stems)")
-    client = MlflowClient(store)
-    run = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id],
-                             order_by=["attributes.start_time DESC"], max_results=1)[0]
+    run = tracking.search_runs(store, "depthbench", order_by=["attributes.start_time DESC"], max_results=1)[0]
     return {"model": model, "subset": subset, "budget": budget, "rss_gb": usage.ru_maxrss / 2**20, "wall": wall,
             "tags": run.data.tags, "cache": cache, "log": text}
 

@@ -6,6 +6,9 @@ Fills a SQLite store with RUNS runs shaped like ``python -m depthbench.bench rep
 loss and train loss every epoch, an evaluation of 19 metrics every 50), then times ``tracking.history.histories``
 for the report's ``CURVE_KEYS`` both ways (the client serially and with 4 and 8 threads). A STORE that exists is
 reused. Its numbers are quoted in ``depthbench/tracking/history.py``.
+
+It measures MLflow itself, so it calls MLflow's client directly (not ``depthbench.tracking``): to fill the store as
+fast as ``log_batch`` can, and as the client path it times.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.metrics import METRICS
 from depthbench.report.query import CURVE_KEYS
+from depthbench.tracking import search_runs
 from depthbench.tracking.history import histories
 
 
@@ -46,8 +50,7 @@ def main(argv: list[str]) -> None:
         if fresh:
             fill(client, runs)
         print(f"{runs} runs: store {'filled in %.0f s' % (time.perf_counter() - tic) if fresh else 'reused'}")
-        ids = [r.info.run_id for r in client.search_runs([client.get_experiment_by_name("curves").experiment_id],
-                                                          max_results=50000)]
+        ids = [r.info.run_id for r in search_runs(uri, "curves", max_results=50000)]
         for label, kwargs in (("SQL", {"sql": True}), ("client, serial", {"sql": False, "workers": 1}),
                               ("client, 4 threads", {"sql": False, "workers": 4}),
                               ("client, 8 threads", {"sql": False, "workers": 8})):

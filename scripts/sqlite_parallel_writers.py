@@ -6,6 +6,8 @@ Each writer is a process (as a loky worker is) that opens a run in one initialis
 then ``--batches`` log_batch calls of 4 metrics with no pause (a harder load than a training job's buffered
 flush every 5 s), logs ``--datasets`` datasets that every writer logs at the same moment (a barrier: as parallel jobs on the same
 frames do), with MLflow's plain ``log_inputs`` (not depthbench's retry), and ends it. Prints every error and counts, from the store, runs and metric steps (each exactly once).
+
+It measures MLflow itself, so it calls MLflow's client directly, not ``depthbench.tracking``.
 """
 from __future__ import annotations
 

@@ -117,11 +117,11 @@ def test_redact_cuts_user_info_and_moves_credentials_to_the_environment(monkeypa
     assert tracking.redact({"tracking": {"uri": "https://t@h"}, "l": ["http://a:b@c"], "n": 3}) == \
         {"tracking": {"uri": "https://h"}, "l": ["http://c"], "n": 3}
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://u:s3cr%40t@127.0.0.1:5000")
-    assert tracking.resolve_uri({"uri": None}) == "http://127.0.0.1:5000"
+    assert tracking.resolve_uri(None) == "http://127.0.0.1:5000"
     assert os.environ["MLFLOW_TRACKING_USERNAME"] == "u" and os.environ["MLFLOW_TRACKING_PASSWORD"] == "s3cr@t"
     assert os.environ["MLFLOW_TRACKING_URI"] == "http://127.0.0.1:5000"  # what children and MLflow's fluent API see
     with pytest.raises(DepthbenchError, match="differs from") as e:
-        tracking.resolve_uri({"uri": "http://u:other-secret@127.0.0.1:5000"})
+        tracking.resolve_uri("http://u:other-secret@127.0.0.1:5000")
     assert "other-secret" not in str(e.value)
     hydra = tmp_path / ".hydra"
     hydra.mkdir()
@@ -137,11 +137,11 @@ def test_empty_credential_variables_count_as_unset(monkeypatch):
         monkeypatch.delenv(k, raising=False)
     monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "")
     monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "")
-    assert tracking.resolve_uri({"uri": "http://u:s3cr%40t@127.0.0.1:5000"}) == "http://127.0.0.1:5000"
+    assert tracking.resolve_uri("http://u:s3cr%40t@127.0.0.1:5000") == "http://127.0.0.1:5000"
     assert os.environ["MLFLOW_TRACKING_USERNAME"] == "u" and os.environ["MLFLOW_TRACKING_PASSWORD"] == "s3cr@t"
     monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "another")  # a non-empty one that differs is still refused
     with pytest.raises(DepthbenchError, match="differs from"):
-        tracking.resolve_uri({"uri": "http://u:s3cr%40t@127.0.0.1:5000"})
+        tracking.resolve_uri("http://u:s3cr%40t@127.0.0.1:5000")
 
 
 def test_the_recipe_refuses_an_open_address_without_auth(tmp_path, caplog):

@@ -149,3 +149,19 @@ def test_config_yaml_lists_no_group_options_by_hand():
     lines = (ROOT / "depthbench" / "conf" / "config.yaml").read_text().split("defaults:\n", 1)[1].split("\n\n", 1)[0]
     listed = [line for line in lines.splitlines() if re.search(r"#.*\S \| \S", line)]
     assert not listed, "drop these option lists (python -m depthbench --help lists the options):\n" + "\n".join(listed)
+
+
+def test_every_mlflow_call_lives_in_the_tracking_package():
+    """No module of depthbench/ outside depthbench/tracking/ (nor the plugin) imports ``mlflow``; a script may only
+    where it measures MLflow itself, and its docstring says so."""
+    found = []
+    for path, source in sources():
+        tree = ast.parse(source)
+        lines = [line for line, module, _, _ in imports(path, tree) if module.split(".")[0] == "mlflow"]
+        if not lines or path.parts[0] == "tests" or path.parts[:2] == ("depthbench", "tracking"):
+            continue
+        if path.parts[0] == "scripts" and "measures MLflow itself" in " ".join((ast.get_docstring(tree) or "").split()):
+            continue
+        found += [f"{path}:{line}" for line in lines]
+    assert not found, "go through depthbench.tracking (a script measuring MLflow says so in its docstring):\n" + \
+        "\n".join(found)

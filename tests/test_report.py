@@ -175,14 +175,13 @@ def test_damaged_artifacts_and_rewritten_steps_do_not_break_the_report(tmp_path)
 
 
 def test_the_sqlite_fast_path_reads_the_same_curves_as_the_client(store):
-    from mlflow.tracking import MlflowClient
-
     from depthbench.report.query import read_curves
+    from depthbench.tracking import StoreReader
 
     uri, parent, _ = store
     ids = list(select(uri, sweep=parent).runs.index)
-    fast = read_curves(MlflowClient(uri), uri, ids, workers=2)
-    slow = read_curves(MlflowClient(uri), "http://server-branch", ids, workers=2)  # the URI only picks the branch
+    fast = read_curves(StoreReader(uri), ids, workers=2)
+    slow = read_curves(StoreReader(uri), ids, workers=2, sql=False)  # the client, as for a server
     key = ["run_id", "key", "step"]
     assert len(fast) > 0 and fast.sort_values(key).reset_index(drop=True).equals(
         slow.sort_values(key).reset_index(drop=True))

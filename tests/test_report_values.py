@@ -14,6 +14,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.report import build, plots, tables
 from depthbench.bench.fake_store import fake_run, fake_sweep
 from depthbench.report.query import CURVE_KEYS, read_curves, select
+from depthbench.tracking import StoreReader
 from depthbench.report.stats import comparisons
 
 # fake_run logs epoch e at step 8 e; its evaluations at epochs 5 and 10
@@ -47,8 +48,8 @@ def _same(a, b) -> bool:
 
 def test_nan_and_inf_read_back_as_logged_on_the_sqlite_and_the_client_path(nan_store):
     uri, broken, fine = nan_store
-    fast = read_curves(MlflowClient(uri), uri, [broken, fine], workers=2)
-    slow = read_curves(MlflowClient(uri), "http://client-branch", [broken, fine], workers=2)  # the URI picks the branch
+    fast = read_curves(StoreReader(uri), [broken, fine], workers=2)
+    slow = read_curves(StoreReader(uri), [broken, fine], workers=2, sql=False)  # the client
     for curves in (fast, slow):
         for key, step, value in BROKEN:
             assert _same(_value(curves, broken, key, step), value), (key, step)
@@ -71,10 +72,10 @@ def test_a_sqlite_store_whose_metrics_table_differs_is_read_through_the_client(n
     calls = []
     real = MlflowClient.get_metric_history
     monkeypatch.setattr(MlflowClient, "get_metric_history", lambda self, *a: (calls.append(a), real(self, *a))[1])
-    fast = read_curves(MlflowClient(uri), uri, [broken, fine], workers=2)
+    fast = read_curves(StoreReader(uri), [broken, fine], workers=2)
     assert calls == [] and "read through MLflow's client" not in caplog.text
     monkeypatch.setattr(history, "METRICS_COLUMNS", (*history.METRICS_COLUMNS, "dataset_uuid"))
-    slow = read_curves(MlflowClient(uri), uri, [broken, fine], workers=2)
+    slow = read_curves(StoreReader(uri), [broken, fine], workers=2)
     assert len(calls) == 2 * len(CURVE_KEYS)
     assert "read through MLflow's client" in caplog.text and "no column dataset_uuid" in caplog.text
     key = ["run_id", "key", "step"]

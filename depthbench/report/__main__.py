@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--register-metric", default=DEFAULT_METRIC,
                         help=f"the final metric that picks the best run (default: {DEFAULT_METRIC})")
     args = parser.parse_args(argv)
-    args.tracking_uri = resolve_uri({"uri": args.tracking_uri, "db_file": "mlflow.db"})
+    args.tracking_uri = resolve_uri(args.tracking_uri)
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
     logging.getLogger("alembic").setLevel(logging.WARNING)
     try:

@@ -1,5 +1,4 @@
-"""Every MLflow call of depthbench lives in this package (but the report's selection of runs and artifacts, in
-``report/query.py``), one module per topic:
+"""Every MLflow call of depthbench lives in this package, one module per topic:
 
 - ``store``: where runs go, whether the store answers, its experiment, its errors and credentials;
 - ``runs``: one job's run (``RunTracker``), and what is added to a run after it ended;
@@ -9,6 +8,7 @@
 - ``spool``: what a run could not write to its store, replayed later;
 - ``provenance``: the commit, command and config a run records;
 - ``history``: metric histories read back (the report's curves, the benchmark's epoch times);
+- ``reader``: a store opened to read runs back (the report's experiment, sweep, runs and artifact files);
 - ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only;
 - ``access``: users and permissions on a basic-auth server (``python -m depthbench.server grant``).
 
@@ -22,11 +22,13 @@ from depthbench.tracking.models import load_model, model_origin, register_model
 from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
                                         set_parent, start_parent_run, sweep_parents, sweep_progress)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
+from depthbench.tracking.reader import StoreReader
 from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
                                       find_finished_run, is_pruned, only_run, search_runs)
-from depthbench.tracking.store import (CREDENTIAL_ENV, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT, STORE_ERRORS,
-                                       auth_error, check_store, ensure_experiment, global_uri, logged_value,
-                                       resolve_uri, sqlite_path, store_error, user_tags)
+from depthbench.tracking.store import (CREDENTIAL_ENV, DB_FILE, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT,
+                                       STORE_ERRORS, auth_error, check_store, ensure_experiment, existing_store,
+                                       global_uri, logged_value, resolve_uri, short_retries, sqlite_path, store_error,
+                                       user_tags)
 
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "git_info", "PARENT_ENV", "PARENT_TAG", "find_finished_run", "set_parent",
@@ -35,4 +37,5 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
            "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history",
-           "sweep_progress", "sweep_parents", "ended_children"]
+           "sweep_progress", "sweep_parents", "ended_children", "StoreReader", "DB_FILE", "existing_store",
+           "short_retries"]

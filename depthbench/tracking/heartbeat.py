@@ -4,7 +4,6 @@ writes when it is gone (``running_runs``, ``end_stale_run``, ``mark_replaced``) 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 
@@ -12,7 +11,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench import process
 from depthbench.redaction import redact
-from depthbench.tracking.store import HTTP_DEFAULTS, STORE_ERRORS, sqlite_path
+from depthbench.tracking.store import STORE_ERRORS, short_retries, sqlite_path
 
 __all__ = ["STALE_REASON", "REPLACED_BY", "Heartbeat", "revive", "running_runs", "end_stale_run", "mark_replaced"]
 
@@ -74,8 +73,7 @@ def running_runs(uri: str, experiment: str | None = None) -> list:
     db = sqlite_path(uri)
     if db is not None and not db.is_file():
         return []
-    for k, v in HTTP_DEFAULTS.items():  # a server that is down costs seconds here, not MLflow's two minutes of retries
-        os.environ.setdefault(k, v)
+    short_retries()
     client = MlflowClient(uri)
     if experiment is None:
         ids = [e.experiment_id for e in client.search_experiments()]

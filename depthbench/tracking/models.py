@@ -22,7 +22,7 @@ from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, global_uri, sqlite_path
+from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, existing_store, global_uri
 
 __all__ = ["log_models", "register_model", "load_model", "model_origin"]
 
@@ -119,10 +119,7 @@ def register_model(uri: str, run_id: str, name: str, description: str, alias: st
 def load_model(model_uri: str, uri: str):
     """``mlflow.pytorch.load_model(model_uri)`` against the store ``uri`` (a torch.export module, exported in eval
     mode: BatchNorm uses its running statistics); a DepthbenchError naming the URI when it does not resolve."""
-    db = sqlite_path(uri)
-    if db is not None and not db.is_file():  # MLflow would create an empty store and then not find the model
-        raise DepthbenchError(f"no MLflow store at {uri} to resolve {model_uri} in: run from the directory the runs "
-                              f"were made in, or pass --tracking-uri sqlite:////abs/path/mlflow.db (or a server URL).")
+    existing_store(uri, f" to resolve {model_uri} in")  # MLflow would create an empty store, then find no model
     try:
         with global_uri(uri):
             return mlflow.pytorch.load_model(model_uri)

@@ -8,6 +8,7 @@ import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import unquote, urlsplit
 
 import mlflow
@@ -21,9 +22,12 @@ from depthbench.errors import DepthbenchError
 from depthbench.safe_io import probe_writable
 from depthbench.redaction import redact
 
-__all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "PARAM_LIMIT", "auth_error",
-           "sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "store_error", "ensure_experiment",
-           "global_uri"]
+if TYPE_CHECKING:
+    from depthbench.config.schema import ServerTracking, SQLiteTracking
+
+__all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "DB_FILE", "PARAM_LIMIT", "auth_error",
+           "sqlite_path", "logged_value", "resolve_uri", "user_tags", "short_retries", "existing_store", "check_store",
+           "store_error", "ensure_experiment", "global_uri"]
 
 log = logging.getLogger(__name__)
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
@@ -36,6 +40,7 @@ HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BA
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
 # where MLflow's client reads a server's credentials; the only place depthbench takes them from
 CREDENTIAL_ENV = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")
+DB_FILE = "mlflow.db"  # the SQLite file of a command given no --tracking-uri (tracking=sqlite names its own db_file)
 PARAM_LIMIT = 6000  # characters of one param value MLflow keeps: it cuts a longer one, with a warning only
 
 
@@ -130,25 +135,44 @@ def logged_value(value: float, is_nan: bool = False) -> float:
     return value if abs(value) < sys.float_info.max else float(np.sign(value)) * float("inf")
 
 
-def resolve_uri(tracking_cfg) -> str:
-    """``tracking.uri`` as given, else ``$MLFLOW_TRACKING_URI`` when set (what every MLflow user sets), else
-    ``sqlite:///<abs launch dir>/<tracking.db_file>``.
+def resolve_uri(tracking: SQLiteTracking | ServerTracking | str | None) -> str:
+    """Where runs go. ``tracking``: a job's typed tracking group (its ``uri``, and ``db_file`` for tracking=sqlite), or
+    a command's ``--tracking-uri`` (None: not given; the file is then ``./mlflow.db``). The URI as given, else
+    ``$MLFLOW_TRACKING_URI`` when set (what every MLflow user sets), else ``sqlite:///<abs launch dir>/<db_file>``.
 
     A relative sqlite path would land in each job's working directory; an absolute one keeps every
     run of a sweep in one store that ``mlflow ui`` started in the launch directory finds.
     """
-    uri = tracking_cfg.get("uri") or os.environ.get("MLFLOW_TRACKING_URI")
+    uri = (tracking if tracking is None or isinstance(tracking, str) else tracking.uri) or \
+        os.environ.get("MLFLOW_TRACKING_URI")
     if uri:
         uri = _credentials_to_env(uri)
         if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
             uri = "sqlite:///" + str(sqlite_path(uri).resolve())
         return uri
-    return "sqlite:///" + str(Path(tracking_cfg.get("db_file", "mlflow.db")).resolve())
+    db_file = getattr(tracking, "db_file", None) or DB_FILE  # tracking=server names no file (its uri is required)
+    return "sqlite:///" + str(Path(db_file).resolve())
 
 
-def user_tags(tracking_cfg) -> dict[str, str]:
+def user_tags(tracking: SQLiteTracking | ServerTracking) -> dict[str, str]:
     """``tracking.tags``: the user's own tags of every run and sweep parent (ours win where a key is both)."""
-    return {str(k): str(v) for k, v in (tracking_cfg.get("tags") or {}).items()}
+    return {str(k): str(v) for k, v in (tracking.tags or {}).items()}
+
+
+def short_retries() -> None:
+    """MLflow's HTTP retries cut to ``HTTP_DEFAULTS`` for the rest of the process, unless the user set them: a server
+    that is down costs seconds, not MLflow's two minutes of retries."""
+    for key, value in HTTP_DEFAULTS.items():
+        os.environ.setdefault(key, value)
+
+
+def existing_store(uri: str, purpose: str = "") -> None:
+    """Refuses a ``sqlite:///`` store whose file does not exist, where only reading it makes sense: MLflow would
+    silently create an empty one. ``purpose``: what the store was wanted for, for the message."""
+    if (db := sqlite_path(uri)) is not None and not db.is_file():
+        raise DepthbenchError(f"no MLflow store at {uri}{purpose}: run from the directory the runs were made in (it "
+                              f"holds {DB_FILE}), or pass --tracking-uri sqlite:////abs/path/mlflow.db (or "
+                              f"http://host:port for a server).")
 
 
 def check_store(uri: str) -> None:
@@ -158,8 +182,7 @@ def check_store(uri: str) -> None:
     of the process (unless the user set them): a mid-run outage then costs seconds, not minutes.
     """
     if uri.startswith(("http://", "https://")):
-        for k, v in HTTP_DEFAULTS.items():
-            os.environ.setdefault(k, v)
+        short_retries()
         saved = {k: os.environ.get(k) for k in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")}
         os.environ.update(MLFLOW_HTTP_REQUEST_MAX_RETRIES="0", MLFLOW_HTTP_REQUEST_TIMEOUT="5")
         try:
