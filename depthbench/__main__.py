@@ -10,14 +10,10 @@ from depthbench.config_roots import CONF_DIR
 # conf/ to be a regular package)
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> float | None:
-    """Returns the run's final ``search.metric``: what hydra/sweeper=search tells Optuna (other sweepers ignore it).
-    A failed or pruned job returns None: the sweeper tells Optuna FAIL, or PRUNED when the job's trial says it was.
-    """
+    """Returns the run's final ``search.metric`` (``hydra_job.run_job``): what hydra/sweeper=search tells Optuna."""
     from depthbench.hydra_job import run_job  # imported late: --help stays fast
 
-    result = run_job(cfg)
-    value = result.get(cfg.search.metric) if result else None
-    return None if value is None else float(value)
+    return run_job(cfg)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """One job: config in, one tracked MLflow run out. ``run(cfg)`` is what tests call without Hydra.
 
 The composed config is checked and converted once (``config.checked``); the runner, the engine and the evaluator
-read that typed ``schema.Config`` as it is. The ``DictConfig`` itself is kept for what is about the config as
-written: its resolved text (params, ``config.yaml``, the digest) and the tracking group ``tracking`` reads.
+read that typed ``schema.Config`` as it is, and so do the tracking and search calls it makes. The ``DictConfig``
+itself is kept for what is about the config as written: its resolved text (params, ``config.yaml``, the digest).
 """
 from __future__ import annotations
 
@@ -242,7 +242,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
     if c.trainer.threads:
         torch.set_num_threads(c.trainer.threads)
     kept = c.trainer.keep_freed_memory and allocator.keep_freed_memory()
-    uri = tracking.resolve_uri(cfg.tracking)
+    uri = tracking.resolve_uri(c.tracking)
     tracking.check_store(uri)
     resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))  # params, config.yaml, final.pt: no password
     digest = config_digest(resolved, uri)
@@ -252,7 +252,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
     start = _start(c, uri, digest, ckpts)
     if start.finished is not None:
         return start.finished
-    tags = {**tracking.user_tags(cfg.tracking), "overrides": " ".join(overrides or []), "data_source": c.data.name,
+    tags = {**tracking.user_tags(c.tracking), "overrides": " ".join(overrides or []), "data_source": c.data.name,
             "host": socket.gethostname(), "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
     new_run = start.checkpoint is None
     system = c.tracking.system_metrics_interval if c.tracking.system_metrics else None
@@ -297,7 +297,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
                           resume=start.checkpoint,
                           save=lambda state: ckpts.save({**state, "run_id": tracker.run_id, **slurm.job_stamp()}),
                           stop=signals.requested,
-                          snapshot=keep, after_eval=pruning_hook(cfg))
+                          snapshot=keep, after_eval=pruning_hook(c.search))
         except TrialPruned:
             ckpts.remove()  # a pruned trial is not continued
             raise

@@ -29,7 +29,8 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from depthbench import slurm
-from depthbench.config import rules
+from depthbench.config import converted, rules
+from depthbench.config.schema import Config
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import check_sweep
 from depthbench.search.sweeper import parent_tags, trial_count
@@ -54,11 +55,11 @@ def is_basic(config: DictConfig) -> bool:
     return str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
 
 
-def sweep_digest(config: DictConfig) -> str:
+def sweep_digest(config: DictConfig, experiment: str) -> str:
     """12 hex digits of the sweep's command line without ``resume=``: a rerun of a killed sweep has the same, so its
     parent names the killed parent's replacement (``stale.replaced_by``)."""
     kept = sorted(o for o in config.hydra.overrides.task if not o.lstrip("+~").startswith("resume="))
-    return hashlib.sha256(json.dumps([str(config.tracking.experiment), kept]).encode()).hexdigest()[:12]
+    return hashlib.sha256(json.dumps([experiment, kept]).encode()).hexdigest()[:12]
 
 
 def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
@@ -88,15 +89,16 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
                               f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
 
 
-def estimate(config: DictConfig) -> tuple[list, list[float], dict[str, str]] | None:
+def estimate(config: DictConfig, cache_dir: str) -> tuple[list, list[float], dict[str, str]] | None:
     """(each job's ``cost.JobCost``, its estimated seconds on this machine, the parent's ``estimate.*`` tags) of the
-    sweep ``config``, from ``cost.rates``; None, with a warning, when it cannot be made (the sweep runs without)."""
+    sweep ``config``, from ``cost.rates`` (cached in ``cache_dir``: ``trainer.cache_dir``); None, with a warning, when
+    it cannot be made (the sweep runs without)."""
     from depthbench import cost
     from depthbench.precision import cpu_name
 
     try:
         jobs = cost.job_costs(config)
-        found, where = cost.rates(jobs, str(config.trainer.cache_dir))
+        found, where = cost.rates(jobs, cache_dir)
     except Exception as e:  # an estimate never stops a sweep
         log.warning("no time estimate for this sweep (%s: %s)", type(e).__name__, e)
         return None
@@ -119,6 +121,7 @@ def estimate_line(tags: dict[str, str]) -> str:
 class SweepCallback(Callback):
     def __init__(self) -> None:
         self.uri: str | None = None
+        self.settings: Config | None = None  # the sweep's own config, typed (config.converted), from on_multirun_start
         self.parent_id: str | None = None
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
@@ -145,26 +148,27 @@ class SweepCallback(Callback):
             raise SystemExit(2) from None
         from depthbench import stale, tracking
 
-        self.uri = tracking.resolve_uri(config.tracking)
+        self.settings = s = converted(config)
+        self.uri = tracking.resolve_uri(s.tracking)
         try:
             tracking.check_store(self.uri)
-            exp_id = tracking.ensure_experiment(self.uri, config.tracking.experiment)
-            stale.end_stale(self.uri, config.tracking.experiment, float(config.tracking.stale_after))
+            exp_id = tracking.ensure_experiment(self.uri, s.tracking.experiment)
+            stale.end_stale(self.uri, s.tracking.experiment, s.tracking.stale_after)
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
-            digest = sweep_digest(config)
-            search = {} if is_basic(config) else parent_tags(config)
-            found = estimate(config)
+            digest = sweep_digest(config, s.tracking.experiment)
+            search = {} if is_basic(config) else parent_tags(config, s.search)
+            found = estimate(config, s.trainer.cache_dir)
             timing = {} if found is None else {**found[2],
                                                tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
-                **tracking.user_tags(config.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search, **timing}, config.tracking.experiment)
+                **tracking.user_tags(s.tracking), "overrides": " ".join(config.hydra.overrides.task),
+                "sweep": "true", "sweep_digest": digest, **search, **timing}, s.tracking.experiment)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
             log.error("%s", e)
             raise SystemExit(2) from None
-        self.heartbeat = tracking.Heartbeat(self.uri, self.parent_id, float(config.tracking.heartbeat_interval)).start()
+        self.heartbeat = tracking.Heartbeat(self.uri, self.parent_id, s.tracking.heartbeat_interval).start()
         os.environ[tracking.PARENT_ENV] = self.parent_id
         self.started = time.perf_counter()
         atexit.register(self.close_if_open)  # Ctrl-C / SIGTERM mid-sweep skips on_multirun_end
@@ -195,7 +199,7 @@ class SweepCallback(Callback):
         self.jobs, self.ended = jobs, 0
         self.progress = progress.SweepProgress(seconds, report)
         if not str(config.hydra.launcher.get("_target_", "")).endswith("BasicLauncher"):  # jobs in other processes
-            every = min(float(config.tracking.heartbeat_interval), progress.WATCH_SECONDS)
+            every = min(self.settings.tracking.heartbeat_interval, progress.WATCH_SECONDS)
             self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id), every).start()
 
     def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
@@ -203,7 +207,7 @@ class SweepCallback(Callback):
             self.ended += 1
             self.progress.advance(self.ended)
 
-    def _finish_progress(self, parent_id: str, name: str, runs, sweep_config: DictConfig) -> None:
+    def _finish_progress(self, parent_id: str, name: str, runs) -> None:
         """The last progress line, this machine's measured seconds per image cached for the next sweep's estimate, and
         the measured wall time beside the estimate on the parent."""
         from depthbench import cost, tracking
@@ -217,7 +221,7 @@ class SweepCallback(Callback):
         walls = {r.data.tags.get("overrides", ""): (r.info.end_time - r.info.start_time) / 1000 for r in runs
                  if r.info.status == "FINISHED" and r.info.end_time}
         try:
-            measured = cost.record(self.jobs or [], walls, str(sweep_config.trainer.cache_dir), name)
+            measured = cost.record(self.jobs or [], walls, self.settings.trainer.cache_dir, name)
         except OSError as e:
             log.warning("the measured seconds per image were not cached (%s)", e)
             measured = {}
@@ -229,7 +233,7 @@ class SweepCallback(Callback):
         try:
             # the report's summary stays the description where there is one; else the last line is it
             tracking.sweep_progress(self.uri, parent_id, {"sweep_wall_s": wall}, step=len(runs),
-                                    description=None if sweep_config.report.auto else f"Sweep {name}: {line}", tags={
+                                    description=None if self.settings.report.auto else f"Sweep {name}: {line}", tags={
                 "estimate.measured_seconds": f"{wall:.1f}",
                 **({"estimate.ratio": f"{wall / estimated:.3f}"} if estimated > 0 else {})})
         except Exception as e:
@@ -260,9 +264,10 @@ class SweepCallback(Callback):
         from depthbench import report, tracking
         from depthbench.report.register import register_best
 
+        settings = self.settings.report
         study = config.hydra.runtime.choices.get("experiment") or name
         try:
-            path = report.build(self.uri, Path(config.report.dir) / study, config.tracking.experiment, parent_id)
+            path = report.build(self.uri, Path(settings.dir) / study, self.settings.tracking.experiment, parent_id)
         except Exception as e:
             log.error("the sweep's report failed (%s: %s); rebuild it with: python -m depthbench.report --tracking-uri "
                       "%s --sweep %s", type(e).__name__, e, self.uri, parent_id)
@@ -272,14 +277,13 @@ class SweepCallback(Callback):
                    f"this run's artifacts (report/README.md, report/figures/, report/runs.csv) and at {path.resolve()}.")
         tracking.attach(self.uri, parent_id, [path, path.parent / "runs.csv", path.parent / "figures"], "report",
                         description=summary)
-        if config.report.get("register"):
+        if settings.register:
             try:
-                run_id, version = register_best(self.uri, path, config.report.register, config.report.register_metric)
+                run_id, version = register_best(self.uri, path, settings.register, settings.register_metric)
             except DepthbenchError as e:
                 log.error("%s", e)
                 return
-            print(f"registered run {run_id} as {config.report.register} version {version}: "
-                  f"models:/{config.report.register}@best")
+            print(f"registered run {run_id} as {settings.register} version {version}: models:/{settings.register}@best")
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:
@@ -299,10 +303,10 @@ class SweepCallback(Callback):
                                        {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs)),
                                         "n_pruned": str(sum(tracking.is_pruned(r) for r in runs))})
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
-        if config.report.auto:
+        if self.settings.report.auto:
             self._report(config, parent_id, name)
         if self.progress is not None:  # after the report: the wall time is the whole wait
-            self._finish_progress(parent_id, name, runs, config)
+            self._finish_progress(parent_id, name, runs)
         if refused:
             log.error("%d of the search's %d trials were refused before a run opened (each job's error above says why; "
                       "Optuna was told FAIL): narrow the search space or the fixed values that clash.", refused,

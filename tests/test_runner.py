@@ -214,7 +214,8 @@ def test_a_failed_final_write_fails_the_run(make_cfg, monkeypatch):
 
 def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg, monkeypatch):
     """``config.checked`` is the job's one check and one conversion (``job.run_job`` passes its result on): ``run``
-    does not check again, and the engine and the evaluator read that very ``schema.Config``, not a copy."""
+    does not check again, and the engine, the evaluator, tracking and the search's hook read that very
+    ``schema.Config``'s groups, not a copy nor the DictConfig."""
     import depthbench.config as config
     import depthbench.engine as engine
     import depthbench.runner as runner
@@ -225,9 +226,14 @@ def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg,
     monkeypatch.setattr(config, "check", lambda cfg: checks.append(cfg) or real_check(cfg))
     monkeypatch.setattr(runner, "train", lambda *a, **k: seen.update(k) or real_train(*a, **k))
     monkeypatch.setattr(engine, "Evaluator", lambda test, data: seen.update(data=data) or real_evaluator(test, data))
+    real_uri, real_tags, real_hook = runner.tracking.resolve_uri, runner.tracking.user_tags, runner.pruning_hook
+    monkeypatch.setattr(runner.tracking, "resolve_uri", lambda t: seen.update(uri_from=t) or real_uri(t))
+    monkeypatch.setattr(runner.tracking, "user_tags", lambda t: seen.update(tags_from=t) or real_tags(t))
+    monkeypatch.setattr(runner, "pruning_hook", lambda search: seen.update(search=search) or real_hook(search))
     cfg = make_cfg("trainer.precision=fp32", "model.channels_last=false")
     typed = config.checked(cfg)
     run(cfg, typed=typed)
     assert len(checks) == 1 and isinstance(typed, Config) and isinstance(typed.data, Data)
     assert seen["cfg"] is typed and seen["data"] is typed.data
+    assert seen["uri_from"] is typed.tracking and seen["tags_from"] is typed.tracking and seen["search"] is typed.search
     assert (seen["machine"].precision, seen["machine"].channels_last) == ("fp32", False)

@@ -1,6 +1,6 @@
 """The project's config composed outside a Hydra app (what tests and benchmarks build their runs from), the resolvers
 the YAML groups use, and ``checked``: a composed config checked once and converted once into the typed record every
-job runs on."""
+job runs on (``converted``: the conversion alone, for a sweep's own config)."""
 from __future__ import annotations
 
 import os
@@ -17,7 +17,7 @@ from depthbench.config.rules import check
 from depthbench.schedule import phase_end
 from depthbench.config.schema import Config
 
-__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked"]
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked", "converted"]
 
 
 def threads_per_job(n_jobs) -> int:
@@ -62,4 +62,13 @@ def checked(cfg: DictConfig) -> Config:
     runner, the engine and the evaluator read as they are. ``model.net``, ``loss.fn``, ``data.source`` and
     ``trainer.optimizer`` stay dicts of a ``_target_`` and its keyword arguments, which ``instantiate`` builds."""
     check(cfg)
-    return OmegaConf.to_object(cfg)
+    return converted(cfg)
+
+
+def converted(cfg: DictConfig) -> Config:
+    """``cfg`` converted into the schema's dataclasses, not checked: ``checked``'s conversion, and a sweep's own config
+    in its launching process (the sweep callback; each job is checked as it will run, ``sweep.check_jobs``). Hydra's
+    node (``hydra``), which a sweep's config carries and the schema does not type, stays out."""
+    if "hydra" not in cfg:
+        return OmegaConf.to_object(cfg)
+    return Config(**OmegaConf.to_object(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])))

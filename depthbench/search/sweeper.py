@@ -28,9 +28,10 @@ from typing import Any, Callable, Sequence
 from hydra.core.utils import JobStatus
 from omegaconf import DictConfig, OmegaConf
 
+from depthbench.config import schema
 from depthbench.search.space import read, sweep_lines
 
-__all__ = ["Search", "studies", "in_flight", "sampler_config", "trial_count", "parent_tags", "summary"]
+__all__ = ["Search", "studies", "in_flight", "sampler_config", "settings", "trial_count", "parent_tags", "summary"]
 
 log = logging.getLogger(__name__)
 
@@ -44,21 +45,28 @@ def studies(study_name: str, per: dict | None) -> list[tuple[str, dict[str, str]
             for combo in itertools.product(*per.values())]
 
 
+def settings(config: DictConfig) -> "Search":
+    """The ``Search`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``): what
+    the sweep callback reads of a search, with no second set of defaults."""
+    node = OmegaConf.to_container(config.hydra.sweeper, resolve=True)
+    return Search(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
+
+
 def trial_count(config: DictConfig) -> int:
     """How many trials a search asks: ``n_trials`` per study (one, or one per ``hydra.sweeper.per`` value)."""
-    sweeper = config.hydra.sweeper
-    return int(sweeper.get("n_trials") or 0) * len(studies(str(sweeper.get("study_name")), sweeper.get("per")))
+    search = settings(config)
+    return search.n_trials * len(studies(search.study_name, search.per))
 
 
-def parent_tags(config: DictConfig) -> dict[str, str]:
-    """The sweep parent's tags of a search: what it optimises, its space, its pruner and where Optuna's study is (the
-    sweeper's journal file), for the report (``depthbench.report.search``)."""
-    pruner = config.search.get("pruner")
-    return {"search": str(config.hydra.sweeper._target_).rsplit(".", 1)[-1], "search_metric": str(config.search.metric),
-            "search_direction": str(config.hydra.sweeper.get("direction", "minimize")),
-            "search_trials": str(trial_count(config)),
-            "search_pruner": json.dumps(None if pruner is None else OmegaConf.to_container(pruner)),
-            "search_enqueue_defaults": str(bool(config.hydra.sweeper.get("enqueue_defaults"))).lower(),
+def parent_tags(config: DictConfig, group: schema.Search) -> dict[str, str]:
+    """The sweep parent's tags of a search (``config``: the sweep's, for its ``hydra`` node; ``group``: its typed
+    ``search`` group): what it optimises, its space, its pruner and where Optuna's study is (the sweeper's journal
+    file), for the report (``depthbench.report.search``)."""
+    search = settings(config)
+    return {"search": str(config.hydra.sweeper._target_).rsplit(".", 1)[-1], "search_metric": group.metric,
+            "search_direction": search.direction, "search_trials": str(trial_count(config)),
+            "search_pruner": json.dumps(group.pruner),
+            "search_enqueue_defaults": str(search.enqueue_defaults).lower(),
             "search_storage": str((Path(config.hydra.sweep.dir) / "optuna.journal").resolve()),
             "search_space": json.dumps(sweep_lines(config))}
 

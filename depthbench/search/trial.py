@@ -11,7 +11,8 @@ import logging
 from typing import Callable
 
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+
+from depthbench.config.schema import Search
 
 __all__ = ["PRUNED_ATTR", "storage", "pruning_hook"]
 
@@ -27,19 +28,19 @@ def storage(path: str):
     return JournalStorage(JournalFileBackend(path))
 
 
-def pruning_hook(cfg: DictConfig) -> Callable[[dict, int, int], bool] | None:
-    """The engine's ``after_eval(metrics, epoch, step) -> stop?`` for a trial job; None outside a search or with
-    ``search.pruner: null`` (then Optuna is not even imported)."""
-    if cfg.search.trial.number is None or cfg.search.get("pruner") is None:
+def pruning_hook(search: Search) -> Callable[[dict, int, int], bool] | None:
+    """The engine's ``after_eval(metrics, epoch, step) -> stop?`` for a trial job (the job's typed ``search`` group);
+    None outside a search or with ``search.pruner: null`` (then Optuna is not even imported)."""
+    t = search.trial
+    if t.number is None or search.pruner is None:
         return None
     import optuna
 
-    t = cfg.search.trial
     journal = storage(t.storage)
-    study = optuna.load_study(study_name=t.study, storage=journal, pruner=instantiate(cfg.search.pruner))
+    study = optuna.load_study(study_name=t.study, storage=journal, pruner=instantiate(search.pruner))
     trial = optuna.trial.Trial(study, journal.get_trial_id_from_study_id_trial_number(
         journal.get_study_id_from_name(t.study), t.number))
-    metric = cfg.search.metric
+    metric = search.metric
 
     def after_eval(metrics: dict, epoch: int, step: int) -> bool:
         trial.report(float(metrics[metric]), epoch)
