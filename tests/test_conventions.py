@@ -2,6 +2,8 @@
 parent, and MLflow's system-metrics variables are the defaults of tracking.system_metrics*, the config's value the one
 the monitor uses."""
 import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -59,6 +61,17 @@ def test_a_wrong_mlflow_variable_is_refused_naming_the_variable_and_its_fix(make
     assert "tracking.system_metrics takes its value from it" in message and "its default is true" in message
     assert "$MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL='ten' is not a number" in message and "(e.g. 10)" in message
     check(make_cfg("tracking.system_metrics=false", "tracking.system_metrics_interval=5"))
+
+
+def test_showing_the_config_with_a_wrong_mlflow_variable_says_the_same_paragraph(tmp_path):
+    """``--cfg job --resolve`` resolves the config in Hydra before any job or rule runs: the variable's resolver
+    refuses it there with the same sentence (no traceback), and the command exits non-zero."""
+    env = {**os.environ, "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL": "ten"}
+    shown = subprocess.run([sys.executable, "-m", "depthbench", "--cfg", "job", "--resolve"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert shown.returncode != 0 and "Traceback" not in shown.stderr, shown.stderr
+    assert "$MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL='ten' is not a number, and tracking.system_metrics_interval " \
+           "takes its value from it" in shown.stderr
 
 
 def test_the_configs_interval_is_the_one_mlflows_monitor_samples_at(tmp_path, monkeypatch):

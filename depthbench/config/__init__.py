@@ -4,7 +4,6 @@ job runs on (``converted``: the conversion alone, for a sweep's own config)."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
@@ -12,6 +11,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import depthbench.config.schema  # noqa: F401  registers the groups' schemas before Hydra composes
 from depthbench.config_roots import CONF_DIR, SWEEPS_DIR
+from depthbench.config.variables import env
 from depthbench.metric_names import direction
 from depthbench.config.rules import check
 from depthbench.schedule import phase_end
@@ -44,6 +44,12 @@ OmegaConf.register_new_resolver("depthbench.phase_end", phase_end, replace=True)
 # `${depthbench.direction:${search.metric}}` in a search study: Optuna maximises delta* and minimises the rest, as
 # report.register_metric ranks them (one rule: depthbench.metric_names.higher_is_better).
 OmegaConf.register_new_resolver("depthbench.direction", direction, replace=True)
+
+
+# `${depthbench.env:MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL,10}` in conf/tracking: MLflow's own variables as defaults
+# of typed keys, refused in one paragraph when they hold a wrong type (oc.env hands the field any text, and a wrong one
+# became OmegaConf's validation error).
+OmegaConf.register_new_resolver("depthbench.env", env, replace=True)
 
 
 def compose_config(overrides=(), return_hydra_config: bool = False) -> DictConfig:

@@ -13,8 +13,6 @@ import dataclasses
 import importlib
 import math
 import operator
-import os
-import re
 
 from hydra.errors import InstantiationException
 from hydra.utils import instantiate
@@ -25,8 +23,9 @@ from depthbench.errors import DepthbenchError
 from depthbench.metric_names import final_metric_problem
 from depthbench.config.ranges import spec
 from depthbench.config.schema import bounds
+from depthbench.config.variables import VariableError
 
-__all__ = ["check", "problems", "kwarg_bounds", "option_class", "env_problem"]
+__all__ = ["check", "problems", "kwarg_bounds", "option_class"]
 
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
@@ -72,8 +71,12 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
             continue
         try:
             value = node[f.name]
-        except InterpolationValidationError as e:  # ${oc.env:VAR,default} whose variable holds a wrong type
-            out.append(env_problem(OmegaConf.to_container(node, resolve=False)[f.name], f.type, key, e))
+        except VariableError as e:  # ${depthbench.env:VAR,default} whose variable holds a wrong type
+            out.append(str(e).splitlines()[0])  # without OmegaConf's full_key lines
+            continue
+        except InterpolationValidationError as e:  # e.g. a user's own ${oc.env:VAR} on a typed key
+            out.append(f"{key} cannot be read ({' '.join(str(e).split())}): give it a value of its type on the command "
+                       f"line.")
             continue
         if f.metadata.get("open"):  # keyword arguments of a class: typed by its signature, or checked by a rule
             continue
@@ -85,20 +88,6 @@ def _fields(node: DictConfig, prefix: str) -> list[str]:
         else:
             out += _range(key, value, bounds(f.metadata))
     return out
-
-
-def env_problem(raw, kind, key: str, error: Exception) -> str:
-    """The sentence for ``key`` (of type ``kind``) whose value ``raw`` is ``${oc.env:VAR,default}`` (as
-    ``tracking.system_metrics`` reads $MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING) and the variable holds a wrong value."""
-    found = re.fullmatch(r"\$\{oc\.env:([^,}]+)(?:,(.*))?\}", str(raw).strip())
-    if found is None:
-        return f"{key} cannot be read ({' '.join(str(error).split())}): give it a value of its type on the command line."
-    var, default = found.group(1).strip(), (found.group(2) or "").strip().strip("'\"")
-    name = getattr(kind, "__name__", str(kind)).removesuffix(" | None")
-    what = {"bool": "true or false", "float": "a number", "int": "a whole number"}.get(name, f"a {name}")
-    fix = f"set it to {what}" + (f" (e.g. {default}) or unset it: its default is {default}" if default else "")
-    return (f"${var}={os.environ.get(var, '')!r} is not {what}, and {key} takes its value from it: {fix}; or give "
-            f"{key}=… on the command line, which wins over the variable.")
 
 
 def _range(key: str, value, rule: dict, example=None) -> list[str]:
