@@ -22,7 +22,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 __all__ = ["register", "bounds", "Config", "Model", "Loss", "Phase", "Schedule", "SearchedSchedule", "Eval", "Data",
-           "Trainer", "SQLiteTracking", "ServerTracking", "Report", "Search", "SearchTrial"]
+           "Trainer", "Tracking", "SQLiteTracking", "ServerTracking", "Report", "Search", "SearchTrial"]
 
 
 def _v(**rule) -> Any:
@@ -136,9 +136,9 @@ class Trainer:
 
 # -- tracking -----------------------------------------------------------------------------------------
 @dataclass
-class SQLiteTracking:
+class Tracking:
+    """What every store option holds; ``tracking=sqlite`` and ``tracking=server`` add where the store is."""
     uri: Optional[str] = MISSING
-    db_file: str = MISSING
     experiment: str = MISSING
     log_models: str = _v(choices=("snapshots", "final", "none"))
     system_metrics: bool = MISSING
@@ -149,15 +149,14 @@ class SQLiteTracking:
 
 
 @dataclass
-class ServerTracking:
+class SQLiteTracking(Tracking):
+    uri: Optional[str] = MISSING  # null: $MLFLOW_TRACKING_URI when set, else the file db_file
+    db_file: str = MISSING
+
+
+@dataclass
+class ServerTracking(Tracking):
     uri: str = MISSING
-    experiment: str = MISSING
-    log_models: str = _v(choices=("snapshots", "final", "none"))
-    system_metrics: bool = MISSING
-    system_metrics_interval: float = _v(gt=0)
-    heartbeat_interval: float = _v(gt=0)
-    stale_after: float = _v(gt=0)
-    tags: Dict[str, str] = field(default=MISSING, metadata={"open": True})  # the user's own keys: any name, str values
 
 
 # -- the primary config -------------------------------------------------------------------------------

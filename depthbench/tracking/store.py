@@ -23,7 +23,7 @@ from depthbench.safe_io import probe_writable
 from depthbench.redaction import redact
 
 if TYPE_CHECKING:
-    from depthbench.config.schema import ServerTracking, SQLiteTracking
+    from depthbench.config.schema import Tracking
 
 __all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "DB_FILE", "PARAM_LIMIT", "auth_error",
            "sqlite_path", "logged_value", "resolve_uri", "user_tags", "short_retries", "existing_store", "check_store",
@@ -135,7 +135,7 @@ def logged_value(value: float, is_nan: bool = False) -> float:
     return value if abs(value) < sys.float_info.max else float(np.sign(value)) * float("inf")
 
 
-def resolve_uri(tracking: SQLiteTracking | ServerTracking | str | None) -> str:
+def resolve_uri(tracking: Tracking | str | None) -> str:
     """Where runs go. ``tracking``: a job's typed tracking group (its ``uri``, and ``db_file`` for tracking=sqlite), or
     a command's ``--tracking-uri`` (None: not given; the file is then ``./mlflow.db``). The URI as given, else
     ``$MLFLOW_TRACKING_URI`` when set (what every MLflow user sets), else ``sqlite:///<abs launch dir>/<db_file>``.
@@ -154,7 +154,7 @@ def resolve_uri(tracking: SQLiteTracking | ServerTracking | str | None) -> str:
     return "sqlite:///" + str(Path(db_file).resolve())
 
 
-def user_tags(tracking: SQLiteTracking | ServerTracking) -> dict[str, str]:
+def user_tags(tracking: Tracking) -> dict[str, str]:
     """``tracking.tags``: the user's own tags of every run and sweep parent (ours win where a key is both)."""
     return {str(k): str(v) for k, v in (tracking.tags or {}).items()}
 
