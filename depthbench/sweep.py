@@ -121,7 +121,7 @@ def estimate_line(tags: dict[str, str]) -> str:
 class SweepCallback(Callback):
     def __init__(self) -> None:
         self.uri: str | None = None
-        self.settings: Config | None = None  # the sweep's own config, typed (config.converted), from on_multirun_start
+        self.settings: Config | None = None  # the sweep's own config, typed (config.converted) by on_multirun_start
         self.parent_id: str | None = None
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
@@ -140,6 +140,7 @@ class SweepCallback(Callback):
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
             check_jobs(config)
             slurm.check_launcher(config)  # before the parent run: a cluster that does not answer leaves nothing behind
+            self.settings = s = converted(config)  # the sweep's own config, typed once: what this callback reads
         except DepthbenchError as e:
             log.error("%s", e)
             raise SystemExit(2) from None
@@ -148,7 +149,6 @@ class SweepCallback(Callback):
             raise SystemExit(2) from None
         from depthbench import stale, tracking
 
-        self.settings = s = converted(config)
         self.uri = tracking.resolve_uri(s.tracking)
         try:
             tracking.check_store(self.uri)

@@ -18,6 +18,7 @@ Optuna is imported inside the functions only: Hydra imports the plugin at each s
 """
 from __future__ import annotations
 
+import inspect
 import itertools
 import json
 import logging
@@ -29,6 +30,7 @@ from hydra.core.utils import JobStatus
 from omegaconf import DictConfig, OmegaConf
 
 from depthbench.config import schema
+from depthbench.errors import DepthbenchError
 from depthbench.search.space import read, sweep_lines
 
 __all__ = ["Search", "studies", "in_flight", "sampler_config", "settings", "trial_count", "parent_tags", "summary"]
@@ -49,7 +51,12 @@ def settings(config: DictConfig) -> "Search":
     """The ``Search`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``): what
     the sweep callback reads of a search, with no second set of defaults."""
     node = OmegaConf.to_container(config.hydra.sweeper, resolve=True)
-    return Search(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
+    try:
+        return Search(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
+    except TypeError as e:  # a key Search does not take: Hydra would refuse it next, after the parent run opened
+        keys = ", ".join(p for p in inspect.signature(Search).parameters)
+        raise DepthbenchError(f"hydra.sweeper: {e}; the search sweeper takes {keys} "
+                              f"(depthbench/conf/hydra/sweeper/search.yaml says what each means).") from None
 
 
 def trial_count(config: DictConfig) -> int:
