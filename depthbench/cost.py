@@ -199,22 +199,18 @@ def _timed_step(job: JobCost) -> tuple[float, str]:
     from depthbench.models import has_frozen_stems
     from depthbench.runner import build
 
-    from hydra.core.hydra_config import HydraConfig
+    from depthbench.config import hydra_node_set
 
     # the job as its launcher runs it: its Hydra node set (a launcher's keys interpolate it, e.g. joblib's threads
     # per job), then the task alone resolved and checked
     hydra_node = job.cfg.copy()
     with open_dict(hydra_node):
         hydra_node.hydra.job.num = 0
-    before = HydraConfig.instance().cfg
-    HydraConfig.instance().set_config(hydra_node)
-    try:
+    with hydra_node_set(hydra_node):
         task = job.cfg.copy()
         with open_dict(task):
             task.pop("hydra", None)
         OmegaConf.resolve(task)
-    finally:
-        HydraConfig.instance().cfg = before
     c = checked(task)
     torch.manual_seed(0)
     model = build(job.cfg.model.net)

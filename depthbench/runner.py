@@ -216,9 +216,14 @@ def _time_inference(tracker, model, test_set, machine: Machine, step: int) -> No
     """``speed/*`` (and ``speed.*`` tags) of the trained model on the test frames, in the precision and layout it
     trained in (``trainer.time_inference``): the whole model, stems included, within ``speed.RUN_BUDGET`` seconds."""
     why = "the run's (precision.chosen, channels_last.chosen)"
-    with timed(tracker, "speed", step):
-        measured = speed.measure(model, test_set.rgb, machine.device, machine.precision, machine.channels_last, why,
-                                 budget=speed.RUN_BUDGET)
+    try:
+        with timed(tracker, "speed", step):
+            measured = speed.measure(model, test_set.rgb, machine.device, machine.precision, machine.channels_last, why,
+                                     budget=speed.RUN_BUDGET)
+    except Exception as e:  # a trained run is not lost to its timing: its models are still logged, the tag says why
+        log.warning("inference speed not measured (%s: %s); the run goes on to log its models", type(e).__name__, e)
+        tracker.set_tags({"speed.error": f"{type(e).__name__}: {e}"[:500]})
+        return
     tracker.log_metrics(measured.metrics(), step=step)
     tracker.set_tags(measured.tags())
     log.info("inference: %.1f ms/image at batch 1, %.1f images/s at batch %d (%s, %s)",
@@ -250,7 +255,7 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
     ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
     of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
     called once the run exists (a job attaches its log to it even when it fails). ``typed``: ``config.checked(cfg)``
-    when the caller has made the job's one check already (``job.run_job``); else it is made here.
+    when the caller has made the job's one check already (``hydra_job.run_job``); else it is made here.
     """
     c = checked(cfg) if typed is None else typed  # every value and the rules between them, before any store or run
     if c.trainer.threads:

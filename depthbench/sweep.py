@@ -22,18 +22,17 @@ from pathlib import Path
 
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from depthbench import slurm
-from depthbench.config import converted, rules
+from depthbench.config import converted, hydra_node_set, rules
 from depthbench.config.schema import Config
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import check_sweep
-from depthbench.search.sweeper import parent_tags, trial_count
+from depthbench.search.sweeper import parent_tags, settings, trial_count
 
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
@@ -71,19 +70,15 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
         check_sweep(config)
         return
     loader, jobs, bad = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), []
-    hydra_config, saved = HydraConfig.instance(), HydraConfig.instance().cfg
-    try:
-        for i, overrides in enumerate(jobs):
-            try:
-                job = loader.load_sweep_config(config, list(overrides))
-                hydra_config.set_config(job)  # as a launcher does before each job: ${hydra:...} reads the job's own
+    for i, overrides in enumerate(jobs):
+        try:
+            job = loader.load_sweep_config(config, list(overrides))
+            with hydra_node_set(job):  # as a launcher does before each job: ${hydra:...} reads the job's own
                 found = rules.problems(job)
-            except HydraException as e:  # a wrong type or an unknown key: Hydra's own message, which names it
-                found = [" ".join(f"{e}: {e.__cause__ or ''}".split())]
-            if found:
-                bad.append(f"job {i} ({' '.join(overrides)}): {' '.join(found)}")
-    finally:
-        hydra_config.cfg = saved
+        except HydraException as e:  # a wrong type or an unknown key: Hydra's own message, which names it
+            found = [" ".join(f"{e}: {e.__cause__ or ''}".split())]
+        if found:
+            bad.append(f"job {i} ({' '.join(overrides)}): {' '.join(found)}")
     if bad:
         raise DepthbenchError(f"{len(bad)} of the sweep's {len(jobs)} jobs cannot run, so none was started and no "
                               f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
@@ -140,6 +135,8 @@ class SweepCallback(Callback):
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
             check_jobs(config)
             slurm.check_launcher(config)  # before the parent run: a cluster that does not answer leaves nothing behind
+            if not is_basic(config):
+                settings(config)  # a hydra.sweeper key the search does not take: refused before any store is made
             self.settings = s = converted(config)  # the sweep's own config, typed once: what this callback reads
         except DepthbenchError as e:
             log.error("%s", e)

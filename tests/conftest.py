@@ -1,7 +1,8 @@
 """Fixtures: the real config composed with Hydra's compose API, shrunk to tiny sizes.
 
-Everything a test writes (MLflow store, artifacts, frame cache) lands under pytest's tmp dirs;
-the rendered-frame cache is shared by the whole session so each frame is rendered once.
+Everything a test writes (MLflow store, artifacts) lands under pytest's tmp dirs; the rendered-frame and probe cache
+and the premade SQLite stores are in one temporary folder the session's xdist workers share (written atomically), so
+each frame is rendered and each model probed once.
 """
 from __future__ import annotations
 

@@ -1,9 +1,12 @@
 """The command line as a user meets it: sweeps, parent/child runs, and readable failures."""
+import subprocess
+import sys
+
 import pytest
 from mlflow.tracking import MlflowClient
 
 from tests.conftest import TINY
-from tests.helpers import depthbench, runs
+from tests.helpers import TINY_PURE, depthbench, depthbench_env, runs
 
 
 def test_bad_value_exits_nonzero_with_one_paragraph_before_any_run(tmp_path, frame_cache):
@@ -33,6 +36,21 @@ def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
 
 
 @pytest.mark.slow
+def test_a_job_outside_the_test_workers_takes_torchs_default_threads(tmp_path, frame_cache):
+    """The tests' xdist workers give each torch one core's share (OMP_NUM_THREADS, tests/conftest.py); a user's job has
+    no such variable and trainer.threads=null: torch's own default (what a bare torch here takes), as its timing says."""
+    env = depthbench_env(frame_cache)
+    env.pop("OMP_NUM_THREADS", None)
+    out = subprocess.run([sys.executable, "-m", "depthbench", *TINY, "trainer.threads=null", "trainer.time_inference=true",
+                          *TINY_PURE],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run,) = runs(tmp_path)
+    default = subprocess.run([sys.executable, "-c", "import torch; print(torch.get_num_threads())"], env=env,
+                             capture_output=True, text=True, check=True).stdout.strip()
+    assert run.info.status == "FINISHED" and run.data.tags["speed.threads"] == default
+
+
 def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_cache):
     out = depthbench(tmp_path, "-m", "model=pure,transfer", "loss=rmse,rmsle", *TINY, cache=frame_cache)
     assert out.returncode == 0, out.stderr[-3000:]

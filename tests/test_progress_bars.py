@@ -51,7 +51,8 @@ def test_every_bar_of_the_package_asks_bar_disabled():
     calls = []
     for path in (ROOT / "depthbench").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "tqdm":
+            name = isinstance(node, ast.Call) and (getattr(node.func, "id", None) or getattr(node.func, "attr", None))
+            if name in ("tqdm", "trange"):  # tqdm(...), tqdm.tqdm(...), trange(...)
                 disable = next((k.value for k in node.keywords if k.arg == "disable"), None)
                 calls.append((path.name, ast.unparse(disable) if disable is not None else None))
     assert calls and all(d == "bar_disabled()" for _, d in calls), calls

@@ -218,7 +218,7 @@ def test_a_failed_final_write_fails_the_run(make_cfg, monkeypatch):
 
 
 def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg, monkeypatch):
-    """``config.checked`` is the job's one check and one conversion (``job.run_job`` passes its result on): ``run``
+    """``config.checked`` is the job's one check and one conversion (``hydra_job.run_job`` passes its result on): ``run``
     does not check again, and the engine, the evaluator, tracking and the search's hook read that very
     ``schema.Config``'s groups, not a copy nor the DictConfig."""
     import depthbench.config as config

@@ -96,6 +96,15 @@ def test_tpe_gets_the_constant_liar_when_trials_are_in_flight_together():
     assert liar[0] == plain[0] and liar[1] != plain[1]  # the same first draw; the running one changed the second
 
 
+def test_a_key_the_search_sweeper_does_not_take_is_refused_before_any_store(tmp_path, frame_cache):
+    out = depthbench(tmp_path, "-m", "experiment=search_schedule", "+hydra.sweeper.n_trail=4", *SEARCH_TINY,
+                     cache=frame_cache)
+    assert out.returncode == 2, out.stderr[-3000:]
+    text = out.stdout + out.stderr
+    assert "hydra.sweeper" in text and "n_trail" in text and "n_trials" in text  # names the key and what it takes
+    assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "mlruns").exists()
+
+
 @pytest.mark.slow
 def test_a_four_trial_search_nests_its_trials_under_one_parent_and_names_the_best(tmp_path, frame_cache):
     """Two batches of two trials on the joblib launcher (each job a worker process reporting to the one journal)."""

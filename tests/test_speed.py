@@ -11,6 +11,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.bench import latency
 from depthbench.config import compose_config
+from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
 from depthbench.report import build, published, tables
 from depthbench.runner import run
@@ -34,19 +35,43 @@ class Recorder(torch.nn.Module):
 def test_measure_runs_in_the_precision_and_layout_given_within_its_budget():
     model = Recorder().train()
     rgb = torch.randint(0, 256, (32, 3, 8, 8), dtype=torch.uint8)
-    s = speed.measure(model, rgb, "cpu", "bf16", True, "set here", repeats=2, budget=0.5)
+    s = speed.measure(model, rgb, "cpu", "bf16", True, "set here", repeats=2, budget=0.6)
     assert {seen[:2] for seen in model.seen} == {(torch.bfloat16, True)} and model.training  # eval while timed, then back
     assert not any(seen[3] for seen in model.seen)
-    # 10 ms per image: batches 1, 2, 4, 8 (warm-up + 2 calls each: 0.45 s) fit 0.5 s; 16 and 32 would not
+    # 10 ms per image: batches 1, 2, 4, 8 (warm-up + 2 calls each: 0.45 s) fit 0.6 s, with room for a loaded machine's
+    # late wake-ups; 16 (0.45 + 2 × 0.16 s) and 32 would not
     assert list(s.calls) == [1, 2, 4, 8] and s.skipped == [16, 32] and all(len(c) == 2 for c in s.calls.values())
     m, tags = s.metrics(), s.tags()
     assert m["speed/ms_per_image_batch1"] == pytest.approx(1000 * min(s.calls[1])) and m["speed/best_batch"] in (1, 2, 4, 8)
     assert m["speed/images_per_s"] == pytest.approx(max(s.per_second().values())) and m["speed/images_per_s"] < 110
     assert (tags["speed.precision"], tags["speed.channels_last"], tags["speed.precision_why"]) == ("bf16", "true", "set here")
-    assert tags["speed.device"].startswith("cpu: ") and "not timed (over the 0.5 s budget): batch 16, 32" in tags["speed.batches"]
+    assert tags["speed.device"].startswith("cpu: ") and "not timed (over the 0.6 s budget): batch 16, 32" in tags["speed.batches"]
     plain = Recorder()
     speed.measure(plain, rgb[:2], budget=5)
     assert {seen[:2] for seen in plain.seen} == {(False, False)}  # fp32, the plain layout: the default
+
+
+def test_measure_times_the_layout_it_says_and_refuses_nothing_to_time():
+    conv = torch.nn.Conv2d(3, 4, 3).eval()  # an exported model's weights are contiguous
+    speed.measure(conv, torch.randint(0, 256, (2, 3, 8, 8), dtype=torch.uint8), channels_last=True, budget=5)
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
+    with pytest.raises(DepthbenchError, match="0 test frames"):
+        speed.measure(conv, torch.zeros(0, 3, 8, 8, dtype=torch.uint8))
+
+
+def test_a_failed_timing_costs_the_run_its_speed_not_its_models(tmp_path, monkeypatch):
+    """A fault injected into the timing (a device error, say): the run still ends FINISHED with its models logged."""
+    def fails(*args, **kwargs):
+        raise RuntimeError("injected: out of memory at batch 32")
+
+    monkeypatch.setattr(speed, "measure", fails)
+    cfg = small_cfg(tmp_path, "model=pure", *TINY_PURE, "trainer.time_inference=true", "trainer.precision=fp32",
+                    "model.channels_last=false", "data.source.test_size=3")
+    r = MlflowClient(cfg.tracking.uri).get_run(run(cfg)["run_id"])
+    assert r.info.status == "FINISHED" and "speed/images_per_s" not in r.data.metrics
+    assert r.data.tags["speed.error"] == "RuntimeError: injected: out of memory at batch 32"
+    saved = [f.path for f in MlflowClient(cfg.tracking.uri).list_artifacts(r.info.run_id, "checkpoints")]
+    assert saved == ["checkpoints/final.pt"]  # its weights are logged after the failed timing (TINY logs no models)
 
 
 @pytest.fixture(scope="module")

@@ -35,7 +35,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, engine, tracking
-from depthbench.bench.header import header
+from depthbench.bench.header import REPORT, header, write
 from depthbench.flops import machine_peaks
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
@@ -468,7 +468,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=None,
                         help="images per step (default: the batch the schedule trains the most images at)")
     parser.add_argument("--steps", type=int, default=3, help="steps timed alone and steps profiled")
-    parser.add_argument("--out", type=Path, default=Path("reports/bench/bound.md"), help="markdown ('-': print only)")
+    parser.add_argument("--out", type=Path, default=REPORT / "bound.md", help="markdown ('-': print only)")
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     allocator.keep_freed_memory()  # as the runs train (trainer.keep_freed_memory's default)
@@ -485,7 +485,4 @@ def main(argv: list[str] | None = None) -> None:
         results.append(r)
     text = report(results, argv)
     print(text)
-    if str(args.out) != "-":
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out}")
+    write(text, args.out)

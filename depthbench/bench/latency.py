@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from depthbench import precision
-from depthbench.bench.header import header, load
+from depthbench.bench.header import REPORT, header, load, write
 from depthbench.config import checked, compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batches", default="1,2,4,8,16", help="batch sizes to time (1 is always timed)")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per batch size, after one warm-up")
     parser.add_argument("--budget", type=float, default=12.0, help="seconds of timed calls per model and path")
-    parser.add_argument("--out", type=Path, default=Path("reports/bench/latency.md"), help="markdown ('-': print only)")
+    parser.add_argument("--out", type=Path, default=REPORT / "latency.md", help="markdown ('-': print only)")
     args = parser.parse_args(argv)
     wanted = args.precisions.split(",")
     if bad := [p for p in wanted if p not in ("fp32", "bf16", "auto")]:
@@ -159,7 +159,4 @@ def main(argv: list[str] | None = None) -> None:
                 raise SystemExit(str(e)) from None
     text = report(results, argv, args.resolution, args.repeats, args.budget, load_start, time.perf_counter() - tic)
     print(text)
-    if str(args.out) != "-":
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out}")
+    write(text, args.out)

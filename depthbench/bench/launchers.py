@@ -127,7 +127,6 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name}: {rows[-1]['per_job']:.1f} s start-up per job", file=sys.stderr)
     text = table(rows, argv)
     print(text)
-    if str(args.out) != "-":
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out}")
+    from depthbench.bench.header import write
+
+    write(text, args.out)

@@ -65,7 +65,7 @@ def precision_check(args) -> str:
     from depthbench.runner import run
 
     lines = ["# bf16 vs fp32: final test metrics over seeds", "",
-             *header("python -m depthbench.bench " + " ".join(sys.argv[1:]), f"at the start: {load()}"),
+             *header("python -m depthbench.bench precision " + " ".join(args.argv), f"at the start: {load()}"),
              f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
              f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
              f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]
@@ -119,7 +119,7 @@ def _precision_table(model: str, results: dict[str, list[dict]], args) -> list[s
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[2:] if argv is None else argv)
     pp = argparse.ArgumentParser(prog="python -m depthbench.bench precision", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
@@ -134,6 +134,7 @@ def main(argv: list[str] | None = None) -> None:
     pp.add_argument("--out", type=Path, default=REPORT / "precision.md",
                     help="markdown report, relative to the current folder ('-': print only)")
     args = pp.parse_args(argv)
+    args.argv = argv  # the header's command
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     os.environ.setdefault("TQDM_DISABLE", "1")
     write(precision_check(args), args.out)

@@ -26,7 +26,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, tracking
-from depthbench.bench.header import header
+from depthbench.bench.header import REPORT, header, write
 from depthbench.flops import machine_peaks, train_flops
 from depthbench.config import compose_config
 from depthbench.data import load_splits
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="Hydra overrides of every run")
     parser.add_argument("--models", default="pure,transfer", help="comma-separated model options")
     parser.add_argument("--steps", type=int, default=8, help="timed steps of each step-alone measurement")
-    parser.add_argument("--out", type=Path, default=Path("reports/bench/runs.md"), help="markdown ('-': print only)")
+    parser.add_argument("--out", type=Path, default=REPORT / "runs.md", help="markdown ('-': print only)")
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     allocator.keep_freed_memory()  # the step-alone bound as the runs train (trainer.keep_freed_memory's default)
@@ -221,7 +221,4 @@ def main(argv: list[str] | None = None) -> None:
         peaks = {**peaks, **{f"{k} after": v for k, v in after.items()}}
     text = report(results, peaks, argv, args.steps)
     print(text)
-    if str(args.out) != "-":
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
-        print(f"wrote {args.out}")
+    write(text, args.out)

@@ -152,7 +152,7 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
 
 
 def speed(args) -> str:
-    command = "python -m depthbench.bench " + " ".join(sys.argv[1:])
+    command = "python -m depthbench.bench speed " + " ".join(args.argv)
     lines = ["# Benchmark: harness vs textbook loop", "", *header(command, f"at the start: {load()}")]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
@@ -311,6 +311,7 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--out", type=Path, default=REPORT / "README.md",
                     help="markdown report, relative to the current folder ('-': print only)")
     args = sp.parse_args(argv)
+    args.argv = argv  # the header's command: what was asked, however main was called
     if args.device:
         args.overrides = [*args.overrides, f"trainer.device={args.device}"]
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")

@@ -4,9 +4,11 @@ job runs on (``converted``: the conversion alone, for a sweep's own config)."""
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 import depthbench.config.schema  # noqa: F401  registers the groups' schemas before Hydra composes
@@ -17,7 +19,7 @@ from depthbench.config.rules import check
 from depthbench.schedule import phase_end
 from depthbench.config.schema import Config
 
-__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked", "converted"]
+__all__ = ["CONF_DIR", "SWEEPS_DIR", "compose_config", "threads_per_job", "checked", "converted", "hydra_node_set"]
 
 
 def threads_per_job(n_jobs) -> int:
@@ -77,4 +79,18 @@ def converted(cfg: DictConfig) -> Config:
     node (``hydra``), which a sweep's config carries and the schema does not type, stays out."""
     if "hydra" not in cfg:
         return OmegaConf.to_object(cfg)
-    return Config(**OmegaConf.to_object(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])))
+    with hydra_node_set(cfg):  # a launcher's keys read it (joblib's trainer.threads: ${hydra:launcher.n_jobs})
+        return Config(**OmegaConf.to_object(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])))
+
+
+@contextmanager
+def hydra_node_set(cfg: DictConfig):
+    """``cfg``'s ``hydra`` node as Hydra's current one inside (what a launcher sets before each job, so that
+    ``${hydra:...}`` resolves: outside a job, in the sweep's launching process, none is set); the one before after.
+    ``cfg`` itself is left as it was (Hydra makes the node it is given read-only)."""
+    current, before = HydraConfig.instance(), HydraConfig.instance().cfg
+    current.set_config(cfg.copy())
+    try:
+        yield
+    finally:
+        current.cfg = before

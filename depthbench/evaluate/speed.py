@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from depthbench.errors import DepthbenchError
 from depthbench.precision import cpu_name
 
 __all__ = ["measure", "Speed", "device_name", "BATCHES", "REPEATS", "RUN_BUDGET", "EVALUATION_BUDGET"]
@@ -79,15 +80,33 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
             budget: float = EVALUATION_BUDGET) -> Speed:
     """The ``Speed`` of ``model`` on frames ``rgb`` ((N,3,H,W) uint8, or float in [0, 1]), batches up to N.
 
-    The model is put in eval mode (and back); it is moved to neither device nor layout: a training run's model is
-    on its device and in its layout already; an evaluated one is on the CPU."""
+    The model is put in eval mode (and back) and is not moved to another device (a training run's model is on its
+    device already; an evaluated one is on the CPU); with ``channels_last`` its weights are converted to that layout
+    (a no-op for a training run's model, which trained in it; an exported model is exported contiguous), so that what
+    is timed is the layout the tags say."""
     device = torch.device(device)
-    x = rgb[: max(b for b in batches if b <= len(rgb))].to(device)
+    sizes = [b for b in batches if b <= len(rgb)]
+    if 1 not in sizes:
+        raise DepthbenchError(f"no inference speed to measure: {len(rgb)} test frames, and batch sizes {tuple(batches)} "
+                              "do not include 1; give at least one frame and batch size 1.")
+    x = rgb[: max(sizes)].to(device)
     x = x.float() / 255 if x.dtype == torch.uint8 else x.float()
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
     layout = torch.channels_last if channels_last else torch.contiguous_format
     was_training = getattr(model, "training", False)
+    if channels_last:
+        model.to(memory_format=torch.channels_last)
     _mode(model, False)
+    try:
+        calls, skipped = _timed_calls(x, batches, repeats, budget, autocast, layout, model, device)
+    finally:
+        _mode(model, was_training)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return Speed(calls, device_name(device), precision, channels_last, why, skipped, budget, load)
+
+
+def _timed_calls(x, batches, repeats, budget, autocast, layout, model, device) -> tuple[dict[int, list[float]], list[int]]:
+    """Each batch size's timed calls (after its warm-up) within ``budget`` seconds, and the sizes left out."""
 
     def call(batch: torch.Tensor) -> float:
         tic = time.perf_counter()
@@ -112,6 +131,4 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
         while len(calls[b]) < repeats and (not calls[b] or spent + min(calls[b]) <= budget):
             calls[b].append(call(batch))
             spent += calls[b][-1]
-    _mode(model, was_training)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return Speed(calls, device_name(device), precision, channels_last, why, skipped, budget, load)
+    return calls, skipped

@@ -13,8 +13,8 @@ beside it holds each study's counts and best trial.
 trials under the sweep's one parent run; ``enqueue_defaults: true`` makes each study's trial 0 the config's own
 values of the searched keys (the hand-picked schedule), so the report compares the search with it.
 
-Optuna is imported inside the functions only: Hydra imports the plugin at each start, and the sweep callback reads
-``trial_count`` and ``parent_tags`` for plain sweeps too.
+Optuna is imported inside the functions only: Hydra imports the plugin at each start, and the sweep callback imports
+this module (``settings``, ``trial_count``, ``parent_tags``: read for a search) for plain sweeps too.
 """
 from __future__ import annotations
 
