@@ -18,12 +18,15 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A tiny fp32 pure run with its final and epoch-1 models logged, then evaluated with its predictions written."""
+    """A tiny fp32 pure run with its final and epoch-1 models logged, then evaluated with its predictions written, and
+    the folder of those predictions evaluated (its metres its own: the measurement the BTS/AdaBins rows stand beside)."""
     tmp = tmp_path_factory.mktemp("evaluate-models")
     result = run(small_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=snapshots"))
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
     evaluated = evaluate(small_cfg(tmp), f"runs:/{result['run_id']}/model", write_predictions=tmp / "preds")
-    return {"tmp": tmp, "uri": uri, "run": MlflowClient(uri).get_run(result["run_id"]), "evaluated": evaluated}
+    folder = evaluate(small_cfg(tmp), str(tmp / "preds"))
+    return {"tmp": tmp, "uri": uri, "run": MlflowClient(uri).get_run(result["run_id"]), "evaluated": evaluated,
+            "folder": folder}
 
 
 def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
@@ -53,7 +56,7 @@ def test_a_logged_model_reproduces_its_runs_test_metrics(trained):
 def test_round_trip_through_a_folder_is_exact(trained):
     ev, folder = trained["evaluated"], trained["tmp"] / "preds"
     assert sorted(p.name for p in folder.iterdir()) == ["test_00000.npy", "test_00001.npy", "test_00002.npy"]
-    again = evaluate(small_cfg(trained["tmp"]), str(folder))
+    again = trained["folder"]
     keys = [k for k in ev if k.startswith(("test_", "eval_"))]
     assert len(keys) == 18 + 60 * 18 and "speed/images_per_s" not in again  # a folder has no model to time
     same_metrics(ev, again, keys)  # bit for bit: the folder holds the very metres the model path scored

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import torch
 
+from depthbench.engine import Machine, as_input, autocast
 from depthbench.errors import DepthbenchError
 from depthbench.precision import cpu_name
 
@@ -89,31 +89,30 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
     if 1 not in sizes:
         raise DepthbenchError(f"no inference speed to measure: {len(rgb)} test frames, and batch sizes {tuple(batches)} "
                               "do not include 1; give at least one frame and batch size 1.")
-    x = rgb[: max(sizes)].to(device)
-    x = x.float() / 255 if x.dtype == torch.uint8 else x.float()
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
+    m = Machine(device, precision, channels_last, feature_budget=0)  # the engine's own input and autocast: as trained
+    x = as_input(rgb[: max(sizes)], device).float()
     layout = torch.channels_last if channels_last else torch.contiguous_format
     was_training = getattr(model, "training", False)
     if channels_last:
         model.to(memory_format=torch.channels_last)
     _mode(model, False)
     try:
-        calls, skipped = _timed_calls(x, batches, repeats, budget, autocast, layout, model, device)
+        calls, skipped = _timed_calls(x, batches, repeats, budget, m, layout, model)
     finally:
         _mode(model, was_training)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return Speed(calls, device_name(device), precision, channels_last, why, skipped, budget, load)
 
 
-def _timed_calls(x, batches, repeats, budget, autocast, layout, model, device) -> tuple[dict[int, list[float]], list[int]]:
+def _timed_calls(x, batches, repeats, budget, m: Machine, layout, model) -> tuple[dict[int, list[float]], list[int]]:
     """Each batch size's timed calls (after its warm-up) within ``budget`` seconds, and the sizes left out."""
 
     def call(batch: torch.Tensor) -> float:
         tic = time.perf_counter()
-        with autocast:
+        with autocast(m):
             model(batch.contiguous(memory_format=layout))
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        if m.device.type == "cuda":
+            torch.cuda.synchronize(m.device)
         return time.perf_counter() - tic
 
     calls: dict[int, list[float]] = {}
