@@ -35,7 +35,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, engine, tracking
-from depthbench.bench.header import REPORT, header, write
+from depthbench.bench.header import REPORT, csv, header, write
 from depthbench.flops import machine_peaks
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
@@ -464,7 +464,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m depthbench.bench bound", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", default=["schedule=quick", "loss=rmse"], help="Hydra overrides")
-    parser.add_argument("--models", default="pure,transfer", help="comma-separated model options")
+    parser.add_argument("--models", type=csv(), default=["pure", "transfer"], help="comma-separated model options")
     parser.add_argument("--batch", type=int, default=None,
                         help="images per step (default: the batch the schedule trains the most images at)")
     parser.add_argument("--steps", type=int, default=3, help="steps timed alone and steps profiled")
@@ -473,7 +473,7 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     allocator.keep_freed_memory()  # as the runs train (trainer.keep_freed_memory's default)
     results = []
-    for name in args.models.split(","):
+    for name in args.models:
         before = {**machine_peaks(), **conv_backward_peaks()}
         r = one_model(name, args.overrides, args.batch, args.steps)
         after = {**machine_peaks(), **conv_backward_peaks()}  # a shared VM's speed drifts within minutes: the best is the peak

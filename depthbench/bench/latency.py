@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from depthbench import precision
-from depthbench.bench.header import REPORT, header, load, write
+from depthbench.bench.header import REPORT, csv, header, load, write
 from depthbench.config import checked, compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
@@ -67,7 +67,6 @@ def time_model(name: str, overrides: list[str], size: tuple[int, int], wanted: l
         if same is not None:
             timed.append({**same, "label": label, "why": why, "same_as": same["label"]})
             continue
-        model.to(memory_format=torch.channels_last if nhwc else torch.contiguous_format)
         s = speed.measure(model, rgb, "cpu", prec, nhwc, why, batches=batches, repeats=repeats, budget=budget)
         timed.append({"label": label, "precision": prec, "channels_last": nhwc, "why": why, "speed": s})
         print(f"{name} {label}: {s.metrics()['speed/ms_per_image_batch1']:.1f} ms/image at batch 1, "
@@ -133,8 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m depthbench.bench latency", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", default=[], help="Hydra overrides of every model (model.net.*)")
-    parser.add_argument("--models", default=",".join(MODELS), help=f"comma-separated: {', '.join(MODELS)}, or any "
-                                                                    f"model option")
+    parser.add_argument("--models", type=csv(), default=list(MODELS), help=f"comma-separated: {', '.join(MODELS)}, or "
+                                                                                 f"any model option")
     parser.add_argument("--precisions", default="fp32,bf16,auto", help="comma-separated: fp32, bf16, auto")
     parser.add_argument("--resolution", type=_size, default=(228, 304), help="input H×W (the models' is 228x304)")
     parser.add_argument("--batches", default="1,2,4,8,16", help="batch sizes to time (1 is always timed)")
@@ -151,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     tic = time.perf_counter()
     results = []
     with tempfile.TemporaryDirectory(prefix="depthbench-latency-") as tmp:  # a fresh probe cache: auto is measured
-        for name in args.models.split(","):
+        for name in args.models:
             try:
                 results.append(time_model(name, args.overrides, args.resolution, wanted, batches, args.repeats,
                                           args.budget, Path(tmp)))

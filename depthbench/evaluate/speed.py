@@ -81,9 +81,9 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
     """The ``Speed`` of ``model`` on frames ``rgb`` ((N,3,H,W) uint8, or float in [0, 1]), batches up to N.
 
     The model is put in eval mode (and back) and is not moved to another device (a training run's model is on its
-    device already; an evaluated one is on the CPU); with ``channels_last`` its weights are converted to that layout
-    (a no-op for a training run's model, which trained in it; an exported model is exported contiguous), so that what
-    is timed is the layout the tags say."""
+    device already; an evaluated one is on the CPU); its weights are put in the layout timed (a no-op for a training
+    run's model, which trained in it; an exported model is exported contiguous), so that what is timed is the layout
+    the tags say."""
     device = torch.device(device)
     sizes = [b for b in batches if b <= len(rgb)]
     if 1 not in sizes:
@@ -93,8 +93,7 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
     x = as_input(rgb[: max(sizes)], device).float()
     layout = torch.channels_last if channels_last else torch.contiguous_format
     was_training = getattr(model, "training", False)
-    if channels_last:
-        model.to(memory_format=torch.channels_last)
+    model.to(memory_format=layout)
     _mode(model, False)
     try:
         calls, skipped = _timed_calls(x, batches, repeats, budget, m, layout, model)
