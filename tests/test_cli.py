@@ -51,6 +51,7 @@ def test_a_job_outside_the_test_workers_takes_torchs_default_threads(tmp_path, f
     assert run.info.status == "FINISHED" and run.data.tags["speed.threads"] == default
 
 
+@pytest.mark.slow
 def test_two_by_two_sweep_nests_four_children_under_one_parent(tmp_path, frame_cache):
     out = depthbench(tmp_path, "-m", "model=pure,transfer", "loss=rmse,rmsle", *TINY, cache=frame_cache)
     assert out.returncode == 0, out.stderr[-3000:]
