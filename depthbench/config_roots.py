@@ -8,8 +8,8 @@ from pathlib import Path
 __all__ = ["CONF_DIR", "SWEEPS_DIR", "group_dir", "extra_roots", "is_depthbench_root"]
 
 PACKAGE = Path(__file__).resolve().parent
-CONF_DIR = PACKAGE / "conf"
-# sweeps/ is the repo's top-level home of the studies; a wheel ships it inside the package (setup.py's package_dir)
+# conf/ and sweeps/ live at the repo's top level; a wheel ships them inside the package (setup.py's package_dir)
+CONF_DIR = PACKAGE / "conf" if (PACKAGE / "conf").is_dir() else PACKAGE.parent / "conf"
 SWEEPS_DIR = PACKAGE / "sweeps" if (PACKAGE / "sweeps").is_dir() else PACKAGE.parent / "sweeps"
 
 

@@ -29,7 +29,7 @@ from depthbench.losses import valid_mask
 from depthbench.models import has_frozen_stems
 from depthbench.schedule import phase_at, snapshot_epochs
 from depthbench.config.schema import Config, Phase, Trainer
-from depthbench.progress import bar_disabled
+from depthbench.console import bar_disabled
 
 __all__ = ["Tracker", "Machine", "timed", "LoopState", "train", "evaluate", "resolve_device", "as_input", "predict",
            "training_inputs", "fast_forward", "total_steps", "step_loss"]
@@ -77,7 +77,7 @@ class LoopState:
 @contextmanager
 def timed(tracker: Tracker, name: str, step: int = 0):
     """Logs the block's wall time as ``time/<name>_seconds`` at ``step``: the parts of a run besides its training
-    epochs (``train/epoch_seconds``), which ``python -m depthbench.bench runs`` sets against their FLOPs."""
+    epochs (``train/epoch_seconds``), which ``python -m benchmarks runs`` sets against their FLOPs."""
     tic = time.perf_counter()
     yield
     tracker.log_metrics({f"time/{name}_seconds": time.perf_counter() - tic}, step=step)

@@ -11,7 +11,7 @@ from omegaconf import DictConfig
 
 from depthbench.config import checked  # and its resolvers, in a launcher's worker process too (joblib's loky)
 from depthbench.errors import DepthbenchError, TrialPruned
-from depthbench.redaction import redact, redact_files
+from depthbench.tracking.redaction import redact, redact_files
 
 log = logging.getLogger("depthbench")
 

@@ -32,7 +32,7 @@ from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
 from depthbench.tracking import load_model, resolve_uri
-from depthbench.progress import bar_disabled
+from depthbench.console import bar_disabled
 
 __all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
 

@@ -18,7 +18,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from depthbench import allocator, precision, slurm, stale, tracking
+from depthbench import allocator, precision, tracking
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.config import checked
 from depthbench.data import load_splits
@@ -30,6 +30,8 @@ from depthbench.models import check_model, count_parameters
 from depthbench.evaluation import protocol_tags
 from depthbench.config.schema import Config
 from depthbench.search.trial import pruning_hook
+from depthbench.sweep import slurm
+from depthbench.tracking import stale
 
 __all__ = ["run", "run_name", "build", "fast_path", "describe"]
 

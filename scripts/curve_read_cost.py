@@ -2,7 +2,7 @@
 
     python scripts/curve_read_cost.py [RUNS] [STORE]     # default 200 runs into a temporary store
 
-Fills a SQLite store with RUNS runs shaped like ``python -m depthbench.bench report``'s (1750 epochs, the epoch
+Fills a SQLite store with RUNS runs shaped like ``python -m benchmarks report``'s (1750 epochs, the epoch
 loss and train loss every epoch, an evaluation of 19 metrics every 50), then times ``tracking.history.histories``
 for the report's ``CURVE_KEYS`` both ways (the client serially and with 4 and 8 threads). A STORE that exists is
 reused. Its numbers are quoted in ``depthbench/tracking/history.py``.

@@ -14,7 +14,7 @@ python -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no C
 gpu=$(python -c "import torch; print(torch.cuda.get_device_name(0))")
 
 t0=$SECONDS
-python -m depthbench.bench speed --device cuda --bf16-models pure,transfer --bf16-steps 6 --out "$OUT/bench.md" \
+python -m benchmarks speed --device cuda --bf16-models pure,transfer --bf16-steps 6 --out "$OUT/bench.md" \
   > "$OUT/bench.log" 2>&1; bench_rc=$?
 bench_s=$((SECONDS - t0))
 

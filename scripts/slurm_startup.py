@@ -1,5 +1,5 @@
 """python -m scripts.slurm_startup [bench args] (from the repo root, which holds tests/slurm_cluster.py):
-``python -m depthbench.bench launchers --launchers basic,joblib,slurm`` on a one-node SLURM started here on 127.0.0.1
+``python -m benchmarks launchers --launchers basic,joblib,slurm`` on a one-node SLURM started here on 127.0.0.1
 (tests/slurm_cluster.py's), for a machine without a cluster of its own."""
 import subprocess
 import sys
@@ -11,6 +11,6 @@ from tests.slurm_cluster import SlurmCluster
 cluster = SlurmCluster(Path(tempfile.mkdtemp(prefix="depthbench-slurm-")) / "cluster").start()
 try:
     args = sys.argv[1:] or ["--launchers", "basic,joblib,slurm"]
-    sys.exit(subprocess.run([sys.executable, "-m", "depthbench.bench", "launchers", *args], env=cluster.env).returncode)
+    sys.exit(subprocess.run([sys.executable, "-m", "benchmarks", "launchers", *args], env=cluster.env).returncode)
 finally:
     cluster.stop()

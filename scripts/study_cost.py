@@ -7,7 +7,7 @@
 
 Also each study's floating-point work (PFLOP, from the per-image counts TRAIN_GFLOP / EVAL_GFLOP; ``--count``), which
 a GPU's measured throughput turns into time. Each job is composed as the sweep will launch it
-(``depthbench.cost.job_costs``: the cost model lives there, and a sweep prints it for its own jobs at its start).
+(``depthbench.sweep.cost.job_costs``: the cost model lives there, and a sweep prints it for its own jobs at its start).
 Training images = Σ over phases of epochs × subset; test images = evaluations (every eval_every epochs, each
 snapshot, the end) × the test split. A test image costs ``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
 reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged models: seconds
@@ -24,13 +24,13 @@ import torch
 from hydra import compose, initialize_config_dir
 
 import depthbench.config.schema  # noqa: F401  registers the schemas before Hydra composes
-from depthbench.flops import train_flops
+from depthbench.sweep.flops import train_flops
 from depthbench.config import CONF_DIR, compose_config
-from depthbench.cost import ESTIMATED, EVAL_GFLOP, MACHINES, TRAIN_GFLOP, counted_gflop, gflop, human, job_costs, seconds
+from depthbench.sweep.cost import ESTIMATED, EVAL_GFLOP, MACHINES, TRAIN_GFLOP, counted_gflop, gflop, human, job_costs, seconds
 from depthbench.runner import build
 from depthbench.config.studies import README, names, row, with_table
 
-# the cost model and where its seconds per image come from: depthbench/cost.py (the sweep prints it at its start)
+# the cost model and where its seconds per image come from: depthbench/sweep/cost.py (the sweep prints it at its start)
 VARIANTS = {"pure": ["model=pure"], "transfer": ["model=transfer"],
             "finetuned": ["model=transfer", "model.net.freeze_backbone=false"], "eigen2014": ["model=eigen2014"]}
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from depthbench.cost import clock
+from depthbench.console import clock
 from depthbench.tracking import sweep_parents
 
 

@@ -35,7 +35,7 @@ os.environ["DEPTHBENCH_OFFLINE"] = "1"  # tests never download (ImageNet stems s
 # once a worker); the cache writes each file to a temporary name and renames it, so two workers writing one is safe.
 SESSION_CACHE = Path(os.environ.get("DEPTHBENCH_TEST_SESSION_CACHE") or tempfile.mkdtemp(prefix="depthbench-tests-"))
 os.environ["DEPTHBENCH_CACHE"] = os.environ["DEPTHBENCH_TEST_SESSION_CACHE"] = str(SESSION_CACHE)
-CONF = CONF_DIR  # the depthbench/conf/ folder the tests glob
+CONF = CONF_DIR  # the conf/ folder the tests glob
 TINY = [
     "schedule=constant",
     "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]",

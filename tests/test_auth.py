@@ -1,5 +1,5 @@
 """A team server that lets in only its team (issue 16): a real ``mlflow server --app-name basic-auth`` on 127.0.0.1,
-configured by ``depthbench.server`` on a real PostgreSQL, users and permissions made by its ``grant``.
+configured by ``depthbench.tracking.server`` on a real PostgreSQL, users and permissions made by its ``grant``.
 
 alice owns the study (EDIT), bob reads it (READ). alice's sweep lands whole; bob builds its report but cannot log
 to it, nor start a sweep in it; a wrong password is named in seconds; no password (given in the environment and in a
@@ -20,7 +20,7 @@ import pytest
 import requests
 from mlflow.tracking import MlflowClient
 
-from depthbench import server as recipe
+from depthbench.tracking import server as recipe
 from depthbench import tracking
 from depthbench.errors import DepthbenchError
 from tests.conftest import TINY
@@ -159,12 +159,12 @@ def test_the_recipes_server_refuses_anonymous_requests_and_the_old_default_admin
     old = SqlAlchemyStore()
     old.init_db(f"sqlite:///{state / 'basic_auth.db'}")  # where the recipe keeps its user store
     old.create_user("admin", recipe.LEGACY_ADMIN_PASSWORD, is_admin=True)
-    proc = subprocess.Popen([sys.executable, "-m", "depthbench.server", *_recipe_args(
+    proc = subprocess.Popen([sys.executable, "-m", "depthbench.tracking.server", *_recipe_args(
         state, backend_store_uri=postgres_db, port=str(port), workers="1")], cwd=tmp_path, env=_env(tmp_path),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     url, lines = f"http://127.0.0.1:{port}", []
     try:
-        wait_for(lambda: proc.poll() is not None or any("depthbench.server: MLflow on" in x for x in lines) or
+        wait_for(lambda: proc.poll() is not None or any("depthbench.tracking.server: MLflow on" in x for x in lines) or
                  lines.append(proc.stdout.readline()), timeout=120, what="the recipe's server")
         assert proc.poll() is None, "".join(lines)[-3000:]
         admin_pw = (state / "admin_password").read_text().strip()

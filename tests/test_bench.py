@@ -3,8 +3,8 @@ import pytest
 import torch
 from torch import nn
 
-from depthbench.bench import main
-from depthbench.flops import train_flops
+from benchmarks import main
+from depthbench.sweep.flops import train_flops
 from tests.helpers import TINY_PURE
 
 
@@ -46,5 +46,5 @@ def test_bench_help_lists_every_subcommand_with_its_defaults(capsys):
     main(["--help"])
     out = capsys.readouterr().out
     for command in ("speed", "precision", "report", "launchers", "runs", "latency"):
-        assert f"usage: python -m depthbench.bench {command}" in out
+        assert f"usage: python -m benchmarks {command}" in out
     assert "--steps STEPS" in out and "(default: 6)" in out

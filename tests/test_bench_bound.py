@@ -2,10 +2,10 @@
 import pytest
 import torch
 
-from depthbench.bench import main
-from depthbench.bench.bound import (FLOP_GROUPS, GROUPS, conv_layers, group_flops, op_group, per_layer, profile_steps,
+from benchmarks import main
+from benchmarks.bound import (FLOP_GROUPS, GROUPS, conv_layers, group_flops, op_group, per_layer, profile_steps,
                                     step_bound, verdict)
-from depthbench.flops import train_flops
+from depthbench.sweep.flops import train_flops
 from depthbench.engine import Machine
 from depthbench.models.pure import PureCNN
 from tests.conftest import TINY

@@ -1,8 +1,8 @@
-"""``python -m depthbench.bench launchers``: a real sweep timed, and launchers that cannot run here said so."""
+"""``python -m benchmarks launchers``: a real sweep timed, and launchers that cannot run here said so."""
 import pytest
 
-from depthbench.bench import main
-from depthbench.bench.launchers import unavailable
+from benchmarks import main
+from benchmarks.launchers import unavailable
 
 
 def test_a_launcher_that_cannot_run_here_is_named_with_the_reason(capsys):

@@ -2,9 +2,9 @@
 import pytest
 import torch
 
-from depthbench.bench import main
-from depthbench.bench.runs import breakdown, flops_per_image
-from depthbench.flops import train_flops
+from benchmarks import main
+from benchmarks.runs import breakdown, flops_per_image
+from depthbench.sweep.flops import train_flops
 from depthbench.models.pure import PureCNN
 from depthbench.models.transfer import TransferCNN
 from tests.helpers import TINY_PURE

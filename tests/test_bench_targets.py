@@ -4,8 +4,8 @@ import statistics
 import numpy as np
 import pytest
 
-from depthbench.bench.precision_check import paired_summary
-from depthbench.bench.speed import peak_target
+from benchmarks.precision_check import paired_summary
+from benchmarks.speed import peak_target
 
 NO_AMX = {"matmul_fp32": 86.0, "matmul_bf16": 0.9}  # the 2-core AMD EPYC of reports/bench/README.md
 FAST_BF16 = {"matmul_fp32": 100.0, "matmul_bf16": 150.0}

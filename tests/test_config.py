@@ -1,4 +1,4 @@
-"""Every option of every config group composes and instantiates, and ``--help`` lists what depthbench/conf/ holds: a new
+"""Every option of every config group composes and instantiates, and ``--help`` lists what conf/ holds: a new
 option is tested with no edit here (a new study too: tests/test_studies.py). The schedules are the paper's."""
 import subprocess
 import sys

@@ -12,7 +12,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.errors import DepthbenchError
 from depthbench.config.rules import check
 from depthbench.runner import run
-from depthbench.sweep import SweepCallback
+from depthbench.sweep.callback import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
 from tests.conftest import hydra_app, premade_store
 

@@ -66,11 +66,11 @@ def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
         assert rc == 2, out[-3000:]
         assert "training goes on" in out and "Traceback" not in out
         (spool_file,) = (tmp_path / "checkpoints").glob("*.spool.jsonl")
-        assert f"python -m depthbench.spool {spool_file}" in out
+        assert f"python -m depthbench.tracking.spool {spool_file}" in out
         assert "kept in" in out and "is not marked FINISHED" in out
 
         server = start_mlflow_server(store, artifacts, port=server.port)
-        replay = subprocess.run([sys.executable, "-m", "depthbench.spool", str(spool_file)], capture_output=True,
+        replay = subprocess.run([sys.executable, "-m", "depthbench.tracking.spool", str(spool_file)], capture_output=True,
                                 text=True, timeout=120, env=depthbench_env(frame_cache))
         assert replay.returncode == 0, replay.stdout + replay.stderr
         assert "1 final status set" in replay.stdout

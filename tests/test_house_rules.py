@@ -146,7 +146,7 @@ def test_the_search_plugin_is_one_thin_class():
 def test_config_yaml_lists_no_group_options_by_hand():
     """A new option is its files alone: config.yaml's defaults comments say what each default is and leave the list of
     options to the group folders, which ``--help`` shows (tests/test_config.py checks it lists every one)."""
-    lines = (ROOT / "depthbench" / "conf" / "config.yaml").read_text().split("defaults:\n", 1)[1].split("\n\n", 1)[0]
+    lines = (ROOT / "conf" / "config.yaml").read_text().split("defaults:\n", 1)[1].split("\n\n", 1)[0]
     listed = [line for line in lines.splitlines() if re.search(r"#.*\S \| \S", line)]
     assert not listed, "drop these option lists (python -m depthbench --help lists the options):\n" + "\n".join(listed)
 
@@ -165,3 +165,69 @@ def test_every_mlflow_call_lives_in_the_tracking_package():
         found += [f"{path}:{line}" for line in lines]
     assert not found, "go through depthbench.tracking (a script measuring MLflow says so in its docstring):\n" + \
         "\n".join(found)
+
+
+def import_graph(folder: str = "depthbench") -> dict[str, set[str]]:
+    """Module → the modules of ``folder`` it imports, at its top or inside a function (an import made late to save
+    time still ties the two); ``if TYPE_CHECKING:`` imports are left out, since they never run."""
+    files = {module_name(p.relative_to(ROOT)): p for p in sorted((ROOT / folder).rglob("*.py"))}
+    graph = {}
+    for name, path in files.items():
+        tree = ast.parse(path.read_text())
+        skip = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+                for b in node.body for n in ast.walk(b)}
+        edges = set()
+        for node in ast.walk(tree):
+            if id(node) in skip or not isinstance(node, (ast.Import, ast.ImportFrom)):
+                continue
+            for _, module, imported, _ in imports(path.relative_to(ROOT), ast.Module(body=[node], type_ignores=[])):
+                target = f"{module}.{imported}" if f"{module}.{imported}" in files else module
+                if target in files and target != name:
+                    edges.add(target)
+        graph[name] = edges
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected groups of more than one module (Tarjan's algorithm), each sorted."""
+    index, low, stack, on, found = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v), on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                found.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_circle_finder_finds_a_circle_through_a_late_import():
+    assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert circles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("folder", ["depthbench", "benchmarks"])
+def test_no_import_circle_between_modules(folder):
+    """A circle ties every module on it to every other: none may be changed, tested or read alone. Break one by moving
+    what two modules share into a third that imports neither (as ``depthbench.console`` holds the bar and the clock
+    that the training loop and the sweep's progress both print)."""
+    found = circles(import_graph(folder))
+    assert not found, "import circles (module → module it imports):\n" + "\n".join(
+        " ↔ ".join(group) for group in found)

@@ -1,4 +1,4 @@
-"""Losses against hand-computed values; masking of holes; every depthbench/conf/loss option never NaN."""
+"""Losses against hand-computed values; masking of holes; every conf/loss option never NaN."""
 import math
 
 import pytest

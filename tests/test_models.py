@@ -1,6 +1,6 @@
 """Models run on random input with no download: shapes, finiteness, parameter counts, names.
 
-Every ``depthbench/conf/model/*.yaml`` is tested as the runner builds it: a new model needs no edit here.
+Every ``conf/model/*.yaml`` is tested as the runner builds it: a new model needs no edit here.
 """
 import pytest
 import torch

@@ -14,7 +14,7 @@ from depthbench.config import CONF_DIR
 from tests.conftest import TINY
 from tests.helpers import runs
 
-REPO = CONF_DIR.parent.parent  # the checkout: depthbench/conf/ is the package's
+REPO = CONF_DIR.parent  # the checkout: conf/ is at its top
 # the existing tests a newcomer is picked up by: model (forward, backward, export), config, rules, losses, studies
 PICKED_UP = ["tests/test_models.py", "tests/test_config.py", "tests/test_rules.py", "tests/test_losses.py",
              "tests/test_mlflow_models.py::test_every_model_exports_with_a_dynamic_batch", "tests/test_studies.py"]
@@ -40,7 +40,7 @@ def newcomer_files(root: Path) -> list[Path]:
              "                 dropout: Annotated[float, Range(min=0, lt=1)] = 0.1) -> None:"),
             ("self.head = DepthHead(mix_channels)",
              "self.head = nn.Sequential(nn.Dropout2d(dropout), DepthHead(mix_channels))")),
-        "depthbench/conf/model/newcomer_cnn.yaml": _copy((REPO / "depthbench/conf/model/pure.yaml").read_text(), "",
+        "conf/model/newcomer_cnn.yaml": _copy((REPO / "conf/model/pure.yaml").read_text(), "",
             ("name: pure", "name: newcomer_cnn"), ("depthbench.models.PureCNN", "depthbench.models.newcomer.NewcomerCNN"),
             ("  dilations: [4, 8, 16]\n", "  dilations: [4, 8, 16]\n  dropout: 0.2\n")),
         "depthbench/newcomer_loss.py": '''"""Masked L1 loss, scaled."""
@@ -63,7 +63,7 @@ class NewcomerL1Loss(nn.Module):
         diff = torch.where(mask, (pred - torch.where(mask, target, torch.zeros_like(target))).abs(), 0.0)
         return self.scale * diff.sum() / mask.sum().clamp(min=1)
 ''',
-        "depthbench/conf/loss/newcomer_l1.yaml": "name: newcomer_l1\nfn:\n  _target_: depthbench.newcomer_loss.NewcomerL1Loss\n"
+        "conf/loss/newcomer_l1.yaml": "name: newcomer_l1\nfn:\n  _target_: depthbench.newcomer_loss.NewcomerL1Loss\n"
                                       "  scale: 2.0\n",
         "sweeps/experiment/newcomer_study.yaml": _copy((REPO / "sweeps/experiment/paper_models.yaml").read_text(), "",
             ("experiment=paper_models", "experiment=newcomer_study"), ("override /loss: rmse", "override /loss: newcomer_l1"),

@@ -36,9 +36,13 @@ def test_a_broken_path_is_never_chosen_and_the_tags_say_why():
 
 def test_the_probe_never_times_a_crashing_path_in_the_run_process():
     # a segfault in the run's own process would end it: the probe must survive and pick a working path
-    c = precision.choose(BrokenPath("segfault", "bf16-nhwc"), (X * 255).to(torch.uint8), CPU, False, True)
-    assert "bf16-nhwc" in c.broken and "bf16-nhwc" not in c.seconds
-    assert (c.precision, c.channels_last) != ("bf16", True)
+    # channels_last crashes in fp32 and bf16 alike: fp32-nhwc is a candidate on every CPU (bf16 only where its
+    # matmuls are fast enough to be worth checking)
+    c = precision.choose(BrokenPath("segfault", "nhwc"), (X * 255).to(torch.uint8), CPU, False, True)
+    crashed = [p for p in ("fp32-nhwc", "bf16-nhwc") if p in c.broken]
+    assert "fp32-nhwc" in crashed and not any(p in c.seconds for p in crashed), c
+    assert all("crashed the process" in c.broken[p] for p in crashed)
+    assert c.channels_last is False
 
 
 def test_an_explicit_broken_path_is_refused_with_what_to_use(make_cfg):

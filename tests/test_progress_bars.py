@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-BAR = ("from tqdm.auto import tqdm; from depthbench.progress import bar_disabled\n"
+BAR = ("from tqdm.auto import tqdm; from depthbench.console import bar_disabled\n"
        "for _ in tqdm(range(3), desc='bar-shown', disable={disable}): pass\n")
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from depthbench.config import CONF_DIR
 
-REPO = CONF_DIR.parent.parent
+REPO = CONF_DIR.parent
 FAST = "tests/test_sweep_progress.py::test_remaining_time_scales_by_how_the_jobs_done_compared_with_their_estimates"
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from depthbench.errors import DepthbenchError
 from depthbench.report import build, tables
-from depthbench.bench.fake_store import fake_run, fake_sweep
+from tests.fake_store import fake_run, fake_sweep
 from depthbench.report.query import select
 from depthbench.report.stats import comparisons, paired_bootstrap
 from tests.conftest import premade_store

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from depthbench.bench.fake_store import fake_run
+from tests.fake_store import fake_run
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate.__main__ import main as evaluate_main
 from depthbench.report import build

@@ -13,8 +13,8 @@ import pytest
 
 from depthbench.config import CONF_DIR
 
-REPO = CONF_DIR.parent.parent
-COMMAND = re.compile(r"`((?:python -m depthbench|python scripts/)[^`]*)`")
+REPO = CONF_DIR.parent
+COMMAND = re.compile(r"`((?:python -m depthbench|python -m benchmarks|python scripts/)[^`]*)`")
 REPORTS = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "reports").rglob("*.md")
                  if p.name != "README.md" or p.parent.name != "reports")
 # reports whose header command cannot regenerate them as they stand: rerun the command shown, then drop the line
@@ -22,7 +22,7 @@ STALE = {  # report: (what the check finds, why)
     "reports/bench/precision.md": ("writes /work/timing/precision.md", "it was copied here: rerun it with "
                                    "--out reports/bench/precision.md"),
     "reports/bench/report.md": ("No module named depthbench.report.bench",
-                                "python -m depthbench.report.bench is now python -m depthbench.bench report"),
+                                "python -m depthbench.report.bench is now python -m benchmarks report"),
     "reports/quick-2x2-synthetic/README.md": ("writes reports/sweep-20261214-014812",
                                               "its --out is the sweep's own folder name; the copy was renamed"),
 }

@@ -12,7 +12,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from depthbench.report import build, plots, tables
-from depthbench.bench.fake_store import fake_run, fake_sweep
+from tests.fake_store import fake_run, fake_sweep
 from depthbench.report.query import CURVE_KEYS, read_curves, select
 from depthbench.tracking import StoreReader
 from depthbench.report.stats import comparisons

@@ -11,7 +11,7 @@ import sys
 import pytest
 import requests
 
-from depthbench.server import allowed_hosts
+from depthbench.tracking.server import allowed_hosts
 from tests.servers import free_port, wait_for
 
 NAME = "mlflow.team.example"
@@ -29,13 +29,13 @@ def test_the_recipes_server_answers_its_name_and_refuses_others(tmp_path):
     env = {**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true"}
     for name in ("MLFLOW_AUTH_ADMIN_PASSWORD", "MLFLOW_TRACKING_URI", "MLFLOW_SERVER_ALLOWED_HOSTS"):
         env.pop(name, None)
-    proc = subprocess.Popen([sys.executable, "-m", "depthbench.server", "start", "--state-dir", str(state),
+    proc = subprocess.Popen([sys.executable, "-m", "depthbench.tracking.server", "start", "--state-dir", str(state),
                              "--port", str(port), "--workers", "1", "--allowed-hosts", NAME,
                              "--cors-allowed-origins", f"https://{NAME}"], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines = []
     try:  # the recipe prints its line only after its lock check (over 127.0.0.1) passed
-        wait_for(lambda: proc.poll() is not None or any("depthbench.server: MLflow on" in x for x in lines) or
+        wait_for(lambda: proc.poll() is not None or any("depthbench.tracking.server: MLflow on" in x for x in lines) or
                  lines.append(proc.stdout.readline()), timeout=180, what="the recipe's server")
         assert proc.poll() is None, "".join(lines)[-3000:]
         admin = ("admin", (state / "admin_password").read_text().strip())

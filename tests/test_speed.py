@@ -1,6 +1,6 @@
 """Inference speed beside accuracy: ``speed.measure`` times in the precision and layout it is given within its budget;
 a trained run logs ``speed/*`` in its own (``trainer.time_inference``); the report shows them per machine; ``python
--m depthbench.bench latency`` writes its table. Real runs into SQLite under tmp, a width-4 Model 1 (full-size frames)."""
+-m benchmarks latency`` writes its table. Real runs into SQLite under tmp, a width-4 Model 1 (full-size frames)."""
 import re
 import time
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from depthbench.bench import latency
+from benchmarks import latency
 from depthbench.config import compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
@@ -142,7 +142,7 @@ def test_bench_latency_writes_its_table(tmp_path):
                   "fp32,bf16", "--out", str(out), *TINY_PURE])
     text = out.read_text()
     assert text.startswith("# Inference latency of Models 0, 1 and 2")
-    assert "- command: `python -m depthbench.bench latency --models pure" in text and "torch " + torch.__version__ in text
+    assert "- command: `python -m benchmarks latency --models pure" in text and "torch " + torch.__version__ in text
     assert re.search(r"- CPU: .+, \d+ logical cores, \d+ torch threads; load average", text)
     rows = [line for line in text.splitlines() if line.startswith("| Model 1 (pure)")]
     assert [r.split("|")[3].strip() for r in rows] == ["fp32", "bf16 autocast"]

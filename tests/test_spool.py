@@ -5,7 +5,7 @@ import pytest
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
-from depthbench import spool
+from depthbench.tracking import spool
 from depthbench.errors import DepthbenchError
 from depthbench.tracking import RunTracker, check_store
 
@@ -70,7 +70,7 @@ def test_a_store_still_down_at_the_end_says_what_was_kept_and_how_to_replay_it(t
             t.log_state({"model": {}}, "checkpoints/final.pt")
     message = str(e.value)
     assert f"run {t.run_id} is not marked FINISHED" in message and str(t.spool.path) in message
-    assert f"python -m depthbench.spool {t.spool.path}" in message
+    assert f"python -m depthbench.tracking.spool {t.spool.path}" in message
     assert MlflowClient(uri).get_run(t.run_id).info.status == "RUNNING"
 
     assert spool.main([str(t.spool.path)]) == 1  # still down: says so, keeps the file
@@ -118,7 +118,7 @@ def test_a_sqlite_store_that_cannot_be_written_is_named(tmp_path):
 def test_a_sweep_on_an_unreachable_server_stops_before_any_job(make_cfg, caplog):
     from omegaconf import open_dict
 
-    from depthbench.sweep import SweepCallback
+    from depthbench.sweep.callback import SweepCallback
     from tests.conftest import hydra_app
 
     cfg = make_cfg(hydra_config=True)

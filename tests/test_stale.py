@@ -11,8 +11,9 @@ import psutil
 import pytest
 from mlflow.tracking import MlflowClient
 
-from depthbench import process, stale, tracking
-from depthbench.bench.fake_store import fake_run
+from depthbench import tracking
+from depthbench.tracking import process, stale
+from tests.fake_store import fake_run
 from depthbench.config.rules import problems
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY, premade_store

@@ -12,7 +12,7 @@ from omegaconf import OmegaConf, open_dict
 from depthbench.config import studies
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import sweep_lines
-from depthbench.sweep import check_jobs, is_basic, job_overrides
+from depthbench.sweep.jobs import check_jobs, is_basic, job_overrides
 from tests.conftest import TINY, hydra_app
 from tests.helpers import depthbench, resnet50_state, runs, vgg19_state
 
@@ -94,13 +94,15 @@ def search_trials(sweep) -> list[list[str]]:
 def test_study_composes_every_job_and_runs_one_at_smoke_size(make_cfg, stem_checkpoints, study):
     from depthbench.runner import run
 
+    if study not in TABLE:  # a new study: its row is generated, never written by hand
+        pytest.fail(f"sweeps/README.md has no row for {study}: {STALE}")
     overrides, n_jobs = [f"experiment={study}"], int(TABLE[study]["jobs"])
     sweep = make_cfg(*overrides, tiny=False, hydra_config=True)
     assert sweep.hydra.sweeper.params, "a study sweeps something (hydra.sweeper.params)"
     with hydra_app():
         jobs = job_overrides(sweep) if is_basic(sweep) else search_trials(sweep)
         check_jobs(sweep, jobs)  # every job at full size: its schedule fits its subset, its snapshots fall inside it
-    assert len(jobs) == n_jobs, f"sweeps/README.md says {n_jobs} jobs for {study}"
+    assert len(jobs) == n_jobs, f"sweeps/README.md says {n_jobs} jobs for {study}, the sweep has {len(jobs)}: {STALE}"
     assert len({tuple(sorted(j)) for j in jobs}) == n_jobs  # no job launched twice
     if not is_basic(sweep):
         return  # a search trains at smoke size from the command line: tests/test_search.py (4 trials, one parent)

@@ -6,7 +6,7 @@ import pytest
 
 from mlflow.tracking import MlflowClient
 
-from depthbench.sweep import SweepCallback
+from depthbench.sweep.callback import SweepCallback
 from depthbench.tracking import PARENT_ENV, RunTracker, resolve_uri
 from tests.conftest import hydra_app
 

@@ -15,9 +15,10 @@ import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import open_dict
 
-from depthbench import cost
-from depthbench.progress import SweepProgress, bar_disabled
-from depthbench.sweep import SweepCallback
+from depthbench.sweep import cost
+from depthbench.console import bar_disabled, clock
+from depthbench.sweep.progress import SweepProgress
+from depthbench.sweep.callback import SweepCallback
 from depthbench.tracking import DESCRIPTION_TAG, PARENT_ENV, RunTracker, resolve_uri
 from tests.conftest import TINY, hydra_app
 from tests.helpers import depthbench, runs
@@ -109,7 +110,7 @@ def test_remaining_time_scales_by_how_the_jobs_done_compared_with_their_estimate
     assert bar_disabled() is True
     monkeypatch.setenv("TQDM_DISABLE", "0")
     assert bar_disabled() is None
-    assert cost.clock(3725) == "1:02:05" and cost.clock(65) == "1:05"
+    assert clock(3725) == "1:02:05" and clock(65) == "1:05"
 
 
 @pytest.mark.slow
@@ -127,7 +128,7 @@ def test_a_sweeps_log_has_its_estimate_then_the_remaining_time_after_each_job(tm
 
 @pytest.mark.parametrize("disable,shown", [(None, True), ("1", False)])
 def test_a_terminal_gets_a_bar_unless_tqdm_disable_says_no(disable, shown):
-    code = "from depthbench.progress import SweepProgress; p = SweepProgress([1.0, 1.0]); p.advance(2); p.close()"
+    code = "from depthbench.sweep.progress import SweepProgress; p = SweepProgress([1.0, 1.0]); p.advance(2); p.close()"
     env = {k: v for k, v in os.environ.items() if k != "TQDM_DISABLE"} | ({"TQDM_DISABLE": disable} if disable else {})
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal 100 columns wide

@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -21,9 +22,9 @@ from depthbench.config import CONF_DIR, SWEEPS_DIR
 from tests.conftest import TINY
 
 REPO = Path(__file__).resolve().parent.parent
-BUILD_INPUTS = ["pyproject.toml", "setup.py", "README.md", "depthbench", "hydra_plugins", "sweeps"]
+BUILD_INPUTS = ["pyproject.toml", "setup.py", "README.md", "depthbench", "hydra_plugins", "conf", "sweeps"]
 SCRIPTS = ["depthbench", "depthbench-report", "depthbench-predict", "depthbench-data", "depthbench-spool",
-           "depthbench-server", "depthbench-bench"]
+           "depthbench-server"]
 
 # run inside the venv: where depthbench comes from, and every requirement of its metadata (extras aside) satisfied
 CHECK = """
@@ -62,6 +63,10 @@ def venv(tmp_path_factory) -> Path:
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
                     "-w", str(root / "dist"), str(source)], check=True, timeout=300, cwd=root, env=env)
     (wheel,) = (root / "dist").glob("depthbench-*.whl")
+    with zipfile.ZipFile(wheel) as z:  # only the harness: its configs and studies, not the project's benchmarks
+        names = z.namelist()
+    assert "depthbench/conf/config.yaml" in names and "depthbench/sweeps/README.md" in names, names
+    assert not [n for n in names if n.startswith(("benchmarks/", "tests/")) or "fake_store" in n], names
     venv = root / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "--no-deps",

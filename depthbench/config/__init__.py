@@ -75,7 +75,7 @@ def checked(cfg: DictConfig) -> Config:
 
 def converted(cfg: DictConfig) -> Config:
     """``cfg`` converted into the schema's dataclasses, not checked: ``checked``'s conversion, and a sweep's own config
-    in its launching process (the sweep callback; each job is checked as it will run, ``sweep.check_jobs``). Hydra's
+    in its launching process (the sweep callback; each job is checked as it will run, ``sweep.jobs.check_jobs``). Hydra's
     node (``hydra``), which a sweep's config carries and the schema does not type, stays out."""
     if "hydra" not in cfg:
         return OmegaConf.to_object(cfg)

@@ -4,7 +4,7 @@ A model's ``net``, a loss's ``fn`` and a data source's ``source`` are not typed 
 constructor parameters of the class their ``_target_`` names, typed and ranged in its signature
 (``depthbench.config.ranges``), so a new model, loss or source is its class and its YAML. The schedule, trainer and
 tracking options name their schema first in their defaults list (``- /schema_trainer``); the values and their
-comments stay in ``depthbench/conf/`` and no field here has a default. A field's metadata says what range of values it
+comments stay in ``conf/`` and no field here has a default. A field's metadata says what range of values it
 takes (``min``/``gt``/``max``/``lt``: inclusive/exclusive bounds, for a list on each element; ``choices``;
 ``length`` of a list; ``open`` for a node whose keys are a class's keyword arguments, ``signature`` when they are
 checked against that class's signature); ``depthbench.config.rules`` checks them with the rules between keys, before

@@ -1,6 +1,6 @@
 """Data sources, the contract they keep, and the split/subset logic every source shares.
 
-A source is what ``data.source`` in ``depthbench/conf/data/<name>.yaml`` builds: ``synthetic.SyntheticSource``,
+A source is what ``data.source`` in ``conf/data/<name>.yaml`` builds: ``synthetic.SyntheticSource``,
 ``nyu.NYULabeledSource``, ``nyu_csv.DenseDepthSource``. Each reads its frames and hands them to
 ``frame_cache.load_cached``, which preprocesses and caches them.
 """

@@ -17,7 +17,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from depthbench.errors import DepthbenchError
-from depthbench.progress import bar_disabled
+from depthbench.console import bar_disabled
 
 __all__ = ["fetch", "sha256_of"]
 

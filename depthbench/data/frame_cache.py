@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from depthbench.data.split import DepthSplit
 from depthbench.data.preprocess import resize_depth, resize_rgb
-from depthbench.progress import bar_disabled
+from depthbench.console import bar_disabled
 
 __all__ = ["load_cached"]
 

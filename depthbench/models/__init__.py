@@ -1,6 +1,6 @@
 """Depth models: ``pure`` (paper's Model 1), ``transfer`` (Model 2), ``eigen2014`` (Model 0: Eigen et al.'s), and the contract every model keeps.
 
-A model is any ``nn.Module`` that ``depthbench/conf/model/<name>.yaml`` builds (``net._target_``) and that is a
+A model is any ``nn.Module`` that ``conf/model/<name>.yaml`` builds (``net._target_``) and that is a
 ``DepthModel``; one that also is a ``StemModel`` gets its frozen stems' features cached by the engine.
 """
 from __future__ import annotations

@@ -40,7 +40,7 @@ def markdown_table(model: nn.Module, input_size=(1, 3, 228, 304)) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # one table per depthbench/conf/model/*.yaml, built as a run builds it
+if __name__ == "__main__":  # one table per conf/model/*.yaml, built as a run builds it
     from hydra.utils import instantiate
 
     from depthbench.config import CONF_DIR, compose_config

@@ -9,7 +9,7 @@ import sys
 from depthbench.errors import DepthbenchError
 from depthbench.report import build
 from depthbench.report.register import DEFAULT_METRIC, register_best
-from depthbench.stale import end_stale
+from depthbench.tracking.stale import end_stale
 from depthbench.tracking import resolve_uri
 
 DESCRIPTION = ("The report of a sweep, an experiment or any filtered set of runs: Tables 1-2 beside the paper's "

@@ -56,7 +56,7 @@ def settings(config: DictConfig) -> "Search":
     except TypeError as e:  # a key Search does not take: Hydra would refuse it next, after the parent run opened
         keys = ", ".join(p for p in inspect.signature(Search).parameters)
         raise DepthbenchError(f"hydra.sweeper: {e}; the search sweeper takes {keys} "
-                              f"(depthbench/conf/hydra/sweeper/search.yaml says what each means).") from None
+                              f"(conf/hydra/sweeper/search.yaml says what each means).") from None
 
 
 def trial_count(config: DictConfig) -> int:
@@ -104,7 +104,7 @@ def sampler_config(sampler: Any, in_flight: int) -> dict | None:
 
 
 class Search:
-    """The settings of depthbench/conf/hydra/sweeper/search.yaml (a study's ``hydra.sweeper``), and the sweep they run."""
+    """The settings of conf/hydra/sweeper/search.yaml (a study's ``hydra.sweeper``), and the sweep they run."""
 
     def __init__(self, study_name: str, direction: str, n_trials: int, n_jobs: int = 1,
                  max_batch_size: int | None = None, sampler: Any = None, params: Any = None, per: Any = None,

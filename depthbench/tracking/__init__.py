@@ -10,11 +10,11 @@
 - ``history``: metric histories read back (the report's curves, the benchmark's epoch times);
 - ``reader``: a store opened to read runs back (the report's experiment, sweep, runs and artifact files);
 - ``fluent``: MLflow's fluent run, for the benchmark's textbook loop only;
-- ``access``: users and permissions on a basic-auth server (``python -m depthbench.server grant``).
+- ``access``: users and permissions on a basic-auth server (``python -m depthbench.tracking.server grant``).
 
 ``from depthbench import tracking`` and ``tracking.<name>`` reach every public name of these modules but ``access``'s.
 """
-from depthbench.redaction import redact, redact_files
+from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)

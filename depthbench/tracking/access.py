@@ -1,5 +1,5 @@
 """Who may read or write an experiment on a tracking server with MLflow's basic-auth app (``mlflow server --app-name
-basic-auth``): its users and their permissions, through MLflow's auth client. ``depthbench.server grant`` is the
+basic-auth``): its users and their permissions, through MLflow's auth client. ``depthbench.tracking.server grant`` is the
 command."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections.abc import Callable
 from mlflow.exceptions import MlflowException
 
 from depthbench.errors import DepthbenchError
-from depthbench.redaction import redact
+from depthbench.tracking.redaction import redact
 from depthbench.tracking.store import auth_error, check_store, ensure_experiment
 
 __all__ = ["grant"]

@@ -1,4 +1,4 @@
-"""Whether a run's process still lives: its ``process.heartbeat`` tag (``Heartbeat``), and what ``depthbench.stale``
+"""Whether a run's process still lives: its ``process.heartbeat`` tag (``Heartbeat``), and what ``depthbench.tracking.stale``
 writes when it is gone (``running_runs``, ``end_stale_run``, ``mark_replaced``) or was judged gone by mistake
 (``revive``)."""
 from __future__ import annotations
@@ -9,20 +9,20 @@ import time
 
 from mlflow.tracking import MlflowClient
 
-from depthbench import process
-from depthbench.redaction import redact
+from depthbench.tracking import process
+from depthbench.tracking.redaction import redact
 from depthbench.tracking.store import STORE_ERRORS, short_retries, sqlite_path
 
 __all__ = ["STALE_REASON", "REPLACED_BY", "Heartbeat", "revive", "running_runs", "end_stale_run", "mark_replaced"]
 
 log = logging.getLogger(__name__)
-STALE_REASON = "stale.reason"  # on a run ended KILLED because its process was gone: why (depthbench.stale)
+STALE_REASON = "stale.reason"  # on a run ended KILLED because its process was gone: why (depthbench.tracking.stale)
 REPLACED_BY = "stale.replaced_by"  # ... and the run of the same configuration (or sweep) that came after it
 
 
 class Heartbeat:
     """A daemon thread that rewrites a run's ``process.heartbeat`` tag (epoch ms) every ``interval`` seconds while its
-    process lives: how a process on another host tells that this run is still being run (``depthbench.process``).
+    process lives: how a process on another host tells that this run is still being run (``depthbench.tracking.process``).
     One tag write a beat (milliseconds); a store that does not answer costs a missed beat, never the run."""
 
     def __init__(self, uri: str, run_id: str, interval: float) -> None:

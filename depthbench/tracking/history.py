@@ -1,7 +1,7 @@
 """Metric histories read back: the report's curves (``histories``) and one run's series (``series``).
 
 MLflow's public API reads one history per call (``MlflowClient.get_metric_history``). The report's curves of 200
-runs shaped like ``python -m depthbench.bench report``'s (1750 epochs) are 1200 calls: 13–32 s through the client
+runs shaped like ``python -m benchmarks report``'s (1750 epochs) are 1200 calls: 13–32 s through the client
 (serial, 4 or 8 threads; two runs of ``python scripts/curve_read_cost.py 200`` on this loaded 2-core machine,
 December 2026) against 0.8–1.0 s for SQL on the SQLite store's ``metrics`` table, and the report's whole budget for
 200 runs is 15 s. So a SQLite store is read by SQL when its ``metrics`` table has the columns read here

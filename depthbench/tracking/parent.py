@@ -1,5 +1,5 @@
 """A sweep's parent run: made in the launching process (``create_run``: no fluent run to leak), its id handed to each
-job by ``PARENT_ENV``, its children listed and it ended by the sweep callback (``depthbench.sweep``)."""
+job by ``PARENT_ENV``, its children listed and it ended by the sweep callback (``depthbench.sweep.callback``)."""
 from __future__ import annotations
 
 import os
@@ -8,8 +8,8 @@ import time
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_RUN_NOTE, MLFLOW_SOURCE_NAME
 
-from depthbench import process
-from depthbench.redaction import redact
+from depthbench.tracking import process
+from depthbench.tracking.redaction import redact
 from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.store import STORE_ERRORS, store_error
 
@@ -35,7 +35,7 @@ def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, st
                      experiment: str | None = None) -> str:
     """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags)."""
     tags = redact({**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags,
-                   **process.identity_tags()})  # who runs it: depthbench.stale ends it once that process is gone
+                   **process.identity_tags()})  # who runs it: depthbench.tracking.stale ends it once that process is gone
     try:
         return MlflowClient(uri).create_run(experiment_id, run_name=name, tags=tags).info.run_id
     except STORE_ERRORS as e:  # a READ user's sweep stops here, before any run exists

@@ -11,7 +11,7 @@ from mlflow.tracking.context.registry import resolve_tags
 from mlflow.utils.mlflow_tags import MLFLOW_GIT_BRANCH, MLFLOW_GIT_COMMIT, MLFLOW_GIT_REPO_URL, MLFLOW_SOURCE_NAME
 
 import depthbench
-from depthbench.redaction import redact
+from depthbench.tracking.redaction import redact
 
 __all__ = ["PROJECT_ROOT", "flatten", "git_info", "source_tags"]
 

@@ -25,9 +25,9 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT, MLFLOW_RUN_NAME
 
-from depthbench import process
+from depthbench.tracking import process
 from depthbench.errors import DepthbenchError, TrialPruned
-from depthbench.redaction import redact, redact_files
+from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import models
 from depthbench.tracking.heartbeat import STALE_REASON, Heartbeat, revive
 from depthbench.tracking.parent import parent_from_env
@@ -136,7 +136,7 @@ class RunTracker:
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
         self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
-        # who runs it (host, pid, start time, heartbeat): depthbench.stale ends it KILLED once that process is gone
+        # who runs it (host, pid, start time, heartbeat): depthbench.tracking.stale ends it KILLED once that process is gone
         tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags, **process.identity_tags()})
         tags.update(parent_from_env())  # a resumed run moves to the sweep that continues it: it lists every job
         try:

@@ -2,7 +2,7 @@
 
 One JSON line per record (a batch of metrics, an artifact, the run's end) in
 ``<checkpoint dir>/<run id>.spool.jsonl``; artifact files beside it in ``<run id>.spool/``.
-``python -m depthbench.spool FILE [URI]`` replays it. Replaying twice writes nothing twice:
+``python -m depthbench.tracking.spool FILE [URI]`` replays it. Replaying twice writes nothing twice:
 metrics already in the store (same key and step) are skipped, artifacts are overwritten.
 """
 from __future__ import annotations
@@ -54,7 +54,7 @@ class Spool:
         self._append({"kind": "end", "status": status, "tags": tags})
 
     def command(self) -> str:
-        return f"python -m depthbench.spool {self.path}"
+        return f"python -m depthbench.tracking.spool {self.path}"
 
 
 def replay(path: str | Path, uri: str | None = None) -> dict[str, int]:
@@ -96,7 +96,7 @@ def replay(path: str | Path, uri: str | None = None) -> dict[str, int]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help") or len(argv) > 2:
-        print(__doc__.strip() + "\n\nusage: python -m depthbench.spool FILE [URI]")
+        print(__doc__.strip() + "\n\nusage: python -m depthbench.tracking.spool FILE [URI]")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     try:
         counts = replay(argv[0], argv[1] if len(argv) > 1 else None)

@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
 from depthbench.safe_io import probe_writable
-from depthbench.redaction import redact
+from depthbench.tracking.redaction import redact
 
 if TYPE_CHECKING:
     from depthbench.config.schema import Tracking
@@ -112,10 +112,10 @@ def auth_error(uri: str, e: BaseException, experiment: str | None = None) -> Dep
     if code == 401:
         fix = ("the user name or password is wrong or missing: set MLFLOW_TRACKING_USERNAME and "
                "MLFLOW_TRACKING_PASSWORD to your account on that server (its admin makes one with python -m "
-               "depthbench.server grant), in the environment rather than in the URI")
+               "depthbench.tracking.server grant), in the environment rather than in the URI")
     else:
         fix = (f"that user may read but not write {exp}: ask its owner or the server's admin for EDIT (python -m "
-               f"depthbench.server grant --experiment NAME --owners USER), or log to an experiment you own with "
+               f"depthbench.tracking.server grant --experiment NAME --owners USER), or log to an experiment you own with "
                f"tracking.experiment=NAME")
     return DepthbenchError(f"the MLflow tracking server {redact(uri)} refused {_user()} (HTTP {code}{where}): {fix}. "
                            f"Nothing was spooled or retried: a refused login or permission is not an outage.")

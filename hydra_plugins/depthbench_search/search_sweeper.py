@@ -1,4 +1,4 @@
-"""hydra/sweeper=search (depthbench/conf/hydra/sweeper/search.yaml): the class Hydra must find under
+"""hydra/sweeper=search (conf/hydra/sweeper/search.yaml): the class Hydra must find under
 ``hydra_plugins`` (it instantiates sweepers from that package only). Everything it does is ``Search``'s, in
 ``depthbench/search/sweeper.py``; this module imports nothing heavy, as Hydra imports it at each start."""
 from __future__ import annotations

@@ -13,7 +13,7 @@
 # after epoch 10 (docs/search-optuna.md).
 defaults:
   - override /schedule: searched      # three contiguous phases from two shares of schedule.epochs
-  - override /hydra/sweeper: search   # depthbench/conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
+  - override /hydra/sweeper: search   # conf/hydra/sweeper/search.yaml: pip install -e ".[search]"
 
 search:
   metric: test_norm/abs_rel

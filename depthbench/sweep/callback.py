@@ -6,89 +6,41 @@ composed and checked as the sweeper will launch it, and a sweep with a bad job s
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
 non-zero after listing the failures if there were any. It also says how long: the jobs' estimated time on this CPU at
-the start (``depthbench.cost``), job k of N with elapsed and remaining time after each (``depthbench.progress``), and
+the start (``depthbench.sweep.cost``), job k of N with elapsed and remaining time after each (``depthbench.sweep.progress``), and
 the measured wall time beside the estimate at the end, each in the log and on the parent run.
 """
 from __future__ import annotations
 
 import atexit
-import hashlib
-import json
 import logging
 import os
 import sys
 import time
 from pathlib import Path
 
-from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-from hydra.core.global_hydra import GlobalHydra
-from hydra.core.override_parser.overrides_parser import OverridesParser
-from hydra.errors import HydraException
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
-from depthbench import slurm
-from depthbench.config import converted, hydra_node_set, rules
+from depthbench.config import converted
 from depthbench.config.schema import Config
 from depthbench.errors import DepthbenchError
-from depthbench.search.space import check_sweep
 from depthbench.search.sweeper import parent_tags, settings, trial_count
+from depthbench.sweep import slurm
+from depthbench.sweep.jobs import check_jobs, is_basic, sweep_digest
 
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
 
-__all__ = ["SweepCallback", "job_overrides", "check_jobs", "is_basic", "sweep_digest", "estimate", "estimate_line"]
+__all__ = ["SweepCallback", "estimate", "estimate_line"]
 
 log = logging.getLogger("depthbench.sweep")
-
-
-def job_overrides(config: DictConfig) -> list[list[str]]:
-    """Each job's overrides, as Hydra's BasicSweeper expands them: ``hydra.sweeper.params`` then the command line."""
-    params = [f"{k}={v}" for k, v in (config.hydra.sweeper.get("params") or {}).items()]
-    parser = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader())
-    overrides = parser.parse_overrides([*params, *config.hydra.overrides.task])
-    return [job for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
-
-
-def is_basic(config: DictConfig) -> bool:
-    return str(config.hydra.sweeper.get("_target_", "")).endswith("BasicSweeper")
-
-
-def sweep_digest(config: DictConfig, experiment: str) -> str:
-    """12 hex digits of the sweep's command line without ``resume=``: a rerun of a killed sweep has the same, so its
-    parent names the killed parent's replacement (``stale.replaced_by``)."""
-    kept = sorted(o for o in config.hydra.overrides.task if not o.lstrip("+~").startswith("resume="))
-    return hashlib.sha256(json.dumps([experiment, kept]).encode()).hexdigest()[:12]
-
-
-def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
-    """Composes every job's config as the launcher will and checks it (``rules.check``); raises one
-    DepthbenchError naming each bad job, so that a sweep with one starts nothing. A search's jobs are not known
-    before it runs: without ``jobs`` given, each is checked as it starts."""
-    if jobs is None and not is_basic(config):
-        log.info("sweeper %s: each trial's values are checked as it starts", config.hydra.sweeper._target_)
-        check_sweep(config)
-        return
-    loader, jobs, bad = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), []
-    for i, overrides in enumerate(jobs):
-        try:
-            job = loader.load_sweep_config(config, list(overrides))
-            with hydra_node_set(job):  # as a launcher does before each job: ${hydra:...} reads the job's own
-                found = rules.problems(job)
-        except HydraException as e:  # a wrong type or an unknown key: Hydra's own message, which names it
-            found = [" ".join(f"{e}: {e.__cause__ or ''}".split())]
-        if found:
-            bad.append(f"job {i} ({' '.join(overrides)}): {' '.join(found)}")
-    if bad:
-        raise DepthbenchError(f"{len(bad)} of the sweep's {len(jobs)} jobs cannot run, so none was started and no "
-                              f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
 
 
 def estimate(config: DictConfig, cache_dir: str) -> tuple[list, list[float], dict[str, str]] | None:
     """(each job's ``cost.JobCost``, its estimated seconds on this machine, the parent's ``estimate.*`` tags) of the
     sweep ``config``, from ``cost.rates`` (cached in ``cache_dir``: ``trainer.cache_dir``); None, with a warning, when
     it cannot be made (the sweep runs without)."""
-    from depthbench import cost
+    from depthbench.sweep import cost
     from depthbench.precision import cpu_name
 
     try:
@@ -106,7 +58,8 @@ def estimate(config: DictConfig, cache_dir: str) -> tuple[list, list[float], dic
 
 def estimate_line(tags: dict[str, str]) -> str:
     """The estimate as the log and the parent's first description say it."""
-    from depthbench.cost import clock, human
+    from depthbench.console import clock
+    from depthbench.sweep.cost import human
 
     s = float(tags["estimate.seconds"])
     return (f"{tags['estimate.jobs']} jobs, estimated {human(s)} ({clock(s)}) on this CPU ({tags['estimate.machine']}"
@@ -144,7 +97,8 @@ class SweepCallback(Callback):
         except Exception:  # a warning would let the jobs start with no parent and no store made for them
             log.exception("the sweep's jobs could not be composed and checked, so none was started")
             raise SystemExit(2) from None
-        from depthbench import stale, tracking
+        from depthbench import tracking
+        from depthbench.tracking import stale
 
         self.uri = tracking.resolve_uri(s.tracking)
         try:
@@ -175,9 +129,10 @@ class SweepCallback(Callback):
 
     def _start_progress(self, config: DictConfig, name: str, jobs: list, seconds: list[float], tags: dict) -> None:
         """The estimate in the log and as the parent's metric at step 0, then a progress line after each job."""
-        from depthbench import progress, tracking
+        from depthbench import tracking
+        from depthbench.sweep import progress
 
-        from depthbench.cost import clock
+        from depthbench.console import clock
 
         log.info("sweep: %s", estimate_line(tags))
         uri, parent_id, total = self.uri, self.parent_id, sum(seconds)
@@ -207,7 +162,9 @@ class SweepCallback(Callback):
     def _finish_progress(self, parent_id: str, name: str, runs) -> None:
         """The last progress line, this machine's measured seconds per image cached for the next sweep's estimate, and
         the measured wall time beside the estimate on the parent."""
-        from depthbench import cost, tracking
+        from depthbench import tracking
+        from depthbench.console import clock
+        from depthbench.sweep import cost
 
         if self.watcher is not None:
             self.watcher.stop()
@@ -222,8 +179,8 @@ class SweepCallback(Callback):
         except OSError as e:
             log.warning("the measured seconds per image were not cached (%s)", e)
             measured = {}
-        line = f"{len(runs)} jobs in {cost.clock(wall)}" + (
-            f" (estimated {cost.clock(estimated)} at the start, measured/estimated {wall / estimated:.2f})"
+        line = f"{len(runs)} jobs in {clock(wall)}" + (
+            f" (estimated {clock(estimated)} at the start, measured/estimated {wall / estimated:.2f})"
             if estimated > 0 else "")
         log.info("sweep: %s%s", line, "".join(f"; {k} measured {s:.3f} s per training image"
                                              for k, s in measured.items()))

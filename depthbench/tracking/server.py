@@ -1,9 +1,9 @@
-"""``python -m depthbench.server``: a team's MLflow tracking server that lets in only its team (docs/team-server.md).
+"""``python -m depthbench.tracking.server``: a team's MLflow tracking server that lets in only its team (docs/team-server.md).
 
-    python -m depthbench.server --backend-store-uri postgresql+psycopg2://mlflow@db.lan/mlflow \\
+    python -m depthbench.tracking.server --backend-store-uri postgresql+psycopg2://mlflow@db.lan/mlflow \\
         --artifacts-destination /srv/mlflow/artifacts --host 10.0.0.5        # a team's server
-    python -m depthbench.server                                              # a try-out: SQLite, 127.0.0.1:5000
-    python -m depthbench.server grant --experiment depthbench --owners alice --readers bob,carol
+    python -m depthbench.tracking.server                                              # a try-out: SQLite, 127.0.0.1:5000
+    python -m depthbench.tracking.server grant --experiment depthbench --owners alice --readers bob,carol
 
 ``start`` (the default) runs ``mlflow server --app-name basic-auth``: every request needs a user and password, the
 admin's password is never MLflow's old default, the Flask secret key is set, artifacts are proxied (clients need no
@@ -171,9 +171,9 @@ def start(args: argparse.Namespace) -> int:
     state = Path(args.state_dir).resolve()
     where = ("MLFLOW_AUTH_ADMIN_PASSWORD" if os.environ.get("MLFLOW_AUTH_ADMIN_PASSWORD")
              else f"{state / 'admin_password'} (mode 0600)")
-    print(f"depthbench.server: MLflow on {url} (basic auth: {'off, loopback try-out' if args.no_auth else 'on'}); "
+    print(f"depthbench.tracking.server: MLflow on {url} (basic auth: {'off, loopback try-out' if args.no_auth else 'on'}); "
           + ("" if args.no_auth else f"admin user {args.admin_username!r}, password in {where}. Give each member an "
-             f"account and a study: python -m depthbench.server grant --tracking-uri {url} --experiment NAME "
+             f"account and a study: python -m depthbench.tracking.server grant --tracking-uri {url} --experiment NAME "
              f"--owners A --readers B,C"), flush=True)
     return proc.wait()
 
@@ -200,7 +200,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     """``start`` (the default when no command is named) or ``grant`` with its options."""
     if not argv or argv[0] not in ("start", "grant", "-h", "--help"):
         argv = ["start", *argv]
-    parser = argparse.ArgumentParser(prog="python -m depthbench.server", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m depthbench.tracking.server", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser("start", help="start the team server (the default)")
     s.add_argument("--backend-store-uri", help="postgresql+psycopg2://user@host/db (its password in PGPASSWORD or "

@@ -1,4 +1,4 @@
-"""``python -m depthbench.bench runs``: whole runs against the time their FLOPs need at this machine's peak.
+"""``python -m benchmarks runs``: whole runs against the time their FLOPs need at this machine's peak.
 
 For each model it runs one real job, ``python -m depthbench model=<model> <overrides>`` (the quick schedule by
 default), in a fresh folder, store and probe cache, timed from outside, and reads the run's own timings:
@@ -26,8 +26,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, tracking
-from depthbench.bench.header import REPORT, header, write
-from depthbench.flops import machine_peaks, train_flops
+from benchmarks.header import REPORT, header, write
+from depthbench.sweep.flops import machine_peaks, train_flops
 from depthbench.config import compose_config
 from depthbench.data import load_splits
 from depthbench.errors import DepthbenchError
@@ -134,7 +134,7 @@ def bound(r: dict) -> str:
 
 def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps: int) -> str:
     lines = ["# Whole runs against their FLOP-limited time", "",
-             *header(f"python -m depthbench.bench runs {' '.join(argv)}"),
+             *header(f"python -m benchmarks runs {' '.join(argv)}"),
              f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
              f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}; after the runs: matmul fp32 "
              f"{peaks['matmul_fp32 after']:.0f}, bf16 {peaks['matmul_bf16 after']:.0f} (the limits use the first)",
@@ -166,7 +166,7 @@ def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench runs", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m benchmarks runs", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", default=["schedule=quick", "loss=rmse"],
                         help="Hydra overrides of every run")

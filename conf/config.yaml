@@ -1,7 +1,7 @@
 # depthbench: one job = one configuration of the study = one MLflow run.
 # Defaults follow the paper (Table 1 schedule, 32 training images, RMSE loss) except the data,
 # which is synthetic so it runs anywhere: data=nyu reads the real labeled file.
-# A group's options are the files of its folder (depthbench/conf/<group>/; sweeps/<group>/ for experiment and
+# A group's options are the files of its folder (conf/<group>/; sweeps/<group>/ for experiment and
 # launcher), each saying in its first lines what it is; `python -m depthbench --help` lists them all.
 defaults:
   - schema                 # every key's type and range (depthbench/config/schema.py), checked before a run opens
@@ -14,7 +14,7 @@ defaults:
   - tracking: sqlite       # MLflow store: a file in the launch dir (server: a shared one)
   - experiment: null       # a study of sweeps/experiment/: experiment=paper_table2 sets only its deltas
   - launcher: null         # how -m jobs run (sweeps/launcher/): null = one after another
-  - optional local: default  # your machine's settings, git-ignored: depthbench/conf/local/default.yaml or, for an
+  - optional local: default  # your machine's settings, git-ignored: conf/local/default.yaml or, for an
                            # installed depthbench, ./conf/local/default.yaml where you run (docs/install.md)
 
 # Training-subset size: a value, not a group, so `subset=8` and `-m subset=8,32,128,795` work
@@ -62,7 +62,7 @@ hydra:
     subdir: ${hydra.job.num}
   callbacks:
     sweep:                 # one MLflow parent run per -m sweep, its jobs nested under it
-      _target_: depthbench.sweep.SweepCallback
+      _target_: depthbench.sweep.callback.SweepCallback
   help:
     app_name: depthbench
     header: |

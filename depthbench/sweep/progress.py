@@ -1,6 +1,6 @@
 """A sweep's progress: job k of N, elapsed and remaining time, as a log line, a tqdm bar and the parent run's record.
 
-The remaining time is the start's estimate of the jobs left (``depthbench.cost``), scaled by how the jobs done so far
+The remaining time is the start's estimate of the jobs left (``depthbench.sweep.cost``), scaled by how the jobs done so far
 compared with their own estimates: a machine slower or busier than its measurement is caught after the first job.
 Jobs that run in the launching process (Hydra's basic launcher) report as each ends (``SweepProgress.advance``); those
 of joblib, submitit or Slurm run elsewhere, and a ``Watcher`` thread counts their ended runs in the store instead.
@@ -8,25 +8,18 @@ of joblib, submitit or Slurm run elsewhere, and a ``Watcher`` thread counts thei
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from typing import Callable
 
 from tqdm.auto import tqdm
 
-from depthbench.cost import clock
+from depthbench.console import bar_disabled, clock
 
-__all__ = ["SweepProgress", "Watcher", "bar_disabled", "WATCH_SECONDS"]
+__all__ = ["SweepProgress", "Watcher", "WATCH_SECONDS"]
 
 log = logging.getLogger("depthbench.sweep")
 WATCH_SECONDS = 10.0  # at most this long between two looks at the store for jobs of other processes (one query)
-
-
-def bar_disabled() -> bool | None:
-    """tqdm's ``disable``: True when TQDM_DISABLE says so, else None (no bar when stderr is not a terminal). An explicit
-    ``disable=None`` would override tqdm's own reading of TQDM_DISABLE."""
-    return True if os.environ.get("TQDM_DISABLE", "").strip().lower() not in ("", "0", "false", "no") else None
 
 
 class SweepProgress:

@@ -1,6 +1,6 @@
 """Runs with known numbers, written through the real ``RunTracker`` but without training.
 
-The report's tests check its tables against these numbers, and ``python -m depthbench.bench report``
+The report's tests check its tables against these numbers, and ``python -m benchmarks report``
 times a report over hundreds of them. Every value a run logs derives from its ``abs_rel`` and ``rmse``
 (normalised units): per-image rows are centred on them, so the logged means equal them exactly.
 """

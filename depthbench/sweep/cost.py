@@ -21,7 +21,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "counted_gflop", "gflop",
-           "train_seconds", "variant", "job_images", "seconds", "human", "clock", "sweep_jobs", "table_row", "bf16_hardware", "rates",
+           "train_seconds", "variant", "job_images", "seconds", "human", "sweep_jobs", "table_row", "bf16_hardware", "rates",
            "record", "JobCost", "job_costs", "MIN_RECORDED_IMAGES"]
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ MACHINES = {
 # (and the bf16 hardware it had: another EPYC with AVX-512 bf16 trains Model 1 in bf16 5-7x faster than the row's)
 MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2, False), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2, True)}
 EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
-# GFLOP per image at 228×304, as the benchmark counts them (depthbench.flops.train_flops: torch's
+# GFLOP per image at 228×304, as the benchmark counts them (depthbench.sweep.flops.train_flops: torch's
 # FlopCounterMode over the forward, and over a step's forward and autograd backward): frozen stems cost nothing in
 # transfer's step and evaluation (cached features), fine-tuned stems are trained too. Eval: the forward.
 # ``python scripts/study_cost.py --count`` counts them again.
@@ -62,7 +62,7 @@ def counted_gflop(cfg) -> tuple[float, float]:
     """(train step, forward) GFLOP of one image through ``cfg``'s model, counted as TRAIN_GFLOP's are."""
     import torch
 
-    from depthbench.flops import train_flops
+    from depthbench.sweep.flops import train_flops
     from depthbench.runner import build
 
     model = build(cfg.model.net)
@@ -107,17 +107,11 @@ def human(seconds: float) -> str:
     return f"{seconds / 60:.0f} min" if hours < 1 else f"{hours:.1f} h" if hours < 48 else f"{hours / 24:.1f} days"
 
 
-def clock(seconds: float) -> str:
-    """``1:02:03`` or ``2:03`` (minutes:seconds): a progress line's elapsed and remaining times."""
-    s = int(round(max(seconds, 0)))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
 def sweep_jobs(sweep: DictConfig) -> list[list[str]]:
-    """Each job's overrides: the grid's jobs (``sweep.job_overrides``) or, for a search, each trial of each study with
+    """Each job's overrides: the grid's jobs (``sweep.jobs.job_overrides``) or, for a search, each trial of each study with
     the command line's values (whatever values it draws, a trial trains subset × epochs images: an upper bound, as a
     pruned trial stops early)."""
-    from depthbench.sweep import is_basic, job_overrides
+    from depthbench.sweep.jobs import is_basic, job_overrides
     from depthbench.search.sweeper import studies
 
     if is_basic(sweep):

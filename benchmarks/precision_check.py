@@ -1,6 +1,6 @@
 """bf16 against fp32: final test metrics over seeds, paired by seed (opt-in: minutes to hours).
 
-    python -m depthbench.bench precision [hydra overrides] [--models pure,transfer --seeds 0,1,2 --store URI]
+    python -m benchmarks precision [hydra overrides] [--models pure,transfer --seeds 0,1,2 --store URI]
 
 Each (model, seed) is trained in both precisions (or found FINISHED in ``--store``) and bf16 − fp32 is compared
 paired by seed, with the smallest difference the seeds can detect.
@@ -18,7 +18,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from depthbench import tracking
-from depthbench.bench.header import REPORT, csv, header, load, write
+from benchmarks.header import REPORT, csv, header, load, write
 from depthbench.config import compose_config
 
 __all__ = ["main", "precision_check", "paired_summary"]
@@ -65,7 +65,7 @@ def precision_check(args) -> str:
     from depthbench.runner import run
 
     lines = ["# bf16 vs fp32: final test metrics over seeds", "",
-             *header("python -m depthbench.bench precision " + " ".join(args.argv), f"at the start: {load()}"),
+             *header("python -m benchmarks precision " + " ".join(args.argv), f"at the start: {load()}"),
              f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
              f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
              f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]
@@ -120,7 +120,7 @@ def _precision_table(model: str, results: dict[str, list[dict]], args) -> list[s
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    pp = argparse.ArgumentParser(prog="python -m depthbench.bench precision", description=__doc__.split("\n\n")[0],
+    pp = argparse.ArgumentParser(prog="python -m benchmarks precision", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pp.add_argument("overrides", nargs="*", default=["schedule=quick"],
                     help="Hydra overrides of each run (default: schedule=quick, the README's quick sweep)")

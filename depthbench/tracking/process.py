@@ -1,4 +1,4 @@
-"""Who runs a run, and whether that process still lives: the liveness rules behind ``depthbench.stale``.
+"""Who runs a run, and whether that process still lives: the liveness rules behind ``depthbench.tracking.stale``.
 
 Every run (a job's and a sweep's parent) carries its process' identity as tags — host, pid, the process' start
 time and its pid namespace — and a heartbeat tag its process rewrites every ``tracking.heartbeat_interval``

@@ -1,4 +1,4 @@
-"""``python -m depthbench.bench launchers``: what each Hydra launcher costs per job beyond the training itself.
+"""``python -m benchmarks launchers``: what each Hydra launcher costs per job beyond the training itself.
 
 For each launcher it runs one real sweep, ``python -m depthbench -m`` of ``--jobs`` tiny jobs (seeds 0..N-1) into
 a fresh SQLite store, and times it from outside. The jobs' own MLflow start and end times say when at least one
@@ -83,9 +83,9 @@ def sweep(launcher: str, jobs: int, n_jobs: int, overrides: list[str], workdir: 
 
 
 def table(rows: list[dict], argv: list[str]) -> str:
-    from depthbench.bench.header import header  # torch and MLflow: not before the timed start-ups
+    from benchmarks.header import header  # torch and MLflow: not before the timed start-ups
 
-    lines = ["# Launcher start-up cost", "", *header(f"python -m depthbench.bench launchers {' '.join(argv)}"), "",
+    lines = ["# Launcher start-up cost", "", *header(f"python -m benchmarks launchers {' '.join(argv)}"), "",
              "Each sweep: tiny jobs (2 epochs of 2 steps on 4 images, fp32, 1 torch thread, no report) into a fresh "
              "SQLite store. *Runs open*: time with at least one MLflow run open; *overlap*: run time hidden by "
              "another run open at once; *first run opens*: from the command's start; *after the last*: to its exit.", "",
@@ -100,7 +100,7 @@ def table(rows: list[dict], argv: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench launchers", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m benchmarks launchers", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of every job (e.g. model=transfer)")
     parser.add_argument("--launchers", default="basic,joblib", help=f"comma-separated, of: {', '.join(LAUNCHERS)}")
@@ -127,6 +127,6 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name}: {rows[-1]['per_job']:.1f} s start-up per job", file=sys.stderr)
     text = table(rows, argv)
     print(text)
-    from depthbench.bench.header import write
+    from benchmarks.header import write
 
     write(text, args.out)

@@ -1,4 +1,4 @@
-"""``python -m depthbench.bench latency``: inference latency of Models 0, 1 and 2 at the paper's input size.
+"""``python -m benchmarks latency``: inference latency of Models 0, 1 and 2 at the paper's input size.
 
 Each model (Model 0: Eigen et al. 2014's coarse network alone and coarse + fine; Model 1; Model 2 with its stems, as a
 user deploys it) is timed by ``evaluate.speed.measure``, the code every run and evaluation logs ``speed/*`` with: the
@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from depthbench import precision
-from depthbench.bench.header import REPORT, csv, header, load, write
+from benchmarks.header import REPORT, csv, header, load, write
 from depthbench.config import checked, compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import speed
@@ -82,7 +82,7 @@ def _spread(values: list[float], digits: int = 1) -> str:
 def report(results: list[dict], argv: list[str], size: tuple[int, int], repeats: int, budget: float,
            load_start: str, seconds: float) -> str:
     lines = ["# Inference latency of Models 0, 1 and 2", "",
-             *header(f"python -m depthbench.bench latency {' '.join(argv)}", f"at the start: {load_start}, at the end: "
+             *header(f"python -m benchmarks latency {' '.join(argv)}", f"at the start: {load_start}, at the end: "
                      f"{load()}", f", {seconds:.0f} s in all"),
              f"- input {size[0]}×{size[1]} RGB (H×W; the paper's is 228×304), random pixels; output 55×74 depth at the "
              f"paper's size",
@@ -129,7 +129,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench latency", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m benchmarks latency", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", default=[], help="Hydra overrides of every model (model.net.*)")
     parser.add_argument("--models", type=csv(), default=list(MODELS), help=f"comma-separated: {', '.join(MODELS)}, or "

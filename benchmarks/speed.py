@@ -1,18 +1,18 @@
 """Speed of the harness against a textbook PyTorch loop, read against this machine's measured peak.
 
-    python -m depthbench.bench [speed] [--steps 6 --batch 4 --models pure,transfer --precisions fp32,bf16]
+    python -m benchmarks [speed] [--steps 6 --batch 4 --models pure,transfer --precisions fp32,bf16]
 
 It measures, in one process:
 
 1. the machine: fp32 and bf16 matmul and 3×3 conv throughput (GFLOP/s, best of a few repeats);
 2. the harness: ``engine.train`` with the real ``RunTracker`` into a temp SQLite store, configured by
-   composing ``depthbench/conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
+   composing ``conf/`` as a job would. Train images/s come from the run's own ``train/epoch_seconds``
    (one step per epoch; the first epoch is warm-up and dropped); eval images/s from timing
    ``engine.predict`` on the test inputs; the logging share is ``logging_seconds`` / wall;
 3. a textbook loop on the same model and images: fp32, ``DataLoader`` over float tensors, the full
    forward (stems included) every step, a synchronous ``mlflow.log_metric`` per step.
 
-FLOPs per image are counted by ``depthbench.flops.train_flops``.
+FLOPs per image are counted by ``depthbench.sweep.flops.train_flops``.
 """
 from __future__ import annotations
 
@@ -29,11 +29,11 @@ from hydra.utils import instantiate
 from torch.utils.data import DataLoader, TensorDataset
 
 from depthbench import engine, tracking
-from depthbench.bench.header import REPORT, csv, fmt, header, load, write
+from benchmarks.header import REPORT, csv, fmt, header, load, write
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
-from depthbench.flops import machine_peaks, train_flops
+from depthbench.sweep.flops import machine_peaks, train_flops
 from depthbench.models import has_frozen_stems
 from depthbench.runner import build, fast_path
 
@@ -152,7 +152,7 @@ def logging_cost(store: str, steps: int = 200, flush_every: int = 8) -> dict[str
 
 
 def speed(args) -> str:
-    command = "python -m depthbench.bench speed " + " ".join(args.argv)
+    command = "python -m benchmarks speed " + " ".join(args.argv)
     lines = ["# Benchmark: harness vs textbook loop", "", *header(command, f"at the start: {load()}")]
     print("\n".join(lines), flush=True)
     peaks = machine_peaks(args.peak_reps, args.peak_size, engine.resolve_device(args.device or "auto"))
@@ -291,7 +291,7 @@ def _targets(targets, fp32_rows, bf16_rows, peaks, args) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    sp = argparse.ArgumentParser(prog="python -m depthbench.bench speed", description=__doc__.split("\n\n")[0],
+    sp = argparse.ArgumentParser(prog="python -m benchmarks speed", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     sp.add_argument("overrides", nargs="*", help="Hydra overrides for every configuration (e.g. model.net.width=8)")
     sp.add_argument("--steps", type=int, default=6, help="timed fp32 train steps per configuration (after 1 warm-up)")

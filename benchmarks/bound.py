@@ -1,4 +1,4 @@
-"""``python -m depthbench.bench bound``: where one training step's time goes, operator class by operator class, and
+"""``python -m benchmarks bound``: where one training step's time goes, operator class by operator class, and
 the bound that follows from it.
 
 For each model it builds the run's own pieces (``runner.build``, the precision probe's choice of precision and layout
@@ -35,8 +35,8 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from depthbench import allocator, engine, tracking
-from depthbench.bench.header import REPORT, csv, header, write
-from depthbench.flops import machine_peaks
+from benchmarks.header import REPORT, csv, header, write
+from depthbench.sweep.flops import machine_peaks
 from depthbench.config import checked, compose_config
 from depthbench.data import load_splits
 from depthbench.data.preprocess import normalize_depth
@@ -423,7 +423,7 @@ def evaluation_reading(e: dict, precision: str) -> str:
 
 def report(results: list[dict], argv: list[str]) -> str:
     lines = ["# A training step, operator by operator, and the bound it sets", "",
-             *header(f"python -m depthbench.bench bound {' '.join(argv)}"),
+             *header(f"python -m benchmarks bound {' '.join(argv)}"),
              "- peaks: `flops.machine_peaks` (a 1024³ matmul, a 3×3 conv 128→128 channels on one 57×76 map), "
              "measured before and after each model; the best of the two is its peak",
              "- classes: each traced operator's self time, classed by the first name in its chain of callers that names "
@@ -461,7 +461,7 @@ def summary_line(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench bound", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m benchmarks bound", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("overrides", nargs="*", default=["schedule=quick", "loss=rmse"], help="Hydra overrides")
     parser.add_argument("--models", type=csv(), default=["pure", "transfer"], help="comma-separated model options")

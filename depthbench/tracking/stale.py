@@ -1,9 +1,9 @@
 """Runs left RUNNING by a process that is gone (``kill -9``, a node that died, an OOM kill) are ended KILLED.
 
 Every job, sweep and report that opens a store first calls ``end_stale`` on its experiment: each RUNNING run whose
-process is gone (``depthbench.process`` says how that is told) is ended as KILLED at its last heartbeat, tagged
+process is gone (``depthbench.tracking.process`` says how that is told) is ended as KILLED at its last heartbeat, tagged
 ``stale.reason`` (and ``error``, what the report lists) and ``stale.ended_by``. A run of the same configuration (or
-sweep) that comes after it names it ``stale.replaced_by``. ``python -m depthbench.stale`` does the same across a
+sweep) that comes after it names it ``stale.replaced_by``. ``python -m depthbench.tracking.stale`` does the same across a
 whole store on demand, as a dry run unless ``--end`` is given.
 """
 from __future__ import annotations
@@ -13,7 +13,8 @@ import logging
 import sys
 import time
 
-from depthbench import process, tracking
+from depthbench import tracking
+from depthbench.tracking import process
 from depthbench.errors import DepthbenchError
 
 __all__ = ["review", "end_stale", "main"]
@@ -48,7 +49,7 @@ def end_stale(uri: str, experiment: str, stale_after: float = process.DEFAULT_ST
         ended = _end(uri, review(uri, experiment, stale_after, me), me)
     except tracking.STORE_ERRORS as e:
         log.warning("could not look for runs left RUNNING by a killed process in %s (%s: %s); "
-                    "python -m depthbench.stale --tracking-uri %s lists them", tracking.redact(uri), type(e).__name__,
+                    "python -m depthbench.tracking.stale --tracking-uri %s lists them", tracking.redact(uri), type(e).__name__,
                     str(e)[:200], tracking.redact(uri))
         return []
     for run, verdict in ended:
@@ -65,7 +66,7 @@ def _age(ms: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m depthbench.stale",
+        prog="python -m depthbench.tracking.stale",
         description="Lists the RUNNING runs of an MLflow store and whether the process running each still lives; "
                     "with --end, ends those whose process is gone as KILLED (tag stale.reason). A dry run by default.")
     parser.add_argument("--tracking-uri", help="MLflow store: sqlite:////abs/mlflow.db or http://host:port "

@@ -5,7 +5,7 @@ FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode`` (2·MACs of ev
 runs, per image): the forward, and a train step's forward and backward as autograd runs it — a weight gradient
 for every trained layer, an input gradient only where something below needs one (not for the first layer, nor
 for frozen stems, which cost their forward only), and nothing for stems whose features are cached. The benchmarks,
-the sweep's time estimate (``depthbench.cost``) and ``scripts/study_cost.py`` read them from here.
+the sweep's time estimate (``depthbench.sweep.cost``) and ``scripts/study_cost.py`` read them from here.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``python -m depthbench.bench report``: how long a report of a large store takes (target: 200 runs ≤ 15 s).
+"""``python -m benchmarks report``: how long a report of a large store takes (target: 200 runs ≤ 15 s).
 
 Fills a temporary SQLite store with fake runs shaped like the paper's Table 1 runs (1750 epochs, an
 evaluation every 50, snapshots at 250/750/1000/1750, 654 NYU test images), then times ``build`` on it.
@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 from depthbench.report import build
-from depthbench.bench.fake_store import fake_run, fake_sweep
-from depthbench.bench.header import header
+from tests.fake_store import fake_run, fake_sweep
+from benchmarks.header import header
 
 
 def _fill(uri: str, args) -> None:
@@ -27,7 +27,7 @@ def _fill(uri: str, args) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m depthbench.bench report", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks report", description=__doc__,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--epochs", type=int, default=1750)
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> None:
         logging.getLogger("depthbench.report").removeHandler(catch)
     text = "\n".join([
         "# Report benchmark", "",
-        *header(f"python -m depthbench.bench report --runs {args.runs} --epochs {args.epochs} --test-images "
+        *header(f"python -m benchmarks report --runs {args.runs} --epochs {args.epochs} --test-images "
                 f"{args.test_images}{' --store ' + args.store if args.store else ''}"), "",
         "| runs | epochs per run | test images | fill the store (s) | report (s) | target |",
         "|---:|---:|---:|---:|---:|---|",

@@ -1,3 +1,0 @@
-from depthbench.bench import main
-
-main()
