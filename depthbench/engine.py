@@ -206,18 +206,11 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     ``search.trial``); true stops training there with ``TrialPruned``.
     """
     m, t, data, phases = machine, cfg.trainer, cfg.data, cfg.schedule.phases
-    snapshots = snapshot_epochs(cfg.schedule)
-    if m.device.type == "cuda":  # fp32 matmuls and convs on tensor cores (TF32): the field's default for training
-        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-        torch.backends.cudnn.benchmark = True  # the input sizes are fixed: pick the fastest conv algorithm once
+    _use_tensor_cores(m)
     torch.manual_seed(t.seed)
     model.to(m.device)
     optimizer = optimizer_factory([p for p in model.parameters() if p.requires_grad], lr=phases[0].lr)
-    target, _ = normalize_depth(train_set.depth(data.train_depth), data.depth_norm, data.max_depth)
-    measured = valid_mask(target).flatten(1).any(1)  # per training image: does its loss see any pixel
-    if not measured.any():
-        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={data.train_depth} "
-                              f"pixel, so no loss can be computed: use data.train_depth=filled, or check the data.")
+    target, measured = _training_target(train_set, data)
     evaluator = Evaluator(test_set, data)
     gen = torch.Generator().manual_seed(t.seed)  # own stream: batch order does not depend on model init draws
     state = LoopState(order=gen.get_state()) if resume is None else _restore(resume, model, optimizer)
@@ -226,7 +219,67 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
         forward, train_x, test_x = training_inputs(model, train_set, test_set, t, m)
     forward = fast_forward(forward, model, m, t.compile)
     _check_output_size(forward, model, train_x[:1], target, train_set, m)
+    checkpoint = _checkpointer(save, model, optimizer, state, tracker, m)
 
+    def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
+        if stop():
+            checkpoint()
+            return True
+        return False
+
+    def evaluated(done: int, line: str) -> str:  # the test metrics, a snapshot, and the pruner's say
+        with timed(tracker, "eval", state.step):
+            state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, cfg, m)
+        line += f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} rmse {state.final['test_norm/rmse']:.4f} (norm)"
+        if snapshot is not None and done in snapshots:
+            snapshot(done, state.step)
+        if after_eval is not None and done < total_epochs and after_eval(state.final, done, state.step):
+            log.info(line + " | pruned")
+            raise TrialPruned(done, state.step)
+        return line
+
+    _log_references(tracker, evaluator, target, test_set, t.snapshot_images)
+    total_epochs, snapshots = phases[-1].end, snapshot_epochs(cfg.schedule)
+    model.train()
+    with tqdm(total=total_steps(len(train_set), phases), initial=state.step, desc="train", disable=bar_disabled(),
+              dynamic_ncols=True) as bar:
+        while state.epoch < total_epochs:
+            tic, phase = time.perf_counter(), phase_at(phases, state.epoch)
+            _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, train_set.indices, phase, gen, state,
+                         tracker, bar, m, data.train_depth, stopped)
+            done, line = state.epoch + 1, _log_epoch(tracker, state, phase, len(train_set), tic, total_epochs)
+            if done % t.eval_every == 0 or done in snapshots or done == total_epochs:  # and at every snapshot
+                line = evaluated(done, line)
+            log.info(line)
+            tracker.flush(force=False)  # at most every few seconds: the UI follows the run
+            # the epoch is complete: the state now points at the next one
+            state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
+            if t.checkpoint_every and done % t.checkpoint_every == 0 and done < total_epochs:
+                checkpoint()
+            if stopped():
+                raise KeyboardInterrupt("stopped by signal; checkpoint written")
+    return state.final
+
+
+def _use_tensor_cores(m: Machine) -> None:
+    """On CUDA, fp32 matmuls and convs on tensor cores (TF32): the field's default for training."""
+    if m.device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cudnn.benchmark = True  # the input sizes are fixed: pick the fastest conv algorithm once
+
+
+def _training_target(train_set: DepthSplit, data) -> tuple[torch.Tensor, torch.Tensor]:
+    """The training depth in the run's units, and per image whether its loss sees any pixel (none at all: refused)."""
+    target, _ = normalize_depth(train_set.depth(data.train_depth), data.depth_norm, data.max_depth)
+    measured = valid_mask(target).flatten(1).any(1)
+    if not measured.any():
+        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={data.train_depth} "
+                              f"pixel, so no loss can be computed: use data.train_depth=filled, or check the data.")
+    return target, measured
+
+
+def _checkpointer(save, model: torch.nn.Module, optimizer, state: LoopState, tracker: Tracker, m: Machine):
+    """``checkpoint()``: the loop's state through ``save``, at a step boundary, never of non-finite weights."""
     def checkpoint() -> None:
         if save is None:
             return
@@ -238,48 +291,15 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
                   "torch_rng": torch.get_rng_state(), "fast_path": {"precision": m.precision, "channels_last": m.channels_last},
                   **({"cuda_rng": torch.cuda.get_rng_state_all()} if m.device.type == "cuda" else {})})
+    return checkpoint
 
-    def stopped() -> bool:  # a signal came: checkpoint here, at a step boundary, and stop
-        if stop():
-            checkpoint()
-            return True
-        return False
 
-    _log_references(tracker, evaluator, target, test_set, t.snapshot_images)
-    total_epochs = phases[-1].end
-    steps_total = total_steps(len(train_set), phases)
-    model.train()
-    with tqdm(total=steps_total, initial=state.step, desc="train", disable=bar_disabled(), dynamic_ncols=True) as bar:
-        while state.epoch < total_epochs:
-            tic = time.perf_counter()
-            phase = phase_at(phases, state.epoch)
-            _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, train_set.indices, phase, gen, state,
-                         tracker, bar, m, data.train_depth, stopped)
-            done, n = state.epoch + 1, len(train_set)
-            tracker.log_metrics({"train/epoch_loss": state.epoch_loss / n,
-                                 "train/epoch_seconds": time.perf_counter() - tic}, step=state.step)
-            line = (f"epoch {done}/{total_epochs} step {state.step} lr {phase.lr:g} batch {phase.batch_size} "
-                    f"loss {state.epoch_loss / n:.5f}")
-            # evaluate every eval_every epochs, at every snapshot and at the end
-            if done % t.eval_every == 0 or done in snapshots or done == total_epochs:
-                with timed(tracker, "eval", state.step):
-                    state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, cfg, m)
-                line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
-                         f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
-                if snapshot is not None and done in snapshots:
-                    snapshot(done, state.step)
-                if after_eval is not None and done < total_epochs and after_eval(state.final, done, state.step):
-                    log.info(line + " | pruned")
-                    raise TrialPruned(done, state.step)
-            log.info(line)
-            tracker.flush(force=False)  # at most every few seconds: the UI follows the run
-            # the epoch is complete: the state now points at the next one
-            state.epoch, state.batch, state.epoch_loss, state.order = done, 0, 0.0, gen.get_state()
-            if t.checkpoint_every and done % t.checkpoint_every == 0 and done < total_epochs:
-                checkpoint()
-            if stopped():
-                raise KeyboardInterrupt("stopped by signal; checkpoint written")
-    return state.final
+def _log_epoch(tracker: Tracker, state: LoopState, phase: Phase, n: int, tic: float, total_epochs: int) -> str:
+    """The epoch's loss and seconds, logged at its last step; returns its log line."""
+    tracker.log_metrics({"train/epoch_loss": state.epoch_loss / n, "train/epoch_seconds": time.perf_counter() - tic},
+                        step=state.step)
+    return (f"epoch {state.epoch + 1}/{total_epochs} step {state.step} lr {phase.lr:g} batch {phase.batch_size} "
+            f"loss {state.epoch_loss / n:.5f}")
 
 
 def _restore(resume: dict, model: torch.nn.Module, optimizer) -> LoopState:

@@ -251,6 +251,102 @@ def _machine_for(c: Config, model, train_set, checkpoint: dict | None, tracker) 
     return machine
 
 
+@dataclasses.dataclass
+class _Job:
+    """What one job knows before its run opens: the typed config, its store, its resolved text and its checkpoint."""
+    c: Config
+    uri: str
+    resolved: dict  # the config as resolved, credentials redacted: params, config.yaml, final.pt
+    digest: str
+    ckpts: Checkpoints
+    kept: bool  # trainer.keep_freed_memory took effect (glibc only)
+
+
+def _prepare(cfg: DictConfig, c: Config) -> _Job:
+    """Threads, allocator, the store checked, and the stale runs of killed processes ended KILLED first (a rerun of
+    one of them never shows beside it as a second live run)."""
+    if c.trainer.threads:
+        torch.set_num_threads(c.trainer.threads)
+    kept = c.trainer.keep_freed_memory and allocator.keep_freed_memory()
+    uri = tracking.resolve_uri(c.tracking)
+    tracking.check_store(uri)
+    resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))
+    digest = config_digest(resolved, uri)
+    job = _Job(c, uri, resolved, digest, Checkpoints(checkpoint_dir(c.trainer, uri), run_name(c), digest), kept)
+    stale.end_stale(uri, c.tracking.experiment, c.tracking.stale_after)
+    return job
+
+
+def _open_run(job: _Job, start: _Start, overrides: list[str] | None) -> tracking.RunTracker:
+    """The job's MLflow run: a new one, or the one its checkpoint continues."""
+    c = job.c
+    tags = {**tracking.user_tags(c.tracking), "overrides": " ".join(overrides or []), "data_source": c.data.name,
+            "host": socket.gethostname(), "config_digest": job.digest, "checkpoint": str(job.ckpts.path),
+            **slurm.job_tags()}
+    return tracking.RunTracker(job.uri, c.tracking.experiment, run_name(c), tags, run_id=start.run_id,
+                               spool_dir=job.ckpts.folder, heartbeat=c.tracking.heartbeat_interval,
+                               system_metrics=c.tracking.system_metrics_interval if c.tracking.system_metrics else None)
+
+
+def _record_start(job: _Job, start: _Start, tracker) -> None:
+    """Params and config (a new run) or where it resumes, after the stale run it replaces is named."""
+    c = job.c
+    for old in tracking.mark_replaced(job.uri, tracker.experiment_id, "config_digest", job.digest, tracker.run_id):
+        log.info("run %s continues the configuration of the stale run %s (tagged %s)", tracker.run_id, old,
+                 tracking.REPLACED_BY)
+    if start.checkpoint is None:  # a resumed run has its params already (and MLflow params cannot change)
+        tracker.log_params({**tracking.flatten(job.resolved), **{g: str(getattr(c, g).name) for g in GROUPS}})
+        tracker.log_dict(job.resolved, "config.yaml")
+    else:
+        loop = start.checkpoint["loop"]
+        tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
+    if start.unreadable is not None:
+        raise start.unreadable
+    job.ckpts.check_writable()
+    tracker.set_tags({"device": str(resolve_device(c.trainer.device)), "allocator.keeps_freed": str(job.kept).lower(),
+                      **protocol_tags(c.data)})
+
+
+def _fit(job: _Job, start: _Start, tracker, signals, model, loss_fn, data, machine: Machine) -> tuple[dict, list]:
+    """Trains (or continues) the model; returns the final test metrics and the snapshots kept for logging. A pruned
+    trial's checkpoint is removed; an interrupted run's is kept and named."""
+    c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
+    snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
+
+    def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
+        mode = c.tracking.log_models
+        if mode == "snapshots" or (mode == "final" and epoch == total):
+            snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
+
+    signals.deferring = True
+    try:
+        final = train(model, loss_fn, train_set, test_set, cfg=c, machine=machine,
+                      optimizer_factory=instantiate(c.trainer.optimizer), tracker=tracker, resume=start.checkpoint,
+                      save=lambda state: job.ckpts.save({**state, "run_id": tracker.run_id, **slurm.job_stamp()}),
+                      stop=signals.requested, snapshot=keep, after_eval=pruning_hook(c.search))
+    except TrialPruned:
+        job.ckpts.remove()  # a pruned trial is not continued
+        raise
+    except KeyboardInterrupt:
+        if job.ckpts.exists():
+            log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
+                        "resume=true to continue it.", tracker.run_id, job.ckpts.path)
+        raise
+    signals.deferring = False
+    return final, snapshots
+
+
+def _finish(job: _Job, tracker, model, data, machine: Machine, snapshots: list) -> None:
+    """What a trained run records after its loop: its inference speed, its models and ``checkpoints/final.pt``."""
+    c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
+    if c.trainer.time_inference:
+        _time_inference(tracker, model, test_set, machine, total_steps(len(train_set), c.schedule.phases))
+    with timed(tracker, "log_models"):
+        _log_models(c, tracker, model, snapshots, test_set, total)
+        tracker.log_state({"model": model.state_dict(), "epochs": total, "config": job.resolved},
+                          "checkpoints/final.pt")
+
+
 def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed: Config | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
@@ -260,80 +356,23 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
     when the caller has made the job's one check already (``hydra_job.run_job``); else it is made here.
     """
     c = checked(cfg) if typed is None else typed  # every value and the rules between them, before any store or run
-    if c.trainer.threads:
-        torch.set_num_threads(c.trainer.threads)
-    kept = c.trainer.keep_freed_memory and allocator.keep_freed_memory()
-    uri = tracking.resolve_uri(c.tracking)
-    tracking.check_store(uri)
-    resolved = tracking.redact(OmegaConf.to_container(cfg, resolve=True))  # params, config.yaml, final.pt: no password
-    digest = config_digest(resolved, uri)
-    ckpts = Checkpoints(checkpoint_dir(c.trainer, uri), run_name(c), digest)
-    # runs a killed process left RUNNING end KILLED first: a rerun of one of them never shows beside it as a 2nd live run
-    stale.end_stale(uri, c.tracking.experiment, c.tracking.stale_after)
-    start = _start(c, uri, digest, ckpts)
+    job = _prepare(cfg, c)
+    start = _start(c, job.uri, job.digest, job.ckpts)
     if start.finished is not None:
         return start.finished
-    tags = {**tracking.user_tags(c.tracking), "overrides": " ".join(overrides or []), "data_source": c.data.name,
-            "host": socket.gethostname(), "config_digest": digest, "checkpoint": str(ckpts.path), **slurm.job_tags()}
-    new_run = start.checkpoint is None
-    system = c.tracking.system_metrics_interval if c.tracking.system_metrics else None
-    total = c.schedule.phases[-1].end
-    with _handle_signals() as signals, tracking.RunTracker(uri, c.tracking.experiment, run_name(c), tags,
-                                                            run_id=start.run_id, spool_dir=ckpts.folder,
-                                                            system_metrics=system,
-                                                            heartbeat=c.tracking.heartbeat_interval) as tracker:
+    with _handle_signals() as signals, _open_run(job, start, overrides) as tracker:
         if opened is not None:
             opened(tracker.run_id)
-        for old in tracking.mark_replaced(uri, tracker.experiment_id, "config_digest", digest, tracker.run_id):
-            log.info("run %s continues the configuration of the stale run %s (tagged %s)", tracker.run_id, old,
-                     tracking.REPLACED_BY)
-        if new_run:  # a resumed run has its params already (and MLflow params cannot change)
-            tracker.log_params({**tracking.flatten(resolved), **{g: str(getattr(c, g).name) for g in GROUPS}})
-            tracker.log_dict(resolved, "config.yaml")
-        else:
-            loop = start.checkpoint["loop"]
-            tracker.set_tags({"resumed": f"epoch {loop['epoch']} batch {loop['batch']} step {loop['step']}"})
-        if start.unreadable is not None:
-            raise start.unreadable
-        ckpts.check_writable()
-        tracker.set_tags({"device": str(resolve_device(c.trainer.device)), "allocator.keeps_freed": str(kept).lower(),
-                          **protocol_tags(c.data)})
+        _record_start(job, start, tracker)
         with timed(tracker, "data"):
-            train_set, test_set = _load_data(c, tracker, new_run)
-        model, loss_fn = _build_model(c, tracker, new_run)
+            data = _load_data(c, tracker, start.checkpoint is None)
+        model, loss_fn = _build_model(c, tracker, start.checkpoint is None)
         with timed(tracker, "probe"):  # ~0 when cached
-            machine = _machine_for(c, model, train_set, start.checkpoint, tracker)
+            machine = _machine_for(c, model, data[0], start.checkpoint, tracker)
         log.info("%s: %s parameters, %d train / %d test images, %d epochs on %s", run_name(c),
-                 f"{count_parameters(model):,}", len(train_set), len(test_set), total, machine.device)
-        signals.deferring = True
-        snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
-        mode = c.tracking.log_models
-
-        def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
-            if mode == "snapshots" or (mode == "final" and epoch == total):
-                snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
-        try:
-            final = train(model, loss_fn, train_set, test_set, cfg=c, machine=machine,
-                          optimizer_factory=instantiate(c.trainer.optimizer), tracker=tracker,
-                          resume=start.checkpoint,
-                          save=lambda state: ckpts.save({**state, "run_id": tracker.run_id, **slurm.job_stamp()}),
-                          stop=signals.requested,
-                          snapshot=keep, after_eval=pruning_hook(c.search))
-        except TrialPruned:
-            ckpts.remove()  # a pruned trial is not continued
-            raise
-        except KeyboardInterrupt:
-            if ckpts.exists():
-                log.warning("stopped: run %s is KILLED; %s holds its last checkpoint. Run the same command with "
-                            "resume=true to continue it.", tracker.run_id, ckpts.path)
-            raise
-        signals.deferring = False
-        if c.trainer.time_inference:
-            _time_inference(tracker, model, test_set, machine, total_steps(len(train_set), c.schedule.phases))
-        with timed(tracker, "log_models"):
-            _log_models(c, tracker, model, snapshots, test_set, total)
-            tracker.log_state({"model": model.state_dict(), "epochs": total, "config": resolved},
-                              "checkpoints/final.pt")
+                 f"{count_parameters(model):,}", len(data[0]), len(data[1]), c.schedule.phases[-1].end, machine.device)
+        final, snapshots = _fit(job, start, tracker, signals, model, loss_fn, data, machine)
+        _finish(job, tracker, model, data, machine, snapshots)
         final["run_id"] = tracker.run_id
-    ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)
+    job.ckpts.remove()  # the run is complete and in the store (final.pt holds the weights)
     return final
