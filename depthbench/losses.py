@@ -28,7 +28,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 class RMSELoss(nn.Module):
     """sqrt(mean((p − g)²)). ``eps`` inside the root keeps its gradient finite at zero error."""
 
-    def __init__(self, eps: Annotated[float, Range(gt=0)] = 1e-12) -> None:
+    def __init__(self, *, eps: Annotated[float, Range(gt=0)]) -> None:
         super().__init__()
         self.eps = eps
 
@@ -41,11 +41,11 @@ class RMSELoss(nn.Module):
 class RMSLELoss(nn.Module):
     """The paper's log loss: sqrt(mean((ln p − ln g)²)), i.e. the log of the ratio p/g, not log1p.
 
-    ``eps`` (default 1e-6 in the training units) floors the prediction before the log, so a
+    ``eps`` (in the training units) floors the prediction before the log, so a
     prediction that collapses to 0 gives a large finite loss instead of −inf; valid targets are > 0.
     """
 
-    def __init__(self, eps: Annotated[float, Range(gt=0)] = 1e-6) -> None:
+    def __init__(self, *, eps: Annotated[float, Range(gt=0)]) -> None:
         super().__init__()
         self.eps = eps
 
@@ -61,7 +61,7 @@ class SILogLoss(nn.Module):
     λ = 0 is the log-space MSE, λ = 1 is fully scale invariant; Eigen et al. train with 0.5.
     """
 
-    def __init__(self, lam: Annotated[float, Range(min=0, max=1)] = 0.5, eps: Annotated[float, Range(gt=0)] = 1e-6) -> None:
+    def __init__(self, *, lam: Annotated[float, Range(min=0, max=1)], eps: Annotated[float, Range(gt=0)]) -> None:
         super().__init__()
         self.lam, self.eps = lam, eps
 

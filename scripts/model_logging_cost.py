@@ -7,11 +7,12 @@ import time
 import torch
 os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
 from depthbench import tracking
-from depthbench.models import PureCNN, TransferCNN
+from depthbench.config import compose_config
+from depthbench.runner import build
 uri = f"sqlite:///{tempfile.mkdtemp()}/mlflow.db"  # a fresh store, as a new sweep has
 example = (torch.rand(2, 3, 228, 304) * 255).round() / 255
 for which in ("pure", "transfer", "pure", "transfer"):
-    model = PureCNN() if which == "pure" else TransferCNN(pretrained="none")
+    model = build(compose_config([f"model={which}", "model.net.pretrained=none"] if which == "transfer" else ["model=pure"]).model.net)
     with tracking.RunTracker(uri, "cost", which) as t:
         t.log_params({"a": "1"})
         for step in range(1, 400):

@@ -14,16 +14,29 @@ import pandas as pd
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
-from omegaconf import open_dict
+from omegaconf import OmegaConf, open_dict
 
 from depthbench import engine
 from depthbench.checkpoint import Checkpoints, checkpoint_dir, config_digest
 from depthbench.config import compose_config
+from depthbench.config_roots import group_dir
 from depthbench.data import load_splits
 from depthbench.metrics import METRICS
-from depthbench.runner import run, run_name
+from depthbench.runner import build, run, run_name
 from depthbench.tracking import RunTracker, resolve_uri
 from tests.conftest import TINY, premade_store
+
+
+# -- a shipped option built outside a job ---------------------------------------------------------
+
+OPTION_NODE = {"model": "net", "loss": "fn", "data": "source"}  # the node of each group that names a class
+
+
+def option(group: str, name: str, **overrides):
+    """The object ``<group>=<name>`` builds in a job: its YAML's values (the one place they are written: the classes
+    have no defaults) with ``overrides`` over them."""
+    node = OmegaConf.load(group_dir(group) / f"{name}.yaml")[OPTION_NODE[group]]
+    return build(OmegaConf.merge(node, {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}))
 
 
 # -- the command line, in a subprocess -------------------------------------------------------------

@@ -7,9 +7,8 @@ from benchmarks.bound import (FLOP_GROUPS, GROUPS, conv_layers, group_flops, op_
                                     step_bound, verdict)
 from depthbench.sweep.flops import train_flops
 from depthbench.engine import Machine
-from depthbench.models.pure import PureCNN
 from tests.conftest import TINY
-from tests.helpers import TINY_PURE
+from tests.helpers import option, TINY_PURE
 
 
 def test_an_operator_is_classed_by_the_first_name_in_its_callers_that_names_a_class():
@@ -24,7 +23,7 @@ def test_an_operator_is_classed_by_the_first_name_in_its_callers_that_names_a_cl
 
 def test_a_tiny_steps_classes_add_up_to_it_and_its_convolutions_are_found():
     torch.manual_seed(0)
-    model = PureCNN(stem_channels=4, width=8, mix_channels=4).train()
+    model = option("model", "pure", stem_channels=4, width=8, mix_channels=4).train()
     x = torch.rand(2, 3, 64, 80)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
 

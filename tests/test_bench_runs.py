@@ -5,13 +5,11 @@ import torch
 from benchmarks import main
 from benchmarks.runs import breakdown, flops_per_image
 from depthbench.sweep.flops import train_flops
-from depthbench.models.pure import PureCNN
-from depthbench.models.transfer import TransferCNN
-from tests.helpers import TINY_PURE
+from tests.helpers import option, TINY_PURE
 
 
 def test_flop_counter_agrees_with_the_layer_count_and_a_step_is_under_three_forwards():
-    model = PureCNN(stem_channels=4, width=4, mix_channels=4)
+    model = option("model", "pure", stem_channels=4, width=4, mix_channels=4)
     f = flops_per_image(model, cache_stems=False)
     assert f["forward"] == train_flops(model, model, torch.zeros(1, 3, 228, 304))[0]
     # backward is two forwards per layer, less the first layer's input gradient (the image needs none)
@@ -19,7 +17,7 @@ def test_flop_counter_agrees_with_the_layer_count_and_a_step_is_under_three_forw
 
 
 def test_cached_stems_are_counted_once_per_image_and_not_in_the_step():
-    model = TransferCNN(head_channels=(8, 8, 8, 8, 8, 8))
+    model = option("model", "transfer", head_channels=(8, 8, 8, 8, 8, 8))
     f = flops_per_image(model, cache_stems=True)
     assert f["stems"] > 10 * f["forward"]  # the stems are most of the model: what caching them saves
     assert f["train"] < 3 * f["forward"]

@@ -82,3 +82,23 @@ def test_paper_experiments_are_the_papers(make_cfg, experiment, expected):
     cfg = make_cfg(f"experiment={experiment}", tiny=False, hydra_config=True)
     for key, value in expected.items():
         assert OmegaConf.select(cfg, key) == value
+
+
+@pytest.mark.parametrize("path", sorted(p.relative_to(CONF).as_posix() for group in ("model", "loss", "data")
+                                        for p in (CONF / group).glob("*.yaml")))
+def test_each_value_of_an_option_is_written_once_in_its_yaml(path):
+    """An option's values and the reason for each live in its YAML; its class states types and ranges, no defaults
+    (two copies drift: TransferCNN once said pretrained="none" where its YAML said auto)."""
+    import inspect
+
+    from omegaconf import OmegaConf
+
+    from depthbench.config.rules import option_class
+
+    group = path.split("/")[0]
+    key = {"model": "net", "loss": "fn", "data": "source"}[group]
+    node = OmegaConf.load(CONF / path)[key]
+    cls = option_class(node, f"{group}.{key}")
+    defaulted = [n for n, p in inspect.signature(cls.__init__).parameters.items()
+                 if p.default is not inspect.Parameter.empty]
+    assert not defaulted, f"{cls.__name__} repeats {path}'s values as defaults of {', '.join(defaulted)}: drop them"

@@ -6,8 +6,8 @@ import torch
 from depthbench.data import draw_subset, load_splits
 from depthbench.data import synthetic as synthetic_module
 from depthbench.data.preprocess import normalize_depth, resize_depth, resize_rgb
-from depthbench.data.synthetic import SyntheticSource
 from depthbench.errors import DepthbenchError
+from tests.helpers import option
 
 
 def test_resize_depth_averages_only_measured_pixels():
@@ -48,7 +48,7 @@ def test_draw_subset_is_deterministic_distinct_and_sorted():
 
 
 def test_synthetic_source_caches_frames(tmp_path, monkeypatch):
-    src = SyntheticSource(train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
     first = src.load("train", np.array([1, 3]), (57, 76), (14, 19))
     assert first.rgb.shape == (2, 3, 57, 76) and first.raw.shape == first.filled.shape == (2, 1, 14, 19)
     assert (first.filled > 0).all()
@@ -64,7 +64,7 @@ def test_synthetic_source_caches_frames(tmp_path, monkeypatch):
 
 
 def test_frames_depend_on_split_and_index_only(tmp_path):
-    src = SyntheticSource(train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
     pair = src.load("train", np.array([2, 5]), (57, 76), (14, 19))
     single = src.load("train", np.array([5]), (57, 76), (14, 19))
     assert torch.equal(pair.rgb[1], single.rgb[0])

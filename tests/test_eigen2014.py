@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.models import EigenCoarseFine, count_parameters
+from depthbench.models import count_parameters
 from depthbench.models.summary import layer_table, markdown_table
 from depthbench.config.rules import check
-from tests.helpers import EIGEN2014_FAST
+from tests.helpers import option, EIGEN2014_FAST
 
 # The paper's layers (Fig. 1): (name, kernel, in, out) for convs, (name, in, out) for fully connected.
 # coarse5's map is 8×6 (W×H) in the figure, so fc6 sees 256·6·8 inputs; fc7's 4070 outputs are the 74×55 map.
@@ -30,7 +30,7 @@ def published_count() -> int:
 
 
 def test_parameter_count_is_the_published_layer_tables(capsys):
-    model = EigenCoarseFine()
+    model = option("model", "eigen2014")
     n = count_parameters(model)
     with capsys.disabled():
         print(f"\nmodel=eigen2014: {n:,} parameters (published layer sizes: {published_count():,})")
@@ -43,7 +43,7 @@ def test_parameter_count_is_the_published_layer_tables(capsys):
     assert ours == [k * k * cin * cout + cout for _, k, cin, cout in PUBLISHED_CONVS[:5]] + \
         [i * o + o for _, i, o in PUBLISHED_FCS] + [k * k * cin * cout + cout for _, k, cin, cout in PUBLISHED_CONVS[5:]]
     # the symmetric reading of coarse5 (padding 1 both ways) makes the map 9×6 and fc6 1,536·4,096 weights larger
-    assert count_parameters(EigenCoarseFine(coarse5_padding=(1, 1))) - n == 256 * 6 * 4096
+    assert count_parameters(option("model", "eigen2014", coarse5_padding=(1, 1))) - n == 256 * 6 * 4096
 
 
 def _trainable(model) -> set[str]:
@@ -52,7 +52,7 @@ def _trainable(model) -> set[str]:
 
 def test_stages_train_what_they_say(tmp_path):
     torch.manual_seed(0)
-    joint, coarse = EigenCoarseFine(), EigenCoarseFine(stage="coarse")
+    joint, coarse = option("model", "eigen2014"), option("model", "eigen2014", stage="coarse")
     names = {k for k, _ in joint.named_parameters()}
     assert _trainable(joint) == names
     assert _trainable(coarse) == {k for k in names if k.startswith("coarse.")}
@@ -61,7 +61,7 @@ def test_stages_train_what_they_say(tmp_path):
     with torch.no_grad():  # stage=coarse predicts the coarse map itself
         assert torch.allclose(coarse(x), torch.exp(coarse.forward_coarse(coarse.normalize(x))))
     torch.save({"model": coarse.state_dict(), "epochs": 1}, tmp_path / "final.pt")  # as a run's checkpoints/final.pt
-    fine = EigenCoarseFine(stage="fine", coarse_from=str(tmp_path / "final.pt")).train()
+    fine = option("model", "eigen2014", stage="fine", coarse_from=str(tmp_path / "final.pt")).train()
     assert _trainable(fine) == {k for k in names if k.startswith(FINE)}
     assert not fine.coarse.training and fine.fine.training  # the frozen coarse net keeps dropout off
     for k, v in coarse.coarse.state_dict().items():
@@ -78,7 +78,7 @@ def test_stage_fine_without_coarse_weights_is_refused_before_a_run(make_cfg, tmp
         check(make_cfg(*EIGEN2014_FAST, "model.net.stage=fine", f"model.net.coarse_from={tmp_path / 'nowhere.pt'}"))
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(DepthbenchError, match="cannot be read"):
-        EigenCoarseFine(stage="fine", coarse_from=str(tmp_path / "junk.pt"))
+        option("model", "eigen2014", stage="fine", coarse_from=str(tmp_path / "junk.pt"))
 
 
 def test_smoke_schedule_trains_model0_with_silog(make_cfg):

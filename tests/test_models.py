@@ -5,12 +5,13 @@ Every ``conf/model/*.yaml`` is tested as the runner builds it: a new model needs
 import pytest
 import torch
 
-from depthbench.models import PureCNN, StemModel, TransferCNN, check_model, count_parameters, has_frozen_stems
+from depthbench.models import StemModel, check_model, count_parameters, has_frozen_stems
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
 from depthbench.models.summary import layer_table, markdown_table
 from depthbench.report.paper import PARAMETERS
 from depthbench.runner import build
 from tests.conftest import CONF
+from tests.helpers import option
 
 MODELS = sorted(p.stem for p in (CONF / "model").glob("*.yaml"))
 
@@ -73,10 +74,10 @@ def test_stems_use_torchvision_names_and_cut_at_57x76():
 
 
 def test_frozen_backbone_stays_frozen_and_in_eval_mode():
-    m = TransferCNN(freeze_backbone=True).train()
+    m = option("model", "transfer", freeze_backbone=True).train()
     assert not any(p.requires_grad for p in m.backbone_parameters())
     assert not m.vgg.training and not m.resnet.training and m.neck.training
-    m2 = TransferCNN(freeze_backbone=False).train()
+    m2 = option("model", "transfer", freeze_backbone=False).train()
     assert all(p.requires_grad for p in m2.backbone_parameters()) and m2.resnet.training
 
 
@@ -91,7 +92,7 @@ def test_stem_features_path_equals_the_full_forward(model):
 
 
 def test_layer_table_matches_the_model():
-    m = PureCNN()
+    m = option("model", "pure")
     rows = layer_table(m)
     convs = [r for r in rows if r[1] == "Conv2d"]
     assert len(convs) == 9  # 8 conv layers + the output layer

@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from depthbench.data.nyu import NYULabeledSource, official_split, read_labeled
+from depthbench.data.nyu import official_split, read_labeled
 from depthbench.errors import DepthbenchError
 from tests.nyu_file import RAW_OFFSET, filled_of, raw_of, rgb_of, write_labeled
+from tests.helpers import option
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +95,7 @@ def test_shipped_text_lists_equal_the_official_splits_mat():
 
 
 def test_source_preprocesses_and_caches(labeled, tmp_path):
-    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
+    src = option("data", "nyu", path=str(labeled), cache_dir=str(tmp_path), chunk=2)
     src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}  # the tiny file has 5 frames
     part = src.load("train", np.array([0, 2]), (228, 304), (55, 74))
     assert part.rgb.shape == (2, 3, 228, 304) and part.filled.shape == (2, 1, 55, 74)
@@ -112,7 +113,7 @@ def test_source_preprocesses_and_caches(labeled, tmp_path):
 
 @pytest.mark.parametrize("depth", ["raw", "filled"])
 def test_the_full_resolution_ground_truth_is_the_depth_asked_for(labeled, tmp_path, depth):
-    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=2)
+    src = option("data", "nyu", path=str(labeled), cache_dir=str(tmp_path), chunk=2)
     src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0, 3])}
     part = src.load("test", np.array([1, 0]), (228, 304), (55, 74), full=depth)
     of = raw_of if depth == "raw" else filled_of
@@ -172,7 +173,7 @@ def test_a_wrong_dtype_or_frame_count_is_named(labeled, tmp_path):
 
 
 def test_the_source_knows_the_official_split_and_reads_in_chunks(labeled, tmp_path):
-    src = NYULabeledSource(path=str(labeled), cache_dir=str(tmp_path), chunk=1)
+    src = option("data", "nyu", path=str(labeled), cache_dir=str(tmp_path), chunk=1)
     assert (src.size("train"), src.size("test")) == (795, 654)
     src.splits = {"train": np.array([4, 1, 2]), "test": np.array([0])}
     part = src.load("train", np.array([0, 1, 2]), (228, 304), (55, 74))  # three chunks of one frame

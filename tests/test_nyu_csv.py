@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from depthbench.data.nyu_csv import DenseDepthSource, decode_depth
+from depthbench.data.nyu_csv import decode_depth
 from depthbench.errors import DepthbenchError
+from tests.helpers import option
 
 
 def _png(array: np.ndarray) -> bytes:
@@ -59,7 +60,7 @@ def test_both_depth_encodings_decode_to_metres():
 
 
 def test_zip_and_extracted_folder_give_the_same_frames(nyu_zip, tmp_path):
-    src = DenseDepthSource(path=str(nyu_zip), cache_dir=str(tmp_path / "c1"))
+    src = option("data", "nyu_csv", path=str(nyu_zip), cache_dir=str(tmp_path / "c1"))
     assert (src.size("train"), src.size("test")) == (3, 2)
     test = src.load("test", np.array([0, 1]), (228, 304), (55, 74), full="filled")
     assert test.full.shape == (2, 1, 480, 640)
@@ -69,20 +70,20 @@ def test_zip_and_extracted_folder_give_the_same_frames(nyu_zip, tmp_path):
     assert train.rgb.shape == (1, 3, 228, 304)
     folder = tmp_path / "extracted"
     zipfile.ZipFile(nyu_zip).extractall(folder)
-    again = DenseDepthSource(path=str(folder), cache_dir=str(tmp_path / "c2")).load("test", np.array([0, 1]),
+    again = option("data", "nyu_csv", path=str(folder), cache_dir=str(tmp_path / "c2")).load("test", np.array([0, 1]),
                                                                                      (228, 304), (55, 74))
     assert np.array_equal(again.filled.numpy(), test.filled.numpy()) and np.array_equal(again.rgb, test.rgb)
 
 
 def test_missing_and_wrong_layout_are_explained(tmp_path):
     with pytest.raises(DepthbenchError, match="data.source.path"):
-        DenseDepthSource(path=str(tmp_path / "nope.zip"), cache_dir=str(tmp_path)).size("train")
+        option("data", "nyu_csv", path=str(tmp_path / "nope.zip"), cache_dir=str(tmp_path)).size("train")
     other = tmp_path / "other.zip"
     with zipfile.ZipFile(other, "w") as z:
         z.writestr("readme.txt", "hi")
     with pytest.raises(DepthbenchError, match="has no data/nyu2_train.csv"):
-        DenseDepthSource(path=str(other), cache_dir=str(tmp_path)).size("train")
+        option("data", "nyu_csv", path=str(other), cache_dir=str(tmp_path)).size("train")
     broken = tmp_path / "broken.zip"
     broken.write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(DepthbenchError, match="not a readable zip"):
-        DenseDepthSource(path=str(broken), cache_dir=str(tmp_path)).size("train")
+        option("data", "nyu_csv", path=str(broken), cache_dir=str(tmp_path)).size("train")

@@ -10,7 +10,7 @@ from mlflow.tracking import MlflowClient
 from depthbench import engine, precision
 from depthbench.config import checked
 from depthbench.data import load_splits
-from depthbench.models import PureCNN
+from tests.helpers import option
 from depthbench.runner import build, fast_path, run
 from depthbench.tracking import resolve_uri
 
@@ -72,7 +72,7 @@ def test_explicit_values_skip_the_probe(make_cfg, tmp_path):
     cfg = make_cfg("model=pure", "trainer.precision=fp32", "model.channels_last=false")
     cfg.trainer.cache_dir = str(tmp_path)
     _, train_set, _ = load_splits(cfg.data, int(cfg.subset), int(cfg.subset_seed))
-    s, choice = fast_path(checked(cfg), PureCNN(), train_set, 2)
+    s, choice = fast_path(checked(cfg), option("model", "pure"), train_set, 2)
     assert (s.precision, s.channels_last, choice.why) == ("fp32", False, "set in the config")
     assert not (tmp_path / "probes").exists()
 

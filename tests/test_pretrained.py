@@ -7,10 +7,9 @@ import pytest
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.models import TransferCNN
 from depthbench.models.pretrained import apply_pretrained
 from depthbench.models.stems import ResNet50Stem, VGG19Stem
-from tests.helpers import vgg19_state, resnet50_state
+from tests.helpers import option, vgg19_state, resnet50_state
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +30,7 @@ def test_full_resnet50_key_set_matches_torchvision_size():
 
 def test_imagenet_weights_load_into_the_stems(checkpoints):
     folder, vgg, res = checkpoints
-    m = TransferCNN(pretrained="imagenet", checkpoint_dir=str(folder))
+    m = option("model", "transfer", pretrained="imagenet", checkpoint_dir=str(folder))
     assert m.backbone_weights == "imagenet"
     assert torch.equal(m.vgg.features[14].weight, vgg["features.14.weight"])
     assert torch.equal(m.resnet.layer1[0].conv2.weight, res["layer1.0.conv2.weight"])
@@ -40,11 +39,11 @@ def test_imagenet_weights_load_into_the_stems(checkpoints):
 
 def test_imagenet_required_but_missing_names_the_files(tmp_path):
     with pytest.raises(DepthbenchError, match=r"vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth not found in .*checkpoint_dir"):
-        TransferCNN(pretrained="imagenet", checkpoint_dir=str(tmp_path))
+        option("model", "transfer", pretrained="imagenet", checkpoint_dir=str(tmp_path))
 
 
 def test_auto_without_files_warns_and_stays_random(tmp_path, caplog):
-    m = TransferCNN(pretrained="auto", checkpoint_dir=str(tmp_path))
+    m = option("model", "transfer", pretrained="auto", checkpoint_dir=str(tmp_path))
     assert m.backbone_weights == "random"
     assert "stems stay RANDOM" in caplog.text
 

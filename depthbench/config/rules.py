@@ -10,6 +10,7 @@ value that works; all of a config's problems are reported together.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import math
 import operator
@@ -19,6 +20,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import InterpolationValidationError
 
+from depthbench.config_roots import group_dir
 from depthbench.errors import DepthbenchError
 from depthbench.metric_names import final_metric_problem
 from depthbench.config.ranges import spec
@@ -121,6 +123,18 @@ def option_class(node, key: str):
                               f"spelling, and that its package is installed or on PYTHONPATH).") from None
 
 
+@functools.lru_cache(maxsize=None)
+def shipped_values(key: str, target: str) -> dict:
+    """The values the shipped option of ``key``'s group that builds ``target`` sets (``conf/<group>/*.yaml``), without
+    its interpolations: the one place each value is written, so the examples of a refusal quote them."""
+    for path in sorted(group_dir(key.split(".")[0]).glob("*.yaml")):
+        node = OmegaConf.load(path).get(key.split(".", 1)[-1])
+        if isinstance(node, DictConfig) and node.get("_target_") == target:
+            return {k: OmegaConf.to_container(node)[k] for k in node if k not in HYDRA_KEYS
+                    and not OmegaConf.is_interpolation(node, k)}
+    return {}
+
+
 def _signature(node, key: str) -> list[str]:
     """``node``'s keys as keyword arguments of its ``_target_``: each one it takes, of its type, in its range."""
     try:
@@ -129,13 +143,14 @@ def _signature(node, key: str) -> list[str]:
         return [str(e)]
     params, given, out = spec(cls), {k: v for k, v in node.items() if k not in HYDRA_KEYS}, []
     name = getattr(cls, "__name__", str(cls))
+    shipped = shipped_values(key, str(node.get("_target_")))
     for k in given:
         if k not in params:
             out.append(f"{key}.{k}: {name} takes no parameter {k}; it takes {', '.join(params) or 'none'} "
                        f"(remove it: ~{key}.{k}).")
     for k, p in params.items():
         rule = p.rule
-        default = None if p.required else p.default
+        default = shipped.get(k, None if p.required else p.default)
         ok_default = default is not None and not p.wrong_type(list(default) if isinstance(default, tuple) else default)
         example = (default if ok_default and not _range(k, default, rule) else "null" if p.optional
                    else f"<{k}>" if p.kind is str and not rule else _example(f"{key}.{k}", rule))

@@ -113,7 +113,7 @@ def official_split(split: str) -> np.ndarray:
 class NYULabeledSource:
     """The labeled file, split officially; frames read in chunks and cached preprocessed."""
 
-    def __init__(self, *, path: str, cache_dir: str, chunk: Annotated[int, Range(min=1)] = 32) -> None:
+    def __init__(self, *, path: str, cache_dir: str, chunk: Annotated[int, Range(min=1)]) -> None:
         self.path = Path(os.path.expanduser(path)).resolve()
         self.cache_dir = Path(os.path.expanduser(cache_dir))
         self.chunk = int(chunk)

@@ -26,7 +26,7 @@ _SPLIT_CODE = {"train": 0, "test": 1}
 class SyntheticSource:
     def __init__(self, *, train_size: Annotated[int, Range(min=1)], test_size: Annotated[int, Range(min=1)],
                  seed: Annotated[int, Range(min=0)], cache_dir: str,
-                 frame_size: Annotated[tuple[int, int], Range(min=1)] = (480, 640)) -> None:
+                 frame_size: Annotated[tuple[int, int], Range(min=1)]) -> None:
         self.sizes = {"train": int(train_size), "test": int(test_size)}
         self.seed = int(seed)
         self.frame_size = tuple(frame_size)

@@ -72,9 +72,9 @@ def _load_coarse(path: str) -> dict[str, torch.Tensor]:
 class EigenCoarseFine(nn.Module):
     backbone_weights = "none"  # nothing pretrained (stage=fine: the coarse net is a previous run's, see coarse_from)
 
-    def __init__(self, *, stage: Stage = "joint", coarse_from: str | None = None,
-                 dropout: Annotated[float, Range(min=0, lt=1)] = 0.5,
-                 coarse5_padding: Annotated[Sequence[int], Range(min=0, max=2, length=2)] = (1, 0)) -> None:
+    def __init__(self, *, stage: Stage, coarse_from: str | None,
+                 dropout: Annotated[float, Range(min=0, lt=1)],
+                 coarse5_padding: Annotated[Sequence[int], Range(min=0, max=2, length=2)]) -> None:
         super().__init__()
         if stage not in STAGES:
             raise DepthbenchError(f"model.net.stage={stage}: choose one of {', '.join(STAGES)}.")

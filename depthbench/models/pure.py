@@ -27,9 +27,9 @@ __all__ = ["PureCNN"]
 class PureCNN(nn.Module):
     backbone_weights = "none"  # nothing pretrained
 
-    def __init__(self, *, stem_channels: Annotated[int, Range(min=1)] = 48, width: Annotated[int, Range(min=1)] = 120,
-                 mix_channels: Annotated[int, Range(min=1)] = 48,
-                 dilations: Annotated[Sequence[int], Range(min=1)] = (4, 8, 16)) -> None:
+    def __init__(self, *, stem_channels: Annotated[int, Range(min=1)], width: Annotated[int, Range(min=1)],
+                 mix_channels: Annotated[int, Range(min=1)],
+                 dilations: Annotated[Sequence[int], Range(min=1)]) -> None:
         super().__init__()
         self.normalize = ImageNetNormalize()
         self.local = nn.Sequential(

@@ -27,9 +27,9 @@ __all__ = ["TransferCNN"]
 
 
 class TransferCNN(nn.Module):
-    def __init__(self, *, head_channels: Annotated[Sequence[int], Range(min=1)] = (256, 256, 144, 144, 48, 48),
-                 valid_layer: Annotated[int, Range(min=0)] = 3, freeze_backbone: bool = True,
-                 pretrained: Pretrained = "none", checkpoint_dir: str | None = None) -> None:
+    def __init__(self, *, head_channels: Annotated[Sequence[int], Range(min=1)],
+                 valid_layer: Annotated[int, Range(min=0)], freeze_backbone: bool,
+                 pretrained: Pretrained, checkpoint_dir: str | None) -> None:
         super().__init__()
         self.normalize = ImageNetNormalize()
         self.vgg = VGG19Stem()
