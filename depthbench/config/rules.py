@@ -25,7 +25,7 @@ from depthbench.config.ranges import spec
 from depthbench.config.schema import bounds
 from depthbench.config.variables import VariableError
 
-__all__ = ["check", "problems", "kwarg_bounds", "option_class"]
+__all__ = ["check", "problems", "kwarg_bounds", "option_class", "node_problems"]
 
 BOUNDS = (("min", "≥", operator.ge), ("gt", ">", operator.gt), ("max", "≤", operator.le), ("lt", "<", operator.lt))
 # a value that works, for fields whose bound alone would make a poor example
@@ -164,16 +164,24 @@ def _option_nodes(node, prefix: str = ""):
 
 
 def _option_rules(cfg) -> list[str]:
-    """Each class's own rules between its keys: ``config_problems(kwargs, key)`` beside the class, given its keyword
+    return [p for key, node in _option_nodes(cfg) for p in _class_rules(node, key)]
+
+
+def _class_rules(node, key: str) -> list[str]:
+    """The class's own rules between its keys: ``config_problems(kwargs, key)`` beside the class, given its keyword
     arguments (the node's values over the signature's defaults)."""
-    out = []
-    for key, node in _option_nodes(cfg):
-        cls = option_class(node, key)
-        if hasattr(cls, "config_problems"):
-            defaults = {k: p.default for k, p in spec(cls).items() if not p.required}
-            given = OmegaConf.to_container(node, resolve=True)
-            out += cls.config_problems({**defaults, **{k: v for k, v in given.items() if k not in HYDRA_KEYS}}, key)
-    return out
+    cls = option_class(node, key)
+    if not hasattr(cls, "config_problems"):
+        return []
+    defaults = {k: p.default for k, p in spec(cls).items() if not p.required}
+    given = OmegaConf.to_container(node, resolve=True)
+    return cls.config_problems({**defaults, **{k: v for k, v in given.items() if k not in HYDRA_KEYS}}, key)
+
+
+def node_problems(node: DictConfig, key: str) -> list[str]:
+    """One class node checked as a job's ``model.net`` is: its keys against the signature, then the class's own
+    rules. It imports the module ``_target_`` names, so a node read from a file is held to ``models.options`` first."""
+    return _signature(node, key) or _class_rules(node, key)
 
 
 def _in_range(value, rule: dict) -> str | None:

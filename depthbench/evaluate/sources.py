@@ -11,12 +11,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 from depthbench import tracking
 from depthbench.errors import DepthbenchError
 from depthbench.safe_io import load_tensors
 from depthbench.models import check_model
+from depthbench.models.options import saved_net
 
 __all__ = ["Source", "open_source", "predict", "KINDS"]
 
@@ -45,6 +45,11 @@ def _unknown(text: str) -> DepthbenchError:
         f"(test_NNNNN.npy metres or 16-bit .png millimetres). Pass one of them (docs/evaluate.md).")
 
 
+def _part(node, key: str):
+    """``node[key]`` where ``node`` is a dict, else None: a file's config is read without trusting its shape."""
+    return node.get(key) if isinstance(node, dict) else None
+
+
 def _from_file(path: Path, cfg) -> Source:
     state = load_tensors(path, f"the weights file {path}", "pass a run's checkpoints/final.pt (mlflow artifacts "
                          "download -r <run id> -a checkpoints/final.pt) or a training checkpoint")
@@ -52,7 +57,9 @@ def _from_file(path: Path, cfg) -> Source:
         raise DepthbenchError(f"{path} is a torch file but not depthbench weights (no 'model' state dict in it): "
                               f"pass a run's checkpoints/final.pt or a training checkpoint.")
     config = state.get("config")  # final.pt carries the run's resolved config; a training checkpoint does not
-    net = OmegaConf.create(config["model"]["net"]) if config else cfg.model.net
+    saved, data = _part(config, "model"), _part(config, "data")
+    # the file's network only as one of depthbench's model options, checked before anything is imported or built
+    net = saved_net(_part(saved, "net"), f"the config saved in {path}") if config else cfg.model.net
     where = f"the config saved in {path}" if config else f"model={cfg.model.name} of this command (the file has no config)"
     from depthbench.runner import build  # the one instantiate with our errors unwrapped; imported late: runner is heavy
 
@@ -62,9 +69,8 @@ def _from_file(path: Path, cfg) -> Source:
     except RuntimeError as e:
         raise DepthbenchError(f"the weights in {path} do not fit the network of {where} ({str(e).splitlines()[0][:200]}):"
                               f" pass model=<the option it was trained with> (and its model.net.* overrides).") from None
-    data = (config or {}).get("data", {})
-    return Source(str(path), "checkpoint", model.eval(), data.get("depth_norm"), data.get("max_depth"),
-                  (config or {}).get("model", {}).get("name") or (None if config else str(cfg.model.name)))
+    return Source(str(path), "checkpoint", model.eval(), _part(data, "depth_norm"), _part(data, "max_depth"),
+                  _part(saved, "name") or (None if config else str(cfg.model.name)))
 
 
 def open_source(text: str, uri: str, cfg) -> Source:
