@@ -10,6 +10,9 @@ Names never collide (``output_names``): images from several folders keep their f
 folder (``a/room.jpg`` and ``b/room.jpg`` → ``<out>/a/room_depth.png`` and ``<out>/b/room_depth.png``), two images of
 one folder with the same stem keep their suffix (``room.jpg``, ``room.png`` → ``room_jpg_depth.png``,
 ``room_png_depth.png``), and a file given twice is predicted once.
+
+Only a code-free model (torch.export's pt2, what every depthbench run logs) is loaded; a pickled one, or one with
+code paths, runs its code as it loads and is refused unless ``--trust-model-code`` (``tracking.load_model``).
 """
 from __future__ import annotations
 
@@ -31,7 +34,7 @@ from tqdm.auto import tqdm
 from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
-from depthbench.tracking import load_model, resolve_uri
+from depthbench.tracking import TRUST_HELP, load_model, resolve_uri
 from depthbench.progress import bar_disabled
 
 __all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
@@ -86,12 +89,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("predictions"), help="output folder (default: predictions/)")
     parser.add_argument("--tracking-uri", help="MLflow store the URI refers to (default: $MLFLOW_TRACKING_URI, "
                                                "else ./mlflow.db)")
+    parser.add_argument("--trust-model-code", action="store_true", help=TRUST_HELP)
     args = parser.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     try:
         names = output_names(args.images)
         images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
-        model = load_model(args.model_uri, resolve_uri(args.tracking_uri))
+        model = load_model(args.model_uri, resolve_uri(args.tracking_uri), args.trust_model_code)
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
         for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):

@@ -69,19 +69,21 @@ def _speed_path(src: Source) -> tuple[str, bool, str]:
 
 
 def evaluate(cfg, source: str, overrides=(), write_predictions: Path | None = None, caps=(),
-             relative: bool = False, variants=(), timing: bool = True) -> dict[str, float]:
+             relative: bool = False, variants=(), timing: bool = True,
+             trust_model_code: bool = False) -> dict[str, float]:
     """Scores ``source`` under every variant and logs one evaluation run; returns its metrics and ``run_id``.
 
     Every input is checked (the source, the folder's files, the caps) and every number computed before the run
     opens, so a bad input leaves nothing half-logged; a failure after it opens marks the run FAILED. A model's
-    inference speed is measured too (``speed/*``), unless ``timing`` is false.
+    inference speed is measured too (``speed/*``), unless ``timing`` is false. ``trust_model_code``: an MLflow model
+    is loaded even when it is pickled or carries code (``--trust-model-code``).
     """
     check(cfg)
     if cfg.trainer.get("threads"):
         torch.set_num_threads(int(cfg.trainer.threads))
     uri = tracking.resolve_uri(cfg.tracking)
     tracking.check_store(uri)
-    src = open_source(source, uri, cfg)
+    src = open_source(source, uri, cfg, trust_model_code)
     if write_predictions is not None and src.kind == "folder":
         raise DepthbenchError(f"--write-predictions writes a model's predictions; {source} is already a folder of "
                               f"them: drop --write-predictions, or pass a model.")

@@ -1,4 +1,5 @@
-"""``python -m depthbench.evaluate SOURCE [overrides] [--write-predictions DIR] [--caps 8,10] [--relative]``."""
+"""``python -m depthbench.evaluate SOURCE [overrides] [--write-predictions DIR] [--caps 8,10] [--relative]
+[--trust-model-code]``."""
 from __future__ import annotations
 
 import argparse
@@ -13,6 +14,7 @@ from omegaconf.errors import OmegaConfBaseException
 from depthbench.config import compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import evaluate
+from depthbench.tracking import TRUST_HELP
 
 DESCRIPTION = ("Score a model (runs:/<id>/model, models:/<name>@<alias>, a checkpoints/final.pt) or a folder of "
                "predictions (test_NNNNN.npy metres, 16-bit .png millimetres) on the test split under every protocol "
@@ -40,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
                                                        "and the default (e.g. 'gt_raw-res_full-*'; 'default' for it alone); all 60 by "
                                                        "default")
     parser.add_argument("--no-timing", action="store_true", help="do not time the model's inference (speed/*)")
+    parser.add_argument("--trust-model-code", action="store_true", help=TRUST_HELP)
     parser.add_argument("--relative", action="store_true",
                         help="a folder of depth known only up to scale: skip the units check (read the aligned "
                              "variants)")
@@ -54,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
             raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
                                   f"): use the keys and options python -m depthbench --help lists.") from None
         result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
-                          [v for v in args.variants.split(",") if v.strip()], not args.no_timing)
+                          [v for v in args.variants.split(",") if v.strip()], not args.no_timing,
+                          args.trust_model_code)
     except DepthbenchError as e:
         logging.error("%s", e)
         return 2

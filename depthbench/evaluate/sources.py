@@ -73,10 +73,11 @@ def _from_file(path: Path, cfg) -> Source:
                   _part(saved, "name") or (None if config else str(cfg.model.name)))
 
 
-def open_source(text: str, uri: str, cfg) -> Source:
-    """The source ``text`` names, loaded (a model) or located (a folder); a DepthbenchError when it is none."""
+def open_source(text: str, uri: str, cfg, trust_model_code: bool = False) -> Source:
+    """The source ``text`` names, loaded (a model) or located (a folder); a DepthbenchError when it is none.
+    ``trust_model_code``: an MLflow model is loaded even when pickled or carrying code (``tracking.load_model``)."""
     if text.startswith(("runs:/", "models:/")):
-        model = tracking.load_model(text, uri)
+        model = tracking.load_model(text, uri, trust_model_code)
         origin = tracking.model_origin(text, uri)
         p = origin["params"]
         return Source(text, "mlflow_model", model, p.get("data.depth_norm"),

@@ -18,7 +18,7 @@ from depthbench.redaction import redact, redact_files
 from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)
-from depthbench.tracking.models import load_model, model_origin, register_model
+from depthbench.tracking.models import TRUST_HELP, code_carried, load_model, model_origin, register_model
 from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
                                         set_parent, start_parent_run, sweep_parents, sweep_progress)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
@@ -38,4 +38,4 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
            "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history",
            "sweep_progress", "sweep_parents", "ended_children", "StoreReader", "DB_FILE", "existing_store",
-           "short_retries"]
+           "short_retries", "code_carried", "TRUST_HELP"]

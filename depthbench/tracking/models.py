@@ -1,14 +1,16 @@
 """A run's models in MLflow: logged (``log_models``: torch.export's ``pt2``, and each snapshot's weights in a copy
-of it), registered with an alias (``register_model``), loaded back (``load_model``) and traced to the run that logged
-them (``model_origin``)."""
+of it), registered with an alias (``register_model``), loaded back (``load_model``: a code-free one, unless its
+code is trusted: ``code_carried``) and traced to the run that logged them (``model_origin``)."""
 from __future__ import annotations
 
 import copy
 import logging
 import os
 import shutil
+import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import mlflow
@@ -24,7 +26,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.errors import DepthbenchError
 from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, existing_store, global_uri
 
-__all__ = ["log_models", "register_model", "load_model", "model_origin"]
+__all__ = ["log_models", "register_model", "load_model", "code_carried", "model_origin", "TRUST_HELP"]
 
 log = logging.getLogger(__name__)
 
@@ -116,13 +118,94 @@ def register_model(uri: str, run_id: str, name: str, description: str, alias: st
     return int(version.version)
 
 
-def load_model(model_uri: str, uri: str):
-    """``mlflow.pytorch.load_model(model_uri)`` against the store ``uri`` (a torch.export module, exported in eval
-    mode: BatchNorm uses its running statistics); a DepthbenchError naming the URI when it does not resolve."""
+TRUST_HELP = ("load an MLflow model even when it is pickled or carries code paths: loading such a model runs its code "
+              "in this process, with your permissions, so pass it only for a model whose author you trust (a warning "
+              "says what runs). Without it only a code-free torch.export (pt2) model, what every depthbench run logs, "
+              "is loaded")
+
+
+def load_model(model_uri: str, uri: str, trust_code: bool = False):
+    """``model_uri`` of the store ``uri`` loaded with ``mlflow.pytorch.load_model`` (a torch.export module, exported
+    in eval mode: BatchNorm uses its running statistics), or a DepthbenchError naming the URI.
+
+    The model's folder is downloaded and read first (``code_carried``): a pickled model, or one with code paths,
+    runs that code as it loads, so it is refused unless ``trust_code`` (``--trust-model-code``), which loads it as
+    MLflow does, with a warning. A code-free one is loaded from the very files read, with MLflow's own pickle guard
+    on as well (``MLFLOW_ALLOW_MODEL_CODE_EXECUTION=false``: it checks the pt2 archive holds no pickle record)."""
     existing_store(uri, f" to resolve {model_uri} in")  # MLflow would create an empty store, then find no model
+    with tempfile.TemporaryDirectory(prefix="depthbench-model-") as tmp:
+        local = _mlflow(model_uri, uri, mlflow.artifacts.download_artifacts, artifact_uri=model_uri, dst_path=tmp)
+        carried = code_carried(Path(local))
+        if trust_code:  # printed, not logged: importing mlflow.pytorch sets the root logger to ERROR
+            print(f"warning: --trust-model-code: {model_uri} is loaded as MLflow loads it, "
+                  + (f"and what it carries runs in this process: {'; '.join(carried)}." if carried else
+                     "though it carries no code (a torch.export model): the flag changes nothing for it."),
+                  file=sys.stderr)
+            return _mlflow(model_uri, uri, mlflow.pytorch.load_model, model_uri)
+        if carried:
+            raise DepthbenchError(
+                f"{model_uri} is not a code-free model, and loading it would run what it carries: "
+                f"{'; '.join(carried)}. depthbench loads only torch.export models (pt2, no code paths), which every "
+                f"depthbench run logs, and nothing of this one was loaded or run. Pass --trust-model-code to load it "
+                f"anyway, only if you trust whoever logged it (docs/evaluate.md).")
+        with _model_code_refused():
+            return _mlflow(model_uri, uri, mlflow.pytorch.load_model, local)
+
+
+def code_carried(folder: Path) -> list[str]:
+    """What loading the MLflow model in ``folder`` would run beyond torch.export's loader, read from its files
+    (``MLmodel`` as MLflow's loader reads it): its code paths (``code`` of a flavor: put first on ``sys.path``) and its
+    pickle (``data/model.pth``, or a ``model_data`` file, which torch.load unpickles with the module
+    ``pickle_module_info.txt`` names); [] for a code-free pt2 model. Fails closed: a folder it cannot read carries
+    "an unreadable MLmodel"."""
+    try:
+        flavors = {name: conf for name, conf in mlflow.models.Model.load(str(folder / "MLmodel")).flavors.items()
+                   if isinstance(conf, dict)}
+    except Exception as e:  # MlflowException, OSError, a YAML error, a wrong shape: nothing safe to load
+        return [f"an unreadable MLmodel ({type(e).__name__})"]
+    found = [f"code paths ({_listing(folder, code)}), which MLflow puts first on sys.path"
+             for code in sorted({str(conf["code"]) for conf in flavors.values() if conf.get("code")})]
+    torch_conf = flavors.get("pytorch")
+    if torch_conf is None:  # not a PyTorch model: mlflow.pytorch.load_model refuses it without running anything
+        return found
+    data = folder / str(torch_conf.get("model_data", "data"))
+    if not data.resolve().is_relative_to(folder.resolve()):
+        return [*found, f"model data outside its folder ({torch_conf.get('model_data')})"]
+    if torch_conf.get("pickle_module_name"):
+        found.append(f"a pickle module ({torch_conf['pickle_module_name']})")
+    if data.is_file() or (data / "model.pth").exists():
+        module = data / "pickle_module_info.txt"
+        by = f", unpickled by {module.read_text().strip()[:100]}" if module.is_file() else ""
+        found.append(f"a pickled model ({(data if data.is_file() else data / 'model.pth').relative_to(folder)}{by})")
+    elif not (data / "model.pt2").is_file():
+        found.append(f"no torch.export program ({data.relative_to(folder)}/model.pt2)")
+    return found
+
+
+def _listing(folder: Path, code: str) -> str:
+    files = sorted(p.relative_to(folder).as_posix() for p in (folder / code).rglob("*") if p.is_file())
+    return ", ".join(files[:5]) + (f" and {len(files) - 5} more" if len(files) > 5 else "") if files else code
+
+
+@contextmanager
+def _model_code_refused():
+    """MLflow's own guard on for one load: it refuses pickle, and checks a pt2 archive for pickle records."""
+    before = os.environ.get("MLFLOW_ALLOW_MODEL_CODE_EXECUTION")
+    os.environ["MLFLOW_ALLOW_MODEL_CODE_EXECUTION"] = "false"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("MLFLOW_ALLOW_MODEL_CODE_EXECUTION", None)
+        else:
+            os.environ["MLFLOW_ALLOW_MODEL_CODE_EXECUTION"] = before
+
+
+def _mlflow(model_uri: str, uri: str, call, *args, **kwargs):
+    """``call(*args, **kwargs)`` against the store ``uri``; a DepthbenchError naming ``model_uri`` when it fails."""
     try:
         with global_uri(uri):
-            return mlflow.pytorch.load_model(model_uri)
+            return call(*args, **kwargs)
     except Exception as e:  # MlflowException, OSError, a wrong flavor: all mean "not a model this store holds"
         first = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
         raise DepthbenchError(
