@@ -21,7 +21,7 @@ import pandas as pd
 
 from depthbench.report.plots import save  # also selects the Agg backend
 
-__all__ = ["Search", "Study", "analyse", "space", "by_trial", "seeds_command"]
+__all__ = ["SearchRecord", "Study", "analyse", "space", "by_trial", "seeds_command"]
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ class Study:
 
 
 @dataclass
-class Search:
+class SearchRecord:
     metric: str
     direction: str  # minimize | maximize
     asked: int | None  # trials asked over all studies: more than the runs when the rules refused some
@@ -150,7 +150,7 @@ def _importance_figure(studies: list[Study], path: Path) -> Path:
     return save(fig, path)
 
 
-def analyse(runs: pd.DataFrame, sweep_tags: dict, figures: Path) -> Search | None:
+def analyse(runs: pd.DataFrame, sweep_tags: dict, figures: Path) -> SearchRecord | None:
     """The search's studies, each with its trials, best trial and importances, and the figures; None when the sweep
     was not a search."""
     if "search_space" not in sweep_tags:
@@ -171,10 +171,10 @@ def analyse(runs: pd.DataFrame, sweep_tags: dict, figures: Path) -> Search | Non
     pruner = json.loads(sweep_tags.get("search_pruner") or "null")
     named = "none" if not pruner else f"`{pruner.pop('_target_')}` " + ", ".join(f"{k}={v}" for k, v in pruner.items())
     enqueued = sweep_tags.get("search_enqueue_defaults") == "true"
-    return Search(metric, direction, asked, searched, fixed, studies, named, enqueued, drawn)
+    return SearchRecord(metric, direction, asked, searched, fixed, studies, named, enqueued, drawn)
 
 
-def by_trial(runs: pd.DataFrame, s: Search) -> pd.DataFrame:
+def by_trial(runs: pd.DataFrame, s: SearchRecord) -> pd.DataFrame:
     """``runs`` with each trial's schedule named ``<schedule> #<trial>`` (``#<trial> [<study>]`` with several
     studies): the paper's tables then show each trial as its own configuration, not as seeds of one pooled into a
     mean ± std. The enqueued trial 0 of each study is the same schedule in all: ``<schedule> (defaults)``, so the
@@ -187,7 +187,7 @@ def by_trial(runs: pd.DataFrame, s: Search) -> pd.DataFrame:
     return runs.assign(schedule=[f"{v} {label[i]}" if i in label else v for i, v in runs["schedule"].items()])
 
 
-def seeds_command(s: Search, study: Study, seeds: str = "0,1,2") -> str:
+def seeds_command(s: SearchRecord, study: Study, seeds: str = "0,1,2") -> str:
     """The command that trains ``study``'s best trial over seeds (what a verdict needs; a search trains each once)."""
     b = study.trials.loc[study.best]
     study_keys = lambda k: k.startswith(("search.", "hydra.")) or k in ("experiment", "model", "trainer.seed")  # noqa: E731

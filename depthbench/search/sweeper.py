@@ -1,8 +1,8 @@
 """A search's sweeper side (hydra/sweeper=search): Optuna's ask/tell, each trial one Hydra job.
 
 Hydra instantiates sweepers only from the ``hydra_plugins`` package: ``hydra_plugins/depthbench_search`` holds the
-thin ``SearchSweeper`` it finds, which hands its settings to ``Search`` here. Per batch of ``n_jobs`` trials (capped
-by ``max_batch_size`` when a launcher profile sets it; TPE then runs with the constant liar) ``Search`` asks Optuna,
+thin ``SearchSweeper`` it finds, which hands its settings to ``SearchSweep`` here. Per batch of ``n_jobs`` trials (capped
+by ``max_batch_size`` when a launcher profile sets it; TPE then runs with the constant liar) ``SearchSweep`` asks Optuna,
 launches them through the configured launcher (basic, joblib, SLURM), and tells Optuna each job's outcome: COMPLETE
 with the job's finite return value, PRUNED when the job's pruner stopped it (``depthbench.search.trial``), FAIL
 otherwise, and the search goes on. The study lives in ``<sweep dir>/optuna.journal`` (Optuna's JournalStorage: a file
@@ -33,7 +33,7 @@ from depthbench.config import schema
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import read, sweep_lines
 
-__all__ = ["Search", "studies", "in_flight", "sampler_config", "settings", "trial_count", "parent_tags", "summary"]
+__all__ = ["SearchSweep", "studies", "in_flight", "sampler_config", "settings", "trial_count", "parent_tags", "summary"]
 
 log = logging.getLogger(__name__)
 
@@ -47,14 +47,14 @@ def studies(study_name: str, per: dict | None) -> list[tuple[str, dict[str, str]
             for combo in itertools.product(*per.values())]
 
 
-def settings(config: DictConfig) -> "Search":
-    """The ``Search`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``): what
+def settings(config: DictConfig) -> "SearchSweep":
+    """The ``SearchSweep`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``): what
     the sweep callback reads of a search, with no second set of defaults."""
     node = OmegaConf.to_container(config.hydra.sweeper, resolve=True)
     try:
-        return Search(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
-    except TypeError as e:  # a key Search does not take: Hydra would refuse it next, after the parent run opened
-        keys = ", ".join(p for p in inspect.signature(Search).parameters)
+        return SearchSweep(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
+    except TypeError as e:  # a key SearchSweep does not take: Hydra would refuse it next, after the parent run opened
+        keys = ", ".join(p for p in inspect.signature(SearchSweep).parameters)
         raise DepthbenchError(f"hydra.sweeper: {e}; the search sweeper takes {keys} "
                               f"(conf/hydra/sweeper/search.yaml says what each means).") from None
 
@@ -103,7 +103,7 @@ def sampler_config(sampler: Any, in_flight: int) -> dict | None:
     return config
 
 
-class Search:
+class SearchSweep:
     """The settings of conf/hydra/sweeper/search.yaml (a study's ``hydra.sweeper``), and the sweep they run."""
 
     def __init__(self, study_name: str, direction: str, n_trials: int, n_jobs: int = 1,
