@@ -36,7 +36,8 @@ __all__ = ["SweepCallback", "estimate", "estimate_line"]
 log = logging.getLogger("depthbench.sweep")
 
 
-def estimate(config: DictConfig, cache_dir: str) -> tuple[list, list[float], dict[str, str]] | None:
+def estimate(config: DictConfig, cache_dir: str, composed: list | None = None
+             ) -> tuple[list, list[float], dict[str, str]] | None:
     """(each job's ``cost.JobCost``, its estimated seconds on this machine, the parent's ``estimate.*`` tags) of the
     sweep ``config``, from ``cost.rates`` (cached in ``cache_dir``: ``trainer.cache_dir``); None, with a warning, when
     it cannot be made (the sweep runs without)."""
@@ -44,7 +45,7 @@ def estimate(config: DictConfig, cache_dir: str) -> tuple[list, list[float], dic
     from depthbench.precision import cpu_name
 
     try:
-        jobs = cost.job_costs(config)
+        jobs = cost.job_costs(config, composed=composed)
         found, where = cost.rates(jobs, cache_dir)
     except Exception as e:  # an estimate never stops a sweep
         log.warning("no time estimate for this sweep (%s: %s)", type(e).__name__, e)
@@ -86,7 +87,7 @@ class SweepCallback(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
-            check_jobs(config)
+            composed = check_jobs(config)  # each job composed once: checked here, estimated below
             slurm.check_launcher(config)  # before the parent run: a cluster that does not answer leaves nothing behind
             if not is_basic(config):
                 settings(config)  # a hydra.sweeper key the search does not take: refused before any store is made
@@ -108,7 +109,7 @@ class SweepCallback(Callback):
             name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config, s.tracking.experiment)
             search = {} if is_basic(config) else parent_tags(config, s.search)
-            found = estimate(config, s.trainer.cache_dir)
+            found = estimate(config, s.trainer.cache_dir, composed)
             timing = {} if found is None else {**found[2],
                                                tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here

@@ -108,7 +108,7 @@ def human(seconds: float) -> str:
 
 
 def sweep_jobs(sweep: DictConfig) -> list[list[str]]:
-    """Each job's overrides: the grid's jobs (``sweep.jobs.job_overrides``) or, for a search, each trial of each study with
+    """Each job's overrides: the grid's jobs (``jobs.job_overrides``) or, for a search, each trial of each study with
     the command line's values (whatever values it draws, a trial trains subset × epochs images: an upper bound, as a
     pruned trial stops early)."""
     from depthbench.sweep.jobs import is_basic, job_overrides
@@ -136,8 +136,12 @@ class JobCost:
         return self.train + EVAL_RATIO.get(self.variant, EVAL_RATIO["pure"]) * self.test
 
 
-def job_costs(sweep: DictConfig, jobs: list[list[str]] | None = None) -> list[JobCost]:
-    """Each job of ``sweep`` composed as it will be launched, with its images."""
+def job_costs(sweep: DictConfig, jobs: list[list[str]] | None = None,
+              composed: list[tuple[list[str], DictConfig]] | None = None) -> list[JobCost]:
+    """Each job of ``sweep`` composed as it will be launched, with its images (``composed``: the jobs as
+    ``jobs.check_jobs`` composed them already)."""
+    if composed is not None:
+        return [JobCost(cfg, overrides) for overrides, cfg in composed]
     loader = GlobalHydra.instance().config_loader()
     return [JobCost(loader.load_sweep_config(sweep, list(job)), job) for job in (jobs or sweep_jobs(sweep))]
 

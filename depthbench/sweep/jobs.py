@@ -40,18 +40,20 @@ def sweep_digest(config: DictConfig, experiment: str) -> str:
     return hashlib.sha256(json.dumps([experiment, kept]).encode()).hexdigest()[:12]
 
 
-def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
+def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> list[tuple[list[str], DictConfig]] | None:
     """Composes every job's config as the launcher will and checks it (``rules.check``); raises one
-    DepthbenchError naming each bad job, so that a sweep with one starts nothing. A search's jobs are not known
-    before it runs: without ``jobs`` given, each is checked as it starts."""
+    DepthbenchError naming each bad job, so that a sweep with one starts nothing. Returns each job's overrides and
+    composed config (what the estimate reads: each job is composed once here). A search's jobs are not known
+    before it runs: without ``jobs`` given, each is checked as it starts, and None is returned."""
     if jobs is None and not is_basic(config):
         log.info("sweeper %s: each trial's values are checked as it starts", config.hydra.sweeper._target_)
         check_sweep(config)
-        return
-    loader, jobs, bad = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), []
+        return None
+    loader, jobs, bad, composed = GlobalHydra.instance().config_loader(), jobs or job_overrides(config), [], []
     for i, overrides in enumerate(jobs):
         try:
             job = loader.load_sweep_config(config, list(overrides))
+            composed.append((list(overrides), job))
             with hydra_node_set(job):  # as a launcher does before each job: ${hydra:...} reads the job's own
                 found = rules.problems(job)
         except HydraException as e:  # a wrong type or an unknown key: Hydra's own message, which names it
@@ -61,3 +63,4 @@ def check_jobs(config: DictConfig, jobs: list[list[str]] | None = None) -> None:
     if bad:
         raise DepthbenchError(f"{len(bad)} of the sweep's {len(jobs)} jobs cannot run, so none was started and no "
                               f"run was created; fix or drop these jobs:\n" + "\n".join(bad))
+    return composed
