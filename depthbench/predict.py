@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from tqdm.auto import tqdm
 
+from depthbench import command
 from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
@@ -90,23 +91,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tracking-uri", help="MLflow store the URI refers to (default: $MLFLOW_TRACKING_URI, "
                                                "else ./mlflow.db)")
     parser.add_argument("--trust-model-code", action="store_true", help=TRUST_HELP)
-    args = parser.parse_args(argv)
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    try:
-        names = output_names(args.images)
-        images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
-        model = load_model(args.model_uri, resolve_uri(args.tracking_uri), args.trust_model_code)
-        args.out.mkdir(parents=True, exist_ok=True)
-        written = []
-        for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):
-            written.append((path, *_write(predict_depth(model, rgb), args.out, names[path])))
-    except DepthbenchError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return command.run(parser, _predict, argv)
+
+
+def _predict(args) -> None:
+    names = output_names(args.images)
+    images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
+    model = load_model(args.model_uri, resolve_uri(args.tracking_uri), args.trust_model_code)
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):
+        written.append((path, *_write(predict_depth(model, rgb), args.out, names[path])))
     for path, png, npy in written:
         print(f"{path}: {png} {npy}")
-    return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -72,19 +72,19 @@ def test_wrong_checksum_is_deleted(server, tmp_path):
     assert not (tmp_path / "f.mat").exists() and not (tmp_path / "f.mat.part").exists()
 
 
-def test_unreachable_host_fails_fast_with_a_message(tmp_path, capsys):
+def test_unreachable_host_fails_fast_with_a_message(tmp_path, caplog):
     with socket.socket() as s:  # a loopback port with nobody listening
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     tic = time.perf_counter()
     code = main(["download", "nyu", "--dest", str(tmp_path / "n.mat"), "--url", f"http://127.0.0.1:{port}/x",
                  "--timeout", "5"])
-    assert code == 1 and time.perf_counter() - tic < 10
-    assert "cannot download" in capsys.readouterr().err
+    assert code == 2 and time.perf_counter() - tic < 10
+    assert "cannot download" in caplog.text  # the command's one-paragraph refusal (depthbench.command)
 
 
-def test_splits_download_checks_the_official_checksum(server, tmp_path, capsys):
+def test_splits_download_checks_the_official_checksum(server, tmp_path, caplog):
     # the test server serves 1 MiB, not the 2,626-byte splits.mat: the size check must refuse it
     code = main(["download", "splits", "--dest", str(tmp_path / "splits.mat"), "--url", server])
-    assert code == 1 and "expected 2,626" in capsys.readouterr().err
+    assert code == 2 and "expected 2,626" in caplog.text
     assert not (tmp_path / "splits.mat").exists()

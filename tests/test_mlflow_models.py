@@ -207,18 +207,18 @@ def test_predict_never_overwrites_one_images_outputs_with_anothers(finished, tmp
     assert predict.output_names([Path("x/room.jpg")]) == {Path("x/room.jpg"): Path("room")}  # one image: its stem
 
 
-def test_predict_names_an_unreadable_image_and_a_bad_uri(finished, tmp_path, capsys):
+def test_predict_names_an_unreadable_image_and_a_bad_uri(finished, tmp_path, caplog):
     _, uri, r, _ = finished
     bad = tmp_path / "notes.png"
     bad.write_text("not an image")
     assert predict.main([f"runs:/{r.info.run_id}/model", str(bad), "--tracking-uri", uri]) == 2
-    assert f"cannot read {bad} as an image" in capsys.readouterr().err
+    assert f"cannot read {bad} as an image" in caplog.text  # the one-paragraph refusal (depthbench.command)
     photo = tmp_path / "ok.png"
     Image.fromarray(np.zeros((40, 60, 3), dtype=np.uint8)).save(photo)
     assert predict.main(["runs:/0123456789abcdef/model", str(photo), "--tracking-uri", uri]) == 2
-    assert "cannot load the model runs:/0123456789abcdef/model" in capsys.readouterr().err
+    assert "cannot load the model runs:/0123456789abcdef/model" in caplog.text
     assert predict.main(["models:/x@best", str(photo), "--tracking-uri", f"sqlite:///{tmp_path / 'none.db'}"]) == 2
-    assert "no MLflow store at" in capsys.readouterr().err and not (tmp_path / "none.db").exists()
+    assert "no MLflow store at" in caplog.text and not (tmp_path / "none.db").exists()
 
 
 def test_run_shows_in_the_training_view_with_a_description(finished):

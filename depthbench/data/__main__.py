@@ -2,12 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
+from depthbench import command
 from depthbench.data.download import fetch
 from depthbench.data.nyu import NYU_BYTES, NYU_SHA256, NYU_URL
-from depthbench.errors import DepthbenchError
 
 # name → (url, bytes, sha256, default destination, always check the SHA-256)
 FILES = {
@@ -28,17 +27,13 @@ def main(argv: list[str] | None = None) -> int:
     dl.add_argument("--sha256", action="store_true", help="also check nyu's unofficial SHA-256 (reads the file once)")
     dl.add_argument("--url", help="a mirror")
     dl.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the server")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    url, size, sha, dest, always = FILES[args.dataset]
-    try:
-        path = fetch(args.url or url, args.dest or dest, size, sha if always or args.sha256 else None, args.timeout)
-    except DepthbenchError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(f"{path} ready" + (f": python -m depthbench data=nyu data.source.path={path}" if args.dataset == "nyu" else ""))
-    return 0
+    return command.run(parser, _download, argv)
 
+
+def _download(args) -> None:
+    url, size, sha, dest, always = FILES[args.dataset]
+    path = fetch(args.url or url, args.dest or dest, size, sha if always or args.sha256 else None, args.timeout)
+    print(f"{path} ready" + (f": python -m depthbench data=nyu data.source.path={path}" if args.dataset == "nyu" else ""))
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import logging
-import os
 import sys
 from pathlib import Path
 
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
+from depthbench import command
 from depthbench.config import compose_config
 from depthbench.errors import DepthbenchError
 from depthbench.evaluate import evaluate
@@ -46,27 +45,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--relative", action="store_true",
                         help="a folder of depth known only up to scale: skip the units check (read the aligned "
                              "variants)")
-    args = parser.parse_intermixed_args(argv)
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
-    logging.getLogger("alembic").setLevel(logging.WARNING)
+    return command.run(parser, _evaluate, argv, intermixed=True)
+
+
+def _evaluate(args) -> None:
     try:
-        try:
-            cfg = compose_config(args.overrides)
-        except (HydraException, OmegaConfBaseException) as e:
-            raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
-                                  f"): use the keys and options python -m depthbench --help lists.") from None
-        result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
-                          [v for v in args.variants.split(",") if v.strip()], not args.no_timing,
-                          args.trust_model_code)
-    except DepthbenchError as e:
-        logging.error("%s", e)
-        return 2
+        cfg = compose_config(args.overrides)
+    except (HydraException, OmegaConfBaseException) as e:
+        raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
+                              f"): use the keys and options python -m depthbench --help lists.") from None
+    result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
+                      [v for v in args.variants.split(",") if v.strip()], not args.no_timing, args.trust_model_code)
     keys = ("abs_rel", "rmse", "delta1")
     speed = f", {result['speed/ms_per_image_batch1']:.1f} ms/image at batch 1" if "speed/images_per_s" in result else ""
     print(f"evaluation run {result['run_id']}: " + ", ".join(f"test_m/{k} {result[f'test_m/{k}']:.4f}" for k in keys)
           + f" ({sum(k.startswith('eval_m/') for k in result) // 9} variants under eval_m/*, eval_norm/*){speed}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import sys
 
-from depthbench.errors import DepthbenchError
+from depthbench import command
 from depthbench.report import build
 from depthbench.report.register import DEFAULT_METRIC, register_best
 from depthbench.tracking.stale import end_stale
@@ -35,22 +34,17 @@ def main(argv: list[str] | None = None) -> int:
                                                           "model NAME and point its alias 'best' at it")
     parser.add_argument("--register-metric", default=DEFAULT_METRIC,
                         help=f"the final metric that picks the best run (default: {DEFAULT_METRIC})")
-    args = parser.parse_args(argv)
-    args.tracking_uri = resolve_uri(args.tracking_uri)
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
-    logging.getLogger("alembic").setLevel(logging.WARNING)
-    try:
-        end_stale(args.tracking_uri, args.experiment)  # runs a killed process left RUNNING are not "in progress"
-        path = build(args.tracking_uri, args.out, args.experiment, args.sweep, args.filter, args.title,
-                     published_csv=args.published)
-        print(f"report: {path}")
-        if args.register:
-            run_id, version = register_best(args.tracking_uri, path, args.register, args.register_metric)
-            print(f"registered run {run_id} as {args.register} version {version}: models:/{args.register}@best")
-    except DepthbenchError as e:
-        logging.error("%s", e)
-        return 2
-    return 0
+    return command.run(parser, report, argv)
+
+
+def report(args) -> None:
+    uri = resolve_uri(args.tracking_uri)
+    end_stale(uri, args.experiment)  # runs a killed process left RUNNING are not "in progress"
+    path = build(uri, args.out, args.experiment, args.sweep, args.filter, args.title, published_csv=args.published)
+    print(f"report: {path}")
+    if args.register:
+        run_id, version = register_best(uri, path, args.register, args.register_metric)
+        print(f"registered run {run_id} as {args.register} version {version}: models:/{args.register}@best")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from pathlib import Path
 import mlflow
 import mlflow.artifacts
 import mlflow.models
-import mlflow.pytorch
 import numpy as np
 import torch
 from mlflow.exceptions import MlflowException
@@ -29,6 +28,14 @@ from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, exi
 __all__ = ["log_models", "register_model", "load_model", "code_carried", "model_origin", "TRUST_HELP"]
 
 log = logging.getLogger(__name__)
+
+
+def _pytorch():
+    """``mlflow.pytorch``, imported where a model is logged or loaded: on import it calls ``logging.basicConfig(level=
+    ERROR)``, which would silence a command's INFO and WARNING lines if it ran before the command set its logging."""
+    import mlflow.pytorch
+
+    return mlflow.pytorch
 
 
 def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int,
@@ -62,7 +69,7 @@ def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int
         signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
         # every model of the run carries its params (as the run holds them: within MLflow's cap)
         params = {k: v[:PARAM_LIMIT] for k, v in tracker.client.get_run(tracker.run_id).data.params.items()}
-        final = _log_model(tracker, name, step, params, mlflow.pytorch.log_model, pytorch_model=model,
+        final = _log_model(tracker, name, step, params, _pytorch().log_model, pytorch_model=model,
                            signature=signature, input_example=example.numpy(), serialization_format="pt2",
                            validate_serving_input=False, pip_requirements=[
                                f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
@@ -136,12 +143,12 @@ def load_model(model_uri: str, uri: str, trust_code: bool = False):
     with tempfile.TemporaryDirectory(prefix="depthbench-model-") as tmp:
         local = _mlflow(model_uri, uri, mlflow.artifacts.download_artifacts, artifact_uri=model_uri, dst_path=tmp)
         carried = code_carried(Path(local))
-        if trust_code:  # printed, not logged: importing mlflow.pytorch sets the root logger to ERROR
+        if trust_code:  # on stderr whatever the logging: the user asked for it
             print(f"warning: --trust-model-code: {model_uri} is loaded as MLflow loads it, "
                   + (f"and what it carries runs in this process: {'; '.join(carried)}." if carried else
                      "though it carries no code (a torch.export model): the flag changes nothing for it."),
                   file=sys.stderr)
-            return _mlflow(model_uri, uri, mlflow.pytorch.load_model, model_uri)
+            return _mlflow(model_uri, uri, _pytorch().load_model, model_uri)
         if carried:
             raise DepthbenchError(
                 f"{model_uri} is not a code-free model, and loading it would run what it carries: "
@@ -149,7 +156,7 @@ def load_model(model_uri: str, uri: str, trust_code: bool = False):
                 f"depthbench run logs, and nothing of this one was loaded or run. Pass --trust-model-code to load it "
                 f"anyway, only if you trust whoever logged it (docs/evaluate.md).")
         with _model_code_refused():
-            return _mlflow(model_uri, uri, mlflow.pytorch.load_model, local)
+            return _mlflow(model_uri, uri, _pytorch().load_model, local)
 
 
 def code_carried(folder: Path) -> list[str]:

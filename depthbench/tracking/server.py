@@ -34,6 +34,7 @@ from pathlib import Path
 
 import requests
 
+from depthbench import command
 from depthbench.errors import DepthbenchError
 
 __all__ = ["main", "parse_args", "start_command", "allowed_hosts", "grant", "is_loopback", "LEGACY_ADMIN_PASSWORD"]
@@ -196,10 +197,17 @@ def _users(text: str) -> list[str]:
     return [u for u in (text or "").split(",") if u.strip()]
 
 
+def with_command(argv: list[str]) -> list[str]:
+    """``start`` is the command when none is named."""
+    return argv if argv and argv[0] in ("start", "grant", "-h", "--help") else ["start", *argv]
+
+
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """``start`` (the default when no command is named) or ``grant`` with its options."""
-    if not argv or argv[0] not in ("start", "grant", "-h", "--help"):
-        argv = ["start", *argv]
+    return parser().parse_args(with_command(argv))
+
+
+def parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m depthbench.tracking.server", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser("start", help="start the team server (the default)")
@@ -230,29 +238,25 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     g.add_argument("--owners", default="", help="comma-separated users given EDIT")
     g.add_argument("--readers", default="", help="comma-separated users given READ")
     g.add_argument("--passwords-dir", default="mlflow-server/users", help="new users' passwords, one 0600 file each")
-    return parser.parse_args(argv)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
-    try:
-        if args.command == "start":
-            return start(args)
-        from depthbench.tracking import resolve_uri
+    return command.run(parser(), _serve, with_command(sys.argv[1:] if argv is None else argv))
 
-        uri = resolve_uri(args.tracking_uri)
-        if not uri.startswith(("http://", "https://")):
-            raise DepthbenchError("grant needs the server: pass --tracking-uri http://host:port (or set "
-                                  "MLFLOW_TRACKING_URI).")
-        for user, permission in grant(uri, args.experiment, _users(args.owners), _users(args.readers),
-                                      Path(args.passwords_dir)).items():
-            print(f"{user}: {permission} on experiment {args.experiment!r}")
-    except DepthbenchError as e:
-        log.error("%s", e)
-        return 2
-    return 0
 
+def _serve(args) -> int | None:
+    if args.command == "start":
+        return start(args)
+    from depthbench.tracking import resolve_uri
+
+    uri = resolve_uri(args.tracking_uri)
+    if not uri.startswith(("http://", "https://")):
+        raise DepthbenchError("grant needs the server: pass --tracking-uri http://host:port (or set "
+                              "MLFLOW_TRACKING_URI).")
+    for user, permission in grant(uri, args.experiment, _users(args.owners), _users(args.readers),
+                                  Path(args.passwords_dir)).items():
+        print(f"{user}: {permission} on experiment {args.experiment!r}")
 
 if __name__ == "__main__":
     sys.exit(main())
