@@ -5,7 +5,7 @@
 - ``models``: a run's models (logged with torch.export, registered, loaded, traced to their run);
 - ``parent``: a sweep's parent run;
 - ``heartbeat``: whether a run's process lives, and what ending a stale run writes;
-- ``spool``: what a run could not write to its store, replayed later;
+- ``spool``: what a run or a sweep's parent could not write to its store, replayed later;
 - ``provenance``: the commit, command and config a run records;
 - ``history``: metric histories read back (the report's curves, the benchmark's epoch times);
 - ``reader``: a store opened to read runs back (the report's experiment, sweep, runs and artifact files);
@@ -19,12 +19,14 @@ from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)
 from depthbench.tracking.models import load_model, model_origin, register_model
-from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
-                                        set_parent, start_parent_run, sweep_parents, sweep_progress)
+from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, PRUNED_TAG, child_runs, end_parent_run, ended_children,
+                                        is_pruned, set_parent, start_parent_run, sweep_outcome, sweep_parents,
+                                        sweep_progress)
+from depthbench.tracking.spool import Spool, replay, spooled_children
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
 from depthbench.tracking.reader import StoreReader
-from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
-                                      find_finished_run, is_pruned, only_run, search_runs)
+from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, RunTracker, attach, find_finished_run,
+                                      only_run, search_runs)
 from depthbench.tracking.store import (CREDENTIAL_ENV, DB_FILE, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT,
                                        STORE_ERRORS, auth_error, check_store, ensure_experiment, existing_store,
                                        global_uri, logged_value, resolve_uri, short_retries, sqlite_path, store_error,
@@ -38,4 +40,4 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
            "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history",
            "sweep_progress", "sweep_parents", "ended_children", "StoreReader", "DB_FILE", "existing_store",
-           "short_retries"]
+           "short_retries", "sweep_outcome", "Spool", "replay", "spooled_children"]

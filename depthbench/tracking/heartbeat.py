@@ -49,21 +49,22 @@ class Heartbeat:
             self._thread.join(timeout=15)  # a beat in flight: a store that hangs is left to its own timeout
 
 
-def revive(client: MlflowClient, run_id: str, reopen: bool = True) -> None:
-    """A run that was ended as stale while its process lived on (another host judged it by a heartbeat that a long
-    store outage held back) is this process' again: the mistake is kept as ``stale.mistaken``, ``stale.reason`` and
-    its ``error`` go, and (``reopen``) it is RUNNING again."""
+def revive(client: MlflowClient, run_id: str, reopen: bool = True, why: str = "while its process still ran") -> None:
+    """A run that was ended as stale by mistake takes its own end back: its process lived on (another host judged it
+    by a heartbeat that a long store outage held back), or its real end was kept in a spool and is replayed now
+    (``why`` says which). The mistake is kept as ``stale.mistaken``, ``stale.reason`` and its ``error`` go, and
+    (``reopen``) it is RUNNING again."""
     run = client.get_run(run_id)
     reason = run.data.tags.get(STALE_REASON)
     if reason is None:
         return
-    client.set_tag(run_id, "stale.mistaken", f"ended as stale ({reason}) while its process still ran")
+    client.set_tag(run_id, "stale.mistaken", f"ended as stale ({reason}) {why}")
     client.delete_tag(run_id, STALE_REASON)
     if run.data.tags.get("error", "").startswith("stale: "):
         client.delete_tag(run_id, "error")
     if reopen and run.info.status == "KILLED":
         client.update_run(run_id, status="RUNNING")
-    log.warning("run %s had been ended as stale (%s), but its process still runs it: %s", run_id, reason,
+    log.warning("run %s had been ended as stale (%s) %s: %s", run_id, reason, why,
                 "reopened as RUNNING" if reopen else "its own end stands")
 
 

@@ -13,11 +13,17 @@ from depthbench.tracking.redaction import redact
 from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.store import STORE_ERRORS, store_error
 
-__all__ = ["PARENT_ENV", "PARENT_TAG", "parent_from_env", "set_parent", "start_parent_run", "child_runs",
-           "end_parent_run", "sweep_progress", "sweep_parents", "ended_children"]
+__all__ = ["PARENT_ENV", "PARENT_TAG", "PRUNED_TAG", "is_pruned", "parent_from_env", "set_parent", "start_parent_run",
+           "child_runs", "sweep_outcome", "end_parent_run", "sweep_progress", "sweep_parents", "ended_children"]
 
 PARENT_ENV = "DEPTHBENCH_PARENT_RUN_ID"  # set by the sweep callback, read by each job
 PARENT_TAG = MLFLOW_PARENT_RUN_ID  # the tag that nests a run under its parent in MLflow's UI
+PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
+
+
+def is_pruned(run) -> bool:
+    """A run a search's pruner stopped early (KILLED by design, counted apart from failures)."""
+    return run.data.tags.get(PRUNED_TAG) == "true"
 
 
 def parent_from_env() -> dict[str, str]:
@@ -49,12 +55,22 @@ def child_runs(uri: str, parent_id: str):
                               filter_string=f"tags.mlflow.parentRunId = '{parent_id}'")
 
 
-def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) -> str:
-    """Sets ``tags`` and ends the parent run with ``status``; returns its name."""
+def sweep_outcome(runs, refused: int = 0) -> tuple[str, list, dict[str, str]]:
+    """A sweep's status from its children ``runs`` (and ``refused``, its trials that opened no run): FAILED when any
+    did not finish (a pruned trial did not fail), else FINISHED; with the children that did not finish and the
+    parent's count tags. One rule for the sweep's own end and for its end replayed from a spool."""
+    failed = [r for r in runs if r.info.status != "FINISHED" and not is_pruned(r)]
+    tags = {"n_children": str(len(runs)), "n_pruned": str(sum(is_pruned(r) for r in runs))}
+    return ("FAILED" if failed or refused else "FINISHED"), failed, tags
+
+
+def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str], end_time: int | None = None) -> str:
+    """Sets ``tags`` and ends the parent run with ``status`` (at ``end_time``, epoch ms; now by default); returns its
+    name."""
     client = MlflowClient(uri)
     for k, v in redact(tags).items():
         client.set_tag(parent_id, k, v)
-    client.set_terminated(parent_id, status)
+    client.set_terminated(parent_id, status, end_time=end_time)
     return client.get_run(parent_id).info.run_name
 
 

@@ -30,26 +30,20 @@ from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import models
 from depthbench.tracking.heartbeat import STALE_REASON, Heartbeat, revive
-from depthbench.tracking.parent import parent_from_env
+from depthbench.tracking.parent import PARENT_TAG, PRUNED_TAG, parent_from_env
 from depthbench.tracking.provenance import source_tags
-from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
+from depthbench.tracking.spool import BATCH_LIMIT, SPOOL_ERROR, Spool, replay
 from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, store_error
 
-__all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "search_runs", "only_run",
-           "find_finished_run", "attach", "RunTracker"]
+__all__ = ["KIND_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "search_runs", "only_run", "find_finished_run", "attach",
+           "RunTracker"]
 
 log = logging.getLogger(__name__)
 KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
-PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as a run's (or a model version's) description
 RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
 LONG_PARAMS = "params_whole.json"  # the whole value of each param longer than MLflow keeps (RunTracker.log_params)
 SAMPLING_ENV = "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"  # tracking.system_metrics_interval's default (conf/tracking)
-
-
-def is_pruned(run) -> bool:
-    """A run a search's pruner stopped early (KILLED by design, counted apart from failures)."""
-    return run.data.tags.get(PRUNED_TAG) == "true"
 
 
 def search_runs(uri: str, experiment: str, filter_string: str = "", order_by: list[str] | None = None,
@@ -78,10 +72,10 @@ def find_finished_run(uri: str, experiment: str, digest: str):
     return runs[0] if runs else None
 
 
-def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> None:
+def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> bool:
     """Files or folders uploaded under ``folder/`` of a run's artifacts, after it ended (a sweep's report, Hydra's
     job log and ``.hydra/``); ``description`` replaces the run's. A store that refuses is warned about, not raised:
-    the files stay on disk."""
+    the files stay on disk (False)."""
     client = MlflowClient(uri)
     redact_files(paths)
     try:
@@ -95,9 +89,11 @@ def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: s
     except STORE_ERRORS as e:
         if (refused := auth_error(uri, e)) is not None:
             log.error("%s The files stay on disk: %s", refused, ", ".join(map(str, paths)))
-            return
+            return False
         log.warning("could not attach %s to run %s (%s: %s); they stay on disk", ", ".join(map(str, paths)), run_id,
                     type(e).__name__, str(e)[:200])
+        return False
+    return True
 
 
 class RunTracker:
@@ -147,7 +143,7 @@ class RunTracker:
         except STORE_ERRORS as e:
             raise store_error(self.uri, e, self.experiment) from None
         if self.spool_dir is not None:
-            self.spool = Spool(self.spool_dir, self.uri, self.run_id)
+            self.spool = Spool(self.spool_dir, self.uri, self.run_id, tags.get(PARENT_TAG), self.run_name)
         log.info("MLflow run %s (%s) in store %s%s", self.run_name, self.run_id, self.uri,
                  " (resumed)" if self.resumed else "")
         if self.system_metrics:
@@ -232,17 +228,27 @@ class RunTracker:
         return False
 
     def _end(self, status: str, tags: dict[str, str], message: str | None) -> DepthbenchError | None:
-        """Replays the spool if there is one, then ends the run; with the store still down, spools the end too."""
+        """Replays the spool if there is one, then ends the run; with the store still down, spools the end too. The
+        end keeps this moment as its time, however late the spool's replay sets it."""
+        end_ms = int(time.time() * 1000)
         try:
             if self.spool is not None and self.spool.exists():
-                counts = replay(self.spool.path)
-                log.info("the store is back: replayed %s", counts)
+                try:
+                    done = replay(self.spool.path)
+                except STORE_ERRORS:
+                    raise
+                except Exception as e:  # a spool that cannot be replayed is no outage: the run still ends
+                    return self._end_unreplayed(status, tags, message, end_ms, e)
+                log.info("the store is back: %s", done.summary(self.spool.path))
+                if done.damaged:
+                    log.warning("run %s: %d line(s) of its spool could not be replayed (kept in %s): %s", self.run_id,
+                                len(done.damaged), ", ".join(map(str, done.kept)), "; ".join(done.damaged))
             if message is not None:
                 self.client.log_text(self.run_id, message, "error.txt")
             revive(self.client, self.run_id, reopen=False)  # ended as stale by a heartbeat that came late: not so
             for k, v in tags.items():
                 self.client.set_tag(self.run_id, k, v)
-            self.client.set_terminated(self.run_id, status)
+            self.client.set_terminated(self.run_id, status, end_time=end_ms)
             return None
         except STORE_ERRORS as e:
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:  # not spooled: it would be refused again
@@ -251,9 +257,18 @@ class RunTracker:
                 return refused
             if self.spool is None:
                 raise
-            if message is not None:
-                self._spool_text(message, "error.txt")
-            self.spool.end(status, tags)
+            try:
+                if message is not None:
+                    self._spool_text(message, "error.txt")
+                self.spool.end(status, tags, end_ms)
+            except OSError as full:  # nowhere left to write: the review of stale runs ends it KILLED once we are gone
+                error = DepthbenchError(
+                    f"the MLflow store {self.uri} cannot be written ({type(e).__name__}), and neither can the spool "
+                    f"{self.spool.path} ({full.strerror or full}): run {self.run_id} stays RUNNING there until the "
+                    f"next job or `python -m depthbench.tracking.stale --end` ends it KILLED; what its spool holds so "
+                    f"far can be replayed with `{self.spool.command()}` once the store answers and the disk has room.")
+                log.error("%s", error)
+                return error
             error = DepthbenchError(
                 f"the MLflow store {self.uri} cannot be written ({type(e).__name__}), so run {self.run_id} is not "
                 f"marked {status} there yet. Nothing is lost: its unwritten metrics, artifacts and final status are "
@@ -262,6 +277,30 @@ class RunTracker:
             )
             log.error("%s", error)
             return error
+
+    def _end_unreplayed(self, status: str, tags: dict[str, str], message: str | None, end_ms: int,
+                        problem: Exception) -> DepthbenchError:
+        """Ends the run FAILED (``spool: ...``) when its spool cannot be replayed, so that it never stays RUNNING; its
+        own end goes into the spool, and the replay that follows the fix sets it (and clears the ``spool:`` error)."""
+        why = f"its spool {self.spool.path} could not be replayed ({type(problem).__name__}: {str(problem)[:300]})"
+        try:
+            self.spool.end(status, tags, end_ms)
+        except OSError as e:
+            log.error("run %s: its own end (%s) could not be added to its spool either (%s)", self.run_id, status, e)
+        if message is not None:
+            self.client.log_text(self.run_id, message, "error.txt")
+        ended = {**tags, "spool.error": why[:5000]}
+        if "error" not in ended:
+            ended["error"] = (SPOOL_ERROR + why)[:5000]
+        for k, v in ended.items():
+            self.client.set_tag(self.run_id, k, v)
+        self.client.set_terminated(self.run_id, "FAILED", end_time=end_ms)
+        error = DepthbenchError(
+            f"run {self.run_id} ended {status}, but {why}, so the store marks it FAILED until the spool is in: fix "
+            f"what the error says, then run `{self.spool.command()}`, which writes what the spool holds and the run's "
+            f"own end.")
+        log.error("%s", error)
+        return error
 
     # -- what a run logs -------------------------------------------------------------------------
     def log_params(self, params: dict[str, str]) -> None:
