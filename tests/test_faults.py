@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -79,6 +80,55 @@ def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
         assert_every_step_once(client, r, 24)
         assert "final.pt" in {f.path.split("/")[-1] for f in client.list_artifacts(r.info.run_id, "checkpoints")}
         assert not spool_file.exists()
+    finally:
+        stop_server(server)
+
+
+@pytest.mark.slow
+def test_a_server_killed_in_a_sweeps_last_job_exits_1_and_the_sweeps_end_is_replayed(tmp_path, frame_cache):
+    store, artifacts = f"sqlite:///{tmp_path / 'server.db'}", tmp_path / "server-artifacts"
+    server = start_mlflow_server(store, artifacts)
+    backend = MlflowClient(store)  # the server's own database: readable while the server is dead
+
+    def runs():
+        exp = backend.get_experiment_by_name("depthbench")
+        return backend.search_runs([exp.experiment_id]) if exp is not None else []
+
+    try:
+        # a first job of one epoch, then the last one of 12 (LONG's)
+        phases = [o for o in LONG if o.startswith("schedule.phases=")][-1].split("=", 1)[1]
+        proc = start(tmp_path, "-m", *LONG, f"schedule.phases=[{{start:0,end:1,lr:1e-3,batch_size:2}}],{phases}",
+                     "tracking=server", f"tracking.uri={server.url}", cache=frame_cache)
+        # the last job has its run and its first checkpoint (the first job's was removed as it finished)
+        wait_for(lambda: proc.poll() is not None or (len(runs()) == 3 and checkpoint_files(tmp_path / "checkpoints")),
+                 timeout=600, what="the sweep's last job")
+        stop_server(server, signal.SIGKILL)  # a crash: no handler runs
+        rc, out = finish(proc)
+        assert rc == 1, out[-3000:]  # not 0: Hydra would have turned the callback's exception into a warning
+        assert "Traceback" not in out, out[-3000:]
+        (parent,) = [r for r in runs() if r.data.tags.get("sweep") == "true"]
+        (last,) = [r for r in runs() if r.data.tags.get("sweep") != "true" and r.info.status != "FINISHED"]
+        assert parent.info.status == last.info.status == "RUNNING"
+        parent_spool = tmp_path / "checkpoints" / f"{parent.info.run_id}.spool.jsonl"
+        last_spool = tmp_path / "checkpoints" / f"{last.info.run_id}.spool.jsonl"
+        assert "failed at the sweep's end" in out and f"python -m depthbench.tracking.spool {parent_spool}" in out
+        assert "Jobs whose end is not in the store yet:" in out
+        assert f"{last.info.run_name} ({last.info.run_id}): FINISHED, its end kept in {last_spool}" in out, out[-3000:]
+
+        server = start_mlflow_server(store, artifacts, port=server.port)
+        replayed_at = int(time.time() * 1000)
+        replay = subprocess.run([sys.executable, "-m", "depthbench.tracking.spool", str(parent_spool)],
+                                capture_output=True, text=True, timeout=300, env=depthbench_env(frame_cache))
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+        assert "2 final status set" in replay.stdout and "did not finish" not in replay.stdout  # the job's, the sweep's
+        assert "rebuild the sweep's report: python -m depthbench.report" in replay.stdout
+        client = MlflowClient(server.url)
+        p, job = client.get_run(parent.info.run_id), client.get_run(last.info.run_id)
+        assert p.info.status == job.info.status == "FINISHED"
+        assert job.info.end_time <= p.info.end_time < replayed_at  # when the sweep ended, not when it was replayed
+        assert p.data.tags["n_children"] == "2" and "sweep_seconds" in p.data.tags
+        assert_every_step_once(client, job, 24)
+        assert not parent_spool.exists() and not last_spool.exists()
     finally:
         stop_server(server)
 

@@ -44,3 +44,22 @@ def test_a_sweep_that_never_ends_leaves_no_running_parent(make_cfg, monkeypatch,
     run = MlflowClient(resolve_uri(cfg.tracking)).get_run(parent)
     assert run.info.status == status and "stopped before all its jobs ended" in run.data.tags["error"]
     cb.close_if_open()  # idempotent: the real atexit call after a normal end does nothing
+
+
+def test_a_report_that_cannot_be_written_exits_1(make_cfg, tmp_path, caplog):
+    from omegaconf import open_dict
+
+    cfg = make_cfg(hydra_config=True)
+    (tmp_path / "file").write_text("")
+    with open_dict(cfg):
+        cfg.report.dir = str(tmp_path / "file" / "reports")  # under a file: no folder can be made there
+    cb = SweepCallback()
+    with hydra_app():
+        cb.on_multirun_start(config=cfg)
+    parent = os.environ[PARENT_ENV]
+    with RunTracker(resolve_uri(cfg.tracking), "depthbench", "child"):
+        pass
+    with pytest.raises(SystemExit) as e:  # not an Exception: Hydra would only warn, and the sweep would exit 0
+        cb.on_multirun_end(config=cfg)
+    assert e.value.code == 1 and "the sweep's report failed" in caplog.text
+    assert MlflowClient(resolve_uri(cfg.tracking)).get_run(parent).info.status == "FINISHED"  # the runs are safe

@@ -5,9 +5,12 @@ SQLite store from being migrated by several jobs at once. Before any of it, ever
 composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the parent's id in
 ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
-non-zero after listing the failures if there were any. It also says how long: the jobs' estimated time on this CPU at
-the start (``depthbench.sweep.cost``), job k of N with elapsed and remaining time after each (``depthbench.sweep.progress``), and
-the measured wall time beside the estimate at the end, each in the log and on the parent run.
+non-zero after listing the failures if there were any. A store that fails at the end, or a report that is not
+written and attached, exits non-zero too; the parent's end is then kept in its spool beside its jobs'
+(``depthbench.tracking.spool``, replayed like a run's), the jobs whose end is not in the store listed. It also says
+how long: the jobs' estimated time on this CPU at the start (``depthbench.sweep.cost``), job k of N with elapsed and
+remaining time after each (``depthbench.sweep.progress``), and the measured wall time beside the estimate at the end,
+each in the log and on the parent run.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
@@ -71,18 +75,20 @@ class SweepCallback(Callback):
         self.uri: str | None = None
         self.settings: Config | None = None  # the sweep's own config, typed (config.converted) by on_multirun_start
         self.parent_id: str | None = None
+        self.name = ""  # the parent run's name (sweep-YYYYmmdd-HHMMSS): the report's folder
         self.started = 0.0
         self.heartbeat = None  # the parent's tracking.Heartbeat while the sweep runs
         self.progress = None  # the sweep's progress.SweepProgress, and its Watcher where jobs run in other processes
         self.watcher = None
         self.jobs = None  # each job's cost.JobCost, for the measured seconds per image at the end
         self.ended = 0  # jobs ended in this process (the basic launcher)
+        self.seen: list = []  # the children at the last look after a job ended here: listed if the store fails
         self.pid = os.getpid()
 
     def __getstate__(self) -> dict:
         # joblib and submitit pickle the callbacks with every job: the heartbeat's thread, the progress bar and its
         # watcher stay in this process
-        return {**self.__dict__, "heartbeat": None, "progress": None, "watcher": None, "jobs": None}
+        return {**self.__dict__, "heartbeat": None, "progress": None, "watcher": None, "jobs": None, "seen": []}
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         try:  # Hydra turns a callback's Exception into a warning: stop the sweep with the message instead
@@ -105,7 +111,7 @@ class SweepCallback(Callback):
             tracking.check_store(self.uri)
             exp_id = tracking.ensure_experiment(self.uri, s.tracking.experiment)
             stale.end_stale(self.uri, s.tracking.experiment, s.tracking.stale_after)
-            name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
+            self.name = name = f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
             digest = sweep_digest(config, s.tracking.experiment)
             search = {} if is_basic(config) else parent_tags(config, s.search)
             found = estimate(config, s.trainer.cache_dir)
@@ -155,7 +161,15 @@ class SweepCallback(Callback):
             self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id), every).start()
 
     def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
-        if self.progress is not None and os.getpid() == self.pid:  # a worker's copy (joblib, submitit) has none
+        if os.getpid() != self.pid or self.parent_id is None:  # a worker's copy (joblib, submitit): nothing to tell
+            return
+        from depthbench import tracking
+
+        try:  # one query a job: which jobs failed, should the store be down at the sweep's end
+            self.seen = tracking.child_runs(self.uri, self.parent_id)
+        except Exception as e:
+            log.debug("the sweep's jobs were not read (%s: %s)", type(e).__name__, e)
+        if self.progress is not None:
             self.ended += 1
             self.progress.advance(self.ended)
 
@@ -193,6 +207,14 @@ class SweepCallback(Callback):
         except Exception as e:
             log.warning("the sweep's wall time was not recorded on its parent run (%s: %s)", type(e).__name__, e)
 
+    def _stop_progress(self) -> None:
+        if self.watcher is not None:
+            self.watcher.stop()
+            self.watcher = None
+        if self.progress is not None:
+            self.progress.close()
+            self.progress = None
+
     def close_if_open(self) -> None:
         """At exit, a parent still open means on_multirun_end never came: Ctrl-C/SIGTERM (KILLED), or a
         job's config that failed to compose after the sweep had started (FAILED)."""
@@ -202,19 +224,30 @@ class SweepCallback(Callback):
 
         if self.heartbeat:
             self.heartbeat.stop()
-        if self.watcher is not None:
-            self.watcher.stop()
-        if self.progress is not None:
-            self.progress.close()
+        self._stop_progress()
         interrupted = isinstance(getattr(sys, "last_value", None), KeyboardInterrupt)
         error = "the sweep stopped before all its jobs ended" + (
             " (interrupted)" if interrupted else " (see the launching process' output)")
-        tracking.end_parent_run(self.uri, self.parent_id, "KILLED" if interrupted else "FAILED", {"error": error})
-        self.parent_id = None
+        parent_id, self.parent_id = self.parent_id, None
+        status, end_ms = "KILLED" if interrupted else "FAILED", int(time.time() * 1000)
+        try:
+            tracking.end_parent_run(self.uri, parent_id, status, {"error": error}, end_time=end_ms)
+        except tracking.STORE_ERRORS as e:  # at exit: kept like a run's end, or left to the review of stale runs
+            from depthbench.checkpoint import checkpoint_dir
 
-    def _report(self, config: DictConfig, parent_id: str, name: str) -> None:
-        """The sweep's report in ``<report.dir>/<experiment choice or sweep name>/``; a failure is logged, not raised:
-        the runs are safe in the store and ``python -m depthbench.report`` can be rerun."""
+            spool = tracking.Spool(checkpoint_dir(self.settings.trainer, self.uri), self.uri, parent_id)
+            try:
+                spool.end(status, {"error": error}, end_ms)
+                kept = f"its end is kept in {spool.path}: once the store answers, run `{spool.command()}`"
+            except OSError as full:
+                kept = f"nor can its spool be written ({full.strerror or full}): the next sweep ends it KILLED"
+            log.error("the sweep's parent run %s could not be marked %s in %s (%s: %s); %s", parent_id, status,
+                      tracking.redact(self.uri), type(e).__name__, str(e)[:200], kept)
+
+    def _report(self, config: DictConfig, parent_id: str, name: str) -> bool:
+        """The sweep's report in ``<report.dir>/<experiment choice or sweep name>/``, attached to the parent (and its
+        best run registered when asked); False, after the error is logged, when any of it failed: the runs are safe
+        in the store and ``python -m depthbench.report`` can be rerun, but the sweep exits 1."""
         from depthbench import report, tracking
         from depthbench.report.register import register_best
 
@@ -225,19 +258,23 @@ class SweepCallback(Callback):
         except Exception as e:
             log.error("the sweep's report failed (%s: %s); rebuild it with: python -m depthbench.report --tracking-uri "
                       "%s --sweep %s", type(e).__name__, e, self.uri, parent_id)
-            return
+            return False
         print(f"report: {path}")
         summary = (f"Sweep {name} (`python -m depthbench -m {' '.join(config.hydra.overrides.task)}`): its report is in "
                    f"this run's artifacts (report/README.md, report/figures/, report/runs.csv) and at {path.resolve()}.")
-        tracking.attach(self.uri, parent_id, [path, path.parent / "runs.csv", path.parent / "figures"], "report",
-                        description=summary)
+        attached = tracking.attach(self.uri, parent_id, [path, path.parent / "runs.csv", path.parent / "figures"],
+                                   "report", description=summary)
         if settings.register:
             try:
                 run_id, version = register_best(self.uri, path, settings.register, settings.register_metric)
             except DepthbenchError as e:
                 log.error("%s", e)
-                return
+                return False
             print(f"registered run {run_id} as {settings.register} version {version}: models:/{settings.register}@best")
+        if not attached:
+            log.error("the sweep's report is at %s, but not attached to its parent run %s (the warning above says why)",
+                      path, parent_id)
+        return attached
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         if self.parent_id is None:
@@ -248,17 +285,19 @@ class SweepCallback(Callback):
         if self.heartbeat:
             self.heartbeat.stop()
         os.environ.pop(tracking.PARENT_ENV, None)
-        runs = tracking.child_runs(self.uri, parent_id)
-        failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]
-        # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
-        refused = 0 if is_basic(config) else max(0, trial_count(config) - len(runs))
-        seconds = time.perf_counter() - self.started
-        name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed or refused else "FINISHED",
-                                       {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs)),
-                                        "n_pruned": str(sum(tracking.is_pruned(r) for r in runs))})
+        seconds, end_ms = time.perf_counter() - self.started, int(time.time() * 1000)
+        trials = None if is_basic(config) else trial_count(config)
+        try:
+            runs = tracking.child_runs(self.uri, parent_id)
+            # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
+            refused = 0 if trials is None else max(0, trials - len(runs))
+            status, failed, counts = tracking.sweep_outcome(runs, refused)
+            name = tracking.end_parent_run(self.uri, parent_id, status, {"sweep_seconds": f"{seconds:.1f}", **counts},
+                                           end_time=end_ms)
+        except tracking.STORE_ERRORS as e:  # not a warning (Hydra's way with a callback's Exception): exit 1
+            self._spool_end(config, parent_id, {"sweep_seconds": f"{seconds:.1f}"}, end_ms, trials, e)
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
-        if self.settings.report.auto:
-            self._report(config, parent_id, name)
+        reported = self._report(config, parent_id, name) if self.settings.report.auto else True
         if self.progress is not None:  # after the report: the wall time is the whole wait
             self._finish_progress(parent_id, name, runs)
         if refused:
@@ -269,5 +308,50 @@ class SweepCallback(Callback):
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)
             log.error("%d of %d runs did not finish:\n%s", len(failed), len(runs), lines)
-        if failed or refused:
+        if failed or refused or not reported:
             raise SystemExit(1)  # not an Exception: Hydra would turn that into a warning
+
+    def _spool_end(self, config: DictConfig, parent_id: str, tags: dict[str, str], end_ms: int, trials: int | None,
+                   error: Exception) -> NoReturn:
+        """The store failed at the sweep's end: the parent's end goes into its spool beside its jobs' spools (its
+        status is decided when it is replayed, from its jobs' ends), the jobs known not to be done are listed, and
+        the sweep exits 1."""
+        from depthbench import tracking
+        from depthbench.checkpoint import checkpoint_dir
+
+        self._stop_progress()
+        if (refused := tracking.auth_error(self.uri, error, self.settings.tracking.experiment)) is not None:
+            log.error("%s The sweep's parent run %s stays RUNNING until someone with EDIT on the experiment ends it.",
+                      refused, parent_id)
+            raise SystemExit(1)
+        folder = checkpoint_dir(self.settings.trainer, self.uri)
+        children = tracking.spooled_children(folder, parent_id)
+        spool = tracking.Spool(folder, self.uri, parent_id)
+        report = None
+        if self.settings.report.auto:
+            study = config.hydra.runtime.choices.get("experiment") or self.name
+            report = (f"python -m depthbench.report --tracking-uri {tracking.redact(self.uri)} --sweep {parent_id} "
+                      f"--out {Path(self.settings.report.dir) / study}")
+        what = f"the MLflow store {tracking.redact(self.uri)} failed at the sweep's end ({type(error).__name__}: " \
+               f"{str(error)[:200]})"
+        try:
+            spool.sweep_end(tags, end_ms, trials, [p for p, _ in children], report)
+        except OSError as full:
+            log.error("%s, and its end cannot be kept in %s either (%s): the parent run %s stays RUNNING until the "
+                      "next sweep or `python -m depthbench.tracking.stale --end` ends it KILLED.", what, spool.path,
+                      full.strerror or full, parent_id)
+            raise SystemExit(1) from None
+        known = [f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}".rstrip()
+                 for r in self.seen if r.info.status not in ("FINISHED", "RUNNING") and not tracking.is_pruned(r)]
+        spooled = [f"  {end.get('name', '') if end else ''} ({path.name.split('.')[0]}): " + (
+            " ".join([end["status"], *([end["tags"]["error"]] if "error" in end["tags"] else [])])
+            + f", its end kept in {path}" if end else f"no end (killed?), its records kept in {path}")
+            for path, end in children]
+        log.error("%s, so its parent run %s is not ended there and its report is not written. Nothing is lost: the "
+                  "sweep's end is kept in %s. Once the store answers, run `%s`: it replays the spools of the jobs "
+                  "below first, then ends the parent FINISHED or FAILED from its jobs and lists those that did not "
+                  "finish.%s%s",
+                  what, parent_id, spool.path, spool.command(),
+                  "\nJobs whose end is not in the store yet:\n" + "\n".join(spooled) if spooled else "",
+                  "\nJobs that did not finish before the store failed:\n" + "\n".join(known) if known else "")
+        raise SystemExit(1)
