@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
-from depthbench.safe_io import load_tensors, probe_writable
+from depthbench.safe_io import atomic_write, load_tensors, probe_writable, remove_strays
 from depthbench.tracking import sqlite_path
 
 __all__ = ["config_digest", "checkpoint_dir", "Checkpoints"]
@@ -59,7 +59,8 @@ class Checkpoints:
         self.path = folder / f"{name}-{digest}.pt"
 
     def check_writable(self) -> None:
-        """Fails before any training when the folder cannot take a checkpoint."""
+        """Fails before any training when the folder cannot take a checkpoint; removes the temp files of saves that a
+        kill cut short (``safe_io.remove_strays``), so that they do not pile up for good."""
         try:
             probe_writable(self.folder)
         except OSError as e:
@@ -67,21 +68,16 @@ class Checkpoints:
                 f"cannot write checkpoints to {self.folder} ({e.strerror or e}): make it writable, or point "
                 f"trainer.checkpoint_dir=<a writable folder> elsewhere (null puts them beside the SQLite store)."
             ) from None
+        for stray in remove_strays(self.folder):
+            log.info("removed %s, left by a save that was killed", stray)
 
     def exists(self) -> bool:
         return self.path.exists()
 
     def save(self, state: dict) -> None:
-        """temp file + fsync + ``os.replace``: a kill at any moment leaves the old file or the new one, never half."""
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save({**state, "digest": self.digest}, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        """``safe_io.atomic_write``: a kill at any moment leaves the old file or the new one, never half."""
+        atomic_write(self.path, lambda f: torch.save({**state, "digest": self.digest}, f),
+                     "point trainer.checkpoint_dir=<a folder on a disk with room> elsewhere")
         log.info("checkpoint at epoch %d step %d: %s", state["loop"]["epoch"], state["loop"]["step"], self.path)
 
     def load(self) -> dict:

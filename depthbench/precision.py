@@ -28,8 +28,10 @@ import logging
 import os
 import pickle
 import platform
+import selectors
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -37,6 +39,7 @@ from pathlib import Path
 import torch
 
 from depthbench.errors import DepthbenchError
+from depthbench.safe_io import atomic_write
 from depthbench.models import has_frozen_stems
 
 __all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "cpu_flags", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
@@ -56,6 +59,10 @@ AGREEMENT = 0.9
 # the gradient check's batch: the probe batch's first images. A broken kernel showed at every size tried (1-4
 # images at the tests' sizes, 4 and 32 at full size), and the child's five steps at batch 32 took ~10 s of Model 1's
 CHECKED_IMAGES = 4
+# a path's check (two steps on CHECKED_IMAGES images) that gives no answer this long has hung (a deadlocked kernel):
+# its child is killed. Generous: a CPU without bf16 hardware takes seconds per bf16 step, a loaded one longer
+CHECK_SECONDS = 600.0
+STARTUP_SECONDS = 120.0  # at least this long for the child to import torch and compute the reference gradient
 
 
 @dataclass
@@ -208,22 +215,60 @@ def check_child() -> None:
         print(json.dumps({"path": path, "why": why}), flush=True)
 
 
+def _answers(child: subprocess.Popen, timeout: float, startup: float) -> tuple[list[dict], bool]:
+    """The JSON lines ``check_child`` prints, up to its exit; True as well when it hung: no line for ``timeout``
+    seconds once a path started (``startup`` before: importing torch and the reference gradient)."""
+    sel = selectors.DefaultSelector()
+    sel.register(child.stdout, selectors.EVENT_READ)
+    lines, buf = [], b""
+    deadline = time.monotonic() + startup
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not sel.select(left):
+                return lines, True
+            chunk = os.read(child.stdout.fileno(), 65536)
+            if not chunk:
+                return lines, False
+            buf += chunk
+            *done, buf = buf.split(b"\n")
+            for line in done:
+                text = line.decode(errors="replace")
+                msg = json.loads(text) if text.startswith("{") else {}
+                if msg:
+                    lines.append(msg)
+                    deadline = time.monotonic() + timeout  # each path gets its own time
+    finally:
+        sel.close()
+
+
 def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, paths: list[str],
-                cache_stems: bool) -> dict[str, str]:
+                cache_stems: bool, timeout: float = CHECK_SECONDS) -> dict[str, str]:
     """The paths among ``paths`` (``fp32-nhwc``, ``bf16``, ``bf16-nhwc``) whose gradients on ``x``'s first
-    ``CHECKED_IMAGES`` are not finite,
-    disagree with plain fp32's, or crash the process, each with why. Run in a child process so that a kernel that
-    segfaults costs the child, not the run; a child that dies is restarted on the paths it had not reached."""
+    ``CHECKED_IMAGES`` are not finite, disagree with plain fp32's, crash the process, or hang it (no answer for
+    ``timeout`` seconds), each with why. Run in a child process so that a kernel that segfaults or deadlocks costs the
+    child, not the run; a child that dies or hangs is killed and reaped (never left behind, even when the run itself
+    is stopped meanwhile) and a new one checks the paths it had not reached."""
     broken: dict[str, str] = {}
     todo = list(paths)
     while todo:
         payload = pickle.dumps((copy.deepcopy(model).cpu(), x[:CHECKED_IMAGES].cpu(), device, todo, cache_stems, torch.get_num_threads()))
-        child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; check_child()"],
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        out, err = child.communicate(payload, timeout=600)
+        with tempfile.TemporaryFile() as given, tempfile.TemporaryFile() as err:
+            given.write(payload)  # from a file, not a pipe: a child that never reads cannot block the run
+            given.seek(0)
+            child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; check_child()"],
+                                     stdin=given, stdout=subprocess.PIPE, stderr=err)
+            try:
+                answers, hung = _answers(child, timeout, max(timeout, STARTUP_SECONDS))
+            finally:
+                if child.poll() is None:
+                    child.kill()
+                child.wait()
+                child.stdout.close()
+            err.seek(0)
+            tail = err.read().decode(errors="replace").strip().splitlines()[-1:] or [""]
         current, done = None, set()
-        for line in out.decode(errors="replace").splitlines():
-            msg = json.loads(line) if line.startswith("{") else {}
+        for msg in answers:
             if "start" in msg:
                 current = msg["start"]
             elif "path" in msg:
@@ -232,12 +277,14 @@ def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, p
                 if msg["why"]:
                     broken[msg["path"]] = msg["why"]
         todo = [p for p in todo if p not in done]
-        if current is not None:  # the child died inside this path's step
-            broken[current] = f"crashed the process (exit code {child.returncode})"
+        if current is not None:  # the child died or hung inside this path's step
+            broken[current] = (f"hung the process (no answer in {timeout:.0f} s; it was killed)" if hung else
+                               f"crashed the process (exit code {child.returncode})")
             todo.remove(current)
-        elif todo:  # it died before reaching any path: nothing can be trusted
-            tail = err.decode(errors="replace").strip().splitlines()[-1:] or [""]
-            broken.update({p: f"the check's process failed (exit code {child.returncode}: {tail[0]})" for p in todo})
+        elif todo:  # it died or hung before reaching any path: nothing can be trusted
+            why = (f"no answer in {max(timeout, STARTUP_SECONDS):.0f} s; it was killed" if hung else
+                   f"exit code {child.returncode}: {tail[0]}")
+            broken.update({p: f"the check's process failed ({why})" for p in todo})
             todo = []
     for path, why in broken.items():
         log.warning("precision probe: %s is not used on this machine: %s", path, why)
@@ -374,9 +421,9 @@ def resolve(trainer, model_cfg, device: torch.device, model: torch.nn.Module, rg
         choice = choose(model, rgb, device, cache_stems, bf16_checked, layouts)
         log.info("precision probe (%.1f s, cached in %s): %s", time.perf_counter() - tic, path, choice.why)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"key": key, "choice": asdict(choice)}, indent=1))
-        os.replace(tmp, path)  # parallel jobs probing at once: the last complete answer wins, none is half-read
+        text = json.dumps({"key": key, "choice": asdict(choice)}, indent=1).encode()
+        # parallel jobs probing at once: the last complete answer wins, none is half-read
+        atomic_write(path, lambda f: f.write(text), "point trainer.cache_dir at a disk with room")
     precision = choice.precision if requested == "auto" else requested
     # an explicit precision takes its own best layout (bf16's NHWC may be broken where fp32's is fine); untimed
     # (bf16 without bf16 hardware): fp32's

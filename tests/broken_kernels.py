@@ -1,7 +1,8 @@
 """Tiny models whose bf16 or channels_last path is broken the ways real kernels were (a NaN gradient, noise, a
-segfault), for the precision probe's path check. Importable by its child process (it runs from the repo root)."""
+segfault, a hang), for the precision probe's path check. Importable by its child process (it runs from the repo root)."""
 import os
 import signal
+import time
 
 import torch
 from torch import nn
@@ -10,7 +11,8 @@ __all__ = ["BrokenPath"]
 
 
 class BrokenPath(nn.Module):
-    """A 1x1 conv whose output turns bad on one path: ``how`` (nan | noise: wrong gradients | segfault) under ``when``
+    """A 1x1 conv whose output turns bad on one path: ``how`` (nan | noise: wrong gradients | segfault | hang: a
+    deadlock, never returning) under ``when``
     (bf16: inside bf16 autocast | nhwc: on a channels_last input | bf16-nhwc: both)."""
 
     def __init__(self, how: str, when: str) -> None:
@@ -27,6 +29,8 @@ class BrokenPath(nn.Module):
             return y
         if self.how == "segfault":
             os.kill(os.getpid(), signal.SIGSEGV)
+        if self.how == "hang":
+            time.sleep(3600)
         if self.how == "nan":
             return y * float("nan")
         return 2 * y.detach() - y  # the same values, gradients pointing the other way (finite, cosine -1)

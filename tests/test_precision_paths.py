@@ -1,6 +1,9 @@
 """The probe checks each candidate path's gradients in a child process before timing or training it: a path whose
 kernels give NaN, noise or a crash is never used (torch 2.13's bf16 channels_last backward of a dilated conv did all
 of this on an AMD EPYC with AVX-512 bf16)."""
+import time
+
+import psutil
 import pytest
 import torch
 
@@ -19,6 +22,20 @@ def test_a_broken_path_is_found_and_the_others_still_checked(how):
     broken = precision.check_paths(BrokenPath(how, "bf16-nhwc"), X, CPU, ["fp32-nhwc", "bf16-nhwc", "bf16"], False)
     assert list(broken) == ["bf16-nhwc"]  # bf16 comes after the crash: a new child checked it
     assert {"nan": "non-finite", "noise": "disagree", "segfault": "crashed the process (exit code -11)"}[how] in broken["bf16-nhwc"]
+
+
+@pytest.mark.slow
+def test_a_hung_child_is_killed_on_timeout_and_the_other_paths_still_checked():
+    """A kernel that deadlocks (the child sleeps for an hour inside bf16-nhwc's step): after ``timeout`` seconds
+    without an answer the child is killed and reaped, its path named hung, and a new child checks the rest."""
+    before = {p.pid for p in psutil.Process().children(recursive=True)}  # a session's servers, say
+    tic = time.monotonic()
+    broken = precision.check_paths(BrokenPath("hang", "bf16-nhwc"), X, CPU, ["fp32-nhwc", "bf16-nhwc", "bf16"], False,
+                                   timeout=3)
+    assert list(broken) == ["bf16-nhwc"] and broken["bf16-nhwc"] == "hung the process (no answer in 3 s; it was killed)"
+    assert time.monotonic() - tic < 60  # not the hour the child would have slept
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before]
+    assert left == []  # killed and reaped: no child of the check is left, not even a zombie
 
 
 def test_healthy_paths_pass():

@@ -20,6 +20,8 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from depthbench.safe_io import atomic_write
+
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "counted_gflop", "gflop",
            "train_seconds", "variant", "job_images", "seconds", "human", "sweep_jobs", "table_row", "bf16_hardware", "rates",
            "record", "JobCost", "job_costs", "MIN_RECORDED_IMAGES"]
@@ -169,9 +171,8 @@ def _read(path: Path) -> dict:
 
 def _write(path: Path, machine: str, found: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps({"machine": machine, "rates": {**_read(path), **found}}, indent=1))
-    os.replace(tmp, path)
+    text = json.dumps({"machine": machine, "rates": {**_read(path), **found}}, indent=1).encode()
+    atomic_write(path, lambda f: f.write(text), "point trainer.cache_dir at a disk with room")
 
 
 def _device(cfg):
