@@ -59,3 +59,26 @@ def write_labeled(path, n: int = 5, *, drop: str | None = None, bad_shape: str |
         f.create_dataset("scenes", data=np.array([names], dtype=h5py.ref_dtype))  # (1, N) references
     with open(path, "r+b") as f:  # MATLAB's text header in the userblock
         f.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 .")
+
+
+def write_damaged(path, n: int = 1449) -> None:
+    """A labeled file of ``n`` frames (the real file's 1449 by default, so the official split's indices all exist)
+    whose layout is right and whose every compressed RGB chunk is damaged on disk, as a cut or corrupted download
+    leaves it: MATLAB v7.3 stores its large arrays deflated, one frame per chunk here. The frames are black and
+    written as one pre-compressed chunk each, and the depth maps are never written (HDF5 reads them as 0, missing),
+    so the file stays ~1.5 MB; 16 bytes in the middle of each RGB chunk are then overwritten in the file itself."""
+    import zlib
+
+    black = zlib.compress(np.zeros((3, W, H), np.uint8).tobytes(), 9)
+    with h5py.File(path, "w", userblock_size=512) as f:
+        images = f.create_dataset("images", (n, 3, W, H), np.uint8, chunks=(1, 3, W, H), compression="gzip")
+        for key in ("depths", "rawDepths"):
+            f.create_dataset(key, (n, W, H), np.float32, chunks=(1, W, H), compression="gzip")
+        for i in range(n):
+            images.id.write_direct_chunk((i, 0, 0, 0), black)
+        chunks = [images.id.get_chunk_info(i) for i in range(n)]
+    with open(path, "r+b") as f:
+        f.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 .")
+        for c in chunks:  # byte_offset is the chunk's place in the file (the userblock included)
+            f.seek(c.byte_offset + c.size // 2)
+            f.write(b"\xff" * 16)

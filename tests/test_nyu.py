@@ -1,10 +1,15 @@
 """The NYU labeled-file reader on a file in the exact labeled layout; official split; bad files."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from depthbench.data.nyu import NYULabeledSource, official_split, read_labeled
 from depthbench.errors import DepthbenchError
-from tests.nyu_file import RAW_OFFSET, filled_of, raw_of, rgb_of, write_labeled
+from tests.conftest import TINY
+from tests.helpers import depthbench_env
+from tests.nyu_file import RAW_OFFSET, filled_of, raw_of, rgb_of, write_damaged, write_labeled
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +64,38 @@ def test_truncated_file_is_reported(labeled, tmp_path):
     txt.write_text("<html>404</html>")
     with pytest.raises(DepthbenchError, match="not an HDF5"):
         read_labeled(txt, [0])
+
+
+def test_a_damaged_chunk_names_the_file_the_frames_and_what_to_do(tmp_path):
+    bad = tmp_path / "nyu_depth_v2_labeled.mat"
+    write_damaged(bad, n=12)
+    with pytest.raises(DepthbenchError) as e:
+        read_labeled(bad, [7, 3])
+    text = str(e.value)
+    assert text.startswith(f"{bad} is damaged: its layout is the labeled file's, but HDF5 cannot read 'images' of "
+                           f"frames 3, 7 (0-based; ")
+    assert f"rm '{bad}'" in text and f"download nyu --dest {bad} --sha256" in text and "data.source.path" in text
+
+
+@pytest.mark.slow
+def test_a_run_on_a_damaged_file_ends_in_one_paragraph_and_exit_2(tmp_path, frame_cache):
+    """Through ``python -m depthbench data=nyu``: the real file's 1449 frames (the official split's indices), every RGB
+    chunk damaged; the run is told which file and what to do, exits 2 without a traceback, and its MLflow run is
+    FAILED with that error."""
+    from mlflow.tracking import MlflowClient
+
+    bad = tmp_path / "nyu_depth_v2_labeled.mat"
+    write_damaged(bad)
+    tiny = [o for o in TINY if not o.startswith("data.source.")]
+    done = subprocess.run([sys.executable, "-m", "depthbench", *tiny, "data=nyu", f"data.source.path={bad}",
+                           f"data.source.cache_dir={tmp_path / 'cache'}", "data.test_limit=3", "trainer.threads=1"],
+                          cwd=tmp_path, env=depthbench_env(frame_cache), capture_output=True, text=True, timeout=300)
+    out = done.stdout + done.stderr
+    assert done.returncode == 2 and "Traceback" not in out, out[-3000:]
+    assert f"{bad} is damaged" in out and f"rm '{bad}'" in out
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("depthbench").experiment_id])
+    assert [r.info.status for r in runs] == ["FAILED"] and f"{bad} is damaged" in runs[0].data.tags["error"]
 
 
 def test_missing_key_and_wrong_shape_are_named(tmp_path):

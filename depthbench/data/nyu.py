@@ -97,10 +97,24 @@ def _read_frames(path: Path, indices, depths: tuple[str, ...]) -> dict[str, np.n
                                   f"{idx[(idx < 0) | (idx >= n)][:5].tolist()}.")
         order = np.unique(idx)  # h5py reads increasing, distinct indices; map back afterwards
         back = np.searchsorted(order, idx)
-        out = {"rgb": np.ascontiguousarray(f["images"][order][back].transpose(0, 3, 2, 1))}  # (N,3,W,H) → (N,H,W,3)
+        out = {"rgb": _read(f, "images", order, path)[back].transpose(0, 3, 2, 1)}  # (N,3,W,H) → (N,H,W,3)
         for d in depths:  # (N,W,H) → (N,H,W)
-            out[d] = np.ascontiguousarray(f[_DEPTH_KEY[d]][order][back].transpose(0, 2, 1), dtype=np.float32)
-    return out
+            out[d] = _read(f, _DEPTH_KEY[d], order, path)[back].transpose(0, 2, 1)
+    return {k: np.ascontiguousarray(v, dtype=np.uint8 if k == "rgb" else np.float32) for k, v in out.items()}
+
+
+def _read(f, key: str, order: np.ndarray, path: Path) -> np.ndarray:
+    """``f[key][order]``; a chunk HDF5 cannot read (its compressed bytes damaged, or past the end of a cut file)
+    is a DepthbenchError naming the file, the frames and what to do."""
+    try:
+        return f[key][order]
+    except OSError as e:  # h5py: "Can't synchronously read data (filter returned failure during read)" and kin
+        shown = ", ".join(map(str, order[:5].tolist())) + (f" and {len(order) - 5} more" if len(order) > 5 else "")
+        raise DepthbenchError(
+            f"{path} is damaged: its layout is the labeled file's, but HDF5 cannot read '{key}' of frames {shown} "
+            f"(0-based; {e}): part of the file was cut or corrupted, on the way or on disk. Delete it (rm '{path}') "
+            f"and download it again with `python -m depthbench.data download nyu --dest {path} --sha256` (which "
+            f"checks the new file whole), or point data.source.path at a good copy.") from None
 
 
 def official_split(split: str) -> np.ndarray:
