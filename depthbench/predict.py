@@ -1,6 +1,6 @@
 """``python -m depthbench.predict MODEL_URI IMAGE... [--out DIR]``: a logged model on your own photos.
 
-Each image (JPEG, PNG, any size) is resized whole to the models' 304x228 input with the training
+Each image (JPEG, PNG, up to ``MAX_PIXELS``) is resized whole to the models' 304x228 input with the training
 frames' resampling (``data.preprocess.resize_rgb``: no crop, so an image that is not 4:3 is stretched
 as a 640x480 frame would not be), the 74x55 prediction is upsampled bilinearly back to the image's
 size, and ``<out>/<stem>_depth.png`` (colour-mapped, near = bright) and ``<out>/<stem>_depth.npy``
@@ -25,28 +25,40 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image, UnidentifiedImageError
 from tqdm.auto import tqdm
 
+from depthbench import images
 from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
 from depthbench.tracking import load_model, resolve_uri
 from depthbench.console import bar_disabled
 
-__all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
+__all__ = ["main", "check_image", "read_image", "predict_depth", "output_names", "INPUT_SIZE", "MAX_PIXELS"]
 
 INPUT_SIZE = (228, 304)  # what every depthbench model takes (data.input_size)
+# a photo claiming more pixels is refused before decoding (images.opened): its depth map, upsampled to its size, saved
+# and colour-mapped, costs about 50 bytes a pixel, ~3 GB here; a 48 MP phone photo passes
+MAX_PIXELS = 64_000_000
+
+
+def _opened(path: Path):
+    return images.opened(path, str(path), MAX_PIXELS, f"{MAX_PIXELS // 10**6} MP: about 50 bytes a pixel while its depth "
+                         f"is upsampled, saved and colour-mapped", "pass JPEG or PNG files that exist and open in an "
+                         "image viewer, at most that large (downscale a larger photo first: the model sees it at "
+                         "304x228 anyway)")
+
+
+def check_image(path: Path) -> None:
+    """Its header read and its size checked, nothing decoded: every image is checked so before the model loads."""
+    with _opened(path):
+        pass
 
 
 def read_image(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB, or a DepthbenchError naming the file."""
-    try:
-        with Image.open(path) as img:
-            return np.array(img.convert("RGB"))
-    except (OSError, UnidentifiedImageError) as e:
-        raise DepthbenchError(f"cannot read {path} as an image ({type(e).__name__}: {e}): pass JPEG or PNG files "
-                              f"that exist and open in an image viewer.") from None
+    """(H, W, 3) uint8 RGB, or a DepthbenchError naming the file; one too large is refused before decoding."""
+    with _opened(path) as img:
+        return np.array(img.convert("RGB"))
 
 
 @torch.no_grad()
@@ -82,7 +94,7 @@ def _write(depth: np.ndarray, out: Path, stem: Path) -> tuple[Path, Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m depthbench.predict", description=__doc__.split("\n\n")[0])
     parser.add_argument("model_uri", help="runs:/<run id>/model, models:/<name>@best, or models:/<model id>")
-    parser.add_argument("images", nargs="+", type=Path, help="JPEG or PNG files, any size")
+    parser.add_argument("images", nargs="+", type=Path, help="JPEG or PNG files, up to 64 MP")
     parser.add_argument("--out", type=Path, default=Path("predictions"), help="output folder (default: predictions/)")
     parser.add_argument("--tracking-uri", help="MLflow store the URI refers to (default: $MLFLOW_TRACKING_URI, "
                                                "else ./mlflow.db)")
@@ -90,12 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     try:
         names = output_names(args.images)
-        images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
+        for path in names:  # every file checked before the model loads
+            check_image(path)
         model = load_model(args.model_uri, resolve_uri(args.tracking_uri))
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
-        for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):
-            written.append((path, *_write(predict_depth(model, rgb), args.out, names[path])))
+        for path in tqdm(names, desc="predict", unit="image", disable=bar_disabled()):  # one image in memory at once
+            written.append((path, *_write(predict_depth(model, read_image(path)), args.out, names[path])))
     except DepthbenchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

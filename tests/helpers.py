@@ -299,3 +299,25 @@ def wobbled_predictions(cfg, folder):
         gt = test.filled[k, 0].numpy()
         np.save(folder / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
     return test
+
+
+# -- hostile files -----------------------------------------------------------------------------------
+
+def png_bomb(path, width: int, height: int, bits: int = 16, whole: bool = True):
+    """A grayscale PNG of ``width`` x ``height`` zeros: with ``whole``, every row really deflated (a decompression
+    bomb: ~1/1000 of its decoded size on disk), else only its first row (a header that claims the size, for sizes
+    too large to deflate in a test). Written chunk by chunk, as any PNG encoder would: PIL is not asked to make it."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    row = b"\0" * (1 + width * bits // 8)  # filter byte 0, then the row's samples
+    z = zlib.compressobj(9)
+    rows_at_once = max(1, (1 << 24) // len(row))
+    idat = [z.compress(row * min(rows_at_once, height - y)) for y in range(0, height if whole else 1, rows_at_once)]
+    idat.append(z.flush())
+    header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # gray, deflate, no filter, no interlace
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(idat)) + chunk(b"IEND", b""))
+    return path

@@ -19,7 +19,7 @@ from depthbench.evaluate import evaluate
 from depthbench.evaluate.__main__ import main
 from depthbench.evaluate.variants import GTS, parse
 from depthbench.metrics import ALIGNMENTS, METRICS
-from tests.helpers import SMALL, small_cfg, same_metrics, wobbled_predictions
+from tests.helpers import SMALL, png_bomb, small_cfg, same_metrics, wobbled_predictions
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +105,18 @@ BAD = {
     "millimetres": (lambda d: [np.save(f, np.load(f) * 1000) for f in d.glob("*.npy")], "millimetres"),
     "8-bit png": (lambda d: ((d / "test_00000.npy").unlink(),
                              Image.fromarray(np.full((55, 74), 3, np.uint8)).save(d / "test_00000.png")), "L PNG"),
+    # a real decompression bomb (3000 x 3000 16-bit zeros: 18 KB on disk, 18 MB decoded) against 120x160 frames
+    "bomb": (lambda d: ((d / "test_00001.npy").unlink(), png_bomb(d / "test_00001.png", 3000, 3000)),
+             "test_00001.png claims 3000 x 3000 = 9,000,000 pixels, more than the 76,800 (4 times a 120x160 frame) "
+             "depthbench decodes: it was refused before decoding"),
+    "claims past PIL's limit": (lambda d: ((d / "test_00001.npy").unlink(),
+                                           png_bomb(d / "test_00001.png", 30000, 30000, whole=False)),
+                                "claims 900,000,000 pixels"),
+    # larger than a frame, under the bomb bound: named with the shapes, still undecoded (its data is cut short)
+    "twice the frame": (lambda d: ((d / "test_00001.npy").unlink(),
+                                   png_bomb(d / "test_00001.png", 320, 240, whole=False)), "test_00001.png (240, 320)"),
+    "huge npy": (lambda d: np.lib.format.open_memmap(d / "test_00002.npy", "w+", np.float32, (10000, 10000)),
+                 "test_00002.npy (10000, 10000)"),
 }
 
 

@@ -8,6 +8,7 @@ from PIL import Image
 
 from depthbench.data.nyu_csv import DenseDepthSource, decode_depth
 from depthbench.errors import DepthbenchError
+from tests.helpers import png_bomb
 
 
 def _png(array: np.ndarray) -> bytes:
@@ -86,3 +87,20 @@ def test_missing_and_wrong_layout_are_explained(tmp_path):
     broken.write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(DepthbenchError, match="not a readable zip"):
         DenseDepthSource(path=str(broken), cache_dir=str(tmp_path)).size("train")
+
+
+@pytest.mark.parametrize("width,height,whole", [(3000, 3000, True), (30000, 30000, False)])
+def test_a_frame_claiming_a_huge_size_is_refused_before_decoding(nyu_zip, tmp_path, width, height, whole):
+    """A real decompression bomb as a train frame (3000 x 3000 zeros, deflated: ~18 KB on disk, 18 MB decoded), and
+    a header claiming 900 M pixels (past PIL's own limit, which it checks while opening): refused unread, named."""
+    folder = tmp_path / "extracted"
+    zipfile.ZipFile(nyu_zip).extractall(folder)
+    bomb = folder / "data/nyu2_train/room_1/1.png"
+    png_bomb(bomb, width, height, bits=8, whole=whole)
+    src = DenseDepthSource(path=str(folder), cache_dir=str(tmp_path / "cache"))
+    with pytest.raises(DepthbenchError) as e:
+        src.load("train", np.array([1]), (228, 304), (55, 74))
+    assert str(e.value).startswith(f"data/nyu2_train/room_1/1.png in {folder} claims ")
+    assert f"{width * height:,} pixels, more than the 1,228,800" in str(e.value)
+    assert "refused before decoding" in str(e.value) and "4 times DenseDepth's 640x480 frames" in str(e.value)
+    assert not list((tmp_path / "cache").rglob("train_00001.npz"))

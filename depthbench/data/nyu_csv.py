@@ -15,8 +15,8 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
+from depthbench import images
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError
@@ -24,6 +24,7 @@ from depthbench.errors import DepthbenchError
 __all__ = ["DenseDepthSource", "decode_depth"]
 
 _CSV = {"train": "data/nyu2_train.csv", "test": "data/nyu2_test.csv"}
+MAX_FRAMES = 4  # an image claiming more pixels than this many 640x480 frames is refused before decoding
 
 
 def decode_depth(png: np.ndarray, source: str) -> np.ndarray:
@@ -89,14 +90,24 @@ class DenseDepthSource:
     def location(self) -> str:
         return str(self.path)
 
+    def _opened(self, files: _Files, name: str):
+        """One of the CSV's files, opened (``images.opened``): DenseDepth's frames are 640x480, a file claiming more
+        than ``MAX_FRAMES`` of them is refused undecoded."""
+        return images.opened(files.read(name), f"{name} in {self.path}", MAX_FRAMES * 640 * 480,
+                             f"{MAX_FRAMES} times DenseDepth's 640x480 frames",
+                             f"replace it with the file of that name from DenseDepth's nyu_data.zip, or remove its row "
+                             f"from the CSV")
+
     def load(self, split: str, indices: np.ndarray, input_size, output_size, full: str | None = None) -> DepthSplit:
         rows, files = self.rows(split), _Files(self.path)
 
         def read(missing: list[int]):
             for i in missing:
                 rgb_name, depth_name = rows[i]
-                rgb = np.array(Image.open(io.BytesIO(files.read(rgb_name))).convert("RGB"))  # writable copy
-                depth = decode_depth(np.array(Image.open(io.BytesIO(files.read(depth_name)))), depth_name)
+                with self._opened(files, rgb_name) as img:
+                    rgb = np.array(img.convert("RGB"))  # writable copy
+                with self._opened(files, depth_name) as img:
+                    depth = decode_depth(np.array(img), depth_name)
                 if depth.ndim == 3:  # some 8-bit PNGs are saved with three equal channels
                     depth = depth[..., 0]
                 yield i, {"rgb": rgb, "raw": depth, "filled": depth}

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
-
+from depthbench import images
 from depthbench.errors import DepthbenchError
 
 __all__ = ["frame_id", "read", "write", "digest", "SUFFIXES", "UNITS_FACTOR"]
@@ -23,6 +22,9 @@ __all__ = ["frame_id", "read", "write", "digest", "SUFFIXES", "UNITS_FACTOR"]
 SUFFIXES = (".npy", ".png")
 UNITS_FACTOR = 30.0  # a folder whose median depth is this many times off the ground truth's is in the wrong units
 SHOWN = 5  # files named in a message; the rest are counted
+# a PNG claiming more pixels than this many frames is refused before decoding (images.opened); between a frame and
+# this, its shape is named with the others' problems, still undecoded
+PNG_BOUND = 4
 
 
 def frame_id(index: int, split: str = "test") -> str:
@@ -62,28 +64,50 @@ def _files(folder: Path, indices) -> dict[int, Path]:
     return {expected[s]: ps[0] for s, ps in found.items()}
 
 
-def _load(path: Path) -> np.ndarray:
-    """One file as float32 metres, or a DepthbenchError naming it."""
-    if path.suffix.lower() == ".npy":
-        try:
-            a = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise DepthbenchError(f"cannot read {path} as a .npy array ({e}): save each prediction with "
-                                  f"numpy.save(path, depth.astype(numpy.float32)).") from None
-        if not np.issubdtype(a.dtype, np.floating):
-            raise DepthbenchError(f"{path} holds {a.dtype} values: a .npy prediction is float depth in metres "
-                                  f"(depth.astype(numpy.float32)); integer millimetres go in a 16-bit .png.")
-        return a.astype(np.float32)
+def _npy(path: Path) -> np.ndarray:
+    """A .npy file mapped, not read: its header gives shape and dtype, its values are paged in when copied."""
     try:
-        with Image.open(path) as img:
-            mode, a = img.mode, np.array(img)
-    except (OSError, UnidentifiedImageError) as e:
-        raise DepthbenchError(f"cannot read {path} as a PNG ({e}): write 16-bit grayscale PNGs of millimetres, "
-                              f"or .npy float32 metres.") from None
-    if mode not in ("I;16", "I;16B", "I;16L", "I") or a.ndim != 2:
-        raise DepthbenchError(f"{path} is a {mode} PNG, not 16-bit grayscale: a .png prediction holds millimetres as "
-                              f"uint16 (PIL.Image.fromarray(mm.astype(numpy.uint16))); 8-bit PNGs cannot hold depth "
+        a = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise DepthbenchError(f"cannot read {path} as a .npy array ({e}): save each prediction with "
+                              f"numpy.save(path, depth.astype(numpy.float32)).") from None
+    if not np.issubdtype(a.dtype, np.floating):
+        raise DepthbenchError(f"{path} holds {a.dtype} values: a .npy prediction is float depth in metres "
+                              f"(depth.astype(numpy.float32)); integer millimetres go in a 16-bit .png.")
+    return a[0] if a.ndim == 3 and a.shape[0] == 1 else a
+
+
+def _png(path: Path, frame: tuple[int, int]):
+    """The PNG opened, its size checked against ``PNG_BOUND`` frames before anything is decoded."""
+    return images.opened(path, str(path), PNG_BOUND * frame[0] * frame[1],
+                         f"{PNG_BOUND} times a {frame[0]}x{frame[1]} frame",
+                         "write 16-bit grayscale PNGs of millimetres at the frame's size or the output grid's, or "
+                         ".npy float32 metres")
+
+
+def _mode_checked(img, path: Path):
+    """``img`` if its header says 16-bit grayscale (what a millimetre PNG is), else the DepthbenchError saying so."""
+    if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
+        raise DepthbenchError(f"{path} is a {img.mode} PNG, not 16-bit grayscale: a .png prediction holds millimetres "
+                              f"as uint16 (PIL.Image.fromarray(mm.astype(numpy.uint16))); 8-bit PNGs cannot hold depth "
                               f"to the millimetre.")
+    return img
+
+
+def _shape(path: Path, frame: tuple[int, int]) -> tuple[int, ...]:
+    """A file's (H, W) from its header alone (a .npy's (1, H, W) counts as (H, W)); its type checked there too."""
+    if path.suffix.lower() == ".npy":
+        return tuple(_npy(path).shape)
+    with _png(path, frame) as img:
+        return _mode_checked(img, path).height, img.width
+
+
+def _load(path: Path, frame: tuple[int, int]) -> np.ndarray:
+    """One file as float32 metres (its shape already checked by ``_shape``), or a DepthbenchError naming it."""
+    if path.suffix.lower() == ".npy":
+        return np.array(_npy(path), dtype=np.float32)
+    with _png(path, frame) as img:
+        a = np.array(_mode_checked(img, path))
     return (a.astype(np.float64) / 1000.0).astype(np.float32)
 
 
@@ -91,30 +115,33 @@ def read(folder: Path, indices, grid: tuple[int, int], frame: tuple[int, int], g
          relative: bool = False) -> torch.Tensor:
     """(N, 1, h, w) float32 metres, the frames in ``indices`` order, all at ``grid`` or all at ``frame`` size.
 
+    Every file's shape is read from its header first, and the files are then read one at a time into the one
+    array returned: memory holds that array and one file, never a file of a size no frame has.
     ``gt_median`` (metres, the test ground truth's) catches wrong units; ``relative`` skips that check, for
     predictions known only up to scale that are only to be read under an alignment."""
     folder = Path(folder)
     files = _files(folder, indices)
-    arrays, problems = [], {"shape": [], "nonfinite": [], "nonpositive": []}
-    shapes = set()
-    for i in indices:
-        path = files[int(i)]
-        a = _load(path)
-        if a.ndim == 3 and a.shape[0] == 1:
-            a = a[0]
-        if a.shape not in (tuple(grid), tuple(frame)):
-            problems["shape"].append(f"{path} {a.shape}")
-            continue
-        shapes.add(a.shape)
-        if not np.isfinite(a).all():
-            problems["nonfinite"].append(path)
-        elif (a <= 0).any():
-            problems["nonpositive"].append(path)
-        arrays.append(a)
+    grid, frame = tuple(grid), tuple(frame)
+    problems = {"shape": [], "nonfinite": [], "nonpositive": []}
+    shapes = {int(i): _shape(files[int(i)], frame) for i in indices}
+    for i, shape in shapes.items():
+        if shape not in (grid, frame):
+            problems["shape"].append(f"{files[i]} {shape}")
+    kept = set(shapes.values())
+    pred = None
+    if not problems["shape"] and len(kept) == 1:
+        pred = torch.empty((len(shapes), 1, *kept.pop()), dtype=torch.float32)
+        for k, i in enumerate(int(i) for i in indices):
+            a = _load(files[i], frame)
+            if not np.isfinite(a).all():
+                problems["nonfinite"].append(files[i])
+            elif (a <= 0).any():
+                problems["nonpositive"].append(files[i])
+            pred[k, 0] = torch.from_numpy(a)
     messages = []
     if problems["shape"]:
         messages.append(f"{len(problems['shape'])} files have the wrong shape ({_names(problems['shape'])}): each "
-                        f"prediction is (H, W) at the frame's size {tuple(frame)} or the output grid {tuple(grid)}")
+                        f"prediction is (H, W) at the frame's size {frame} or the output grid {grid}")
     if problems["nonfinite"]:
         messages.append(f"{len(problems['nonfinite'])} files hold NaN or inf ({_names(problems['nonfinite'])}): "
                         f"replace them by a depth (the model's, or a constant)")
@@ -122,12 +149,11 @@ def read(folder: Path, indices, grid: tuple[int, int], frame: tuple[int, int], g
         messages.append(f"{len(problems['nonpositive'])} files hold zero or negative depths "
                         f"({_names(problems['nonpositive'])}): a prediction has a positive depth at every pixel (0 "
                         f"means missing in ground truth, not in a prediction)")
-    if not messages and len(shapes) > 1:
-        messages.append(f"the files mix the frame's size {tuple(frame)} and the output grid {tuple(grid)}: write them "
+    if not messages and pred is None:
+        messages.append(f"the files mix the frame's size {frame} and the output grid {grid}: write them "
                         f"all at one of the two")
     if messages:
         raise DepthbenchError(f"the predictions in {folder} cannot be scored: " + "; ".join(messages) + ".")
-    pred = torch.from_numpy(np.stack(arrays))[:, None]
     median = float(pred.median())
     ratio = median / gt_median
     if not relative and not 1 / UNITS_FACTOR < ratio < UNITS_FACTOR:
@@ -165,5 +191,8 @@ def digest(folder: Path, indices) -> str:
     """16 hex digits of SHA-256 over the prediction files' names and bytes, in frame order (the dataset's digest)."""
     h = hashlib.sha256()
     for path in (_files(Path(folder), indices)[int(i)] for i in indices):
-        h.update(path.name.encode() + b"\0" + path.read_bytes())
+        h.update(path.name.encode() + b"\0")
+        with open(path, "rb") as f:  # a MiB at a time: a file is never held whole
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
     return h.hexdigest()[:16]
