@@ -60,17 +60,22 @@ def load_tensors(path: str | Path, name: str, fix: str) -> Any:
             f"it is damaged or not a torch file: {fix}.") from None
 
 
-def disk_full(error: BaseException, folder: Path | None = None) -> bool:
-    """Whether ``error`` (or an error it was raised from) says a disk is full: ENOSPC or EDQUOT, SQLite's "database or
-    disk is full", torch's write failure on a disk with no room. With ``folder``, also when the write failed and that
-    folder's file system has no block left (a library that dropped the errno on the way up)."""
+def _chain(error: BaseException):
+    """``error`` and the errors it was raised from or while handling."""
     seen = set()
     e: BaseException | None = error
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        if isinstance(e, OSError) and e.errno in _FULL_ERRNOS or _FULL_TEXT.search(str(e)):
-            return True
+        yield e
         e = e.__cause__ or e.__context__
+
+
+def disk_full(error: BaseException, folder: Path | None = None) -> bool:
+    """Whether ``error`` (or an error it was raised from) says a disk is full: ENOSPC or EDQUOT, SQLite's "database or
+    disk is full", torch's write failure on a disk with no room. With ``folder``, also when the write failed and that
+    folder's file system has no block left (a library that dropped the errno on the way up)."""
+    if any(isinstance(e, OSError) and e.errno in _FULL_ERRNOS or _FULL_TEXT.search(str(e)) for e in _chain(error)):
+        return True
     if folder is not None:
         try:
             st = os.statvfs(folder)
@@ -82,7 +87,11 @@ def disk_full(error: BaseException, folder: Path | None = None) -> bool:
 
 def disk_full_error(what: str, error: BaseException, fix: str, folder: Path | None = None) -> DepthbenchError:
     """The one sentence of a full disk: ``what`` could not be written because the disk under it is full (with what
-    is left on it, when ``folder`` says where), then ``fix``. Nothing is retried or spooled: waiting frees no space."""
+    is left on it: ``folder``, else the folder of the file the error names), then ``fix``. Nothing is retried or
+    spooled: waiting frees no space."""
+    if folder is None:
+        named = next((e.filename for e in _chain(error) if isinstance(e, OSError) and e.filename), None)
+        folder = Path(os.fsdecode(named)).parent if named else None
     left = ""
     if folder is not None:
         try:

@@ -1,5 +1,5 @@
 """What several test modules share: the command line in a subprocess, tiny configs, stores read back, fake frames and
-checkpoints. Public names only; a test module imports from here (or conftest's fixtures), never from another test
+checkpoints, hostile files and a disk that fills up. Public names only; a test module imports from here (or conftest's fixtures), never from another test
 module (tests/test_conventions.py checks it)."""
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+from contextlib import contextmanager
 
 import numpy as np
 import pandas as pd
@@ -321,3 +322,20 @@ def png_bomb(path, width: int, height: int, bits: int = 16, whole: bool = True):
     header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # gray, deflate, no filter, no interlace
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(idat)) + chunk(b"IEND", b""))
     return path
+
+
+@contextmanager
+def tiny_disk(folder, size: str = "64k"):
+    """A tmpfs of ``size`` mounted on ``folder`` for the ``with``: a disk that really fills up (ENOSPC). Mounting needs
+    root; elsewhere the test is skipped, saying so."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        pytest.skip("a full disk is a tiny tmpfs mounted for the test, and mounting needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)], capture_output=True,
+                          text=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs on {folder} here: {done.stderr.strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)

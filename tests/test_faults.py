@@ -14,7 +14,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.tracking import ensure_experiment
 from tests.conftest import TINY
 from tests.servers import start_mlflow_server, stop_server, wait_for
-from tests.helpers import LONG, ONE_EPOCH, depthbench_env, start, finish, checkpoint_files
+from tests.helpers import LONG, ONE_EPOCH, depthbench_env, start, finish, checkpoint_files, tiny_disk
 
 
 def only_run(uri):
@@ -136,6 +136,32 @@ def test_a_read_only_folder_is_named_before_training(tmp_path, frame_cache, wher
     else:
         assert f"the SQLite store {store} cannot be written (Permission denied)" in out and "tracking.db_file=" in out
         assert list(ro.iterdir()) == []  # nothing half-written
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["artifacts", "checkpoints"])
+def test_a_full_disk_is_named_as_one_in_the_failed_run(tmp_path, frame_cache, where):
+    """A real full disk (a 64 KB tmpfs) under the store's artifacts, or under the checkpoints: the run is FAILED with
+    the full disk as its error and tag ``error.cause``, nothing is spooled as if the store were down, exit 2."""
+    store, ckpt = tmp_path / "mlflow.db", tmp_path / "checkpoints"
+    with tiny_disk(tmp_path / "disk") as disk:
+        uri = f"sqlite:///{store}"
+        client = MlflowClient(uri)
+        if where == "artifacts":  # the database has room, the experiment's artifact folder none
+            client.create_experiment("depthbench", artifact_location=str(disk))
+        else:
+            ckpt = disk
+        run = (*TINY, *ONE_EPOCH) if where == "artifacts" else (*LONG,)
+        rc, out = finish(start(tmp_path, *run, f"tracking.uri={uri}", f"trainer.checkpoint_dir={ckpt}",
+                               cache=frame_cache))
+        left = sorted(p.name for p in disk.iterdir())
+    assert rc == 2 and "Traceback" not in out, out[-3000:]
+    assert "could not be written: the disk under it is full (" in out and "not an outage" in out, out[-3000:]
+    _, r = only_run(uri)
+    assert r.info.status == "FAILED" and r.data.tags["error.cause"] == "disk full"
+    assert "the disk under it is full" in r.data.tags["error"]
+    assert "does not take writes" not in out and not list(tmp_path.rglob("*.spool.jsonl"))  # not taken for an outage
+    assert not [n for n in left if n.endswith(".tmp")]
 
 
 @pytest.mark.parametrize("override,told", [

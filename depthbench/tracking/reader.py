@@ -6,24 +6,18 @@ import logging
 import os
 import tempfile
 from pathlib import Path
-from urllib.parse import unquote, urlparse
 
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
 from depthbench.tracking.history import histories
-from depthbench.tracking.store import auth_error, existing_store, short_retries
+from depthbench.tracking.store import auth_error, existing_store, local_artifacts, short_retries
 
 __all__ = ["StoreReader", "MAX_RUNS"]
 
 log = logging.getLogger(__name__)
 MAX_RUNS = 50000  # runs one selection reads (MLflow pages through them)
-
-
-def _local(artifact_uri: str) -> Path | None:
-    parsed = urlparse(artifact_uri or "")
-    return Path(unquote(parsed.path)) if parsed.scheme in ("file", "") and artifact_uri else None
 
 
 class StoreReader:
@@ -81,7 +75,7 @@ class StoreReader:
 
     def artifacts(self, run_id: str, artifact_uri: str, folder: str) -> list[str]:
         """The files of a run's artifact ``folder``: listed in place on a local artifact store; [] when unreadable."""
-        local = _local(artifact_uri)
+        local = local_artifacts(artifact_uri)
         try:
             if local:
                 return sorted(f"{folder}/{p.name}" for p in (local / folder).glob("*") if p.is_file())
@@ -92,5 +86,5 @@ class StoreReader:
 
     def artifact(self, run_id: str, artifact_uri: str, path: str, tmp: str) -> Path:
         """A local path to one artifact file: the file itself on a local store, else a download under ``tmp``."""
-        local = _local(artifact_uri)
+        local = local_artifacts(artifact_uri)
         return local / path if local else Path(self.client.download_artifacts(run_id, path, tempfile.mkdtemp(dir=tmp)))

@@ -27,13 +27,15 @@ from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT, MLFLOW_RUN_NAME
 
 from depthbench.tracking import process
 from depthbench.errors import DepthbenchError, TrialPruned
+from depthbench.safe_io import disk_full, disk_full_error
 from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import models
 from depthbench.tracking.heartbeat import STALE_REASON, Heartbeat, revive
 from depthbench.tracking.parent import parent_from_env
 from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
-from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, store_error
+from depthbench.tracking.store import (PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, local_artifacts,
+                                       store_error)
 
 __all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "search_runs", "only_run",
            "find_finished_run", "attach", "RunTracker"]
@@ -43,6 +45,10 @@ KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.ev
 PRUNED_TAG = "search.pruned"  # "true" on a trial's run its search's pruner stopped (KILLED, not a failure)
 DESCRIPTION_TAG = "mlflow.note.content"  # what the UI shows as a run's (or a model version's) description
 RETRY_SECONDS = 30.0  # after a failed write, later writes go straight to the spool this long
+CAUSE_TAG = "error.cause"  # "disk full" on a run that failed because a disk was: queryable beside the error itself
+# what a run stopped by a full store disk can do once there is room
+ROOM = ("point tracking.uri (or tracking.db_file) at a store on a disk with room, or run the same command with "
+        "resume=true once there is room (it continues from the last checkpoint)")
 LONG_PARAMS = "params_whole.json"  # the whole value of each param longer than MLflow keeps (RunTracker.log_params)
 SAMPLING_ENV = "MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL"  # tracking.system_metrics_interval's default (conf/tracking)
 
@@ -119,6 +125,7 @@ class RunTracker:
         self.flush_seconds = flush_seconds
         self.client = MlflowClient(uri)
         self.run_id: str | None = run_id
+        self.artifact_uri: str | None = None  # where the run's artifacts go: named when its disk is full
         self.resumed = run_id is not None
         self.spool_dir = spool_dir
         self.spool: Spool | None = None
@@ -143,7 +150,8 @@ class RunTracker:
             if self.resumed:
                 self._reopen(tags)
             else:
-                self.run_id = self.client.create_run(exp_id, run_name=self.run_name, tags=tags).info.run_id
+                info = self.client.create_run(exp_id, run_name=self.run_name, tags=tags).info
+                self.run_id, self.artifact_uri = info.run_id, info.artifact_uri
         except STORE_ERRORS as e:
             raise store_error(self.uri, e, self.experiment) from None
         if self.spool_dir is not None:
@@ -189,6 +197,7 @@ class RunTracker:
         if run is None or run.info.lifecycle_stage != "active":
             raise DepthbenchError(f"the checkpoint belongs to MLflow run {self.run_id}, which {self.uri} does not hold "
                                   f"(deleted, or another store): run with resume=false to start a new run.")
+        self.artifact_uri = run.info.artifact_uri
         for key in run.data.metrics:  # what was logged after the checkpoint is already there
             self._last_step[key] = max(m.step for m in self.client.get_metric_history(self.run_id, key))
         if "error" in run.data.tags:  # the stop that this resume repairs: kept, but no longer the run's error
@@ -222,6 +231,8 @@ class RunTracker:
         elif error is not None:
             status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
             tags["error"] = redact(f"{type(error).__name__}: {error}")[:5000]
+            if disk_full(error):
+                tags[CAUSE_TAG] = "disk full"
             # the tag is the one-line reason; error.txt adds where it came from
             message = redact(tags["error"] + "\n\n" + "".join(traceback.format_exception(error)))
         kept = self._end(status, tags, message)
@@ -238,7 +249,14 @@ class RunTracker:
                 counts = replay(self.spool.path)
                 log.info("the store is back: replayed %s", counts)
             if message is not None:
-                self.client.log_text(self.run_id, message, "error.txt")
+                try:
+                    self.client.log_text(self.run_id, message, "error.txt")
+                except STORE_ERRORS as e:
+                    if not disk_full(e):
+                        raise
+                    # the artifacts' disk is full, perhaps not the database's: the status and the error tag still go
+                    log.warning("run %s: no error.txt (the disk under the store's artifacts is full); its error tag "
+                                "says why it ended", self.run_id)
             revive(self.client, self.run_id, reopen=False)  # ended as stale by a heartbeat that came late: not so
             for k, v in tags.items():
                 self.client.set_tag(self.run_id, k, v)
@@ -251,14 +269,27 @@ class RunTracker:
                 return refused
             if self.spool is None:
                 raise
-            if message is not None:
-                self._spool_text(message, "error.txt")
-            self.spool.end(status, tags)
+            full = disk_full(e)
+            try:
+                if message is not None:
+                    self._spool_text(message, "error.txt")
+                self.spool.end(status, tags)
+            except OSError as spooling:
+                if not disk_full(spooling):
+                    raise
+                error = DepthbenchError(
+                    f"run {self.run_id} cannot be marked {status}: neither the MLflow store {self.uri} nor its spool "
+                    f"{self.spool.path} can be written, the disk is full ({spooling}). The run stays RUNNING until "
+                    f"`python -m depthbench.tracking.stale --end` ends it; free space, then {ROOM}.")
+                log.error("%s", error)
+                return error
             error = DepthbenchError(
-                f"the MLflow store {self.uri} cannot be written ({type(e).__name__}), so run {self.run_id} is not "
-                f"marked {status} there yet. Nothing is lost: its unwritten metrics, artifacts and final status are "
-                f"kept in {self.spool.path} (with {self.spool.files}/); once the store answers again, run "
-                f"`{self.spool.command()}`."
+                f"the MLflow store {self.uri} cannot be written ("
+                + (f"the disk under it is full: {str(e).splitlines()[0][:200]}" if full else type(e).__name__)
+                + f"), so run {self.run_id} is not marked {status} there yet. Nothing is lost: its unwritten metrics, "
+                f"artifacts and final status are kept in {self.spool.path} (with {self.spool.files}/); once "
+                + ("there is room on that disk" if full else "the store answers again")
+                + f", run `{self.spool.command()}`."
             )
             log.error("%s", error)
             return error
@@ -396,6 +427,10 @@ class RunTracker:
         except STORE_ERRORS as e:  # a refusal ends the job at once (never spooled): see auth_error
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:
                 raise refused from None
+            if disk_full(e):  # no outage either: a spool would wait for room nobody makes, and the record must say why
+                local = local_artifacts(self.artifact_uri)
+                raise disk_full_error(f"run {self.run_id}'s record in the MLflow store {self.uri} (its artifacts in "
+                                      f"{self.artifact_uri})", e, ROOM, local) from e
             raise
         finally:
             self.logging_seconds += time.perf_counter() - tic

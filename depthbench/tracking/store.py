@@ -9,7 +9,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
-from urllib.parse import unquote, urlsplit
+from urllib.parse import unquote, urlparse, urlsplit
 
 import mlflow
 import numpy as np
@@ -26,8 +26,8 @@ if TYPE_CHECKING:
     from depthbench.config.schema import Tracking
 
 __all__ = ["STORE_ERRORS", "HTTP_DEFAULTS", "EXPERIMENT_KIND", "CREDENTIAL_ENV", "DB_FILE", "PARAM_LIMIT", "auth_error",
-           "sqlite_path", "logged_value", "resolve_uri", "user_tags", "short_retries", "existing_store", "check_store",
-           "store_error", "ensure_experiment", "global_uri"]
+           "sqlite_path", "local_artifacts", "logged_value", "resolve_uri", "user_tags", "short_retries",
+           "existing_store", "check_store", "store_error", "ensure_experiment", "global_uri"]
 
 log = logging.getLogger(__name__)
 # what a store that is down or locked raises; a write failing so is spooled, not fatal
@@ -119,6 +119,12 @@ def auth_error(uri: str, e: BaseException, experiment: str | None = None) -> Dep
                f"tracking.experiment=NAME")
     return DepthbenchError(f"the MLflow tracking server {redact(uri)} refused {_user()} (HTTP {code}{where}): {fix}. "
                            f"Nothing was spooled or retried: a refused login or permission is not an outage.")
+
+
+def local_artifacts(artifact_uri: str | None) -> Path | None:
+    """The folder of a run's artifacts when it is on this machine (``file:`` or a plain path); None for a server's."""
+    parsed = urlparse(artifact_uri or "")
+    return Path(unquote(parsed.path)) if parsed.scheme in ("file", "") and artifact_uri else None
 
 
 def sqlite_path(uri: str) -> Path | None:
