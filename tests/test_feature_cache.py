@@ -6,8 +6,10 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from depthbench.data.feature_cache import SpilledFeatures, budget_bytes
+from depthbench.errors import DepthbenchError
 from depthbench.runner import run
 from depthbench.tracking import resolve_uri
+from tests.helpers import tiny_disk
 
 
 def test_a_spilled_array_reads_back_what_was_written_and_leaves_no_file(tmp_path):
@@ -21,6 +23,16 @@ def test_a_spilled_array_reads_back_what_was_written_and_leaves_no_file(tmp_path
     half = SpilledFeatures(tmp_path, tuple(data.shape), torch.bfloat16)
     half[0:7] = data
     assert torch.equal(half[torch.arange(7)], data.bfloat16())
+
+
+def test_a_spill_onto_a_full_disk_is_named(tmp_path):
+    """The file is sparse until written: a 64 KB disk takes its creation and refuses its rows."""
+    with tiny_disk(tmp_path / "disk") as disk:
+        spilled = SpilledFeatures(disk, (8, 16, 32, 32), torch.float32)  # 512 KB of features
+        with pytest.raises(DepthbenchError, match=f"the frozen stems' feature cache under {disk} could not be written: "
+                                                  f"the disk under it is full .*trainer.cache_dir"):
+            spilled[0:8] = torch.ones(8, 16, 32, 32)
+        del spilled
 
 
 def test_the_budget_defaults_to_half_the_available_memory():

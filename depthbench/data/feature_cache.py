@@ -21,9 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from depthbench.safe_io import disk_full, disk_full_error
+
 __all__ = ["SpilledFeatures", "available_bytes", "budget_bytes"]
 
 log = logging.getLogger(__name__)
+FIX = ("point trainer.cache_dir at a disk with room, or give the cache more memory instead (trainer.feature_cache_gb, "
+       "up to the RAM free)")
 
 
 def available_bytes() -> int:
@@ -48,6 +52,7 @@ class SpilledFeatures:
     def __init__(self, folder: Path, shape: tuple[int, ...], dtype: torch.dtype) -> None:
         self.shape, self.dtype = tuple(shape), dtype
         self._row = int(np.prod(shape[1:])) * torch.empty((), dtype=dtype).element_size()
+        self.folder = folder
         folder.mkdir(parents=True, exist_ok=True)
         fd, path = tempfile.mkstemp(prefix="features-", suffix=".bin", dir=folder)
         os.unlink(path)  # the open descriptor keeps the data; no file outlives the process
@@ -62,7 +67,16 @@ class SpilledFeatures:
 
     def __setitem__(self, rows: slice, values: torch.Tensor) -> None:
         start = range(len(self))[rows].start
-        os.pwrite(self._fd, values.to(self.dtype).contiguous().view(torch.uint8).numpy().tobytes(), start * self._row)
+        data = memoryview(values.to(self.dtype).contiguous().view(torch.uint8).numpy().tobytes())
+        offset = start * self._row
+        try:
+            while data:  # a write can be short (a disk filling up takes what fits): the rest is written, or refused
+                done = os.pwrite(self._fd, data, offset)
+                data, offset = data[done:], offset + done
+        except OSError as e:  # the file is sparse until written: a disk without room says so here, mid-cache
+            if disk_full(e, self.folder):
+                raise disk_full_error(f"the frozen stems' feature cache under {self.folder}", e, FIX, self.folder) from None
+            raise
 
     def __getitem__(self, idx) -> torch.Tensor:
         rows = range(len(self))[idx] if isinstance(idx, slice) else [int(i) for i in torch.as_tensor(idx).reshape(-1)]
