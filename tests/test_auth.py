@@ -110,8 +110,8 @@ def alice_sweep(team, tmp_path_factory, frame_cache):
 
 
 def test_redact_cuts_user_info_and_moves_credentials_to_the_environment(monkeypatch, tmp_path):
-    for k in CREDENTIALS:
-        monkeypatch.delenv(k, raising=False)
+    for k in CREDENTIALS:  # empty is unset to MLflow's client, and setenv has them removed again after the test
+        monkeypatch.setenv(k, "")
     assert tracking.redact("http://u:s3cr%40t@h:5000/x and postgresql+psycopg2://pg:pw@db/mlflow, sqlite:////a@b.db") \
         == "http://h:5000/x and postgresql+psycopg2://db/mlflow, sqlite:////a@b.db"
     assert tracking.redact({"tracking": {"uri": "https://t@h"}, "l": ["http://a:b@c"], "n": 3}) == \

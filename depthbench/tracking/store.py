@@ -9,7 +9,7 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
-from urllib.parse import unquote, urlparse, urlsplit
+from urllib.parse import unquote, urlparse
 
 import mlflow
 import numpy as np
@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
 from depthbench.safe_io import probe_writable
-from depthbench.tracking.redaction import redact
+from depthbench.tracking.redaction import CREDENTIAL_ENV, MOVED_WARNING, credentials_to_env, redact
 
 if TYPE_CHECKING:
     from depthbench.config.schema import Tracking
@@ -38,8 +38,6 @@ HTTP_DEFAULTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2", "MLFLOW_HTTP_REQUEST_BA
 # the experiment tag MLflow 3's UI reads to open an experiment in its model-training view instead of GenAI's
 # (the UI's values: genai_development, custom_model_development, ...)
 EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
-# where MLflow's client reads a server's credentials; the only place depthbench takes them from
-CREDENTIAL_ENV = ("MLFLOW_TRACKING_USERNAME", "MLFLOW_TRACKING_PASSWORD")
 DB_FILE = "mlflow.db"  # the SQLite file of a command given no --tracking-uri (tracking=sqlite names its own db_file)
 PARAM_LIMIT = 6000  # characters of one param value MLflow keeps: it cuts a longer one, with a warning only
 
@@ -60,32 +58,12 @@ def _redacting_records() -> None:
 
 
 def _credentials_to_env(uri: str) -> str:
-    """``uri`` without its user info; credentials found in it move to the environment variables MLflow's client
-    reads, so the client still authenticates while nothing depthbench records holds them. Accepted rather than
-    refused because MLflow's own client accepts such a URI and cluster job scripts export one: refusing would break
-    them, redacting closes the leak."""
-    parts = urlsplit(uri)
-    if parts.scheme not in ("http", "https") or "@" not in parts.netloc:
-        return uri
-    clean = redact(uri)
-    for name, value in zip(CREDENTIAL_ENV, (parts.username, parts.password)):
-        if value is None:
-            continue
-        value = unquote(value)
-        if (os.environ.get(name) or value) != value:  # an empty variable is unset, as MLflow's client takes it
-            raise DepthbenchError(
-                f"the tracking URI {clean} carries a user name or password in it that differs from ${name}: give the "
-                f"credentials once, in MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD, and the URI without "
-                f"them ({clean}).")
-        os.environ[name] = value
-    if os.environ.get("MLFLOW_TRACKING_URI") == uri:  # what subprocesses and MLflow's fluent calls inherit
-        os.environ["MLFLOW_TRACKING_URI"] = clean
-    if not getattr(logging.getLogRecordFactory(), "redacts", False):  # once a process
+    """``redaction.credentials_to_env``, and from the first URI that carried credentials on, every log record of the
+    process redacted and a warning saying where they are taken from now."""
+    clean = credentials_to_env(uri)
+    if clean != uri and not getattr(logging.getLogRecordFactory(), "redacts", False):  # once a process
         _redacting_records()
-        log.warning("the tracking URI carried credentials: they are used from MLFLOW_TRACKING_USERNAME / "
-                    "MLFLOW_TRACKING_PASSWORD and every record names the store as %s. Set those variables and drop "
-                    "them from the URI (a URI is kept in shell history, shown by ps and written into Hydra's files).",
-                    clean)
+        log.warning("%s", MOVED_WARNING.format(uri=clean))
     return clean
 
 
