@@ -8,6 +8,7 @@ from depthbench.data import synthetic as synthetic_module
 from depthbench.data.preprocess import normalize_depth, resize_depth, resize_rgb
 from depthbench.data.synthetic import SyntheticSource
 from depthbench.errors import DepthbenchError
+from depthbench.runner import run
 
 
 def test_resize_depth_averages_only_measured_pixels():
@@ -60,7 +61,37 @@ def test_synthetic_source_caches_frames(tmp_path, monkeypatch):
     monkeypatch.setattr(synthetic_module, "render_scene", no_render)
     again = src.load("train", np.array([1, 3]), (57, 76), (14, 19))
     assert torch.equal(first.rgb, again.rgb) and torch.equal(first.raw, again.raw)
-    assert not list(tmp_path.rglob("*.tmp.npz"))  # no half-written frames left behind
+    assert not list(tmp_path.rglob(".*.tmp"))  # no half-written frames left behind
+
+
+def _cut(path):
+    """The file's first half only: what a power cut leaves of a frame the disk had not written yet."""
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def test_a_cut_cache_file_is_produced_again(tmp_path, caplog):
+    src = SyntheticSource(train_size=10, test_size=3, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    first = src.load("test", np.array([0, 1, 2]), (57, 76), (14, 19), full="filled")
+    (small,) = tmp_path.rglob("57x76-14x19/test_00001.npz")
+    (large,) = tmp_path.rglob("full-filled/test_00002.npz")
+    _cut(small)
+    _cut(large)
+    again = src.load("test", np.array([0, 1, 2]), (57, 76), (14, 19), full="filled")
+    assert "2 cached test frames cannot be read" in caplog.text and "producing them again" in caplog.text
+    for key in ("rgb", "raw", "filled", "full"):
+        assert torch.equal(getattr(first, key), getattr(again, key)), key
+    assert np.load(small)["rgb"].shape == (3, 57, 76)  # whole again, for the next run too
+
+
+@pytest.mark.slow
+def test_a_run_on_a_cut_cache_file_finishes(make_cfg, tmp_path):
+    cfg = make_cfg()
+    cfg.data.source.cache_dir = str(tmp_path / "cache")  # this test's own frames: it damages one
+    first = run(cfg)
+    frame = sorted((tmp_path / "cache").rglob("train_*.npz"))[0]
+    _cut(frame)
+    again = run(cfg)  # it used to fail here, and in every later run, until the cache was deleted
+    assert again["run_id"] != first["run_id"] and again["test_norm/rmse"] == first["test_norm/rmse"]
 
 
 def test_frames_depend_on_split_and_index_only(tmp_path):

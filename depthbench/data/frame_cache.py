@@ -107,7 +107,7 @@ def load_cached(folder: Path, split: str, indices: np.ndarray, input_size, outpu
 def _read(path: Path, shapes: dict[str, tuple | None]) -> dict[str, np.ndarray]:
     """The arrays ``shapes`` names, read whole (and the file closed); a missing array or a shape other than the one
     given (None: any (1, H, W)) raises ``KeyError`` / ``ValueError`` as a cut file does."""
-    with np.load(path, allow_pickle=False) as z:
+    with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # opened here: np.load leaks it on a bad zip
         arrays = {k: z[k] for k in shapes}
     for k, shape in shapes.items():
         a = arrays[k]
