@@ -256,8 +256,8 @@ def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, p
         with tempfile.TemporaryFile() as given, tempfile.TemporaryFile() as err:
             given.write(payload)  # from a file, not a pipe: a child that never reads cannot block the run
             given.seek(0)
-            child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; check_child()"],
-                                     stdin=given, stdout=subprocess.PIPE, stderr=err)
+            child = subprocess.Popen([sys.executable, "-c", "from depthbench.precision import check_child; "
+                                      "check_child()"], stdin=given, stdout=subprocess.PIPE, stderr=err)
             try:
                 answers, hung = _answers(child, timeout, max(timeout, STARTUP_SECONDS))
             finally:

@@ -43,10 +43,10 @@ MAX_PIXELS = 64_000_000
 
 
 def _opened(path: Path):
-    return images.opened(path, str(path), MAX_PIXELS, f"{MAX_PIXELS // 10**6} MP: about 50 bytes a pixel while its depth "
-                         f"is upsampled, saved and colour-mapped", "pass JPEG or PNG files that exist and open in an "
-                         "image viewer, at most that large (downscale a larger photo first: the model sees it at "
-                         "304x228 anyway)")
+    bound = f"{MAX_PIXELS // 10**6} MP: about 50 bytes a pixel while its depth is upsampled, saved and colour-mapped"
+    return images.opened(path, str(path), MAX_PIXELS, bound, "pass JPEG or PNG files that exist and open in an image "
+                         "viewer, at most that large (downscale a larger photo first: the model sees it at 304x228 "
+                         "anyway)")
 
 
 def check_image(path: Path) -> None:

@@ -1,5 +1,6 @@
 """Tiny models whose bf16 or channels_last path is broken the ways real kernels were (a NaN gradient, noise, a
-segfault, a hang), for the precision probe's path check. Importable by its child process (it runs from the repo root)."""
+segfault, a hang), for the precision probe's path check. Importable by its child process (it runs from the repo
+root)."""
 import os
 import signal
 import time

@@ -1,6 +1,6 @@
 """What several test modules share: the command line in a subprocess, tiny configs, stores read back, fake frames and
-checkpoints, hostile files and a disk that fills up. Public names only; a test module imports from here (or conftest's fixtures), never from another test
-module (tests/test_conventions.py checks it)."""
+checkpoints, hostile files and a disk that fills up. Public names only; a test module imports from here (or
+conftest's fixtures), never from another test module (tests/test_conventions.py checks it)."""
 from __future__ import annotations
 
 import math
@@ -320,7 +320,8 @@ def png_bomb(path, width: int, height: int, bits: int = 16, whole: bool = True):
     idat = [z.compress(row * min(rows_at_once, height - y)) for y in range(0, height if whole else 1, rows_at_once)]
     idat.append(z.flush())
     header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # gray, deflate, no filter, no interlace
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(idat)) + chunk(b"IEND", b""))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(idat))
+                     + chunk(b"IEND", b""))
     return path
 
 

@@ -297,7 +297,8 @@ def test_a_refused_config_leaves_no_password_in_hydras_files(tmp_path):
     secret = "s3cr3t-refused"
     done = subprocess.run([sys.executable, "-m", "depthbench", "tracking=server", f"tracking.uri=http://u:{secret}@127.0.0.1:9",
                            "subset=-1", f"hydra.run.dir={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "TQDM_DISABLE": "1"})
+                          timeout=120, env={**{k: v for k, v in os.environ.items() if k not in CREDENTIALS},
+                                            "TQDM_DISABLE": "1"})  # not the credentials _as left in this process
     assert done.returncode == 2, done.stderr[-2000:]
     written = [f for f in (tmp_path / "out").rglob("*") if f.is_file()]
     assert any(f.parent.name == ".hydra" for f in written)

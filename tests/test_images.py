@@ -20,8 +20,8 @@ def test_a_photo_bomb_is_refused_before_the_model_loads(tmp_path, capsys):
 
 @pytest.mark.parametrize("whole", [True, False])
 def test_decoding_is_never_started(tmp_path, whole):
-    """In a process of its own, its peak memory measured (ru_maxrss): the 144 MP bomb (past PIL's warning, under its error, so
-    PIL alone would decode it: 432 MB as RGB) and a 900 MP header cost nothing over the imports."""
+    """In a process of its own, its peak memory measured (ru_maxrss): the 144 MP bomb (past PIL's warning, under its
+    error, so PIL alone would decode it: 432 MB as RGB) and a 900 MP header cost nothing over the imports."""
     bomb = png_bomb(tmp_path / "bomb.png", 12000, 12000, bits=8) if whole else \
         png_bomb(tmp_path / "bomb.png", 30000, 30000, bits=8, whole=False)
     # predict.read_image's own steps (its bound, then RGB), without importing torch and MLflow into the child

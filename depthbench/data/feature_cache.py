@@ -75,7 +75,8 @@ class SpilledFeatures:
                 data, offset = data[done:], offset + done
         except OSError as e:  # the file is sparse until written: a disk without room says so here, mid-cache
             if disk_full(e, self.folder):
-                raise disk_full_error(f"the frozen stems' feature cache under {self.folder}", e, FIX, self.folder) from None
+                what = f"the frozen stems' feature cache under {self.folder}"
+                raise disk_full_error(what, e, FIX, self.folder) from None
             raise
 
     def __getitem__(self, idx) -> torch.Tensor:

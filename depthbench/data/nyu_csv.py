@@ -95,8 +95,8 @@ class DenseDepthSource:
         than ``MAX_FRAMES`` of them is refused undecoded."""
         return images.opened(files.read(name), f"{name} in {self.path}", MAX_FRAMES * 640 * 480,
                              f"{MAX_FRAMES} times DenseDepth's 640x480 frames",
-                             f"replace it with the file of that name from DenseDepth's nyu_data.zip, or remove its row "
-                             f"from the CSV")
+                             "replace it with the file of that name from DenseDepth's nyu_data.zip, or remove its row "
+                             "from the CSV")
 
     def load(self, split: str, indices: np.ndarray, input_size, output_size, full: str | None = None) -> DepthSplit:
         rows, files = self.rows(split), _Files(self.path)
