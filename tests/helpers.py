@@ -1,6 +1,6 @@
 """What several test modules share: the command line in a subprocess, tiny configs, stores read back, fake frames and
-checkpoints. Public names only; a test module imports from here (or conftest's fixtures), never from another test
-module (tests/test_conventions.py checks it)."""
+checkpoints, hostile files and a disk that fills up. Public names only; a test module imports from here (or
+conftest's fixtures), never from another test module (tests/test_conventions.py checks it)."""
 from __future__ import annotations
 
 import math
@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+from contextlib import contextmanager
 
 import numpy as np
 import pandas as pd
@@ -312,3 +313,43 @@ def wobbled_predictions(cfg, folder):
         gt = test.filled[k, 0].numpy()
         np.save(folder / f"test_{i:05d}.npy", (np.where(gt > 0, gt, 3.0) * wobble).astype(np.float32))
     return test
+
+
+# -- hostile files -----------------------------------------------------------------------------------
+
+def png_bomb(path, width: int, height: int, bits: int = 16, whole: bool = True):
+    """A grayscale PNG of ``width`` x ``height`` zeros: with ``whole``, every row really deflated (a decompression
+    bomb: ~1/1000 of its decoded size on disk), else only its first row (a header that claims the size, for sizes
+    too large to deflate in a test). Written chunk by chunk, as any PNG encoder would: PIL is not asked to make it."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    row = b"\0" * (1 + width * bits // 8)  # filter byte 0, then the row's samples
+    z = zlib.compressobj(9)
+    rows_at_once = max(1, (1 << 24) // len(row))
+    idat = [z.compress(row * min(rows_at_once, height - y)) for y in range(0, height if whole else 1, rows_at_once)]
+    idat.append(z.flush())
+    header = struct.pack(">IIBBBBB", width, height, bits, 0, 0, 0, 0)  # gray, deflate, no filter, no interlace
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", b"".join(idat))
+                     + chunk(b"IEND", b""))
+    return path
+
+
+@contextmanager
+def tiny_disk(folder, size: str = "64k"):
+    """A tmpfs of ``size`` mounted on ``folder`` for the ``with``: a disk that really fills up (ENOSPC). Mounting needs
+    root; elsewhere the test is skipped, saying so."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        pytest.skip("a full disk is a tiny tmpfs mounted for the test, and mounting needs root")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)], capture_output=True,
+                          text=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs on {folder} here: {done.stderr.strip()}")
+    try:
+        yield folder
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], check=False)

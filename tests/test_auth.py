@@ -110,8 +110,8 @@ def alice_sweep(team, tmp_path_factory, frame_cache):
 
 
 def test_redact_cuts_user_info_and_moves_credentials_to_the_environment(monkeypatch, tmp_path):
-    for k in CREDENTIALS:
-        monkeypatch.delenv(k, raising=False)
+    for k in CREDENTIALS:  # empty is unset to MLflow's client, and setenv has them removed again after the test
+        monkeypatch.setenv(k, "")
     assert tracking.redact("http://u:s3cr%40t@h:5000/x and postgresql+psycopg2://pg:pw@db/mlflow, sqlite:////a@b.db") \
         == "http://h:5000/x and postgresql+psycopg2://db/mlflow, sqlite:////a@b.db"
     assert tracking.redact({"tracking": {"uri": "https://t@h"}, "l": ["http://a:b@c"], "n": 3}) == \
@@ -297,7 +297,8 @@ def test_a_refused_config_leaves_no_password_in_hydras_files(tmp_path):
     secret = "s3cr3t-refused"
     done = subprocess.run([sys.executable, "-m", "depthbench", "tracking=server", f"tracking.uri=http://u:{secret}@127.0.0.1:9",
                            "subset=-1", f"hydra.run.dir={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120, env={**os.environ, "TQDM_DISABLE": "1"})
+                          timeout=120, env={**{k: v for k, v in os.environ.items() if k not in CREDENTIALS},
+                                            "TQDM_DISABLE": "1"})  # not the credentials _as left in this process
     assert done.returncode == 2, done.stderr[-2000:]
     written = [f for f in (tmp_path / "out").rglob("*") if f.is_file()]
     assert any(f.parent.name == ".hydra" for f in written)
