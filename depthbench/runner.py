@@ -281,7 +281,8 @@ def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed:
     with _handle_signals() as signals, tracking.RunTracker(uri, c.tracking.experiment, run_name(c), tags,
                                                             run_id=start.run_id, spool_dir=ckpts.folder,
                                                             system_metrics=system,
-                                                            heartbeat=c.tracking.heartbeat_interval) as tracker:
+                                                            heartbeat=c.tracking.heartbeat_interval,
+                                                            stale_after=c.tracking.stale_after) as tracker:
         if opened is not None:
             opened(tracker.run_id)
         for old in tracking.mark_replaced(uri, tracker.experiment_id, "config_digest", digest, tracker.run_id):

@@ -1,6 +1,7 @@
 """Runs never outlive their process as RUNNING: the liveness rules on real processes (fast), the store-wide command,
 and ``kill -9`` of real jobs and sweeps followed by the next job, sweep or resume (slow)."""
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,10 +24,16 @@ from tests.helpers import finish, start
 ME = process.here()
 
 
-def _tags(pid, host=ME.host, started=None, pid_ns=ME.pid_ns, beat_ms=None):
-    return {process.HOST: host, process.PID: str(pid), process.PID_NS: pid_ns,
+def _tags(pid, host=ME.host, started=None, pid_ns=ME.pid_ns, beat_ms=None, boot_id=ME.boot_id):
+    return {process.HOST: host, process.PID: str(pid), process.PID_NS: pid_ns, process.BOOT_ID: boot_id,
+            process.MACHINE_ID: ME.machine_id,
             process.STARTED: process.start_token(pid) if started is None else started,
             process.HEARTBEAT: str(int(time.time() * 1000) if beat_ms is None else beat_ms)}
+
+
+def _gone(reason, last_ms):
+    """What a host that judged the run gone says (it may be wrong: the run's process may live on)."""
+    return lambda tags, start_ms: process.Verdict("gone", reason, last_ms)
 
 
 def _exited_pid() -> int:
@@ -75,7 +82,8 @@ def test_another_host_is_judged_by_its_heartbeat_age():
     assert process.judge(fresh, now - 3_600_000, 900, now_ms=now).state == "alive"
     verdict = process.judge(old, now - 3_600_000, 900, now_ms=now)
     assert verdict.state == "gone" and verdict.last_seen_ms == now - 1_000_000
-    assert "no heartbeat from process 12345 on node-7 for 1000 s (the limit is 900 s: tracking.stale_after)" in verdict.reason
+    assert "no heartbeat from process 12345 on node-7 for 1000 s (the limit is 900 s: tracking.stale_after here)" \
+        in verdict.reason
     # this host's name, another pid namespace (a container): its pids mean nothing here, the heartbeat decides
     other_ns = {**fresh, process.HOST: ME.host, process.PID_NS: "pid:[1]", process.PID: str(_exited_pid())}
     assert process.judge(other_ns, 0, 900, now_ms=now).state == "alive"
@@ -87,23 +95,162 @@ def test_a_run_without_process_tags_is_left_alone():
     assert verdict.state == "unknown" and "left alone" in verdict.reason
 
 
+def test_a_run_of_another_boot_or_machine_is_judged_by_its_heartbeat_not_by_this_process_table():
+    """Two machines may share a host name, and every host's first pid namespace has the same id: a pid of another
+    boot (or machine, or a run that recorded neither) means nothing here, whatever this host's process table says."""
+    now = int(time.time() * 1000)
+    dead_here, alive_here = _exited_pid(), os.getpid()
+    for other in ({process.BOOT_ID: "0b0e5a1d-another-boot"}, {process.MACHINE_ID: "another-machine"},
+                  {process.BOOT_ID: None}):
+        fresh = {k: v for k, v in {**_tags(dead_here, started="ticks:1", beat_ms=now - 10_000), **other}.items()
+                 if v is not None}
+        verdict = process.judge(fresh, 0, 900, now_ms=now)
+        assert verdict.state == "alive", verdict  # its pid is gone here, but it runs on the other machine
+        assert f"process {dead_here} on {ME.host} (another machine or boot of that name" in verdict.reason
+        old = {**fresh, process.PID: str(alive_here), process.STARTED: ME.started,
+               process.HEARTBEAT: str(now - 1_000_000)}
+        assert process.judge(old, 0, 900, now_ms=now).state == "gone"  # this pid lives here: not the run's process
+    assert process.judge(_tags(dead_here, started="ticks:1"), 0, 900).state == "gone"  # this boot: the table decides
+
+
+def test_a_run_is_judged_by_its_own_heartbeat_interval_and_limit_not_the_readers():
+    now = int(time.time() * 1000)
+    slow = {**_tags(12345, host="node-7", started="ticks:99", beat_ms=now - 1_000_000), process.INTERVAL: "600"}
+    verdict = process.judge(slow, 0, 900, now_ms=now)  # 1000 s without a beat: not 3 of its own 600 s beats
+    assert verdict.state == "alive" and "beat 1000 s ago" in verdict.reason
+    late = {**slow, process.HEARTBEAT: str(now - 2_000_000)}
+    verdict = process.judge(late, 0, 900, now_ms=now)
+    assert verdict.state == "gone" and "(the limit is 1800 s: 3 of the run's 600 s heartbeats)" in verdict.reason
+    own = {**late, process.LIMIT: "3600"}
+    assert process.judge(own, 0, 900, now_ms=now).state == "alive"
+    verdict = process.judge(own, 0, 900, now_ms=now + 2_000_000)
+    assert verdict.state == "gone" and "(the limit is 3600 s: the run's own tracking.stale_after)" in verdict.reason
+    # a reader with a longer limit waits longer; one with a shorter limit never ends it sooner
+    assert process.judge({**slow, process.LIMIT: "300"}, 0, 1200, now_ms=now).state == "alive"
+    assert process.judge({**slow, process.INTERVAL: "1", process.LIMIT: "300"}, 0, 100, now_ms=now).state == "gone"
+
+
+def test_the_command_ends_no_run_before_its_own_limit(tmp_path, capsys):
+    uri = premade_store(tmp_path)
+    run = fake_run(uri, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False)
+    client = MlflowClient(uri)
+    for k, v in {process.HOST: "node-7", process.INTERVAL: "600", process.LIMIT: "1800",
+                 process.HEARTBEAT: str(int(time.time() * 1000) - 1_000_000)}.items():
+        client.set_tag(run, k, v)
+    assert stale.main(["--tracking-uri", uri, "--stale-after", "100", "--end"]) == 0
+    assert f"ALIVE    {run}" in capsys.readouterr().out and client.get_run(run).info.status == "RUNNING"
+
+
+# a process that runs a run and ends it on a line on its stdin (or, with "die", dies the moment it began its end)
+OWNER = """
+import os, signal, sys
+from mlflow.tracking import MlflowClient
+from depthbench import tracking
+with tracking.RunTracker(sys.argv[1], "depthbench", "owner", heartbeat=None) as tracker:
+    print(tracker.run_id, flush=True)
+    sys.stdin.readline()
+    if sys.argv[2] == "die":  # killed between the two writes of its end (tracking.end_own_run)
+        MlflowClient(sys.argv[1]).set_tag(tracker.run_id, tracking.ENDING, "FINISHED")
+        os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _owner(uri, how="end"):
+    proc = subprocess.Popen([sys.executable, "-c", OWNER, uri, how], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            text=True)
+    return proc, proc.stdout.readline().strip()
+
+
+def test_a_run_its_process_ends_while_it_is_being_ended_stays_finished(tmp_path):
+    """The compare-and-set: the reviewer reads the run RUNNING; its process ends it FINISHED and exits before the
+    reviewer's KILLED lands (the second verdict, on the now-exited pid, is a real 'gone'). Its own end stands."""
+    uri = premade_store(tmp_path)
+    proc, run_id = _owner(uri)
+    seen = []
+
+    def verdict_of(tags, start_ms):  # the reviewer's second look comes as the run's process ends its run and exits
+        proc.stdin.write("\n")
+        proc.stdin.flush()
+        assert proc.wait(timeout=60) == 0
+        seen.append(process.judge(tags, start_ms, 900))
+        return seen[-1]
+
+    assert tracking.end_stale_run(uri, run_id, verdict_of, "the test") is None
+    assert seen[0].state == "gone" and "no longer exists" in seen[0].reason
+    r = MlflowClient(uri).get_run(run_id)
+    assert r.info.status == "FINISHED" and r.data.tags[tracking.ENDING] == "FINISHED"
+    assert not {tracking.STALE_REASON, "error", "stale.ended_by"} & r.data.tags.keys(), r.data.tags
+
+
+def test_a_run_whose_process_died_as_it_ended_it_gets_the_end_it_chose(tmp_path):
+    uri = premade_store(tmp_path)
+    proc, run_id = _owner(uri, "die")
+    proc.communicate("\n", timeout=60)
+    assert proc.returncode == -signal.SIGKILL and MlflowClient(uri).get_run(run_id).info.status == "RUNNING"
+    (ended,) = stale.end_stale(uri, "depthbench")
+    r = MlflowClient(uri).get_run(run_id)
+    assert r.info.status == "FINISHED" and "as FINISHED: the end its process had begun" in r.data.tags["stale.ended_by"]
+    assert tracking.STALE_REASON not in r.data.tags and "no longer exists" in ended[1].reason
+
+
+def _hidden_proc_prefix(hidepid: str) -> list[str]:
+    """A command line that runs what follows with a /proc of its own that hides other users' processes (``hidepid``;
+    ``gid=``: root's group 0 would see through it) and without CAP_SYS_PTRACE (which also sees through it)."""
+    if os.geteuid() != 0 or not (shutil.which("unshare") and shutil.which("setpriv")):
+        pytest.skip("hiding /proc entries needs root (a mount namespace with its own /proc), unshare and setpriv")
+    return ["unshare", "-m", "sh", "-c", f"mount -t proc -o hidepid={hidepid},gid=65534 proc /proc && exec setpriv "
+            "--bounding-set=-sys_ptrace --inh-caps=-sys_ptrace \"$@\"", "sh"]
+
+
+@pytest.mark.parametrize("hidepid,seen", [("invisible", "is hidden from this user (/proc hidepid)"),
+                                          ("noaccess", "cannot be read here (PermissionError")])
+def test_a_live_run_whose_proc_entry_cannot_be_read_is_not_ended(tmp_path, hidepid, seen):
+    """Another user's live process, whose /proc entry the reviewer may not read: its heartbeat decides (fresh: alive),
+    while a run whose process the kernel says is gone is still ended."""
+    prefix = _hidden_proc_prefix(hidepid)
+    other = subprocess.Popen(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", "sleep", "120"])
+    try:
+        uri = premade_store(tmp_path)
+        live, dead = (fake_run(uri, seed=s, outcome="RUNNING", epochs=2, eval_every=1, snapshots=False) for s in (0, 1))
+        client = MlflowClient(uri)
+        wait_for(lambda: psutil.Process(other.pid).uids().real == 65534, timeout=10, what="the other user's process")
+        for run, pid in ((live, other.pid), (dead, _exited_pid())):
+            for k, v in _tags(pid).items():
+                client.set_tag(run, k, v)
+        done = subprocess.run([*prefix, sys.executable, "-m", "depthbench.tracking.stale", "--tracking-uri", uri,
+                               "--end"], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert f"ALIVE    {live}" in done.stdout, done.stdout
+        assert f"its process here exists, but its /proc entry {seen}" in done.stdout
+        assert f"GONE     {dead}" in done.stdout and "Ended 1 run(s)" in done.stdout, done.stdout
+        assert client.get_run(live).info.status == "RUNNING" and client.get_run(dead).info.status == "KILLED"
+    finally:
+        other.kill()
+        other.wait()
+
+
 def test_the_heartbeat_is_rewritten_while_its_process_lives(tmp_path):
     uri = premade_store(tmp_path)
-    with tracking.RunTracker(uri, "depthbench", "beating", heartbeat=0.2) as tracker:
+    with tracking.RunTracker(uri, "depthbench", "beating", heartbeat=0.2, stale_after=30) as tracker:
         client = MlflowClient(uri)
-        first = int(client.get_run(tracker.run_id).data.tags[process.HEARTBEAT])
+        tags = client.get_run(tracker.run_id).data.tags
+        first = int(tags[process.HEARTBEAT])
+        assert (tags[process.INTERVAL], tags[process.LIMIT]) == ("0.2", "30")  # what other hosts judge it by
+        assert (tags[process.BOOT_ID], tags[process.MACHINE_ID]) == (ME.boot_id, ME.machine_id)
         wait_for(lambda: int(client.get_run(tracker.run_id).data.tags[process.HEARTBEAT]) > first, timeout=20,
                  what="a second heartbeat")
         assert client.get_run(tracker.run_id).data.tags[process.PID] == str(os.getpid())
         # another host ended it, misled by a heartbeat a store outage held back: the next beat takes it back
-        tracking.end_stale_run(uri, tracker.run_id, "no heartbeat from process 1 on node-7", first, "node-8")
+        misjudged = _gone("no heartbeat from process 1 on node-7", first)
+        assert tracking.end_stale_run(uri, tracker.run_id, misjudged, "node-8")
         wait_for(lambda: client.get_run(tracker.run_id).info.status == "RUNNING", timeout=20, what="the revival")
     assert f"heartbeat-{tracker.run_id[:8]}" not in {t.name for t in threading.enumerate()}  # stopped with its run
     r = client.get_run(tracker.run_id)
     assert r.info.status == "FINISHED" and tracking.STALE_REASON not in r.data.tags and "error" not in r.data.tags
     assert "while its process still ran" in r.data.tags["stale.mistaken"]
     # judged gone just after it ended its run and exited: the run's own end stands
-    assert not tracking.end_stale_run(uri, tracker.run_id, "its process 1 on vm no longer exists", first, "node-8")
+    late = _gone("its process 1 on vm no longer exists", first)
+    assert not tracking.end_stale_run(uri, tracker.run_id, late, "node-8")
     assert client.get_run(tracker.run_id).info.status == "FINISHED"
 
 

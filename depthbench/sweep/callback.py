@@ -113,7 +113,8 @@ class SweepCallback(Callback):
                                                tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(s.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search, **timing}, s.tracking.experiment)
+                "sweep": "true", "sweep_digest": digest, **search, **timing}, s.tracking.experiment,
+                s.tracking.heartbeat_interval, s.tracking.stale_after)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:

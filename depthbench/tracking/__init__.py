@@ -16,8 +16,8 @@
 """
 from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import fluent, history
-from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
-                                           running_runs)
+from depthbench.tracking.heartbeat import (ENDING, REPLACED_BY, STALE_REASON, Heartbeat, end_own_run, end_stale_run,
+                                           mark_replaced, revive, running_runs)
 from depthbench.tracking.models import load_model, model_origin, register_model
 from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
                                         set_parent, start_parent_run, sweep_parents, sweep_progress)
@@ -35,7 +35,8 @@ __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_sto
            "start_parent_run", "end_parent_run", "child_runs", "register_model", "load_model", "attach", "global_uri",
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
-           "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",
-           "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run", "fluent", "history",
+           "Heartbeat", "running_runs", "end_stale_run", "end_own_run", "ENDING", "mark_replaced", "revive",
+           "STALE_REASON", "REPLACED_BY", "STORE_ERRORS", "HTTP_DEFAULTS", "PARAM_LIMIT", "search_runs", "only_run",
+           "fluent", "history",
            "sweep_progress", "sweep_parents", "ended_children", "StoreReader", "DB_FILE", "existing_store",
            "short_retries"]

@@ -1,11 +1,13 @@
-"""Whether a run's process still lives: its ``process.heartbeat`` tag (``Heartbeat``), and what ``depthbench.tracking.stale``
-writes when it is gone (``running_runs``, ``end_stale_run``, ``mark_replaced``) or was judged gone by mistake
-(``revive``)."""
+"""Whether a run's process still lives: its ``process.heartbeat`` tag (``Heartbeat``), what
+``depthbench.tracking.stale`` writes when it is gone (``running_runs``, ``end_stale_run``, ``mark_replaced``) or was
+judged gone by mistake (``revive``), and how a process ends its own run so that a stale end coming at the same moment
+does not stand (``end_own_run``)."""
 from __future__ import annotations
 
 import logging
 import threading
 import time
+from typing import Callable
 
 from mlflow.tracking import MlflowClient
 
@@ -13,11 +15,14 @@ from depthbench.tracking import process
 from depthbench.tracking.redaction import redact
 from depthbench.tracking.store import STORE_ERRORS, short_retries, sqlite_path
 
-__all__ = ["STALE_REASON", "REPLACED_BY", "Heartbeat", "revive", "running_runs", "end_stale_run", "mark_replaced"]
+__all__ = ["STALE_REASON", "REPLACED_BY", "ENDING", "Heartbeat", "revive", "running_runs", "end_stale_run",
+           "end_own_run", "mark_replaced"]
 
 log = logging.getLogger(__name__)
 STALE_REASON = "stale.reason"  # on a run ended KILLED because its process was gone: why (depthbench.tracking.stale)
 REPLACED_BY = "stale.replaced_by"  # ... and the run of the same configuration (or sweep) that came after it
+ENDING = "process.ending"  # the status a run's own process is ending it with, written right before it (end_own_run)
+ENDED = ("FINISHED", "FAILED", "KILLED")
 
 
 class Heartbeat:
@@ -90,22 +95,60 @@ def running_runs(uri: str, experiment: str | None = None) -> list:
     return runs
 
 
-def end_stale_run(uri: str, run_id: str, reason: str, end_ms: int, by: str) -> bool:
-    """Ends a RUNNING run whose process is gone as KILLED, at ``end_ms`` (its last sign of life), tagged why
-    (``stale.reason``, and ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``).
-    Read again first: a process that ended its run and exited between the listing and the pid check is gone, but
-    its run's end stands (False)."""
+def end_stale_run(uri: str, run_id: str, verdict_of: Callable[[dict[str, str], int], process.Verdict],
+                  by: str) -> process.Verdict | None:
+    """Ends a RUNNING run whose process is gone as KILLED, at its last sign of life, tagged why (``stale.reason``, and
+    ``error`` when it has none: what the report lists) and by whom (``stale.ended_by``); returns the verdict it was
+    ended on, or None when it was left as it is.
+
+    A compare-and-set, as near as MLflow's API comes to one (it has no conditional update, so each step is one call):
+
+    1. the run is read again right before it is ended, and ``verdict_of(tags, start_ms)`` judges it again on those
+       fresh tags (a heartbeat may have come since the listing): a run no longer RUNNING, or no longer gone, is left;
+    2. a run whose process had begun to end it itself (the ``ENDING`` tag, written right before its own status) is
+       ended with the status that process chose, not KILLED: that process died between the two writes;
+    3. else the status KILLED is the first write, the tags follow, and the run is read once more: when its process
+       began its own end meanwhile, that end is put back and the stale tags go. Its process, in ``end_own_run``, reads
+       its run back after its own end and likewise undoes a stale end that landed after it.
+
+    What remains: this process dying between its KILLED and its read-back (milliseconds) while the run's process
+    ended its run (and read it back) just before that KILLED: the run then stays KILLED, with ``stale.reason``. Only
+    a run judged by heartbeat can meet it; a process judged gone by its pid cannot write any more."""
     client = MlflowClient(uri)
     run = client.get_run(run_id)
     if run.info.status != "RUNNING":
-        return False
-    tags = {STALE_REASON: reason, "stale.ended_by": by}
+        return None
+    verdict = verdict_of(run.data.tags, run.info.start_time)
+    if verdict.state != "gone":
+        return None
+    ending = run.data.tags.get(ENDING)
+    if ending in ENDED:  # its process died while it ended its run: the end it chose, its record complete
+        client.set_terminated(run_id, ending, end_time=int(verdict.last_seen_ms))
+        client.set_tag(run_id, "stale.ended_by", redact(f"{by}, as {ending}: the end its process had begun"))
+        return verdict
+    client.set_terminated(run_id, "KILLED", end_time=int(verdict.last_seen_ms))
+    tags = {STALE_REASON: verdict.reason, "stale.ended_by": by}
     if "error" not in run.data.tags:
-        tags["error"] = f"stale: {reason}"
+        tags["error"] = f"stale: {verdict.reason}"
     for k, v in redact(tags).items():
         client.set_tag(run_id, k, v)
-    client.set_terminated(run_id, "KILLED", end_time=int(end_ms))
-    return True
+    if (own := client.get_run(run_id).data.tags.get(ENDING)) in ENDED:  # its process ended it meanwhile: that stands
+        for k in tags:
+            client.delete_tag(run_id, k)
+        client.set_terminated(run_id, own)
+        return None
+    return verdict
+
+
+def end_own_run(client: MlflowClient, run_id: str, status: str) -> None:
+    """Ends this process' own run with ``status``: the ``ENDING`` tag first (what ``end_stale_run`` honours when it
+    ends the run meanwhile), then the status, then a read-back that undoes a stale end landed in between."""
+    client.set_tag(run_id, ENDING, status)
+    client.set_terminated(run_id, status)
+    run = client.get_run(run_id)
+    if run.info.status != status or STALE_REASON in run.data.tags:
+        revive(client, run_id, reopen=False)
+        client.set_terminated(run_id, status)
 
 
 def mark_replaced(uri: str, experiment_id: str, key: str, value: str, run_id: str) -> list[str]:

@@ -9,6 +9,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME, MLFLOW_RUN_NOTE, MLFLOW_SOURCE_NAME
 
 from depthbench.tracking import process
+from depthbench.tracking.heartbeat import end_own_run
 from depthbench.tracking.redaction import redact
 from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.store import STORE_ERRORS, store_error
@@ -31,11 +32,12 @@ def set_parent(uri: str, run_id: str, parent_id: str) -> None:
     MlflowClient(uri).set_tag(run_id, MLFLOW_PARENT_RUN_ID, parent_id)
 
 
-def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, str],
-                     experiment: str | None = None) -> str:
-    """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags)."""
+def start_parent_run(uri: str, experiment_id: str, name: str, tags: dict[str, str], experiment: str | None = None,
+                     heartbeat: float | None = None, stale_after: float | None = None) -> str:
+    """A sweep's parent run, RUNNING, with who ran it from which commit (``create_run`` sets no system tags), and the
+    ``heartbeat`` interval and ``stale_after`` limit it is judged by (``depthbench.tracking.process``)."""
     tags = redact({**source_tags(), MLFLOW_RUN_NAME: name, MLFLOW_SOURCE_NAME: "python -m depthbench -m", **tags,
-                   **process.identity_tags()})  # who runs it: depthbench.tracking.stale ends it once that process is gone
+                   **process.identity_tags(heartbeat, stale_after)})  # who runs it: ended as stale once that is gone
     try:
         return MlflowClient(uri).create_run(experiment_id, run_name=name, tags=tags).info.run_id
     except STORE_ERRORS as e:  # a READ user's sweep stops here, before any run exists
@@ -54,7 +56,7 @@ def end_parent_run(uri: str, parent_id: str, status: str, tags: dict[str, str]) 
     client = MlflowClient(uri)
     for k, v in redact(tags).items():
         client.set_tag(parent_id, k, v)
-    client.set_terminated(parent_id, status)
+    end_own_run(client, parent_id, status)  # a stale end landing meanwhile is undone
     return client.get_run(parent_id).info.run_name
 
 

@@ -1,50 +1,83 @@
 """Who runs a run, and whether that process still lives: the liveness rules behind ``depthbench.tracking.stale``.
 
-Every run (a job's and a sweep's parent) carries its process' identity as tags — host, pid, the process' start
-time and its pid namespace — and a heartbeat tag its process rewrites every ``tracking.heartbeat_interval``
-seconds. A RUNNING run is judged here from those tags alone (no MLflow call):
+Every run (a job's and a sweep's parent) carries its process' identity as tags — host name, boot id, machine id, pid
+namespace, pid and the process' start time — its own heartbeat interval and limit, and a heartbeat tag its process
+rewrites every ``tracking.heartbeat_interval`` seconds. A RUNNING run is judged here from those tags alone (no MLflow
+call), and only what is seen ends it:
 
-- on this host (same host name and pid namespace): alive while its pid exists, is not a zombie and started when
-  the run's process did (a pid is reused once its process is gone, so the pid alone proves nothing);
-- elsewhere: alive while its last heartbeat is younger than ``stale_after`` seconds (``tracking.stale_after``);
+- on this host (same host name, boot id, machine id and pid namespace: two machines may share a name, and every
+  host's first pid namespace has the same id): alive while its pid exists, is not a zombie and started when the run's
+  process did (a pid is reused once its process is gone, so the pid alone proves nothing); gone when the kernel says
+  no such process exists;
+- a pid this process may not look at (``/proc`` mounted with ``hidepid``, another user's process, no ``/proc``
+  access): unknown from the process table, so its heartbeat decides, as for a run of another host;
+- elsewhere: alive while its last heartbeat is younger than its limit: the run's own ``tracking.stale_after`` (and at
+  least 3 of its own heartbeat intervals), or the reader's when that is longer — a host with a short limit never
+  ends the live run of a host that beats less often;
 - without these tags (made by another tool or an older depthbench): unknown, and left alone.
 """
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 import socket
 import time
 
 import psutil
 
-__all__ = ["HOST", "PID", "STARTED", "PID_NS", "HEARTBEAT", "Identity", "Verdict", "here", "start_token",
-           "identity_tags", "judge", "DEFAULT_STALE_AFTER", "DEFAULT_HEARTBEAT"]
+__all__ = ["HOST", "PID", "STARTED", "PID_NS", "BOOT_ID", "MACHINE_ID", "HEARTBEAT", "INTERVAL", "LIMIT", "Identity",
+           "Verdict", "here", "start_token", "identity_tags", "judge", "DEFAULT_STALE_AFTER", "DEFAULT_HEARTBEAT",
+           "BEATS_PER_LIMIT"]
 
 HOST, PID, STARTED, PID_NS, HEARTBEAT = ("process.host", "process.pid", "process.started", "process.pid_ns",
                                          "process.heartbeat")
+BOOT_ID, MACHINE_ID = "process.boot_id", "process.machine_id"
+INTERVAL, LIMIT = "process.heartbeat_interval", "process.stale_after"  # the run's own settings, in seconds
 DEFAULT_HEARTBEAT = 60.0  # seconds between two heartbeats (tracking.heartbeat_interval)
 DEFAULT_STALE_AFTER = 900.0  # a run on another host with no heartbeat this long is gone (tracking.stale_after)
+BEATS_PER_LIMIT = 3  # a run is never judged gone within this many of its own heartbeat intervals (config.rules too)
 CLOCK_SLACK = 1.0  # seconds: two readings of one process' wall-clock start time may differ by btime's rounding
+BOOT_ID_FILE = "/proc/sys/kernel/random/boot_id"  # new at every boot of a Linux kernel
+MACHINE_ID_FILES = ("/etc/machine-id", "/var/lib/dbus/machine-id")  # systemd's, then D-Bus's older copy
+
+
+def _first_line(*paths: str) -> str:
+    for path in paths:
+        try:
+            with open(path) as f:
+                return f.readline().strip()
+        except OSError:
+            continue
+    return ""
 
 
 def start_token(pid: int) -> str | None:
     """When process ``pid`` started, as a string two processes compare: on Linux its start in clock ticks after boot
     (``/proc/<pid>/stat`` field 22: exact, and immune to the wall clock being stepped), elsewhere psutil's wall-clock
-    start time. None when no such process exists."""
+    start time. None when it cannot be read (gone, or hidden from this process)."""
+    found = _proc_stat(pid)
+    if isinstance(found, tuple):
+        return found[0]
+    if found is not None:
+        return None
+    try:
+        return f"time:{psutil.Process(pid).create_time():.2f}"
+    except (psutil.Error, OSError):
+        return None
+
+
+def _proc_stat(pid: int) -> tuple[str, str] | OSError | None:
+    """(start token, state letter) from ``/proc/<pid>/stat``; the error when it cannot be read; None without a Linux
+    ``/proc`` (psutil is asked instead)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()  # the command name, in parentheses, may hold spaces
-        return f"ticks:{fields[19]}"  # field 22 of the whole line is the 20th after the name
-    except FileNotFoundError:
-        if os.path.isdir("/proc/self"):
-            return None  # Linux, and the process is gone
-    except (OSError, IndexError):
-        pass
-    try:
-        return f"time:{psutil.Process(pid).create_time():.2f}"
-    except (psutil.NoSuchProcess, psutil.AccessDenied):
-        return None
+        return f"ticks:{fields[19]}", fields[0]  # field 22 of the whole line is the 20th after the name; 3 the state
+    except OSError as e:
+        return e if os.path.isdir("/proc/self") else None
+    except IndexError:
+        return OSError(errno.EINVAL, "unexpected format")
 
 
 def _pid_namespace(pid: int | str = "self") -> str:
@@ -61,18 +94,25 @@ class Identity:
     pid: int
     started: str
     pid_ns: str
+    boot_id: str = ""  # "" where the system has none to read (not Linux)
+    machine_id: str = ""
 
 
 def here() -> Identity:
     """This process' identity."""
-    return Identity(socket.gethostname(), os.getpid(), start_token(os.getpid()) or "", _pid_namespace())
+    return Identity(socket.gethostname(), os.getpid(), start_token(os.getpid()) or "", _pid_namespace(),
+                    _first_line(BOOT_ID_FILE), _first_line(*MACHINE_ID_FILES))
 
 
-def identity_tags(now_ms: int | None = None) -> dict[str, str]:
-    """The tags a run is created (or reopened) with: this process' identity and a first heartbeat."""
+def identity_tags(interval: float | None = None, stale_after: float | None = None,
+                  now_ms: int | None = None) -> dict[str, str]:
+    """The tags a run is created (or reopened) with: this process' identity, a first heartbeat, and the heartbeat
+    ``interval`` and ``stale_after`` limit the run is judged by (None: not recorded; readers then use their own)."""
     me = here()
-    return {HOST: me.host, PID: str(me.pid), STARTED: me.started, PID_NS: me.pid_ns,
-            HEARTBEAT: str(int(time.time() * 1000) if now_ms is None else now_ms)}
+    tags = {HOST: me.host, PID: str(me.pid), STARTED: me.started, PID_NS: me.pid_ns, BOOT_ID: me.boot_id,
+            MACHINE_ID: me.machine_id, HEARTBEAT: str(int(time.time() * 1000) if now_ms is None else now_ms)}
+    tags.update({k: f"{float(v):g}" for k, v in ((INTERVAL, interval), (LIMIT, stale_after)) if v})
+    return tags
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,27 +122,83 @@ class Verdict:
     last_seen_ms: int  # the last heartbeat (or the run's start): the end time a gone run is given
 
 
-def _alive_here(pid: int, started: str) -> str | None:
-    """None while ``pid`` is the run's own process; else why it is not."""
-    token = start_token(pid)
-    if token is None:
-        return "no longer exists"
+def _exists(pid: int) -> bool | None:
+    """Whether the kernel knows ``pid`` (signal 0 sends nothing, and ``hidepid`` does not hide pids from it); None
+    when it does not say."""
     try:
-        if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE:
-            return "has exited (a zombie its parent has not reaped)"
-    except psutil.NoSuchProcess:
-        return "no longer exists"
-    if token == started:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    except OSError:
         return None
+    return True
+
+
+def _alive_here(pid: int, started: str) -> tuple[str, str]:
+    """("alive", ""), ("gone", why) or ("unknown", why) for a pid of this host's pid namespace."""
+    found = _proc_stat(pid)
+    if found is None:  # no Linux /proc: psutil
+        try:
+            proc = psutil.Process(pid)
+            token, zombie = f"time:{proc.create_time():.2f}", proc.status() == psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return "gone", "no longer exists"
+        except (psutil.Error, OSError) as e:
+            return "unknown", f"cannot be looked at here ({type(e).__name__})"
+    elif isinstance(found, OSError):
+        exists = _exists(pid)
+        if exists is False:
+            return "gone", "no longer exists"
+        what = "is hidden from this user (/proc hidepid)" if isinstance(found, FileNotFoundError) else \
+            f"cannot be read here ({type(found).__name__}: {found.strerror or found})"
+        return "unknown", f"exists, but its /proc entry {what}" if exists else f"/proc entry {what}"
+    else:
+        token, zombie = found[0], found[1] in ("Z", "X")
+    if zombie:
+        return "gone", "has exited (a zombie its parent has not reaped)"
+    if token == started:
+        return "alive", ""
     if token.startswith("time:") and started.startswith("time:") and \
             abs(float(token[5:]) - float(started[5:])) <= CLOCK_SLACK:
-        return None
-    return f"is another process now (its pid was reused: started {token}, the run's process {started})"
+        return "alive", ""
+    return "gone", f"is another process now (its pid was reused: started {token}, the run's process {started})"
+
+
+def _limit(tags: dict[str, str], stale_after: float) -> tuple[float, str]:
+    """The seconds a run may go without a heartbeat, and where that number comes from: the longest of its own
+    ``tracking.stale_after``, ``BEATS_PER_LIMIT`` of its own heartbeats, and the reader's ``stale_after``."""
+    def seconds(key: str) -> float:
+        try:
+            value = float(tags.get(key) or 0)
+        except ValueError:
+            return 0.0
+        return value if value > 0 and value != float("inf") else 0.0
+
+    beat = seconds(INTERVAL)
+    found = [(seconds(LIMIT), "the run's own tracking.stale_after"),
+             (BEATS_PER_LIMIT * beat, f"{BEATS_PER_LIMIT} of the run's {beat:g} s heartbeats"),
+             (float(stale_after), "tracking.stale_after here")]
+    return max(found, key=lambda f: f[0])
+
+
+def _same_host(tags: dict[str, str], me: Identity) -> str | None:
+    """None when the run's process runs on this host, in this pid namespace; else where it runs, in words."""
+    host = tags[HOST]
+    if host != me.host:
+        return host
+    if tags.get(BOOT_ID) != me.boot_id or tags.get(MACHINE_ID) != me.machine_id:
+        return f"{host} (another machine or boot of that name: its boot or machine id differs, or is not recorded)"
+    if tags.get(PID_NS, "") != me.pid_ns:
+        return f"{host} (another pid namespace: a container)"
+    return None
 
 
 def judge(tags: dict[str, str], start_ms: int, stale_after: float, me: Identity | None = None,
           now_ms: int | None = None) -> Verdict:
-    """Whether the process of a RUNNING run with ``tags`` (started at ``start_ms``) still lives, seen from ``me``."""
+    """Whether the process of a RUNNING run with ``tags`` (started at ``start_ms``) still lives, seen from ``me``;
+    ``stale_after`` is the reader's limit, which never shortens the run's own."""
     me = me or here()
     now_ms = int(time.time() * 1000) if now_ms is None else now_ms
     try:
@@ -111,14 +207,20 @@ def judge(tags: dict[str, str], start_ms: int, stale_after: float, me: Identity 
         host = tags[HOST]
     except (KeyError, ValueError):
         return Verdict("unknown", "no process tags (not made by this depthbench): left alone", int(start_ms or 0))
-    age = (now_ms - last) / 1000
-    if host == me.host and tags.get(PID_NS, "") == me.pid_ns:
-        why = _alive_here(pid, tags.get(STARTED, ""))
-        if why is None:
+    if pid <= 0:  # os.kill(0 or -n, ...) would mean a process group
+        return Verdict("unknown", f"process tag {PID}={pid} is no process id: left alone", last)
+    where = _same_host(tags, me)
+    why = ""
+    if where is None:
+        state, why = _alive_here(pid, tags.get(STARTED, ""))
+        if state == "alive":
             return Verdict("alive", f"process {pid} on {host} is running", last)
-        return Verdict("gone", f"its process {pid} on {host} {why}", last)
-    where = host if host != me.host else f"{host} (another pid namespace: a container)"
-    if age > stale_after:
+        if state == "gone":
+            return Verdict("gone", f"its process {pid} on {host} {why}", last)
+        where, why = host, f"; its process here {why}, so its heartbeat decides"
+    age = (now_ms - last) / 1000
+    limit, source = _limit(tags, stale_after)
+    if age > limit:
         return Verdict("gone", f"no heartbeat from process {pid} on {where} for {age:.0f} s (the limit is "
-                               f"{stale_after:.0f} s: tracking.stale_after)", last)
-    return Verdict("alive", f"process {pid} on {where} beat {age:.0f} s ago", last)
+                               f"{limit:.0f} s: {source}){why}", last)
+    return Verdict("alive", f"process {pid} on {where} beat {age:.0f} s ago{why}", last)

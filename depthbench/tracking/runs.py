@@ -29,7 +29,7 @@ from depthbench.tracking import process
 from depthbench.errors import DepthbenchError, TrialPruned
 from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import models
-from depthbench.tracking.heartbeat import STALE_REASON, Heartbeat, revive
+from depthbench.tracking.heartbeat import ENDING, STALE_REASON, Heartbeat, end_own_run, revive
 from depthbench.tracking.parent import parent_from_env
 from depthbench.tracking.provenance import source_tags
 from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
@@ -113,7 +113,8 @@ class RunTracker:
 
     def __init__(self, uri: str, experiment: str, run_name: str, tags: dict[str, str] | None = None,
                  flush_seconds: float = 5.0, run_id: str | None = None, spool_dir: Path | None = None,
-                 system_metrics: float | None = None, heartbeat: float | None = process.DEFAULT_HEARTBEAT) -> None:
+                 system_metrics: float | None = None, heartbeat: float | None = process.DEFAULT_HEARTBEAT,
+                 stale_after: float | None = None) -> None:
         self.uri, self.experiment, self.run_name = uri, experiment, run_name
         self.extra_tags = dict(tags or {})
         self.flush_seconds = flush_seconds
@@ -131,13 +132,15 @@ class RunTracker:
         self.system_metrics = system_metrics  # seconds between MLflow's system/* samples; None: none
         self._monitor = None
         self.heartbeat = heartbeat  # seconds between two process.heartbeat tags; None: none (a run left as killed)
+        self.stale_after = stale_after  # the limit readers judge this run by (tag process.stale_after); None: theirs
         self._heartbeat: Heartbeat | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
         self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
         # who runs it (host, pid, start time, heartbeat): depthbench.tracking.stale ends it KILLED once that process is gone
-        tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags, **process.identity_tags()})
+        tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags,
+                      **process.identity_tags(self.heartbeat, self.stale_after)})
         tags.update(parent_from_env())  # a resumed run moves to the sweep that continues it: it lists every job
         try:
             if self.resumed:
@@ -199,6 +202,8 @@ class RunTracker:
         for k in (STALE_REASON, "stale.ended_by"):  # it was ended as stale (a kill -9 after its checkpoint): it lives
             if k in run.data.tags:
                 self.client.delete_tag(self.run_id, k)
+        if ENDING in run.data.tags:  # its last end is over: a stale review must not complete this run with it
+            self.client.delete_tag(self.run_id, ENDING)
         self.client.update_run(self.run_id, status="RUNNING")
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -242,7 +247,7 @@ class RunTracker:
             revive(self.client, self.run_id, reopen=False)  # ended as stale by a heartbeat that came late: not so
             for k, v in tags.items():
                 self.client.set_tag(self.run_id, k, v)
-            self.client.set_terminated(self.run_id, status)
+            end_own_run(self.client, self.run_id, status)  # a stale end landing meanwhile is undone
             return None
         except STORE_ERRORS as e:
             if (refused := auth_error(self.uri, e, self.experiment)) is not None:  # not spooled: it would be refused again

@@ -31,13 +31,17 @@ def review(uri: str, experiment: str | None = None, stale_after: float = process
             for r in tracking.running_runs(uri, experiment)]
 
 
-def _end(uri: str, found: list[tuple[object, process.Verdict]], me: process.Identity) -> list:
+def _end(uri: str, found: list[tuple[object, process.Verdict]], me: process.Identity, stale_after: float) -> list:
+    """Ends the runs judged gone, each judged again on its tags read right before its end (``end_stale_run``)."""
     by = f"process {me.pid} on {me.host} at {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"
     ended = []
     for run, verdict in found:
-        if verdict.state == "gone" and tracking.end_stale_run(uri, run.info.run_id, verdict.reason,
-                                                               verdict.last_seen_ms, by):
-            ended.append((run, verdict))
+        if verdict.state != "gone":
+            continue
+        final = tracking.end_stale_run(uri, run.info.run_id, lambda tags, start_ms: process.judge(
+            tags, start_ms, stale_after, me), by)
+        if final is not None:
+            ended.append((run, final))
     return ended
 
 
@@ -46,7 +50,7 @@ def end_stale(uri: str, experiment: str, stale_after: float = process.DEFAULT_ST
     cannot be read or written here is only warned about: the job goes on, and its own writes say what is wrong."""
     me = process.here()
     try:
-        ended = _end(uri, review(uri, experiment, stale_after, me), me)
+        ended = _end(uri, review(uri, experiment, stale_after, me), me, stale_after)
     except tracking.STORE_ERRORS as e:
         log.warning("could not look for runs left RUNNING by a killed process in %s (%s: %s); "
                     "python -m depthbench.tracking.stale --tracking-uri %s lists them", tracking.redact(uri), type(e).__name__,
@@ -73,8 +77,9 @@ def main(argv: list[str] | None = None) -> int:
                                                "(default: $MLFLOW_TRACKING_URI when set, else ./mlflow.db)")
     parser.add_argument("--experiment", help="only this experiment (default: every experiment of the store)")
     parser.add_argument("--stale-after", type=float, default=process.DEFAULT_STALE_AFTER, metavar="SECONDS",
-                        help="a run on another host whose heartbeat is older than this is gone (tracking.stale_after; "
-                             f"default {process.DEFAULT_STALE_AFTER:.0f})")
+                        help="a run judged by its heartbeat (another host) is gone once its heartbeat is older "
+                             "than this and than its own limit (the tracking.stale_after it was run with, at "
+                             f"least 3 of its heartbeats); default {process.DEFAULT_STALE_AFTER:.0f}")
     parser.add_argument("--end", action="store_true", help="end the runs whose process is gone as KILLED")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] %(message)s")
@@ -97,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     where = f"experiment {args.experiment!r} of " if args.experiment else ""
     print(f"RUNNING runs in {where}{tracking.redact(uri)}, seen from process {me.pid} on {me.host} "
-          f"(a run on another host is gone after {args.stale_after:.0f} s without a heartbeat):")
+          f"(a run on another host is gone after its own limit, and at least {args.stale_after:.0f} s, without a "
+          f"heartbeat):")
     for run, verdict in found:
         print(f"  {verdict.state.upper():8} {run.info.run_id}  {run.info.run_name}  last seen {_age(verdict.last_seen_ms)} "
               f"ago: {verdict.reason}")
@@ -110,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             "; add --end to end the gone runs as KILLED." if counts["gone"] else "."))
         return 0
     try:
-        ended = _end(uri, found, me)
+        ended = _end(uri, found, me, args.stale_after)
     except tracking.STORE_ERRORS as e:
         logging.error("%s", tracking.auth_error(uri, e) or f"could not end the runs in {tracking.redact(uri)} "
                                                            f"({type(e).__name__}: {str(e)[:300]}).")
