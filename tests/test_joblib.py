@@ -6,15 +6,18 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
+import psutil
 import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
+from depthbench import tracking
 from depthbench.config import compose_config, threads_per_job
-from depthbench.tracking import ensure_experiment, flatten
-from tests.conftest import TINY
+from depthbench.tracking import ensure_experiment, flatten, process
+from tests.conftest import TINY, premade_store
 from tests.helpers import depthbench_env
 
 
@@ -84,6 +87,88 @@ def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_
             assert sorted(steps) == expected_steps(key), f"{r.info.run_name} {key}: {steps}"
     report = tmp_path / "reports" / parent.info.run_name
     assert (report / "README.md").exists() and len((report / "runs.csv").read_text().strip().splitlines()) == 1 + 4
+
+
+# 12 epochs of 2 steps, no checkpoint: long enough to be killed mid-training, whenever the kill lands
+LONG_JOB = [*TINY, "trainer.precision=fp32", "model.channels_last=false",
+            "schedule.phases=[{start:0,end:12,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[]",
+            "trainer.eval_every=4", "trainer.checkpoint_every=0", "tracking.system_metrics=false", "report.auto=false"]
+
+
+@pytest.mark.slow
+def test_a_worker_killed_with_sigkill_ends_its_job_killed_and_the_other_jobs_run_to_the_end(tmp_path, frame_cache):
+    """Three jobs on two workers: the worker of seed 0 is killed (SIGKILL) while it trains. Its run ends KILLED with
+    why, the job in flight beside it and the queued one (on a fresh worker) end FINISHED, and the sweep exits 1
+    naming the killed one. Before, loky killed every worker with the broken pool and the queued job never ran."""
+    uri = premade_store(tmp_path)  # made before the sweep: this test reads it while the sweep writes it
+    ensure_experiment(uri, "depthbench")
+    proc = subprocess.Popen([sys.executable, "-m", "depthbench", "-m", *LONG_JOB, "launcher=joblib",
+                             "hydra.launcher.n_jobs=2", "trainer.seed=0,1,2"], cwd=tmp_path,
+                            env=depthbench_env(frame_cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    client = MlflowClient(uri)
+    exp_id = client.get_experiment_by_name("depthbench").experiment_id
+    try:
+        victim, end = None, time.monotonic() + 900
+        while victim is None:  # seed 0's run, once it has logged a training step: its worker is then mid-job
+            assert proc.poll() is None and time.monotonic() < end, proc.communicate()[0][-3000:]
+            time.sleep(0.5)
+            found = client.search_runs([exp_id], "params.`trainer.seed` = '0'")
+            victim = found[0] if found and "train/loss" in found[0].data.metrics else None
+        os.kill(int(victim.data.tags[process.PID]), signal.SIGKILL)
+        out, _ = proc.communicate(timeout=1200)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, out[-3000:]
+    runs = client.search_runs([exp_id])
+    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
+    children = {r.data.params["trainer.seed"]: r for r in runs if r is not parent}
+    assert sorted(children) == ["0", "1", "2"] and parent.info.status == "FAILED", [r.info.status for r in runs]
+    assert children["1"].info.status == children["2"].info.status == "FINISHED"
+    killed = children["0"]
+    assert killed.info.status == "KILLED" and killed.info.run_id == victim.info.run_id
+    reason = killed.data.tags[tracking.STALE_REASON]
+    assert f"its process {victim.data.tags[process.PID]} on" in reason and "no longer exists" in reason
+    assert "its joblib worker died while it ran job #0" in reason and "SIGKILL" in reason, reason
+    assert "the sweep's launcher" in killed.data.tags["stale.ended_by"]  # at once, not at the next review
+    assert f"1 of 3 runs did not finish:\n  {killed.info.run_name} ({killed.info.run_id}): KILLED stale: " in out, \
+        out[-3000:]
+
+
+@pytest.mark.slow
+def test_a_worker_killed_before_its_run_opened_is_listed_and_the_next_job_runs(tmp_path, frame_cache):
+    """One worker, two jobs: the worker is killed once job #0 has started in it (Hydra made its folder) but before its
+    run opened. The sweep names the job in its error list and exits 1; a fresh worker runs job #1 to FINISHED."""
+    uri = premade_store(tmp_path)
+    ensure_experiment(uri, "depthbench")
+    proc = subprocess.Popen([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.precision=fp32",
+                             "model.channels_last=false", "tracking.system_metrics=false", "report.auto=false",
+                             "launcher=joblib", "hydra.launcher.n_jobs=1", "trainer.seed=0,1"], cwd=tmp_path,
+                            env=depthbench_env(frame_cache), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+    client = MlflowClient(uri)
+    exp_id = client.get_experiment_by_name("depthbench").experiment_id
+    try:
+        end = time.monotonic() + 600
+        while not list(tmp_path.glob("multirun/*/*/0/.hydra")):  # job #0 began in the worker; its run opens later
+            assert proc.poll() is None and time.monotonic() < end, proc.communicate()[0][-3000:]
+            time.sleep(0.1)
+        (worker,) = [p for p in psutil.Process(proc.pid).children() if "popen_loky_posix" in " ".join(p.cmdline())]
+        assert not client.search_runs([exp_id], "tags.sweep != 'true'"), "job #0's run opened first: nothing to show"
+        worker.kill()
+        out, _ = proc.communicate(timeout=900)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, out[-3000:]
+    assert "jobs that left no run (1):\n  job #0 (" in out and "trainer.seed=0): its joblib worker died while it ran " \
+        "job #0 (The exit codes of the workers are {SIGKILL(-9)}), before its run opened" in out, out[-3000:]
+    runs = client.search_runs([exp_id])
+    (parent,) = [r for r in runs if r.data.tags.get("sweep") == "true"]
+    (child,) = [r for r in runs if r is not parent]
+    assert parent.info.status == "FAILED" and child.info.status == "FINISHED"
+    assert child.data.params["trainer.seed"] == "1"
 
 
 def _log_same_datasets(uri, barrier, rounds, failures):

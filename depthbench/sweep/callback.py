@@ -26,7 +26,7 @@ from depthbench.config.schema import Config
 from depthbench.errors import DepthbenchError
 from depthbench.search.sweeper import parent_tags, settings, trial_count
 from depthbench.sweep import slurm
-from depthbench.sweep.jobs import check_jobs, is_basic, sweep_digest
+from depthbench.sweep.jobs import check_jobs, is_basic, lost_jobs, sweep_digest
 
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
@@ -251,10 +251,11 @@ class SweepCallback(Callback):
         os.environ.pop(tracking.PARENT_ENV, None)
         runs = tracking.child_runs(self.uri, parent_id)
         failed = [r for r in runs if r.info.status != "FINISHED" and not tracking.is_pruned(r)]
+        lost = lost_jobs()  # jobs that died before their run opened (launcher=joblib: a killed worker)
         # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
-        refused = 0 if is_basic(config) else max(0, trial_count(config) - len(runs))
+        refused = 0 if is_basic(config) else max(0, trial_count(config) - len(runs) - len(lost))
         seconds = time.perf_counter() - self.started
-        name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed or refused else "FINISHED",
+        name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if failed or refused or lost else "FINISHED",
                                        {"sweep_seconds": f"{seconds:.1f}", "n_children": str(len(runs)),
                                         "n_pruned": str(sum(tracking.is_pruned(r) for r in runs))})
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
@@ -270,5 +271,7 @@ class SweepCallback(Callback):
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)
             log.error("%d of %d runs did not finish:\n%s", len(failed), len(runs), lines)
-        if failed or refused:
+        if lost:
+            log.error("jobs that left no run (%d):\n%s", len(lost), "\n".join(f"  {line}" for line in lost))
+        if failed or refused or lost:
             raise SystemExit(1)  # not an Exception: Hydra would turn that into a warning

@@ -16,9 +16,22 @@ from depthbench.config import hydra_node_set, rules
 from depthbench.errors import DepthbenchError
 from depthbench.search.space import check_sweep
 
-__all__ = ["job_overrides", "is_basic", "sweep_digest", "check_jobs"]
+__all__ = ["job_overrides", "is_basic", "sweep_digest", "check_jobs", "job_lost", "lost_jobs"]
 
 log = logging.getLogger("depthbench.sweep")
+_LOST: list[str] = []  # this process' sweep: jobs that left no run to list (launcher=joblib: a worker that died first)
+
+
+def job_lost(line: str) -> None:
+    """Records a job that ended without a run (its worker died before the run opened): the sweep fails listing it."""
+    _LOST.append(line)
+
+
+def lost_jobs() -> list[str]:
+    """The jobs recorded by ``job_lost`` since the last call (a sweep's end takes them)."""
+    found = list(_LOST)
+    _LOST.clear()
+    return found
 
 
 def job_overrides(config: DictConfig) -> list[list[str]]:

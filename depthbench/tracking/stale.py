@@ -9,6 +9,7 @@ whole store on demand, as a dry run unless ``--end`` is given.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -17,7 +18,7 @@ from depthbench import tracking
 from depthbench.tracking import process
 from depthbench.errors import DepthbenchError
 
-__all__ = ["review", "end_stale", "main"]
+__all__ = ["review", "end_stale", "end_runs_of", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,26 @@ def end_stale(uri: str, experiment: str, stale_after: float = process.DEFAULT_ST
     for run, verdict in ended:
         log.warning("run %s (%s) was RUNNING, but %s: ended as KILLED (tag %s)", run.info.run_name, run.info.run_id,
                     verdict.reason, tracking.STALE_REASON)
+    return ended
+
+
+def end_runs_of(uri: str, parent_id: str, pid: int, why: str) -> list:
+    """Ends now the RUNNING runs of sweep ``parent_id`` whose process ``pid`` (of this host) is gone, each KILLED with
+    its ``stale.reason`` plus ``why`` (what the launcher saw: a worker that died); returns them as ``(run, verdict)``.
+    The same rules and compare-and-set as every stale end: a pid still alive is left."""
+    me = process.here()
+
+    def verdict_of(tags: dict[str, str], start_ms: int) -> process.Verdict:
+        verdict = process.judge(tags, start_ms, process.DEFAULT_STALE_AFTER, me)
+        return dataclasses.replace(verdict, reason=f"{verdict.reason}: {why}") if verdict.state == "gone" else verdict
+
+    by = f"the sweep's launcher, process {me.pid} on {me.host}, at {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"
+    ended = []
+    for run in tracking.child_runs(uri, parent_id):
+        if run.info.status == "RUNNING" and run.data.tags.get(process.PID) == str(pid):
+            final = tracking.end_stale_run(uri, run.info.run_id, verdict_of, by)
+            if final is not None:
+                ended.append((run, final))
     return ended
 
 

@@ -9,6 +9,9 @@ defaults:
 
 hydra:
   launcher:
+    # the plugin's launcher, each job slot in a worker of its own: a worker killed (OOM, kill -9) ends its job
+    # KILLED, not the whole sweep (depthbench/sweep/joblib_slots.py)
+    _target_: hydra_plugins.depthbench_joblib.joblib_launcher.JoblibLauncher
     n_jobs: 2              # jobs at once (-1: one per core); each costs a process start (reports/bench/launchers.md)
 
 trainer:
