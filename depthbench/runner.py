@@ -285,6 +285,7 @@ def _open_run(job: _Job, start: _Start, overrides: list[str] | None) -> tracking
             **slurm.job_tags()}
     return tracking.RunTracker(job.uri, c.tracking.experiment, run_name(c), tags, run_id=start.run_id,
                                spool_dir=job.ckpts.folder, heartbeat=c.tracking.heartbeat_interval,
+                               stale_after=c.tracking.stale_after,
                                system_metrics=c.tracking.system_metrics_interval if c.tracking.system_metrics else None)
 
 

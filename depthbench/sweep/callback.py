@@ -30,7 +30,7 @@ from depthbench.config.schema import Config
 from depthbench.errors import DepthbenchError
 from depthbench.search.sweeper import parent_tags, settings, trial_count
 from depthbench.sweep import slurm
-from depthbench.sweep.jobs import check_jobs, is_basic, sweep_digest
+from depthbench.sweep.jobs import check_jobs, is_basic, lost_jobs, sweep_digest
 
 # tracking (MLflow) and the report are imported where a sweep uses them: Hydra instantiates this
 # callback for single runs too, and a bad value should be refused in a second, not after their imports.
@@ -120,7 +120,8 @@ class SweepCallback(Callback):
                                                tracking.DESCRIPTION_TAG: f"Sweep {name}: {estimate_line(found[2])}"}
             self.parent_id = tracking.start_parent_run(self.uri, exp_id, name, {  # a READ user is refused here
                 **tracking.user_tags(s.tracking), "overrides": " ".join(config.hydra.overrides.task),
-                "sweep": "true", "sweep_digest": digest, **search, **timing}, s.tracking.experiment)
+                "sweep": "true", "sweep_digest": digest, **search, **timing}, s.tracking.experiment,
+                s.tracking.heartbeat_interval, s.tracking.stale_after)
             for old in tracking.mark_replaced(self.uri, exp_id, "sweep_digest", digest, self.parent_id):
                 log.info("sweep %s reruns the stale sweep %s (tagged %s)", self.parent_id, old, tracking.REPLACED_BY)
         except DepthbenchError as e:
@@ -288,13 +289,14 @@ class SweepCallback(Callback):
         os.environ.pop(tracking.PARENT_ENV, None)
         seconds, end_ms = time.perf_counter() - self.started, int(time.time() * 1000)
         trials = None if is_basic(config) else trial_count(config)
+        lost = lost_jobs()  # jobs that died before their run opened (launcher=joblib: a killed worker)
         try:
             runs = tracking.child_runs(self.uri, parent_id)
             # a search's trial refused by the rules (its values only known as it starts) leaves no run: count them
-            refused = 0 if trials is None else max(0, trials - len(runs))
+            refused = 0 if trials is None else max(0, trials - len(runs) - len(lost))
             status, failed, counts = tracking.sweep_outcome(runs, refused)
-            name = tracking.end_parent_run(self.uri, parent_id, status, {"sweep_seconds": f"{seconds:.1f}", **counts},
-                                           end_time=end_ms)
+            name = tracking.end_parent_run(self.uri, parent_id, "FAILED" if lost else status,
+                                           {"sweep_seconds": f"{seconds:.1f}", **counts}, end_time=end_ms)
         except tracking.STORE_ERRORS as e:  # not a warning (Hydra's way with a callback's Exception): exit 1
             self._spool_end(config, parent_id, {"sweep_seconds": f"{seconds:.1f}"}, end_ms, trials, e)
         log.info("sweep done: %d runs in %.1f s, store %s", len(runs), seconds, self.uri)
@@ -309,7 +311,9 @@ class SweepCallback(Callback):
             lines = "\n".join(f"  {r.info.run_name} ({r.info.run_id}): {r.info.status} {r.data.tags.get('error', '')}"
                               for r in failed)
             log.error("%d of %d runs did not finish:\n%s", len(failed), len(runs), lines)
-        if failed or refused or not reported:
+        if lost:
+            log.error("jobs that left no run (%d):\n%s", len(lost), "\n".join(f"  {line}" for line in lost))
+        if failed or refused or lost or not reported:
             raise SystemExit(1)  # not an Exception: Hydra would turn that into a warning
 
     def _spool_end(self, config: DictConfig, parent_id: str, tags: dict[str, str], end_ms: int, trials: int | None,
