@@ -4,6 +4,7 @@ Each test runs ``python -m depthbench -m ... launcher=slurm`` as a user does, ag
 127.0.0.1, and counts what the MLflow store holds afterwards: runs, their parent, every metric step once.
 """
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -15,7 +16,7 @@ from mlflow.tracking import MlflowClient
 from depthbench.runner import run
 from tests.conftest import TINY
 from tests.pairings import SMOKED, pairing_server, smoke_sweep  # noqa: F401  (pairing_server: a fixture)
-from tests.slurm_cluster import SlurmCluster, slurm_cluster  # noqa: F401  (the session fixture)
+from tests.slurm_cluster import SlurmCluster, skip_or_fail, slurm_cluster  # noqa: F401  (the session fixture)
 from tests.helpers import LONG, checkpoint_files, history, uninterrupted
 from tests.servers import wait_for
 
@@ -157,6 +158,8 @@ def test_a_job_stopped_twice_by_slurm_is_requeued_and_ends_as_one_finished_run_l
 
 @pytest.mark.parametrize("broken", ["no controller", "no sbatch"])
 def test_an_unreachable_slurm_is_named_in_seconds_and_creates_no_run(tmp_path, broken):
+    if broken == "no controller" and shutil.which("sbatch") is None:  # without SLURM's commands it is "no sbatch"
+        skip_or_fail("sbatch is not on PATH: a controller that does not answer cannot be told apart from no SLURM")
     cluster = SlurmCluster(tmp_path / "cluster")  # a slurm.conf whose daemons never start
     cluster.write_conf()
     env = {"SLURM_CONF": str(cluster.conf)}
