@@ -8,8 +8,8 @@
     python -m benchmarks latency …    inference latency of Models 0, 1 and 2: fp32, bf16 and what auto picks
     python -m benchmarks bound …      a training step operator class by operator class, and the bound it sets
 
-``speed``, ``precision_check``, ``report``, ``launchers``, ``runs``, ``latency`` and ``bound`` hold one benchmark each, ``header`` the lines every
-report opens with; ``tests/fake_store.py`` fills the MLflow store that ``report`` reads.
+``speed``, ``precision_check``, ``report``, ``launchers``, ``runs``, ``latency`` and ``bound`` hold one benchmark each,
+``header`` the lines every report opens with; ``tests/fake_store.py`` fills the MLflow store that ``report`` reads.
 """
 from __future__ import annotations
 

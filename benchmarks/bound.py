@@ -65,12 +65,15 @@ FLOP_GROUPS = ("conv_fwd", "conv_bwd", "matmul")
 # a name that says its class, wherever it is called from (checked in this order: backward before forward)
 STRONG = [
     ("conv_bwd", re.compile(r"convolution_backward|conv\w*_backward|ConvolutionBackward")),
-    ("conv_fwd", re.compile(r"aten::(conv\d?d|_?convolution|mkldnn_convolution|_slow_conv\w*|slow_conv\w*|thnn_conv\w*)$")),
+    ("conv_fwd",
+     re.compile(r"aten::(conv\d?d|_?convolution|mkldnn_convolution|_slow_conv\w*|slow_conv\w*|thnn_conv\w*)$")),
     ("matmul", re.compile(r"aten::(mm|addmm|bmm|baddbmm|matmul|linear|addmv|mv)$|(Mm|Addmm|Bmm)Backward")),
     ("batch_norm", re.compile(r"batch_norm|BatchNorm")),
     ("pooling", re.compile(r"pool", re.IGNORECASE)),
     ("upsample", re.compile(r"upsample|interpolate|grid_sampler|Upsample")),
-    ("casts", re.compile(r"aten::(to|_to_copy|copy_|clone|contiguous|index|index_select|_copy_from\w*)$|ToCopyBackward|CloneBackward")),
+    ("casts",
+     re.compile(r"aten::(to|_to_copy|copy_|clone|contiguous|index|index_select|_copy_from\w*)$"
+                r"|ToCopyBackward|CloneBackward")),
 ]
 # bookkeeping: its class only where no caller names one (an allocation inside a convolution is the convolution's)
 WEAK = re.compile(r"aten::(empty\w*|resize_|as_strided_?|view\w*|_?reshape\w*|detach_?|expand\w*|t|transpose|permute|"
@@ -111,7 +114,8 @@ def group_flops(step) -> dict[str, float]:
     out = dict.fromkeys(FLOP_GROUPS, 0.0)
     for op, flops in counted.get_flop_counts().get("Global", {}).items():
         name = str(op)
-        out["conv_bwd" if "convolution_backward" in name else "conv_fwd" if "convolution" in name else "matmul"] += flops
+        out["conv_bwd" if "convolution_backward" in name else "conv_fwd" if "convolution" in name
+            else "matmul"] += flops
     return out
 
 
@@ -150,7 +154,8 @@ def conv_backward_peaks(reps: int = 3, c: int = 128) -> dict[str, float]:
             torch.ops.aten.convolution_backward(grad, x, w, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1,
                                                 [True, True, False])
 
-        out[f"conv_bwd_{name}"] = 2 * (2 * c * c * 9 * 57 * 76) / best_seconds(backward, torch.device("cpu"), reps) / 1e9
+        out[f"conv_bwd_{name}"] = 2 * (2 * c * c * 9 * 57 * 76) / best_seconds(backward, torch.device("cpu"),
+                                                                               reps) / 1e9
     return out
 
 
@@ -176,7 +181,8 @@ def conv_layers(model: nn.Module, forward, x: torch.Tensor, m: Machine) -> list[
 
     def hook(mod, inputs, out):
         k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
-        layers.append({"name": names[mod], "kernel": f"{mod.kernel_size[0]}×{mod.kernel_size[1]}", "stride": mod.stride[0],
+        layers.append({"name": names[mod], "kernel": f"{mod.kernel_size[0]}×{mod.kernel_size[1]}",
+                       "stride": mod.stride[0],
                        "dilation": mod.dilation[0], "cin": mod.in_channels, "out": tuple(out.shape[1:]),
                        "flops": 2.0 * out.numel() * k, "input_grad": inputs[0].requires_grad})
 
@@ -254,7 +260,8 @@ def evaluation_parts(c, model, forward, test_x, test_set, m: Machine) -> dict:
         forwards[f"batch {b}, fp32"] = (Machine(m.device, "fp32", m.channels_last, m.feature_budget), b)
     # fp32 reads cached stem features (kept in bf16 for a bf16 run) as fp32
     out["forward"] = {k: median_seconds(lambda mm=mm, bb=bb: engine.predict(
-        forward, model, test_x if mm.precision == m.precision else test_x.float(), mm, bb)) for k, (mm, bb) in forwards.items()}
+        forward, model, test_x if mm.precision == m.precision else test_x.float(), mm, bb)) for k,
+                      (mm, bb) in forwards.items()}
     evaluator = Evaluator(test_set, c.data)
     pred = engine.predict(forward, model, test_x, m, b)
     out["metrics"] = median_seconds(lambda: evaluator.summary(pred, "test"))
@@ -278,7 +285,8 @@ def evaluation_parts(c, model, forward, test_x, test_set, m: Machine) -> dict:
             for name, epoch in (("plain", 10**6 + 1), ("snapshot", snapshot)):
                 if epoch is not None:
                     out[f"evaluate {name}"] = median_seconds(
-                        lambda e=epoch: engine.evaluate(forward, model, test_x, test_set, evaluator, tracker, e, e, c, m))
+                        lambda e=epoch: engine.evaluate(forward, model, test_x, test_set, evaluator, tracker, e, e, c,
+                                                        m))
     model.train()
     return out
 
@@ -316,14 +324,18 @@ def model_section(r: dict) -> list[str]:
     measured, profiled = statistics.median(p["alone"]), p["profiled"]
     conv_peak, mm_peak = peaks[f"conv_{prec}"], peaks[f"matmul_{prec}"]
     total_flops = sum(f.values())
-    lines = [f"## {r['model']}: a training step of {b} images" + (" on cached stem features" if r["cached"] else ""), "",
-             f"{prec}, channels_last {str(r['channels_last']).lower()} (as the run with these overrides trains: the precision probe's choice where they leave it open); "
-             f"{total_flops / 1e9:.1f} GFLOP per step ({total_flops / b / 1e9:.2f} per image). Step alone: "
-             f"{measured:.3f} s (median of {len(p['alone'])}, {min(p['alone']):.3f}–{max(p['alone']):.3f}); under the "
-             f"profiler {profiled:.3f} s per step ({p['steps']} steps), which the shares below are of. Peaks (GFLOP/s, "
+    lines = [f"## {r['model']}: a training step of {b} images" + (" on cached stem features" if r["cached"] else ""),
+             "",
+             f"{prec}, channels_last {str(r['channels_last']).lower()} (as the run with these overrides trains: the "
+             f"precision probe's choice where they leave it open); {total_flops / 1e9:.1f} GFLOP per step "
+             f"({total_flops / b / 1e9:.2f} per image). Step alone: {measured:.3f} s (median of {len(p['alone'])}, "
+             f"{min(p['alone']):.3f}–{max(p['alone']):.3f}); under the profiler {profiled:.3f} s per step "
+             f"({p['steps']} steps), which the shares below are of. Peaks (GFLOP/s, "
              "before / after this model): " + "; ".join(
-                 f"{k.replace('_', ' ')} {r['peaks seen'][0][k]:.0f} / {r['peaks seen'][1][k]:.0f}" for k in peaks) + ".", "",
-             f"| operator class | s per step | share | GFLOP | GFLOP/s | % of {prec} matmul peak | % of {prec} 3×3 conv peak |",
+                 f"{k.replace('_', ' ')} {r['peaks seen'][0][k]:.0f} / {r['peaks seen'][1][k]:.0f}"
+                 for k in peaks) + ".", "",
+             f"| operator class | s per step | share | GFLOP | GFLOP/s | % of {prec} matmul peak | % of {prec} 3×3 "
+             "conv peak |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for key, label in GROUPS.items():
         seconds = p["groups"][key]
@@ -332,11 +344,12 @@ def model_section(r: dict) -> list[str]:
         fl = f.get(key, 0.0)
         rate = fl / seconds / 1e9 if fl and seconds > 0 else None
         lines.append(f"| {label} | {seconds:.3f} | {100 * seconds / profiled:.0f} % | "
-                     f"{fl / 1e9:.1f} | " if fl else f"| {label} | {seconds:.3f} | {100 * seconds / profiled:.0f} % | | ")
+                     f"{fl / 1e9:.1f} | " if fl
+                     else f"| {label} | {seconds:.3f} | {100 * seconds / profiled:.0f} % | | ")
         lines[-1] += (f"{rate:.0f} | {100 * rate / mm_peak:.0f} % | {100 * rate / conv_peak:.0f} % |" if rate
                       else " | | |")
-    lines.append(f"| **step** | **{profiled:.3f}** | 100 % | {total_flops / 1e9:.1f} | {total_flops / profiled / 1e9:.0f} | "
-                 f"{100 * total_flops / profiled / 1e9 / mm_peak:.0f} % | |")
+    lines.append(f"| **step** | **{profiled:.3f}** | 100 % | {total_flops / 1e9:.1f} | "
+                 f"{total_flops / profiled / 1e9:.0f} | {100 * total_flops / profiled / 1e9 / mm_peak:.0f} % | |")
     if r["layers"]:
         lines += ["", "Each convolution (forward and backward per step, from the same profile):", "",
                   "| layer | kernel, stride, dilation | in → out | forward s | GFLOP/s | backward s | GFLOP/s |",
@@ -345,28 +358,31 @@ def model_section(r: dict) -> list[str]:
             c, h, w = layer["out"]
             only = "" if layer["input_grad"] else " (weight gradient only)"
             lines.append(f"| {layer['name']}{only} | {layer['kernel']}, {layer['stride']}, {layer['dilation']} | "
-                         f"{layer['cin']} → {c}×{h}×{w} | {layer['fwd_s']:.3f} | {_gflops(layer['flops'], layer['fwd_s'])} | "
-                         f"{layer['bwd_s']:.3f} | {_gflops(layer['bwd_flops'], layer['bwd_s'])} |")
+                         f"{layer['cin']} → {c}×{h}×{w} | {layer['fwd_s']:.3f} | "
+                         f"{_gflops(layer['flops'], layer['fwd_s'])} | {layer['bwd_s']:.3f} | "
+                         f"{_gflops(layer['bwd_flops'], layer['bwd_s'])} |")
     bound = r["bound"]
     limit = total_flops / (mm_peak * 1e9)
     target = limit / 0.85
     reach = verdict(measured, bound["seconds"], target)
     conv_at = bound["at_peak"]["conv_fwd"] + bound["at_peak"]["conv_bwd"]
-    lines += ["", f"**Bound.** {r['model']}'s step: {profiled:.3f} s measured (under the profiler; {measured:.3f} s alone); "
-              f"{bound['seconds']:.3f} s if every convolution ran at the {prec} 3×3 conv peak ({conv_peak:.0f} GFLOP/s: "
-              f"{conv_at:.3f} s for {(f['conv_fwd'] + f['conv_bwd']) / 1e9:.1f} GFLOP)"
-              + (f" and every matmul at the {prec} matmul peak ({bound['at_peak']['matmul']:.3f} s)" if f["matmul"] else "")
+    lines += ["",
+              f"**Bound.** {r['model']}'s step: {profiled:.3f} s measured (under the profiler; {measured:.3f} s "
+              f"alone); {bound['seconds']:.3f} s if every convolution ran at the {prec} 3×3 conv peak ({conv_peak:.0f} "
+              f"GFLOP/s: {conv_at:.3f} s for {(f['conv_fwd'] + f['conv_bwd']) / 1e9:.1f} GFLOP)"
+              + (f" and every matmul at the {prec} matmul peak ({bound['at_peak']['matmul']:.3f} s)" if f["matmul"]
+                 else "")
               + f" and the memory-bound rest kept its measured {bound['kept']:.3f} s. The 85 % target (the step's "
               f"FLOPs at the {prec} matmul peak, {mm_peak:.0f} GFLOP/s, in 85 % of its time) needs {target:.3f} s: "
-              f"{reach}; at the bound the step would be at {100 * limit / bound['seconds']:.0f} % of its FLOP-limited time "
-              f"(measured alone: {100 * limit / measured:.0f} %). The convolutions now run at "
+              f"{reach}; at the bound the step would be at {100 * limit / bound['seconds']:.0f} % of its FLOP-limited "
+              f"time (measured alone: {100 * limit / measured:.0f} %). The convolutions now run at "
               f"{100 * conv_at / (p['groups']['conv_fwd'] + p['groups']['conv_bwd']):.0f} % of that conv peak"]
     if "bwd_alone" in bound:
         bwd_peak = peaks[f"conv_bwd_{prec}"]
         lines[-1] += (f"; the same 3×3 conv's backward measured alone runs at {bwd_peak:.0f} GFLOP/s "
-                      f"({100 * bwd_peak / mm_peak:.0f} % of the matmul peak), and with the step's backward at that speed "
-                      f"the bound is {bound['seconds_bwd_alone']:.3f} s ({100 * limit / bound['seconds_bwd_alone']:.0f} % of "
-                      f"the FLOP-limited time)")
+                      f"({100 * bwd_peak / mm_peak:.0f} % of the matmul peak), and with the step's backward at that "
+                      f"speed the bound is {bound['seconds_bwd_alone']:.3f} s "
+                      f"({100 * limit / bound['seconds_bwd_alone']:.0f} % of the FLOP-limited time)")
     lines[-1] += "."
     lines.append("")
     lines += evaluation_lines(r)
@@ -378,19 +394,23 @@ def evaluation_lines(r: dict) -> list[str]:
     lines = [f"### {r['model']}: one evaluation ({e['n']} test images)", "", "| part | s | img/s |", "|---|---:|---:|"]
     for k, v in e["forward"].items():
         lines.append(f"| forward, {k} | {v:.3f} | {e['n'] / v:.0f} |")
-    lines.append(f"| metrics (Evaluator.summary), at the {'480×640 frame' if e['resolution'] == 'full' else '55×74 output grid'}"
-                 f" (the run's data.eval.resolution={e['resolution']}) | {e['metrics']:.3f} | |")
+    lines.append("| metrics (Evaluator.summary), at the "
+                 f"{'480×640 frame' if e['resolution'] == 'full' else '55×74 output grid'} (the run's "
+                 f"data.eval.resolution={e['resolution']}) | {e['metrics']:.3f} | |")
     if "metrics full" in e:
         lines.append(f"| metrics upsampled to the 480×640 frame (data.eval.resolution=full; not what the run does) | "
                      f"{e['metrics full']:.3f} | |")
     for k in ("evaluate plain", "evaluate snapshot"):
         if k in e:
-            lines.append(f"| engine.evaluate whole, {'a snapshot epoch (grid figure + arrays)' if 'snap' in k else 'another epoch'}"
-                         f" | {e[k]:.3f} | |")
+            lines.append("| engine.evaluate whole, "
+                         f"{'a snapshot epoch (grid figure + arrays)' if 'snap' in k else 'another epoch'} | "
+                         f"{e[k]:.3f} | |")
     run = next(iter(e["forward"].values()))
-    lines += ["", f"FLOP-limited forward: {e['limit']:.3f} s; the run's forward is at {100 * e['limit'] / run:.0f} % of it, "
-              f"a whole evaluation at {100 * e['limit'] / e['evaluate plain']:.0f} % (another epoch)"
-              + (f" and {100 * e['limit'] / e['evaluate snapshot']:.0f} % (a snapshot epoch)" if "evaluate snapshot" in e else "")
+    lines += ["",
+              f"FLOP-limited forward: {e['limit']:.3f} s; the run's forward is at {100 * e['limit'] / run:.0f} % of "
+              f"it, a whole evaluation at {100 * e['limit'] / e['evaluate plain']:.0f} % (another epoch)"
+              + (f" and {100 * e['limit'] / e['evaluate snapshot']:.0f} % (a snapshot epoch)"
+                 if "evaluate snapshot" in e else "")
               + ". " + evaluation_reading(e, r["precision"]), ""]
     return lines
 
@@ -403,14 +423,14 @@ def evaluation_reading(e: dict, precision: str) -> str:
     change = [100 * (v / run - 1) for v in batches.values()]
     out = [f"The forward is {100 * run / e['evaluate plain']:.0f} % of an evaluation"]
     if change:
-        out.append(f"batch {', '.join(k.split(',')[0].split()[1] for k in batches)} instead of {e['batch']} change it by "
-                   f"{min(change):+.0f} to {max(change):+.0f} %")
+        out.append(f"batch {', '.join(k.split(',')[0].split()[1] for k in batches)} instead of {e['batch']} change "
+                   f"it by {min(change):+.0f} to {max(change):+.0f} %")
     for k, v in forwards[1:]:
         if k not in batches and "channels_last" not in k:
             out.append(f"{k.split(', ')[1]} takes {v / run:.1f}× as long")
         elif "channels_last" in k:
-            out.append(f"the other layout ({k.split(', ')[-1]}) takes {100 * (v / run - 1):+.0f} % (forward only: it rounds "
-                       "differently, so it would change the predictions; the run keeps the layout it trains in)")
+            out.append(f"the other layout ({k.split(', ')[-1]}) takes {100 * (v / run - 1):+.0f} % (forward only: it "
+                       "rounds differently, so it would change the predictions; the run keeps the layout it trains in)")
     out.append(f"the metrics take {e['metrics']:.3f} s ({100 * e['metrics'] / e['evaluate plain']:.0f} %)")
     if "metrics full" in e:
         out.append(f"the run scores at the output grid, so no upsampling (at 480×640 the metrics would take "
@@ -426,7 +446,8 @@ def report(results: list[dict], argv: list[str]) -> str:
              *header(f"python -m benchmarks bound {' '.join(argv)}"),
              "- peaks: `flops.machine_peaks` (a 1024³ matmul, a 3×3 conv 128→128 channels on one 57×76 map), "
              "measured before and after each model; the best of the two is its peak",
-             "- classes: each traced operator's self time, classed by the first name in its chain of callers that names "
+             "- classes: each traced operator's self time, classed by the first name in its chain of callers that "
+             "names "
              "a class (`bench.bound.op_group`); GFLOP by FlopCounterMode over the same step", ""]
     lines += ["## The bound, per model", ""] + [summary_line(r) for r in results] + [""]
     for r in results:
@@ -435,14 +456,15 @@ def report(results: list[dict], argv: list[str]) -> str:
 
 
 def verdict(measured: float, bound: float, target: float) -> str:
-    """Whether a step of ``measured`` seconds meets the ``target`` seconds, and if not whether the ``bound`` allows it."""
+    """Whether a step of ``measured`` seconds meets the ``target`` seconds, and if not whether the ``bound`` allows
+    it."""
     if measured <= target:
-        return (f"reached: the step already takes {measured:.3f} s (its convolutions beat the 3×3 conv peak measured on "
-                "one image, so that peak is no ceiling for them)" if bound > target else
+        return (f"reached: the step already takes {measured:.3f} s (its convolutions beat the 3×3 conv peak "
+                "measured on one image, so that peak is no ceiling for them)" if bound > target else
                 f"reached: the step already takes {measured:.3f} s")
     if bound > target:
-        return (f"out of reach: even with every convolution at the 3×3 conv peak the step is {bound / target:.2f}× what "
-                "the target allows")
+        return (f"out of reach: even with every convolution at the 3×3 conv peak the step is {bound / target:.2f}× "
+                "what the target allows")
     return "within reach of these kernels at their peak, not reached by the step as it runs"
 
 
@@ -452,11 +474,11 @@ def summary_line(r: dict) -> str:
     limit = sum(f.values()) / (peaks[f"matmul_{prec}"] * 1e9)
     measured = statistics.median(r["profile"]["alone"])
     reached = verdict(measured, b["seconds"], limit / 0.85).split(":")[0]
-    return (f"- **{r['model']}** ({prec}, batch {r['batch']}): step {measured:.3f} s measured ({100 * limit / measured:.0f} % "
-            f"of its FLOP-limited {limit:.3f} s); {b['seconds']:.3f} s at the bound ({100 * limit / b['seconds']:.0f} %: "
-            f"convolutions at the 3×3 conv peak, the rest as measured); the 85 % target needs {limit / 0.85:.3f} s: "
-            f"{reached}. Evaluation: {100 * r['evaluation']['limit'] / r['evaluation']['evaluate plain']:.0f} % of its "
-            "FLOP-limited time.")
+    return (f"- **{r['model']}** ({prec}, batch {r['batch']}): step {measured:.3f} s measured "
+            f"({100 * limit / measured:.0f} % of its FLOP-limited {limit:.3f} s); {b['seconds']:.3f} s at the bound "
+            f"({100 * limit / b['seconds']:.0f} %: convolutions at the 3×3 conv peak, the rest as measured); the 85 % "
+            f"target needs {limit / 0.85:.3f} s: {reached}. Evaluation: "
+            f"{100 * r['evaluation']['limit'] / r['evaluation']['evaluate plain']:.0f} % of its FLOP-limited time.")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -476,7 +498,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.models:
         before = {**machine_peaks(), **conv_backward_peaks()}
         r = one_model(name, args.overrides, args.batch, args.steps)
-        after = {**machine_peaks(), **conv_backward_peaks()}  # a shared VM's speed drifts within minutes: the best is the peak
+        # a shared VM's speed drifts within minutes: the best is the peak
+        after = {**machine_peaks(), **conv_backward_peaks()}
         r["peaks"] = {k: max(v, after[k]) for k, v in before.items()}
         r["peaks seen"] = (before, after)
         r["bound"] = step_bound(r["profile"]["groups"], r["flops"], r["peaks"], r["precision"])

@@ -45,7 +45,8 @@ def _paths(wanted: list[str], c, model, rgb: torch.Tensor) -> list[tuple[str, st
         if p == "auto":
             tic = time.perf_counter()
             choice = precision.resolve(c.trainer, c.model, torch.device("cpu"), model, rgb[:PROBE_IMAGES])
-            why = f"trainer.precision=auto picks it for training ({time.perf_counter() - tic:.0f} s probe): {choice.why}"
+            why = (f"trainer.precision=auto picks it for training ({time.perf_counter() - tic:.0f} s probe): "
+                   f"{choice.why}")
             out.append(("auto", choice.precision, choice.channels_last, why))
         else:
             out.append((p, p, False, f"{p}, plain layout (set by the benchmark)"))
@@ -90,7 +91,8 @@ def report(results: list[dict], argv: list[str], size: tuple[int, int], repeats:
              f"(Model 2's stems included), eager, eval mode, no_grad; per batch size one warm-up and {repeats} timed "
              f"calls, within {budget:g} s per path (a batch whose warm-up and one call would not fit is not timed)",
              "- ms/image at batch 1 and images/s at the best batch: the fastest call (what runs log), then the median "
-             "and range of all timed calls; Model 2's stems are random (`model.net.pretrained=none`): ImageNet weights change its "
+             "and range of all timed calls; Model 2's stems are random (`model.net.pretrained=none`): ImageNet weights "
+             "change its "
              "values, not its speed", "",
              "| model | parameters | timed in | ms/image, batch 1 | median (range) | images/s, best batch | "
              "median (range) | best batch | batches timed |",
@@ -108,14 +110,16 @@ def report(results: list[dict], argv: list[str], size: tuple[int, int], repeats:
             label = shown if p["label"] != "auto" else f"auto → {shown}"
             if p.get("same_as"):
                 label += f" (the {p['same_as']} row's timing)"
-            lines.append(f"| {r['title']} | {r['parameters']:,} | {label} | **{min(per_image):.1f}** | {_spread(per_image)} | "
-                         f"**{max(rate):.1f}** | {_spread(rate)} | {best} | {', '.join(map(str, s.calls))}"
+            lines.append(f"| {r['title']} | {r['parameters']:,} | {label} | **{min(per_image):.1f}** | "
+                         f"{_spread(per_image)} | **{max(rate):.1f}** | {_spread(rate)} | {best} | "
+                         f"{', '.join(map(str, s.calls))}"
                          + (f"; not {', '.join(map(str, s.skipped))} (budget)" if s.skipped else "") + " |")
             if p["label"] == "auto":
                 notes.append(f"- {r['title']}, auto: {p['why']}")
     lines += [""]
     if notes:
-        lines += ["What `auto` picked, and why (the training probe's answer; inference is timed in it):", "", *notes, ""]
+        lines += ["What `auto` picked, and why (the training probe's answer; inference is timed in it):", "", *notes,
+                  ""]
     return "\n".join(lines)
 
 

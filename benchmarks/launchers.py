@@ -88,13 +88,17 @@ def table(rows: list[dict], argv: list[str]) -> str:
     lines = ["# Launcher start-up cost", "", *header(f"python -m benchmarks launchers {' '.join(argv)}"), "",
              "Each sweep: tiny jobs (2 epochs of 2 steps on 4 images, fp32, 1 torch thread, no report) into a fresh "
              "SQLite store. *Runs open*: time with at least one MLflow run open; *overlap*: run time hidden by "
-             "another run open at once; *first run opens*: from the command's start; *after the last*: to its exit.", "",
-             "| launcher | jobs | at once | wall (s) | Σ run times (s) | runs open (s) | overlap (s) | first run opens (s) "
+             "another run open at once; *first run opens*: from the command's start; *after the last*: to its exit.",
+             "",
+             "| launcher | jobs | at once | wall (s) | Σ run times (s) | runs open (s) | overlap (s) | first run opens "
+             "(s) "
              "| after the last (s) | **start-up per job (s)** |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['launcher']} | {r['jobs']} | {r['at_once']} | {r['wall']:.1f} | {r['runs']:.1f} | "
-                     f"{r['busy']:.1f} | {r['overlap']:.1f} | {r['head']:.1f} | {r['tail']:.1f} | **{r['per_job']:.1f}** |")
-    lines += ["", "start-up per job = (wall − runs open) / jobs: what the launcher costs beyond the training itself.", ""]
+                     f"{r['busy']:.1f} | {r['overlap']:.1f} | {r['head']:.1f} | {r['tail']:.1f} | "
+                     f"**{r['per_job']:.1f}** |")
+    lines += ["", "start-up per job = (wall − runs open) / jobs: what the launcher costs beyond the training itself.",
+              ""]
     return "\n".join(lines)
 
 
@@ -106,14 +110,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--launchers", default="basic,joblib", help=f"comma-separated, of: {', '.join(LAUNCHERS)}")
     parser.add_argument("--jobs", type=int, default=4, help="jobs in each sweep")
     parser.add_argument("--n-jobs", type=int, default=2, help="joblib's hydra.launcher.n_jobs")
-    parser.add_argument("--out", type=Path, default=Path("reports/bench/launchers.md"), help="markdown ('-': print only)")
+    parser.add_argument("--out", type=Path, default=Path("reports/bench/launchers.md"),
+                        help="markdown ('-': print only)")
     args = parser.parse_args(argv)
     launchers = [name for name in args.launchers.split(",") if name]
     why = {name: reason for name in launchers if (reason := unavailable(name))}
     for name, reason in why.items():
         print(f"skipping {name}: {reason}", file=sys.stderr)
     if len(why) == len(launchers):
-        raise SystemExit(f"no launcher to time ({'; '.join(why.values()) or 'none given'}): pass --launchers basic,joblib")
+        raise SystemExit(f"no launcher to time ({'; '.join(why.values()) or 'none given'}): pass --launchers "
+                         "basic,joblib")
     rows = []
     with tempfile.TemporaryDirectory(prefix="depthbench-launchers-") as tmp:
         for name in launchers:

@@ -46,10 +46,13 @@ def paired_summary(fp32: list[float], bf16: list[float], level: float = 0.95, po
 def _finished(store: str, model: str, precision: str, seed: int, overrides: list[str]):
     """The final test metrics of a FINISHED run of (model, precision, seed) and the overrides in ``store``, if any."""
     cfg = compose_config([*overrides, f"model={model}"])
-    where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'", f"params.`trainer.seed` = '{seed}'",
-             f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'", "attributes.status = 'FINISHED'"]
+    where = [f"params.model = '{model}'", f"params.`trainer.precision` = '{precision}'",
+             f"params.`trainer.seed` = '{seed}'",
+             f"params.schedule = '{cfg.schedule.name}'", f"params.subset = '{cfg.subset}'",
+             "attributes.status = 'FINISHED'"]
     phases = tracking.flatten({"p": OmegaConf.to_container(cfg.schedule.phases)})["p"]  # as the runs logged them
-    runs = [r for r in tracking.search_runs(store, "depthbench", " and ".join(where), order_by=["attributes.end_time DESC"])
+    runs = [r for r in tracking.search_runs(store, "depthbench", " and ".join(where),
+                                            order_by=["attributes.end_time DESC"])
             if r.data.params.get("schedule.phases") == phases]
     if not runs:
         return None
@@ -66,9 +69,10 @@ def precision_check(args) -> str:
 
     lines = ["# bf16 vs fp32: final test metrics over seeds", "",
              *header("python -m benchmarks precision " + " ".join(args.argv), f"at the start: {load()}"),
-             f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` for "
-             f"M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
-             f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)", ""]
+             f"- runs: `python -m depthbench model=M {' '.join(args.overrides)} trainer.precision=P trainer.seed=S` "
+             f"for M in {', '.join(args.models)}, P in fp32, bf16 and S in {', '.join(map(str, args.seeds))}; store "
+             f"`{args.store or 'a temporary one'}` (FINISHED runs of the same configuration found there are reused)",
+             ""]
     with tempfile.TemporaryDirectory() as tmp:
         store = args.store or f"sqlite:///{tmp}/mlflow.db"
         for model in args.models:
@@ -102,15 +106,16 @@ def _precision_table(model: str, results: dict[str, list[dict]], args) -> list[s
         a, b = [r[k] for r in results["fp32"]], [r[k] for r in results["bf16"]]
         p, spread = paired_summary(a, b), statistics.stdev(a)
         lines.append(f"| {k} | {statistics.mean(a):.4f} ± {spread:.4f} | {statistics.mean(b):.4f} ± "
-                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, {p['hi']:+.4f}] "
-                     f"| {p['mdd']:.4f} | {'yes' if abs(p['delta']) <= spread else 'no'} "
+                     f"{statistics.stdev(b):.4f} | {p['delta']:+.4f} | {p['sd']:.4f} | [{p['lo']:+.4f}, "
+                     f"{p['hi']:+.4f}] | {p['mdd']:.4f} | {'yes' if abs(p['delta']) <= spread else 'no'} "
                      f"| {'yes' if p['mdd'] <= args.matters else 'no: add seeds'} |")
     secs = {p: statistics.mean(r["seconds"] for r in rs) for p, rs in results.items()}
     commits = sorted({r["commit"] for rs in results.values() for r in rs})
     return [*lines, "", f"Trained at commit {', '.join(f'`{c}`' for c in commits)}. "
             f"Mean run time: fp32 {secs['fp32']:.0f} s, bf16 {secs['bf16']:.0f} s (as the runs ran: a busy "
             "machine inflates both). Pairing by seed removes the seed-to-seed spread, which dwarfs a rounding effect; "
-            "\"detectable Δ\" is the true difference a paired t-test at 5 % finds 80 % of the time with these seeds.", "",
+            "\"detectable Δ\" is the true difference a paired t-test at 5 % finds 80 % of the time with these seeds.",
+            "",
             "| seed | " + " | ".join(f"{k} fp32 | bf16" for k in METRICS) + " | runs (fp32, bf16) |",
             "|---|" + "---:|" * (2 * len(METRICS)) + "---|",
             *(f"| {seed} | " + " | ".join(f"{results['fp32'][i][k]:.4f} | {results['bf16'][i][k]:.4f}" for k in METRICS)

@@ -38,7 +38,8 @@ __all__ = ["main", "flops_per_image", "step_alone", "breakdown"]
 
 PARTS = ("data", "probe", "inputs", "eval", "speed", "checkpoint", "log_models")
 NAMES = {"data": "data (cached frames)", "probe": "precision probe (first run; cached after)",
-         "inputs": "stem-feature cache", "eval": "evaluations", "speed": "inference timing (speed/*)", "checkpoint": "checkpoints",
+         "inputs": "stem-feature cache", "eval": "evaluations", "speed": "inference timing (speed/*)",
+         "checkpoint": "checkpoints",
          "log_models": "model logging + final.pt", "other": "start-up, imports, run open/close"}
 
 
@@ -129,15 +130,17 @@ def bound(r: dict) -> str:
             f"{100 * alone / seconds:.0f} % of the step alone ({images} images in {seconds:.1f} s against "
             f"{alone:.1f} s), and the step alone reaches {100 * sum(p['limit'] for p in train) / alone:.0f} % of the "
             f"{r['precision']} matmul peak: " + ("the bound is the kernels' own speed on this model's layers."
-                                                 if alone / seconds > 0.9 else "the loop around the step costs the rest."))
+                                                 if alone / seconds > 0.9
+                                                 else "the loop around the step costs the rest."))
 
 
 def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps: int) -> str:
     lines = ["# Whole runs against their FLOP-limited time", "",
              *header(f"python -m benchmarks runs {' '.join(argv)}"),
-             f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 {peaks['matmul_bf16']:.0f}; "
-             f"3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}; after the runs: matmul fp32 "
-             f"{peaks['matmul_fp32 after']:.0f}, bf16 {peaks['matmul_bf16 after']:.0f} (the limits use the first)",
+             f"- peaks in this sitting (GFLOP/s): matmul fp32 {peaks['matmul_fp32']:.0f}, bf16 "
+             f"{peaks['matmul_bf16']:.0f}; 3×3 conv fp32 {peaks['conv_fp32']:.0f}, bf16 {peaks['conv_bf16']:.0f}; "
+             f"after the runs: matmul fp32 {peaks['matmul_fp32 after']:.0f}, bf16 {peaks['matmul_bf16 after']:.0f} "
+             "(the limits use the first)",
              "- FLOP-limited time = the part's FLOPs (FlopCounterMode) / the matmul peak of the precision the run "
              "trained in; efficiency = FLOP-limited / wall (the target: 85 %)", ""]
     for r in results:
@@ -157,7 +160,8 @@ def report(results: list[dict], peaks: dict[str, float], argv: list[str], steps:
                      f"{p['images'] / seconds:.1f}" if p.get("images") else ""]
             lines.append("| " + " | ".join(cells) + " |")
         limit = sum(p.get("limit") or 0 for p in r["parts"])
-        lines += [f"| **whole run** | | **{r['wall']:.1f}** | **{limit:.1f}** | **{100 * limit / r['wall']:.0f} %** | | |", "",
+        lines += [f"| **whole run** | | **{r['wall']:.1f}** | **{limit:.1f}** | **{100 * limit / r['wall']:.0f} %** "
+                  "| | |", "",
                   bound(r), ""]
     lines += [f"Step alone: {steps} training steps of the same model, precision, layout and batch size in this process "
               "(Adam, a mean-square loss, two warm-ups first), nothing else around them.", ""]
@@ -217,7 +221,8 @@ def main(argv: list[str] | None = None) -> None:
                     p["limit"] = None if p["part"] != "other" else 0.0
             print(f"{name}: {r['wall']:.1f} s", file=sys.stderr)
             results.append(r)
-        after = machine_peaks()  # the same machine, minutes later: a shared VM's speed drifts, and this shows by how much
+        # the same machine, minutes later: a shared VM's speed drifts, and this shows by how much
+        after = machine_peaks()
         peaks = {**peaks, **{f"{k} after": v for k, v in after.items()}}
     text = report(results, peaks, argv, args.steps)
     print(text)

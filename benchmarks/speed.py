@@ -45,9 +45,11 @@ QUIET = ["trainer.snapshot_images=2"]
 # -- one configuration, the harness's way and the textbook way ----------------------------------
 def _bench_cfg(model: str, precision: str, cache: bool, layout: bool | None, compiled: bool, args):
     steps = args.bf16_steps if precision == "bf16" else args.steps  # auto picks bf16 only where it is fast
-    overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}", f"trainer.cache_features={str(cache).lower()}",
+    overrides = [*args.overrides, f"model={model}", f"trainer.precision={precision}",
+                 f"trainer.cache_features={str(cache).lower()}",
                  f"trainer.compile={str(compiled).lower()}", "schedule=constant",
-                 f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]", "schedule.snapshot_epochs=[]",
+                 f"schedule.phases=[{{start:0,end:{steps + 1},lr:1e-3,batch_size:{args.batch}}}]",
+                 "schedule.snapshot_epochs=[]",
                  f"subset={args.batch}", f"data.test_limit={args.test_images}", "trainer.eval_every=1000000",
                  f"trainer.eval_batch_size={args.batch * 2}", *QUIET]
     if layout is not None:
@@ -77,12 +79,14 @@ def harness(cfg, store: str, data) -> dict:
     # counted on the eager fp32 forward (bf16 runs cache their stem features in bf16)
     fwd, step = train_flops(plain, model, engine.as_input(test_x[:1], s.device).float())
     forward = engine.fast_forward(plain, model, s, c.trainer.compile)
-    engine.predict(forward, model, test_x, s, c.trainer.eval_batch_size)  # warm-up (and compilation, with trainer.compile)
+    # warm-up (and compilation, with trainer.compile)
+    engine.predict(forward, model, test_x, s, c.trainer.eval_batch_size)
     tic = time.perf_counter()
     engine.predict(forward, model, test_x, s, c.trainer.eval_batch_size)
     eval_s = time.perf_counter() - tic
     cached = c.trainer.cache_features and has_frozen_stems(model)
-    return {"precision": s.precision, "channels_last": s.channels_last, "train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
+    return {"precision": s.precision, "channels_last": s.channels_last,
+            "train": len(train_set) * len(epochs[1:]) / sum(epochs[1:]), "eval": len(test_set) / eval_s,
             "logging": tracker.logging_seconds / wall, "wall": wall, "fwd_flops": fwd, "step_flops": step,
             "cache_s": setup / (len(train_set) + len(test_set)) if cached else None}
 
@@ -170,7 +174,8 @@ def speed(args) -> str:
                 s, _ = fast_path(checked(base), build(base.model.net), data[1], int(base.subset))
                 config_layout = s.channels_last
             if "fp32" in args.precisions:
-                variants.append(("fp32", True, not config_layout, False))  # the other layout: the YAML choice's evidence
+                # the other layout: the YAML choice's evidence
+                variants.append(("fp32", True, not config_layout, False))
                 if has_frozen_stems(build(base.model.net)):
                     variants.append(("fp32", False, None, False))  # frozen stems recomputed every step
                 if args.compile:
@@ -205,10 +210,11 @@ def speed(args) -> str:
     lines += ["", "## Machine peak (measured)", "",
               "| kernel | fp32 GFLOP/s | bf16 GFLOP/s |", "|---|---:|---:|",
               f"| matmul {args.peak_size}³ | {peaks['matmul_fp32']:.1f} | {peaks['matmul_bf16']:.1f} |",
-              f"| conv 3×3 {max(args.peak_size // 8, 1)}→{max(args.peak_size // 8, 1)} ch, 57×76 | {peaks['conv_fp32']:.1f} | {peaks['conv_bf16']:.1f} |",
+              f"| conv 3×3 {max(args.peak_size // 8, 1)}→{max(args.peak_size // 8, 1)} ch, 57×76 | "
+              f"{peaks['conv_fp32']:.1f} | {peaks['conv_bf16']:.1f} |",
               "", f"MLflow logging per train step (in the same store): harness tracker "
-              f"{1e3 * logging['harness']:.2f} ms (4 values, one log_batch per 8 steps: the engine's most frequent flush "
-              f"in the paper's first phase), textbook "
+              f"{1e3 * logging['harness']:.2f} ms (4 values, one log_batch per 8 steps: the engine's most frequent "
+              f"flush in the paper's first phase), textbook "
               f"`mlflow.log_metric` {1e3 * logging['textbook']:.2f} ms.",
               "", f"## Throughput ({args.steps} timed steps (bf16: {args.bf16_steps}) of batch {args.batch} after one "
               f"warm-up step; "
@@ -274,8 +280,8 @@ def _targets(targets, fp32_rows, bf16_rows, peaks, args) -> list[str]:
         # with both loops equally efficient, the speed-up cannot exceed the FLOP ratio of their steps
         bound = tb["step_flops"] / h["step_flops"]
         gain = peaks["matmul_bf16"] / peaks["matmul_fp32"]
-        out.append(f"- {model}: harness (default `trainer.precision=auto`, which chose {h['precision']}) {ratio:.2f}× the "
-                   f"textbook fp32 loop's train images/s (target ≥ {want}×: "
+        out.append(f"- {model}: harness (default `trainer.precision=auto`, which chose {h['precision']}) {ratio:.2f}× "
+                   f"the textbook fp32 loop's train images/s (target ≥ {want}×: "
                    f"{'reached' if ratio >= want else 'missed'}); the textbook step costs {bound:.2f}× the harness "
                    f"step's FLOPs, the rest must come from FLOP/s: this machine's bf16 matmul peak is {gain:.1f}× its "
                    f"fp32 peak ({'≥' if gain >= 4 else 'under'} the 4× the target assumes of an AMX CPU).")
@@ -301,13 +307,15 @@ def main(argv: list[str] | None = None) -> None:
     sp.add_argument("--models", type=csv(), default=["pure", "transfer"])
     sp.add_argument("--precisions", type=csv(), default=["fp32", "bf16"])
     sp.add_argument("--bf16-models", type=csv(), default=["pure"],
-                    help="models with bf16 rows: without AMX, bf16 runs the transfer stems at <1 GFLOP/s (tens of minutes)")
+                    help="models with bf16 rows: without AMX, bf16 runs the transfer stems at <1 GFLOP/s (tens of "
+                         "minutes)")
     sp.add_argument("--compile", action="store_true", help="add a trainer.compile=true row per model (slow to compile)")
     sp.add_argument("--repeats", type=int, default=1, help="interleaved repeats; the table shows medians")
     sp.add_argument("--peak-reps", type=int, default=3)
     sp.add_argument("--logging-steps", type=int, default=200, help="steps of the MLflow logging-cost measurement")
     sp.add_argument("--peak-size", type=int, default=1024, help="matmul size n of the n×n×n peak measurement")
-    sp.add_argument("--device", default=None, help="trainer.device for every run: cpu, cuda (default: the config's auto)")
+    sp.add_argument("--device", default=None,
+                    help="trainer.device for every run: cpu, cuda (default: the config's auto)")
     sp.add_argument("--out", type=Path, default=REPORT / "README.md",
                     help="markdown report, relative to the current folder ('-': print only)")
     args = sp.parse_args(argv)

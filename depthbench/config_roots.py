@@ -1,6 +1,7 @@
 """Where Hydra finds depthbench's configs: the package's ``conf/`` (the primary config and its groups), the studies
 and launcher profiles of ``sweeps/`` (groups ``experiment`` and ``launcher``), and a user's own ``./conf`` and
-``./sweeps`` in the folder a command runs from (docs/install.md). Light: Hydra's plugin scan imports it at each start."""
+``./sweeps`` in the folder a command runs from (docs/install.md). Light: Hydra's plugin scan imports it at each
+start."""
 from __future__ import annotations
 
 from pathlib import Path

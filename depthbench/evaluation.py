@@ -87,8 +87,8 @@ class Evaluator:
             known = self.gt_m[torch.isfinite(self.gt_m) & (self.gt_m > 0)]
             spans = f"it spans {float(known.min()):.3g}-{float(known.max()):.3g} m" if known.numel() else "it has none"
             raise DepthbenchError(
-                f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={data.min_depth} and "
-                f"data.max_depth={self.upper} m inside data.eval.crop={e.crop} ({spans}), so nothing can be "
+                f"no ground-truth pixel of the {len(test)} test images lies between data.min_depth={data.min_depth} "
+                f"and data.max_depth={self.upper} m inside data.eval.crop={e.crop} ({spans}), so nothing can be "
                 f"measured: widen the depth range to cover it (e.g. data.min_depth=0.001 data.max_depth=10.0).")
 
     @property

@@ -33,7 +33,8 @@ def run_job(cfg: DictConfig) -> float | None:
     runs: list[str] = []  # the job's run, once it exists: FINISHED or not, it gets Hydra's job log
     typed = None
     try:
-        typed = checked(cfg)  # the job's one check, before importing torch and MLflow: a bad value is refused in a second
+        # the job's one check, before importing torch and MLflow: a bad value is refused in a second
+        typed = checked(cfg)
         from depthbench.runner import run
 
         result = run(cfg, overrides=list(hc.overrides.task), opened=runs.append, typed=typed)
@@ -55,6 +56,7 @@ def run_job(cfg: DictConfig) -> float | None:
             from depthbench import tracking
 
             # Hydra's job log (as far as it is written now) and its .hydra/ config
-            tracking.attach(tracking.resolve_uri(typed.tracking), runs[-1], [out / f"{hc.job.name}.log", out / ".hydra"],
+            tracking.attach(tracking.resolve_uri(typed.tracking), runs[-1],
+                            [out / f"{hc.job.name}.log", out / ".hydra"],
                             "hydra")
     return None

@@ -25,5 +25,6 @@ def final_metric_problem(key: str, where: str) -> str | None:
     prefix, _, name = str(key).partition("/")
     if prefix in FINAL_PREFIXES and name in METRICS:
         return None
-    return (f"{where}={key} is not a final metric a run logs: use {' or '.join(p + '/<metric>' for p in FINAL_PREFIXES)}"
-            f" with <metric> one of {', '.join(METRICS)} (e.g. {where}=test_norm/abs_rel).")
+    return (f"{where}={key} is not a final metric a run logs: use "
+            f"{' or '.join(p + '/<metric>' for p in FINAL_PREFIXES)} with <metric> one of {', '.join(METRICS)} (e.g. "
+            f"{where}=test_norm/abs_rel).")

@@ -1,4 +1,5 @@
-"""``trainer.precision=auto`` and ``model.channels_last=null``: the fast path measured on this machine, not fixed in YAML.
+"""``trainer.precision=auto`` and ``model.channels_last=null``: the fast path measured on this machine, not fixed in
+YAML.
 
 The same code is 3.5× faster in bf16 on a CPU with AMX and 11× slower on one without, and NHWC
 helps one model and slows another. So a probe decides, once per (machine, torch, model, input):
@@ -42,7 +43,8 @@ from depthbench.errors import DepthbenchError
 from depthbench.safe_io import atomic_write
 from depthbench.models import has_frozen_stems
 
-__all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "cpu_flags", "machine", "resolve", "choose", "decide", "slowdown", "best_seconds",
+__all__ = ["Choice", "CHECKED_IMAGES", "path_name", "probe_batch_size", "cpu_name", "cpu_flags", "machine", "resolve",
+           "choose", "decide", "slowdown", "best_seconds",
            "check_paths", "time_step"]
 
 log = logging.getLogger(__name__)
@@ -53,8 +55,8 @@ KERNEL_GATE = 1.2
 CLEARLY_FASTER = 1.3  # a bf16 step must beat fp32 by this much to be chosen (rounding costs something)
 LAYOUT_GAIN = 1.05  # NHWC must beat NCHW by this much (a tie keeps the plain layout)
 SLOWDOWN_WARNING = 1.5  # an explicit choice this much slower than the other precision gets a warning
-# a path's gradient must point where plain fp32's does: bf16 autocast gives 0.976–0.998 on Model 1 (tiny to full inputs), a broken
-# kernel NaN or noise
+# a path's gradient must point where plain fp32's does: bf16 autocast gives 0.976–0.998 on Model 1 (tiny to full
+# inputs), a broken kernel NaN or noise
 AGREEMENT = 0.9
 # the gradient check's batch: the probe batch's first images. A broken kernel showed at every size tried (1-4
 # images at the tests' sizes, 4 and 32 at full size), and the child's five steps at batch 32 took ~10 s of Model 1's
@@ -252,7 +254,8 @@ def check_paths(model: torch.nn.Module, x: torch.Tensor, device: torch.device, p
     broken: dict[str, str] = {}
     todo = list(paths)
     while todo:
-        payload = pickle.dumps((copy.deepcopy(model).cpu(), x[:CHECKED_IMAGES].cpu(), device, todo, cache_stems, torch.get_num_threads()))
+        payload = pickle.dumps((copy.deepcopy(model).cpu(), x[:CHECKED_IMAGES].cpu(), device, todo, cache_stems,
+                                torch.get_num_threads()))
         with tempfile.TemporaryFile() as given, tempfile.TemporaryFile() as err:
             given.write(payload)  # from a file, not a pipe: a child that never reads cannot block the run
             given.seek(0)
@@ -353,7 +356,8 @@ def decide(seconds: dict[str, float], layouts: tuple[bool, ...], bf16_checked: b
 
     kernel_gain = seconds["matmul_fp32"] / seconds["matmul_bf16"]
     if kernel_gain < KERNEL_GATE:
-        return choice("fp32", f"a bf16 matmul is {kernel_gain:.2f}x an fp32 one's speed here (under {KERNEL_GATE}x): fp32")
+        return choice("fp32",
+                      f"a bf16 matmul is {kernel_gain:.2f}x an fp32 one's speed here (under {KERNEL_GATE}x): fp32")
     bf16_layout = best_layout(seconds, "bf16", layouts)
     if bf16_layout is None:
         return choice("fp32", "no bf16 path computes this model's gradients correctly here: fp32")
@@ -373,7 +377,8 @@ def _refuse_broken(broken: dict[str, str], precision: str, channels_last: bool |
         raise DepthbenchError(
             f"trainer.precision={precision}"
             + ("" if channels_last is None else f" with model.channels_last={str(channels_last).lower()}")
-            + f" computes this model's gradients wrongly on this machine ({'; '.join(f'{p}: {broken[p]}' for p in paths)}): "
+            + " computes this model's gradients wrongly on this machine "
+              f"({'; '.join(f'{p}: {broken[p]}' for p in paths)}): "
             f"training would diverge or crash. Use trainer.precision=auto (it measures which paths work) or "
             f"trainer.precision=fp32" + ("" if channels_last is None else ", or model.channels_last=null") + ".")
 
@@ -407,7 +412,8 @@ def resolve(trainer, model_cfg, device: torch.device, model: torch.nn.Module, rg
     layouts = (False, True) if layout is None else (layout,)
     bf16_checked = model_cfg.bf16_checked
     key = {"machine": machine(device), "model": asdict(model_cfg), "input": list(rgb.shape), "cache_stems": cache_stems,
-           "layouts": layouts, "bf16_checked": bf16_checked, "version": 4}  # 2: the 1024³ gate, 3: check_paths, 4: layout at the batch
+           # 2: the 1024³ gate, 3: check_paths, 4: layout at the batch
+           "layouts": layouts, "bf16_checked": bf16_checked, "version": 4}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     path = Path(os.path.expanduser(trainer.cache_dir)) / "probes" / f"{digest}.json"
     choice = None
@@ -435,12 +441,14 @@ def resolve(trainer, model_cfg, device: torch.device, model: torch.nn.Module, rg
         # inductor lays convolutions out channels_last by itself, whatever the eager layout: a broken bf16 NHWC kernel
         # breaks the compiled bf16 path too (NaN at step 2 on the EPYC with AVX-512 bf16)
         if requested == "bf16":
-            _refuse_broken({"bf16": "trainer.compile runs it channels_last, " + choice.broken["bf16-nhwc"]}, "bf16", False)
+            _refuse_broken({"bf16": "trainer.compile runs it channels_last, " + choice.broken["bf16-nhwc"]}, "bf16",
+                           False)
         precision, channels_last = "fp32", bool(best_layout(choice.seconds, "fp32", layouts))
         choice = replace(choice, precision="fp32", channels_last=channels_last,
                          why=choice.why + "; compiled, bf16 runs channels_last, which is broken here: fp32")
     if requested != "auto":  # the probe chose the layout only: the tags say what the run trains with
         if requested == "bf16" and (warning := slowdown(choice.seconds)):
             log.warning("%s (%s)", warning, machine(device))
-        choice = replace(choice, why=f"precision {precision} set in the config; the probe alone would pick: {choice.why}")
+        choice = replace(choice,
+                         why=f"precision {precision} set in the config; the probe alone would pick: {choice.why}")
     return replace(choice, precision=precision, channels_last=channels_last)

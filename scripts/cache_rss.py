@@ -62,10 +62,12 @@ def main() -> None:
         for model, subset, budget in jobs:
             r = one_epoch(model, subset, budget, store, tmp)
             rows.append(r)
-            print(f"{model} subset={subset} budget={budget}: peak RSS {r['rss_gb']:.2f} GB, {r['wall']:.0f} s", flush=True)
+            print(f"{model} subset={subset} budget={budget}: peak RSS {r['rss_gb']:.2f} GB, {r['wall']:.0f} s",
+                  flush=True)
     print(f"\nCPU: {cpu_name()}, {os.cpu_count()} cores; load average at end: "
           f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}\n")
-    print("| model | subset | precision | cache budget | stem cache | peak RSS | wall |\n|---|---:|---|---|---|---:|---:|")
+    print("| model | subset | precision | cache budget | stem cache | peak RSS | wall "
+          "|\n|---|---:|---|---|---|---:|---:|")
     for r in rows:
         t = r["tags"]
         budget = f"{r['budget']} GB" if r["budget"] else "default (½ MemAvailable)"

@@ -22,7 +22,8 @@ LOSSES = ("rmse", "rmsle", "silog")
 SHORT = [
     "schedule=constant", "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]", "schedule.snapshot_epochs=[1]",
     "subset=4", "data.source.test_size=3", "trainer.eval_every=1", "trainer.snapshot_images=2",
-    "trainer.precision=fp32", "trainer.device=cpu", "trainer.threads=1", "trainer.seed=0", "trainer.cache_features=false",
+    "trainer.precision=fp32", "trainer.device=cpu", "trainer.threads=1", "trainer.seed=0",
+    "trainer.cache_features=false",
     "model.channels_last=false", "tracking.log_models=none", "tracking.system_metrics=false", "report.auto=false",
 ]
 

@@ -33,7 +33,8 @@ def main() -> None:
                 r = one_epoch(model, 8, None, store, tmp, (f"trainer.cache_dir={cache}", f"hydra.run.dir={cache}/run"),
                               {"ONEDNN_MAX_CPU_ISA": isa})
                 probe = re.search(r"precision probe \(([\d.]+) s", r["log"])
-                timings = {k: float(v) for k, v in re.findall(r"(\S+) ([\d.]+) ms", r["tags"].get("precision.probe", ""))}
+                timings = {k: float(v) for k, v in re.findall(r"(\S+) ([\d.]+) ms",
+                                                              r["tags"].get("precision.probe", ""))}
                 rows.append((isa, model, probe.group(1) if probe else "?", r["tags"].get("precision.chosen"),
                              r["tags"].get("channels_last.chosen"), r["tags"].get("precision.why", ""), timings))
                 print(rows[-1][:5], flush=True)

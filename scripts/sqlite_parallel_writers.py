@@ -4,8 +4,9 @@
 
 Each writer is a process (as a loky worker is) that opens a run in one initialised store, logs params and tags,
 then ``--batches`` log_batch calls of 4 metrics with no pause (a harder load than a training job's buffered
-flush every 5 s), logs ``--datasets`` datasets that every writer logs at the same moment (a barrier: as parallel jobs on the same
-frames do), with MLflow's plain ``log_inputs`` (not depthbench's retry), and ends it. Prints every error and counts, from the store, runs and metric steps (each exactly once).
+flush every 5 s), logs ``--datasets`` datasets that every writer logs at the same moment (a barrier: as parallel jobs on
+the same frames do), with MLflow's plain ``log_inputs`` (not depthbench's retry), and ends it. Prints every error and
+counts, from the store, runs and metric steps (each exactly once).
 
 It measures MLflow itself, so it calls MLflow's client directly, not ``depthbench.tracking``.
 """
@@ -72,11 +73,14 @@ def main() -> None:
         runs = client.search_runs([exp_id])
         bad = [f"{r.info.run_name} {k}: {len(steps)} steps, {len(set(steps))} distinct"
                for r in runs for k in (f"m{j}" for j in range(4))
-               if sorted(steps := [m.step for m in client.get_metric_history(r.info.run_id, k)]) != list(range(args.batches))]
-        bad += [f"{r.info.run_name}: {r.info.status}, {len(r.data.params)} params, {len(r.data.tags)} tags" for r in runs
-                if r.info.status != "FINISHED" or len(r.data.params) != 60 or len([t for t in r.data.tags if t[0] == "t"]) != 30]
-    print(f"{args.writers} writers x ({args.batches} metric batches, {args.datasets} shared datasets) in {seconds:.1f} s: {len(runs)} runs, "
-          f"{len(errors)} write errors, {len(bad)} incomplete records")
+               if sorted(steps := [m.step
+                                   for m in client.get_metric_history(r.info.run_id, k)]) != list(range(args.batches))]
+        bad += [f"{r.info.run_name}: {r.info.status}, {len(r.data.params)} params, {len(r.data.tags)} tags"
+                for r in runs
+                if r.info.status != "FINISHED" or len(r.data.params) != 60
+                or len([t for t in r.data.tags if t[0] == "t"]) != 30]
+    print(f"{args.writers} writers x ({args.batches} metric batches, {args.datasets} shared datasets) in {seconds:.1f} "
+          f"s: {len(runs)} runs, {len(errors)} write errors, {len(bad)} incomplete records")
     kinds = collections.Counter(("dataset: " if " dataset " in e else "metrics: " if " step " in e else "") +
                                 e.split(": ", 1)[1].split("\n")[0][:120] for e in errors)
     for kind, count in kinds.most_common():

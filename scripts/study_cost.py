@@ -9,11 +9,11 @@ Also each study's floating-point work (PFLOP, from the per-image counts TRAIN_GF
 a GPU's measured throughput turns into time. Each job is composed as the sweep will launch it
 (``depthbench.sweep.cost.job_costs``: the cost model lives there, and a sweep prints it for its own jobs at its start).
 Training images = Σ over phases of epochs × subset; test images = evaluations (every eval_every epochs, each
-snapshot, the end) × the test split. A test image costs ``EVAL_RATIO`` of a training image (forward only: the ratio of eval to train images/s in
-reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged models: seconds
-to a minute) are left out of the Xeon's numbers; they are small next to hours. A model option measured
-nowhere (a newcomer's) is estimated from its own FLOP count (a train step's, as the benchmark counts it), at pure's measured
-seconds per GFLOP on each machine (marked * in the table).
+snapshot, the end) × the test split. A test image costs ``EVAL_RATIO`` of a training image (forward only: the ratio of
+eval to train images/s in reports/bench/README.md). Fixed costs per run (start-up, probes, frozen-stem cache, logged
+models: seconds to a minute) are left out of the Xeon's numbers; they are small next to hours. A model option measured
+nowhere (a newcomer's) is estimated from its own FLOP count (a train step's, as the benchmark counts it), at pure's
+measured seconds per GFLOP on each machine (marked * in the table).
 """
 from __future__ import annotations
 
@@ -26,7 +26,8 @@ from hydra import compose, initialize_config_dir
 import depthbench.config.schema  # noqa: F401  registers the schemas before Hydra composes
 from depthbench.sweep.flops import train_flops
 from depthbench.config import CONF_DIR, compose_config
-from depthbench.sweep.cost import ESTIMATED, EVAL_GFLOP, MACHINES, TRAIN_GFLOP, counted_gflop, gflop, human, job_costs, seconds
+from depthbench.sweep.cost import (ESTIMATED, EVAL_GFLOP, MACHINES, TRAIN_GFLOP, counted_gflop, gflop, human, job_costs,
+                                   seconds)
 from depthbench.runner import build
 from depthbench.config.studies import README, names, row, with_table
 
@@ -79,7 +80,8 @@ def main() -> None:
         return
     machines = dict(MACHINES)
     if args.train:
-        machines["given"] = {**MACHINES["2-core AMD EPYC, fp32"], **{k: float(v) for k, v in (a.split("=") for a in args.train)}}
+        machines["given"] = {**MACHINES["2-core AMD EPYC, fp32"],
+                             **{k: float(v) for k, v in (a.split("=") for a in args.train)}}
     rows = {}
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         print(f"| study | jobs | train / test images | PFLOP | {' | '.join(machines)} |")
@@ -93,7 +95,8 @@ def main() -> None:
             rows[study] = row(study, n, " · ".join(human(seconds(by, m)) for m in MACHINES.values()),
                               f"not measured; {pflop:.1f} PFLOP")
     if ESTIMATED:
-        counted = ", ".join(f"{v} {e:.2f} GFLOP forward, {t:.2f} a train step" for v, (t, e) in sorted(ESTIMATED.items()))
+        counted = ", ".join(f"{v} {e:.2f} GFLOP forward, {t:.2f} a train step" for v,
+                            (t, e) in sorted(ESTIMATED.items()))
         print(f"\n\\* measured nowhere: {counted}, "
               f"costed at pure's seconds per train GFLOP.")
     if args.readme:

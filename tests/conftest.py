@@ -20,7 +20,8 @@ from omegaconf import open_dict
 from depthbench.config import CONF_DIR, compose_config
 
 pytest.register_assert_rewrite("tests.helpers")  # its assert_* helpers say what differed, as a test's asserts do
-pytest_plugins = ["tests.servers"]  # the real-server fixtures: postgres, postgres_db (mlflow_server is a context manager)
+# the real-server fixtures: postgres, postgres_db (mlflow_server is a context manager)
+pytest_plugins = ["tests.servers"]
 
 # Each xdist worker's torch (and every process it starts) gets its share of the cores, not all of them: two workers of
 # two OpenMP threads each on 2 cores made a tiny run 2-4× slower than one thread each (their threads spin waiting
@@ -60,7 +61,8 @@ LONGEST_FILES_FIRST = ["test_rules.py", "test_studies.py", "test_runner.py", "te
 @pytest.hookimpl(tryfirst=True)
 def pytest_cmdline_main(config):
     """``-n 2 --dist loadfile`` unless the command line says otherwise, where pytest-xdist is installed; without it (or
-    with ``-p no:xdist``) a plain ``pytest`` runs the tests in one process. Before xdist's own hook, which reads them."""
+    with ``-p no:xdist``) a plain ``pytest`` runs the tests in one process. Before xdist's own hook, which reads
+    them."""
     if config.pluginmanager.hasplugin("xdist") and not hasattr(config, "workerinput") \
             and config.option.numprocesses is None and config.option.dist == "no":
         config.option.numprocesses, config.option.dist = 2, "loadfile"

@@ -105,7 +105,8 @@ def fake_run(uri: str, experiment: str = "depthbench", *, model: str = "pure", l
         tracker.log_text(pd.DataFrame(table).to_csv(index=False), f"metrics/per_image_epoch_{epochs:05d}.csv")
         if snapshots:
             rgb = (255 * _scene(image_size, 3, 0)).to(torch.uint8)
-            tracker.log_state({"rgb": rgb, "gt": _scene(output_size, 1, 0) + 0.1, "index": torch.arange(2)}, "predictions/inputs.pt")
+            tracker.log_state({"rgb": rgb, "gt": _scene(output_size, 1, 0) + 0.1, "index": torch.arange(2)},
+                              "predictions/inputs.pt")
     except Exception as e:
         tracker.__exit__(type(e), e, e.__traceback__)
         return tracker.run_id

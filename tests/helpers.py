@@ -75,7 +75,8 @@ def depthbench_env(cache, **extra):
 
 def start(cwd, *args, cache, prefix=(), **env):
     return subprocess.Popen([*prefix, sys.executable, "-m", "depthbench", *args], cwd=cwd,
-                            env=depthbench_env(cache, **env), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            env=depthbench_env(cache, **env), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
 
 
 def finish(proc, timeout=300) -> tuple[int, str]:
@@ -289,7 +290,8 @@ def assert_steps_once(client, run, n_steps):
     for key in run.data.metrics:
         steps = [m.step for m in client.get_metric_history(run.info.run_id, key)]
         assert len(steps) == len(set(steps)), f"{run.info.run_name} {key}: a step logged twice: {steps}"
-    assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "train/loss")) == list(range(1, n_steps + 1))
+    assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "train/loss")) == list(range(1,
+                                                                                                          n_steps + 1))
     assert [m.step for m in client.get_metric_history(run.info.run_id, "test_norm/rmse")] == [n_steps]
 
 

@@ -11,7 +11,8 @@ import re
 import shutil
 from contextlib import contextmanager
 
-__all__ = ["sweep_runs", "chromium_path", "playwright_missing", "browser", "open_training_view", "expand_run", "show_metric_columns",
+__all__ = ["sweep_runs", "chromium_path", "playwright_missing", "browser", "open_training_view", "expand_run",
+           "show_metric_columns",
            "run_row", "table_cell"]
 
 # the assistant panel opens itself on a first visit and would cover a third of every screenshot

@@ -34,7 +34,8 @@ PAIRINGS = list(itertools.product(LAUNCHERS, SWEEPERS, TRACKING))
 SMOKED = [("basic", "search", "server"), ("joblib", "basic", "server"), ("joblib", "search", "server"),
           ("slurm", "basic", "server"), ("slurm", "search", "sqlite"), ("slurm", "search", "server")]
 
-# two jobs each, one epoch of 4 images (a search: 3 epochs, the fewest schedule=searched's three phases allow), no report
+# two jobs each, one epoch of 4 images (a search: 3 epochs, the fewest schedule=searched's three phases allow), no
+# report
 SMOKE = ["trainer.threads=1", "trainer.precision=fp32", "model.channels_last=false", "tracking.system_metrics=false",
          "report.auto=false"]
 JOBS = {"basic": [*TINY, *ONE_EPOCH, "trainer.seed=0,1"],

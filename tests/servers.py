@@ -147,7 +147,8 @@ def postgres_cluster():
 
 @pytest.fixture(scope="session")
 def postgres(postgres_cluster) -> str:
-    """The session's database ``mlflow``: a SQLAlchemy URI (``postgresql+psycopg2://postgres@127.0.0.1:<port>/mlflow``)."""
+    """The session's database ``mlflow``: a SQLAlchemy URI
+    (``postgresql+psycopg2://postgres@127.0.0.1:<port>/mlflow``)."""
     return postgres_cluster.uri("mlflow")
 
 

@@ -121,7 +121,8 @@ PartitionName=debug Nodes={self.node} Default=YES MaxTime=INFINITE State=UP
         key.chmod(0o400)
         m.chmod(0o700)
         self._spawn("munged", "--foreground", "--force", f"--socket={m / 'munge.socket'}", f"--key-file={key}",
-                    f"--pid-file={m / 'munged.pid'}", f"--seed-file={m / 'munged.seed'}", f"--log-file={m / 'munged.log'}")
+                    f"--pid-file={m / 'munged.pid'}", f"--seed-file={m / 'munged.seed'}",
+                    f"--log-file={m / 'munged.log'}")
         self._wait(lambda: (m / "munge.socket").exists(), "munged's socket")
         self._spawn("slurmctld", "-D", "-i", "-f", str(self.conf))
         self._spawn("slurmd", "-D", "-f", str(self.conf), "-N", self.node)

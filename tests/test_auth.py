@@ -80,7 +80,8 @@ def team(postgres_cluster, tmp_path_factory):
     db = postgres_cluster.create_database("team_auth")
     state, artifacts = root / "state", root / "artifacts"
     _, env = recipe.start_command(recipe.parse_args(_recipe_args(state, backend_store_uri=db)))
-    extra = {k: env[k] for k in ("MLFLOW_AUTH_CONFIG_PATH", "MLFLOW_AUTH_ADMIN_PASSWORD", "MLFLOW_FLASK_SERVER_SECRET_KEY")}
+    extra = {k: env[k] for k in ("MLFLOW_AUTH_CONFIG_PATH", "MLFLOW_AUTH_ADMIN_PASSWORD",
+                                 "MLFLOW_FLASK_SERVER_SECRET_KEY")}
     server = start_mlflow_server(db, artifacts, extra_args=["--app-name", "basic-auth"], env=extra)
     saved = {k: os.environ.get(k) for k in CREDENTIALS}
     try:
@@ -174,7 +175,8 @@ def test_the_recipes_server_refuses_anonymous_requests_and_the_old_default_admin
         assert requests.get(probe, timeout=10).status_code == 401
         assert requests.get(probe, auth=("admin", recipe.LEGACY_ADMIN_PASSWORD), timeout=10).status_code == 401
         assert requests.get(probe, auth=("admin", admin_pw), timeout=10).status_code == 200
-        assert not old.authenticate_user("admin", recipe.LEGACY_ADMIN_PASSWORD)  # rotated in the store, not just blocked
+        # rotated in the store, not just blocked
+        assert not old.authenticate_user("admin", recipe.LEGACY_ADMIN_PASSWORD)
         assert admin_pw not in "".join(lines) and admin_pw not in (state / "basic_auth.ini").read_text()
     finally:
         os.killpg(proc.pid, signal.SIGTERM)  # the recipe stops the server it started
@@ -187,7 +189,8 @@ def test_the_recipes_server_refuses_anonymous_requests_and_the_old_default_admin
 
 def test_a_wrong_password_fails_in_seconds(team, tmp_path, frame_cache):
     rc, out, seconds = _run(["-m", "depthbench", *JOB, f"tracking.uri={team.url}"], tmp_path,
-                            _env(frame_cache, MLFLOW_TRACKING_USERNAME="alice", MLFLOW_TRACKING_PASSWORD="not-her-pw-1"))
+                            _env(frame_cache, MLFLOW_TRACKING_USERNAME="alice",
+                                 MLFLOW_TRACKING_PASSWORD="not-her-pw-1"))
     assert rc == 2 and "Traceback" not in out, out[-3000:]
     assert f"the MLflow tracking server {team.url} refused user 'alice' (HTTP 401" in out, out[-3000:]
     assert "Nothing was spooled" in out and not list(tmp_path.rglob("*.spool.jsonl"))
@@ -295,8 +298,10 @@ def test_no_password_is_left_anywhere(team, alice_sweep, tmp_path):
 def test_a_refused_config_leaves_no_password_in_hydras_files(tmp_path):
     """A job refused by the rules (before any store is touched) has cleaned Hydra's .hydra/ files and its message."""
     secret = "s3cr3t-refused"
-    done = subprocess.run([sys.executable, "-m", "depthbench", "tracking=server", f"tracking.uri=http://u:{secret}@127.0.0.1:9",
-                           "subset=-1", f"hydra.run.dir={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True, text=True,
+    done = subprocess.run([sys.executable, "-m", "depthbench", "tracking=server",
+                           f"tracking.uri=http://u:{secret}@127.0.0.1:9",
+                           "subset=-1", f"hydra.run.dir={tmp_path / 'out'}"], cwd=tmp_path, capture_output=True,
+                          text=True,
                           timeout=120, env={**{k: v for k, v in os.environ.items() if k not in CREDENTIALS},
                                             "TQDM_DISABLE": "1"})  # not the credentials _as left in this process
     assert done.returncode == 2, done.stderr[-2000:]

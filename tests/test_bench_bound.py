@@ -57,7 +57,8 @@ def test_a_tiny_steps_classes_add_up_to_it_and_its_convolutions_are_found():
     assert b["kept"] == pytest.approx(sum(v for k, v in groups.items() if k not in FLOP_GROUPS))
     assert b["seconds"] == pytest.approx(b["kept"] + (flops["conv_fwd"] + flops["conv_bwd"]) / 100e9)
     slower = step_bound(groups, flops, {**peaks, "conv_bwd_fp32": 50.0}, "fp32")  # backward at its own measured speed
-    assert slower["seconds_bwd_alone"] == pytest.approx(b["seconds"] + flops["conv_bwd"] / 50e9 - flops["conv_bwd"] / 100e9)
+    assert slower["seconds_bwd_alone"] == pytest.approx(b["seconds"] + flops["conv_bwd"] / 50e9
+                                                        - flops["conv_bwd"] / 100e9)
 
 
 @pytest.mark.slow  # the machine's peaks (1024³ matmuls), a probe-free tiny run, an MLflow store: ~15 s
@@ -74,7 +75,8 @@ def test_bench_bound_writes_its_report_on_a_tiny_run(tmp_path):
 
 
 def test_the_verdict_says_reached_out_of_reach_or_within_reach():
-    assert verdict(1.3, 1.2, 1.0).startswith("out of reach: even with every convolution at the 3×3 conv peak the step is 1.20×")
+    assert verdict(1.3, 1.2,
+                   1.0).startswith("out of reach: even with every convolution at the 3×3 conv peak the step is 1.20×")
     assert verdict(1.1, 0.9, 1.0).startswith("within reach")
     assert verdict(0.9, 1.05, 1.0).startswith("reached: the step already takes 0.900 s (its convolutions beat")
     assert verdict(0.9, 0.8, 1.0) == "reached: the step already takes 0.900 s"

@@ -18,6 +18,7 @@ def test_the_basic_launcher_is_timed_from_a_real_sweep(tmp_path, frame_cache, mo
     out = tmp_path / "launchers.md"
     main(["launchers", "--launchers", "basic,ray", "--jobs", "2", "--out", str(out)])
     (row,) = [line.split("|") for line in out.read_text().splitlines() if line.startswith("| basic |")]
-    jobs, wall, runs, busy, per_job = int(row[2]), float(row[4]), float(row[5]), float(row[6]), float(row[10].strip(" *"))
+    jobs, wall, runs, busy, per_job = (int(row[2]), float(row[4]), float(row[5]), float(row[6]),
+                                       float(row[10].strip(" *")))
     assert jobs == 2 and 0 < runs <= busy + 0.1 < wall and per_job == pytest.approx((wall - busy) / 2, abs=0.1)
     assert "load average" in out.read_text() and "CPU:" in out.read_text()

@@ -38,10 +38,12 @@ def test_nyu_without_the_file_says_where_to_get_it(tmp_path, frame_cache):
 @pytest.mark.slow
 def test_a_job_outside_the_test_workers_takes_torchs_default_threads(tmp_path, frame_cache):
     """The tests' xdist workers give each torch one core's share (OMP_NUM_THREADS, tests/conftest.py); a user's job has
-    no such variable and trainer.threads=null: torch's own default (what a bare torch here takes), as its timing says."""
+    no such variable and trainer.threads=null: torch's own default (what a bare torch here takes), as its timing
+    says."""
     env = depthbench_env(frame_cache)
     env.pop("OMP_NUM_THREADS", None)
-    out = subprocess.run([sys.executable, "-m", "depthbench", *TINY, "trainer.threads=null", "trainer.time_inference=true",
+    out = subprocess.run([sys.executable, "-m", "depthbench", *TINY, "trainer.threads=null",
+                          "trainer.time_inference=true",
                           *TINY_PURE],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -84,11 +86,13 @@ def test_a_failed_job_does_not_stop_the_sweep(tmp_path, frame_cache):
                      f"model.net.checkpoint_dir={tmp_path}", cache=frame_cache)
     assert out.returncode != 0
     assert "1 of 2 runs did not finish" in out.stderr + out.stdout
-    by_mode = {r.data.params.get("model.net.pretrained"): r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags}
+    by_mode = {r.data.params.get("model.net.pretrained"): r for r in runs(tmp_path)
+               if "mlflow.parentRunId" in r.data.tags}
     assert by_mode["imagenet"].info.status == "FAILED" and "not found in" in by_mode["imagenet"].data.tags["error"]
     assert by_mode["none"].info.status == "FINISHED"
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     for r in by_mode.values():  # failed or not, each job's run has its Hydra job log and .hydra/
-        assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra", "hydra/depthbench.log"}
+        assert {f.path for f in client.list_artifacts(r.info.run_id, "hydra")} == {"hydra/.hydra",
+                                                                                   "hydra/depthbench.log"}
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     assert parent.info.status == "FAILED"

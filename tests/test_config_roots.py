@@ -16,7 +16,8 @@ def test_a_users_own_conf_and_sweeps_add_options(tmp_path, monkeypatch):
     (tmp_path / "conf" / "model" / "pure.yaml").write_text("name: not_the_shipped_one\n")
     (tmp_path / "sweeps" / "experiment").mkdir(parents=True)
     (tmp_path / "sweeps" / "experiment" / "my_study.yaml").write_text(
-        "# @package _global_\ndefaults:\n  - override /loss: rmsle\nhydra:\n  sweeper:\n    params:\n      subset: 8,16\n")
+        "# @package _global_\ndefaults:\n  - override /loss: rmsle\nhydra:\n  sweeper:\n    params:\n      subset: "
+        "8,16\n")
     monkeypatch.chdir(tmp_path)
     assert compose_config(["model=mine"]).model.name == "mine"
     cfg = compose_config(["experiment=my_study"], return_hydra_config=True)
@@ -26,7 +27,8 @@ def test_a_users_own_conf_and_sweeps_add_options(tmp_path, monkeypatch):
 
 def test_the_local_config_applies_after_everything_else(tmp_path, monkeypatch):
     (tmp_path / "conf" / "local").mkdir(parents=True)
-    (tmp_path / "conf" / "local" / "default.yaml").write_text("# @package _global_\ntrainer:\n  seed: 7\ntracking:\n  log_models: none\n")
+    (tmp_path / "conf" / "local" / "default.yaml").write_text("# @package _global_\ntrainer:\n  seed: 7\ntracking:\n  "
+                                                              "log_models: none\n")
     monkeypatch.chdir(tmp_path)
     assert compose_config().trainer.seed == 7
     assert compose_config(["experiment=model0_vs_paper"]).tracking.log_models == "none", "local comes after the study"

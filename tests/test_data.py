@@ -49,7 +49,8 @@ def test_draw_subset_is_deterministic_distinct_and_sorted():
 
 
 def test_synthetic_source_caches_frames(tmp_path, monkeypatch):
-    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path),
+                 frame_size=(120, 160))
     first = src.load("train", np.array([1, 3]), (57, 76), (14, 19))
     assert first.rgb.shape == (2, 3, 57, 76) and first.raw.shape == first.filled.shape == (2, 1, 14, 19)
     assert (first.filled > 0).all()
@@ -70,7 +71,8 @@ def _cut(path):
 
 
 def test_a_cut_cache_file_is_produced_again(tmp_path, caplog):
-    src = option("data", "synthetic", train_size=10, test_size=3, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    src = option("data", "synthetic", train_size=10, test_size=3, seed=0, cache_dir=str(tmp_path),
+                 frame_size=(120, 160))
     first = src.load("test", np.array([0, 1, 2]), (57, 76), (14, 19), full="filled")
     (small,) = tmp_path.rglob("57x76-14x19/test_00001.npz")
     (large,) = tmp_path.rglob("full-filled/test_00002.npz")
@@ -95,7 +97,8 @@ def test_a_run_on_a_cut_cache_file_finishes(make_cfg, tmp_path):
 
 
 def test_frames_depend_on_split_and_index_only(tmp_path):
-    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path), frame_size=(120, 160))
+    src = option("data", "synthetic", train_size=10, test_size=2, seed=0, cache_dir=str(tmp_path),
+                 frame_size=(120, 160))
     pair = src.load("train", np.array([2, 5]), (57, 76), (14, 19))
     single = src.load("train", np.array([5]), (57, 76), (14, 19))
     assert torch.equal(pair.rgb[1], single.rgb[0])

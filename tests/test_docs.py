@@ -11,7 +11,8 @@ import pytest
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
-DOCS = [PROJECT_ROOT / "README.md", PROJECT_ROOT / "sweeps" / "README.md", *sorted((PROJECT_ROOT / "docs").glob("*.md"))]
+DOCS = [PROJECT_ROOT / "README.md", PROJECT_ROOT / "sweeps" / "README.md",
+        *sorted((PROJECT_ROOT / "docs").glob("*.md"))]
 LINK = re.compile(r"\[([^\]]*\d[^\]]*)\]\(([^)#\s]+)(?:#[^)]*)?\)")
 NUMBER = re.compile(r"\d+(?:[.,]\d+)*")
 FORBIDDEN = {

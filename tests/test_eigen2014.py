@@ -19,7 +19,8 @@ from tests.helpers import option, EIGEN2014_FAST
 PUBLISHED_CONVS = [("coarse1", 11, 3, 96), ("coarse2", 5, 96, 256), ("coarse3", 3, 256, 384), ("coarse4", 3, 384, 384),
                    ("coarse5", 3, 384, 256), ("fine1", 9, 3, 63), ("fine3", 5, 64, 64), ("fine4", 5, 64, 1)]
 PUBLISHED_FCS = [("coarse6", 256 * 6 * 8, 4096), ("coarse7", 4096, 74 * 55)]
-PUBLISHED_MAPS = {"coarse.pool1": (27, 37), "coarse.conv2": (27, 37), "coarse.conv3": (13, 18), "coarse.conv4": (13, 18),
+PUBLISHED_MAPS = {"coarse.pool1": (27, 37), "coarse.conv2": (27, 37), "coarse.conv3": (13, 18),
+                  "coarse.conv4": (13, 18),
                   "coarse.pool5": (6, 8), "fine1.pool1": (55, 74), "fine.conv4": (55, 74)}  # (H, W) of the figure's W×H
 FINE = ("fine1.", "fine.")
 
@@ -41,7 +42,8 @@ def test_parameter_count_is_the_published_layer_tables(capsys):
         assert rows[name][0][1:] == hw, name
     ours = [p for name, (_, p) in rows.items() if p]
     assert ours == [k * k * cin * cout + cout for _, k, cin, cout in PUBLISHED_CONVS[:5]] + \
-        [i * o + o for _, i, o in PUBLISHED_FCS] + [k * k * cin * cout + cout for _, k, cin, cout in PUBLISHED_CONVS[5:]]
+        [i * o + o for _, i, o in PUBLISHED_FCS] + [k * k * cin * cout + cout for _, k, cin,
+                                                    cout in PUBLISHED_CONVS[5:]]
     # the symmetric reading of coarse5 (padding 1 both ways) makes the map 9×6 and fc6 1,536·4,096 weights larger
     assert count_parameters(option("model", "eigen2014", coarse5_padding=(1, 1))) - n == 256 * 6 * 4096
 
@@ -107,7 +109,8 @@ def test_the_metres_table_sets_eigen_et_als_own_numbers_beside_model0_only():
     published = ["published_abs_rel", "published_rmse", "published_delta1"]
     assert metres.loc["eigen2014", published].tolist() == [0.215, 0.907, 0.611]
     assert metres.loc["pure", published].isna().all()
-    assert math.isnan(tables.table2(runs).set_index("model").loc["eigen2014", "paper_abs_rel"])  # not the paper's Table 2
+    # not the paper's Table 2
+    assert math.isnan(tables.table2(runs).set_index("model").loc["eigen2014", "paper_abs_rel"])
     assert "654" in paper.PUBLISHED["eigen2014"]["protocol"] and paper.MODEL_NAMES["eigen2014"].startswith("Model 0")
 
 

@@ -42,7 +42,8 @@ def test_a_folder_is_scored_under_every_variant_in_a_run_of_its_own(case):
     ev = case["evaluated"]
     e = MlflowClient(case["uri"]).get_run(ev["run_id"])
     assert e.info.status == "FINISHED" and e.data.tags[tracking.KIND_TAG] == "evaluation"
-    assert e.data.tags["eval.source_kind"] == "folder" and e.data.tags["eval.metres_scale"] == "the predictions' own metres"
+    assert (e.data.tags["eval.source_kind"] == "folder"
+            and e.data.tags["eval.metres_scale"] == "the predictions' own metres")
     assert e.data.tags["eval.default_variant"] == "gt_filled-res_output-crop_none-cap_10-align_none"
     variants = {k.split("/")[1] for k in e.data.metrics if k.startswith("eval_m/")}
     assert len(variants) == 2 * 2 * 3 * len(ALIGNMENTS)  # gt × resolution × crop × alignment at one cap

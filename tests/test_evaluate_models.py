@@ -19,7 +19,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny fp32 pure run with its final and epoch-1 models logged, then evaluated with its predictions written, and
-    the folder of those predictions evaluated (its metres its own: the measurement the BTS/AdaBins rows stand beside)."""
+    the folder of those predictions evaluated (its metres its own: the measurement the BTS/AdaBins rows stand
+    beside)."""
     tmp = tmp_path_factory.mktemp("evaluate-models")
     result = run(small_cfg(tmp, "model=pure", "trainer.precision=fp32", "tracking.log_models=snapshots"))
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
@@ -80,7 +81,8 @@ def test_the_report_shows_evaluations_beside_the_run_by_protocol(trained, tmp_pa
     text = build(trained["uri"], tmp_path / "report").read_text()
     head, section = text.split("## Trained and evaluated models, by protocol")
     assert "1 runs selected" in head  # the paper's tables: the training run only
-    default = "**Protocol**: data_source `synthetic`, n_test `3`, gt `filled`, crop `none`, resolution `output`, cap `10`"
+    default = ("**Protocol**: data_source `synthetic`, n_test `3`, gt `filled`, crop `none`, resolution `output`, "
+               "cap `10`")
     assert section.count(default) == 2  # the model's metres are oracle-scaled like its run's; the folder's are its own
     assert section.count("| trained |") == 1 and section.count("| evaluated |") >= 2
     left_out = section.split("Published rows left out:")[1]

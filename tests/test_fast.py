@@ -42,7 +42,8 @@ def test_model_configs_leave_the_layout_to_the_probe_or_fix_it(make_cfg):
         assert make_cfg(f"model={model}").model.channels_last in (None, True, False)
 
 
-@pytest.mark.parametrize("override", ["trainer.compile=maybe", "model.channels_last=sure", "trainer.compile=yes please"])
+@pytest.mark.parametrize("override",
+                         ["trainer.compile=maybe", "model.channels_last=sure", "trainer.compile=yes please"])
 def test_bad_fast_path_values_are_rejected(make_cfg, override):
     with pytest.raises(ConfigCompositionException, match=f"Error merging override {override}"):  # the schema's bool
         make_cfg(override)

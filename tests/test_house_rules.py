@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLDERS = ("depthbench", "tests", "scripts", "hydra_plugins")
+FOLDERS = ("depthbench", "tests", "scripts", "hydra_plugins", "benchmarks")
 OURS = ("depthbench", "tests", "hydra_plugins", "scripts")  # the top-level names whose privates are ours to keep
 
 
@@ -107,14 +107,16 @@ def test_the_checker_finds_each_kind_of_private_use():
 
 def test_no_private_name_is_used_across_modules():
     found = [f for path, source in sources() for f in private_uses(path, source)]
-    assert not found, "make these public (and list them in the module's __all__) or keep them inside:\n" + "\n".join(found)
+    assert not found, ("make these public (and list them in the module's __all__) or keep them inside:\n"
+                       + "\n".join(found))
 
 
 def test_test_modules_share_helpers_through_tests_helpers_only():
     """A test module's helpers break when that test is tidied: what two modules share lives in tests/helpers.py (or a
     fixture in conftest.py, or a support module such as tests/servers.py), never in a test_*.py another imports."""
     found = [f"{path}:{line}: {module}" for path, source in sources() for line, module, name, _ in imports(path,
-             ast.parse(source)) if module.startswith("tests.test_") or (module == "tests" and str(name).startswith("test_"))]
+             ast.parse(source)) if module.startswith("tests.test_")
+             or (module == "tests" and str(name).startswith("test_"))]
     assert not found, "move what these import into tests/helpers.py:\n" + "\n".join(found)
 
 
@@ -174,7 +176,8 @@ def import_graph(folder: str = "depthbench") -> dict[str, set[str]]:
     graph = {}
     for name, path in files.items():
         tree = ast.parse(path.read_text())
-        skip = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+        skip = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                and "TYPE_CHECKING" in ast.unparse(node.test)
                 for b in node.body for n in ast.walk(b)}
         edges = set()
         for node in ast.walk(tree):
@@ -231,3 +234,17 @@ def test_no_import_circle_between_modules(folder):
     found = circles(import_graph(folder))
     assert not found, "import circles (module → module it imports):\n" + "\n".join(
         " ↔ ".join(group) for group in found)
+
+
+SKIP_LONG = {  # files still being edited elsewhere: fill in below
+    "depthbench/engine.py", "depthbench/evaluate/sources.py", "depthbench/runner.py", "depthbench/tracking/models.py",
+    "depthbench/tracking/runs.py", "tests/test_checkpoint_file.py", "tests/test_faults.py", "tests/test_joblib.py",
+    "tests/test_mlflow_models.py", "tests/test_resume.py"}
+
+
+def test_no_code_line_is_longer_than_120_characters():
+    """A reader's window and a side-by-side diff hold 120 characters; a longer line wraps or hides its end."""
+    found = [f"{path}:{n}: {len(line)}" for path, source in sources() if path.parts[0] in ("depthbench", "tests",
+             "scripts", "benchmarks") and str(path) not in SKIP_LONG for n, line in enumerate(source.splitlines(), 1)
+             if len(line) > 120]
+    assert not found, "wrap these lines (at most 120 characters):\n" + "\n".join(found)

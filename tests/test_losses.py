@@ -26,7 +26,8 @@ def test_rmsle_is_the_log_of_the_ratio_not_log1p():
 
 
 def test_rmsle_is_scale_free():
-    assert option("loss", "rmsle")(PRED * 10, TARGET * 10).item() == pytest.approx(option("loss", "rmsle")(PRED, TARGET).item(), rel=1e-5)
+    assert option("loss", "rmsle")(PRED * 10, TARGET
+                                   * 10).item() == pytest.approx(option("loss", "rmsle")(PRED, TARGET).item(), rel=1e-5)
 
 
 @pytest.mark.parametrize("lam", [0.0, 0.5, 1.0])

@@ -77,7 +77,8 @@ def test_inputs_any_shape_and_type_give_float64_rows():
         assert got[k] == pytest.approx(v, rel=1e-12)
     # one (H, W) map in float32: computed in float64 from the float32 values, not in float32
     p32, g32 = p[0, 0].astype(np.float32), g[0, 0].astype(np.float32)
-    single, exact = per_image_metrics(p32, g32), per_image_metrics(p32.astype(np.float64)[None], g32.astype(np.float64)[None])
+    single, exact = per_image_metrics(p32, g32), per_image_metrics(p32.astype(np.float64)[None],
+                                                                   g32.astype(np.float64)[None])
     for k, v in exact.items():
         assert single[k].dtype == np.float64 and single[k] == pytest.approx(v, rel=1e-13, abs=1e-15), k
     # nested lists are float64 numbers, not float32 tensors

@@ -41,7 +41,8 @@ def newcomer_files(root: Path) -> list[Path]:
             ("self.head = DepthHead(mix_channels)",
              "self.head = nn.Sequential(nn.Dropout2d(dropout), DepthHead(mix_channels))")),
         "conf/model/newcomer_cnn.yaml": _copy((REPO / "conf/model/pure.yaml").read_text(), "",
-            ("name: pure", "name: newcomer_cnn"), ("depthbench.models.PureCNN", "depthbench.models.newcomer.NewcomerCNN"),
+            ("name: pure", "name: newcomer_cnn"),
+                                              ("depthbench.models.PureCNN", "depthbench.models.newcomer.NewcomerCNN"),
             ("  dilations: [4, 8, 16]\n", "  dilations: [4, 8, 16]\n  dropout: 0.2\n")),
         "depthbench/newcomer_loss.py": '''"""Masked L1 loss, scaled."""
 from typing import Annotated
@@ -66,7 +67,8 @@ class NewcomerL1Loss(nn.Module):
         "conf/loss/newcomer_l1.yaml": "name: newcomer_l1\nfn:\n  _target_: depthbench.newcomer_loss.NewcomerL1Loss\n"
                                       "  scale: 2.0\n",
         "sweeps/experiment/newcomer_study.yaml": _copy((REPO / "sweeps/experiment/paper_models.yaml").read_text(), "",
-            ("experiment=paper_models", "experiment=newcomer_study"), ("override /loss: rmse", "override /loss: newcomer_l1"),
+            ("experiment=paper_models", "experiment=newcomer_study"),
+                                                       ("override /loss: rmse", "override /loss: newcomer_l1"),
             ("model: pure,transfer", "model: pure,newcomer_cnn")),
     }
     written = []
@@ -81,7 +83,8 @@ def checkout(tmp_path_factory):
     """A copy of this checkout with the newcomers in it."""
     root = tmp_path_factory.mktemp("newcomers") / "repo"
     shutil.copytree(REPO, root, ignore=shutil.ignore_patterns(
-        ".git", "__pycache__", "reports", "docs", "outputs", "multirun", "mlflow.db", ".pytest_cache", ".venv*", ".cache",
+        ".git", "__pycache__", "reports", "docs", "outputs", "multirun", "mlflow.db", ".pytest_cache", ".venv*",
+        ".cache",
         "mlartifacts", "checkpoints"))
     newcomer_files(root)
     costed = _run(root, "scripts/study_cost.py", "--readme")  # the study's row of sweeps/README.md, generated
@@ -109,7 +112,8 @@ def test_a_new_model_loss_and_study_pass_the_existing_tests(checkout):
                  "test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it[model=newcomer_cnn]",
                  "test_every_key_refuses_a_wrong_type_and_an_out_of_range_value_naming_it[loss=newcomer_l1]",
                  "test_every_number_an_option_class_takes_declares_its_range", "test_never_nan[exact-newcomer_l1]",
-                 "test_help_lists_every_option_of_every_group", "test_readme_lists_every_study_with_its_header_and_command",
+                 "test_help_lists_every_option_of_every_group",
+                 "test_readme_lists_every_study_with_its_header_and_command",
                  "test_study_composes_every_job_and_runs_one_at_smoke_size[newcomer_study]"):
         assert test in passed, (test, sorted(passed))
 
@@ -124,7 +128,8 @@ def test_a_new_model_and_loss_train_and_their_keys_are_checked(checkout):
     (run,) = runs(checkout)
     assert run.info.status == "FINISHED" and run.data.params["model.net.dropout"] == "0.3"
     assert run.data.params["loss.fn.scale"] == "2.0"
-    out = _run(checkout, "-m", "depthbench", "model=newcomer_cnn", "loss=newcomer_l1", "model.net.dropout=1", "loss.fn.scale=0", *TINY)
+    out = _run(checkout, "-m", "depthbench", "model=newcomer_cnn", "loss=newcomer_l1", "model.net.dropout=1",
+               "loss.fn.scale=0", *TINY)
     text = out.stdout + out.stderr
     assert out.returncode == 2 and "model.net.dropout=1: must be ≥ 0 and < 1" in text, text[-3000:]
     assert "loss.fn.scale=0: must be > 0" in text

@@ -124,7 +124,8 @@ def test_shipped_text_lists_equal_the_official_splits_mat():
 
     mat = resources.files("depthbench.data").joinpath("splits", "splits.mat")
     assert hashlib.sha256(mat.read_bytes()).hexdigest() == (
-        "6e081404491a8bfba2f066beaa9713ef6046f9007aa5f799f2a350506a580cee")  # splits.mat, 2,626 bytes, as NYU publishes it
+        # splits.mat, 2,626 bytes, as NYU publishes it
+        "6e081404491a8bfba2f066beaa9713ef6046f9007aa5f799f2a350506a580cee")
     m = scipy.io.loadmat(str(mat))
     assert np.array_equal(official_split("train"), m["trainNdxs"].ravel().astype(int) - 1)
     assert np.array_equal(official_split("test"), m["testNdxs"].ravel().astype(int) - 1)

@@ -16,7 +16,8 @@ def test_each_pairing_instantiates_its_launcher_and_sweeper(launcher, sweeper, t
     assert type(swept.launcher).__name__ == LAUNCHERS[launcher][1]
     uri = resolve_uri(cfg.tracking)
     assert uri.startswith("sqlite:////" if tracking == "sqlite" else "http://127.0.0.1:5000"), uri
-    if sweeper == "search":  # search_schedule asks one trial at a time; the SLURM profile's max_batch_size (null) caps nothing
+    # search_schedule asks one trial at a time; the SLURM profile's max_batch_size (null) caps nothing
+    if sweeper == "search":
         assert swept.search.n_jobs == 1 and not (swept.search.sampler or {}).get("constant_liar")
     elif launcher == "slurm":
         assert swept.max_batch_size is None  # one array for the whole sweep
@@ -29,7 +30,8 @@ def test_each_pairing_instantiates_its_launcher_and_sweeper(launcher, sweeper, t
 @pytest.mark.parametrize("launcher", LAUNCHERS)
 def test_a_search_asks_n_jobs_trials_at_once_with_tpe_s_constant_liar(launcher):
     *_, swept = instantiate_sweeper([*LAUNCHERS[launcher][0], "experiment=search_schedule", "hydra.sweeper.n_jobs=3"])
-    assert swept.search.n_jobs == 3 and swept.search.sampler["constant_liar"] is True and swept.search.sampler["seed"] == 0
+    assert (swept.search.n_jobs == 3 and swept.search.sampler["constant_liar"] is True
+            and swept.search.sampler["seed"] == 0)
     *_, capped = instantiate_sweeper([*LAUNCHERS[launcher][0], "experiment=search_schedule", "hydra.sweeper.n_jobs=3",
                                       "hydra.sweeper.max_batch_size=2"])
     assert capped.search.n_jobs == 2  # max_batch_size, when set, caps the trials in flight

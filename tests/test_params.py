@@ -14,7 +14,8 @@ def test_params_go_in_batches_and_a_long_value_is_kept_whole_and_said_to_be_cut(
     uri = premade_store(tmp_path)
     batches = []
     real = MlflowClient.log_batch
-    monkeypatch.setattr(MlflowClient, "log_batch", lambda self, run_id, **k: (batches.append(k), real(self, run_id, **k))[1])
+    monkeypatch.setattr(MlflowClient, "log_batch", lambda self, run_id,
+                        **k: (batches.append(k), real(self, run_id, **k))[1])
     long = "[" + ", ".join(f"{{start:{i},end:{i + 1},lr:0.001,batch_size:4}}" for i in range(300)) + "]"
     assert len(long) > PARAM_LIMIT
     params = {f"p{i:03d}": str(i) for i in range(150)} | {"schedule.phases": long}

@@ -21,7 +21,8 @@ AMX = {"matmul_fp32": 5.0, "matmul_bf16": 1.0, "fp32": 0.40, "fp32-nhwc": 0.30, 
 def test_a_broken_path_is_found_and_the_others_still_checked(how):
     broken = precision.check_paths(BrokenPath(how, "bf16-nhwc"), X, CPU, ["fp32-nhwc", "bf16-nhwc", "bf16"], False)
     assert list(broken) == ["bf16-nhwc"]  # bf16 comes after the crash: a new child checked it
-    assert {"nan": "non-finite", "noise": "disagree", "segfault": "crashed the process (exit code -11)"}[how] in broken["bf16-nhwc"]
+    assert {"nan": "non-finite", "noise": "disagree",
+            "segfault": "crashed the process (exit code -11)"}[how] in broken["bf16-nhwc"]
 
 
 @pytest.mark.slow

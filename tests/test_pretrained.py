@@ -38,7 +38,8 @@ def test_imagenet_weights_load_into_the_stems(checkpoints):
 
 
 def test_imagenet_required_but_missing_names_the_files(tmp_path):
-    with pytest.raises(DepthbenchError, match=r"vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth not found in .*checkpoint_dir"):
+    with pytest.raises(DepthbenchError,
+                       match=r"vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth not found in .*checkpoint_dir"):
         option("model", "transfer", pretrained="imagenet", checkpoint_dir=str(tmp_path))
 
 
@@ -60,7 +61,9 @@ def test_mismatched_checkpoint_fails_loudly(tmp_path):
 
 def test_corrupt_checkpoint_says_so(tmp_path):
     (tmp_path / "vgg19-dcbb9e9d.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(DepthbenchError, match=r"vgg19-dcbb9e9d.pth cannot be read \(.*download it again from https://download.pytorch.org/models/vgg19"):
+    with pytest.raises(DepthbenchError,
+                       match=r"vgg19-dcbb9e9d.pth cannot be read \(.*download it again from "
+                             r"https://download.pytorch.org/models/vgg19"):
         apply_pretrained({"vgg": VGG19Stem()}, "imagenet", str(tmp_path))
 
 

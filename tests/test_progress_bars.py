@@ -18,7 +18,8 @@ BAR = ("from tqdm.auto import tqdm; from depthbench.console import bar_disabled\
 
 
 def on_a_terminal(code: str, tqdm_disable: str | None) -> str:
-    """What ``code`` writes to its stderr when that is a terminal (a pty), with TQDM_DISABLE set as given (None: unset)."""
+    """What ``code`` writes to its stderr when that is a terminal (a pty), with TQDM_DISABLE set as given (None:
+    unset)."""
     leader, follower = pty.openpty()
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))  # 0 columns would hide any bar
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("TQDM_")}, "PYTHONPATH": str(ROOT),

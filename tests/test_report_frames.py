@@ -26,7 +26,8 @@ def test_factors_and_labels_follow_what_varies():
     runs = frame(run_row("a", subset=32), run_row("b", subset=8), run_row("c", model="transfer", subset=8))
     assert tables.factors(runs) == ["model", "loss", "subset"]
     assert tables.factors(runs.iloc[:1]) == ["model", "loss"]
-    assert tables.factors(frame(run_row("a"), run_row("b", precision=None))) == ["model", "loss", "precision"]  # NaN counts
+    # NaN counts
+    assert tables.factors(frame(run_row("a"), run_row("b", precision=None))) == ["model", "loss", "precision"]
     out = tables.labelled(runs)
     assert list(out.index) == ["b", "a", "c"]  # subset 8 before 32: as numbers
     assert out["group"].tolist() == ["pure · rmse · n8", "pure · rmse · n32", "transfer · rmse · n8"]
@@ -63,12 +64,16 @@ def test_table1_lists_our_phases_beside_the_papers():
 
 def test_stems_are_a_factor_only_when_they_vary_within_a_model():
     # pure (no stems) vs transfer (random stems): one factor, model; the labels stay "model · loss"
-    assert tables.factors(frame(run_row("a"), run_row("b", model="transfer", freeze_backbone="True"))) == ["model", "loss"]
-    runs = frame(*(run_row(f"{w}{f}{s}", model="transfer", seed=s, backbone_weights=w, freeze_backbone=f, abs_rel=0.2 + s / 100)
+    assert tables.factors(frame(run_row("a"), run_row("b", model="transfer", freeze_backbone="True"))) == ["model",
+                                                                                                           "loss"]
+    runs = frame(*(run_row(f"{w}{f}{s}", model="transfer", seed=s, backbone_weights=w, freeze_backbone=f,
+                           abs_rel=0.2 + s / 100)
                     for w in ("imagenet", "random") for f in ("True", "False") for s in (0, 1)))
     t2 = tables.table2(runs).set_index("group")  # four configurations of two seeds each, not one of eight
-    assert list(t2.index) == ["transfer · rmse · imagenet stems · frozen=False", "transfer · rmse · imagenet stems · frozen=True",
-                              "transfer · rmse · random stems · frozen=False", "transfer · rmse · random stems · frozen=True"]
+    assert list(t2.index) == ["transfer · rmse · imagenet stems · frozen=False",
+                              "transfer · rmse · imagenet stems · frozen=True",
+                              "transfer · rmse · random stems · frozen=False",
+                              "transfer · rmse · random stems · frozen=True"]
     assert list(t2["n"]) == [2] * 4 and list(t2["stems"]) == ["imagenet", "imagenet", "random", "random"]
 
 
@@ -96,7 +101,8 @@ def test_model_comparison_in_memory():
     # z0 sorts last by id but before t0 by configuration: the finals must follow the ids
     losses = {"p0": [0.9, 0.5, 0.30, 0.20], "p1": [0.8, 0.6, 0.4, 0.30], "t0": [0.5, 0.26, 0.25, 0.24],
               "z0": [3.0, 2.0, 1.0, 1.0]}
-    curves = pd.DataFrame([(r, "train/epoch_loss", 8 * (e + 1), v) for r, vs in losses.items() for e, v in enumerate(vs)],
+    curves = pd.DataFrame([(r, "train/epoch_loss", 8 * (e + 1), v) for r, vs in losses.items() for e,
+                           v in enumerate(vs)],
                           columns=["run_id", "key", "step", "value"])
     mc = tables.model_comparison(runs, curves).set_index("group")
     assert list(mc.index) == ["pure · rmse", "transfer · rmse", "pure · silog"]
@@ -116,7 +122,8 @@ def test_model_comparison_in_memory():
 def test_incomplete_runs_say_why():
     runs = frame(run_row("a"), run_row("b", status="RUNNING"), run_row("c", status="FAILED", error="boom"),
                   run_row("d", status="FAILED"), run_row("e", **{"metric.test_norm/abs_rel": np.nan}))
-    curves = pd.DataFrame([("b", "train/epoch_loss", s, 1.0) for s in (8, 16, 24)], columns=["run_id", "key", "step", "value"])
+    curves = pd.DataFrame([("b", "train/epoch_loss", s, 1.0) for s in (8, 16, 24)],
+                          columns=["run_id", "key", "step", "value"])
     bad = tables.incomplete(runs, curves).set_index("run_id")
     assert list(bad.index) == ["b", "c", "d", "e"] and bad.loc["b", "last_epoch"] == 3
     assert "still RUNNING" in bad.loc["b", "reason"] and "kill -9" in bad.loc["b", "reason"]
@@ -192,7 +199,8 @@ def test_comparisons_skip_pairs_without_two_shared_images_or_the_metric():
 
 
 def test_names_of_factor_values():
-    assert stats.factor_name("model", "transfer") == paper.MODEL_NAMES["transfer"] and stats.factor_name("model", "x") == "x"
+    assert stats.factor_name("model", "transfer") == paper.MODEL_NAMES["transfer"] and stats.factor_name("model",
+                                                                                                         "x") == "x"
     assert stats.factor_name("loss", "silog") == "SILog" and stats.factor_name("loss", "new") == "new"
     assert stats.factor_name("subset", 8) == "subset=8"
 
@@ -224,7 +232,9 @@ def test_a_nan_seed_makes_its_configurations_numbers_nan():
     (t2,) = tables.table2(runs).itertuples()
     assert t2.abs_rel_mean == pytest.approx(0.25) and math.isnan(t2.rmse_mean) and math.isnan(t2.rmse_std)
     (t3,) = tables.table2(pd.concat([runs, frame(run_row("c", seed=2))])).itertuples()  # two finite seeds and a NaN
-    assert math.isnan(t3.rmse_mean) and math.isnan(t3.rmse_std) and t3.abs_rel_std == pytest.approx(np.std([0.2, 0.3, 0.2], ddof=1))
+    assert math.isnan(t3.rmse_mean) and math.isnan(t3.rmse_std) and t3.abs_rel_std == pytest.approx(np.std([0.2, 0.3,
+                                                                                                            0.2],
+                                                                                                           ddof=1))
     curves = pd.DataFrame([("a", "train/epoch_loss", 8, 0.5), ("b", "train/epoch_loss", 8, np.nan)],
                           columns=["run_id", "key", "step", "value"])
     (mc,) = tables.model_comparison(runs, curves).itertuples()
@@ -246,7 +256,8 @@ def test_model_comparison_rows_keep_the_configuration_order_and_name_their_loss(
 
 
 def test_the_running_reason_reads_in_full():
-    bad = tables.incomplete(frame(run_row("a", status="RUNNING")), pd.DataFrame(columns=["run_id", "key", "step", "value"]))
+    bad = tables.incomplete(frame(run_row("a", status="RUNNING")),
+                            pd.DataFrame(columns=["run_id", "key", "step", "value"]))
     assert bad["reason"].tolist() == [
         "still RUNNING: in progress, or its process was killed (kill -9) before it could close"]
 

@@ -58,7 +58,8 @@ def parse(command: str, monkeypatch) -> argparse.Namespace:
             runpy.run_module(words[2], run_name="__main__", alter_sys=False)
         else:
             monkeypatch.setattr(sys, "argv", words[1:])
-            monkeypatch.syspath_prepend(str(REPO / "scripts"))  # as `python scripts/x.py` has it: x imports its siblings
+            # as `python scripts/x.py` has it: x imports its siblings
+            monkeypatch.syspath_prepend(str(REPO / "scripts"))
             runpy.run_path(str(REPO / words[1]), run_name="__main__")
     except Parsed as parsed:
         return parsed.namespace

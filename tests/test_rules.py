@@ -100,7 +100,9 @@ def _out_of_range(metadata, child):
             if "param" in metadata else schema.bounds(metadata))
     if "choices" in rule:
         return "nonsense"
-    integer = ("param" in metadata and metadata["param"].kind is int) or (isinstance(child, IntegerNode) or (isinstance(child, ListConfig) and child._metadata.element_type is int)
+    integer = ("param" in metadata and metadata["param"].kind is int) or (isinstance(child, IntegerNode)
+                                                                          or (isinstance(child, ListConfig)
+                                                                              and child._metadata.element_type is int)
                or isinstance(child._value(), int))
     for name, past in (("min", -1), ("gt", 0), ("max", +1), ("lt", 0)):
         if name in rule:
@@ -209,7 +211,8 @@ def test_schema_choices_are_the_codes_own():
 @pytest.mark.parametrize("overrides,message", [
     (["data.min_depth=20"], "data.min_depth=20.0 is not below data.max_depth=10.0"),
     (["data.min_depth=10", "data.max_depth=10"], "data.min_depth=10.0 is not below data.max_depth=10.0"),
-    (["schedule.snapshot_epochs=[1,3]"], r"schedule.snapshot_epochs=\[1,3\] has \[3\] past the schedule's last epoch 2"),
+    (["schedule.snapshot_epochs=[1,3]"],
+     r"schedule.snapshot_epochs=\[1,3\] has \[3\] past the schedule's last epoch 2"),
     (["subset=900", "schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:2}]"],
      "subset=900 but the synthetic train split has 795 images"),
     (["data.source.train_size=3"], "subset=4 but the synthetic train split has 3 images"),
@@ -324,7 +327,8 @@ def test_a_training_batch_with_no_valid_pixel_fails_the_run(make_cfg, monkeypatc
 
     monkeypatch.setattr(runner, "load_splits", holes_in_image_0)
     cfg = make_cfg("schedule.phases=[{start:0,end:2,lr:1e-3,batch_size:1}]")
-    with pytest.raises(DepthbenchError, match=r"the training batch at step \d+ .* has no valid data.train_depth=raw pixel"):
+    with pytest.raises(DepthbenchError,
+                       match=r"the training batch at step \d+ .* has no valid data.train_depth=raw pixel"):
         run(cfg)
     r = _only_run(cfg)
     assert r.info.status == "FAILED" and "its loss measures nothing" in r.data.tags["error"]

@@ -41,7 +41,8 @@ def test_run_finishes_with_group_params_and_flat_config(finished):
     cfg, result, client, r = finished
     assert r.info.status == "FINISHED"
     p = r.data.params
-    assert (p["model"], p["loss"], p["schedule"], p["subset"], p["data"]) == ("pure", "rmsle", "constant", "4", "synthetic")
+    assert (p["model"], p["loss"], p["schedule"], p["subset"], p["data"]) == ("pure", "rmsle", "constant", "4",
+                                                                              "synthetic")
     assert p["trainer.seed"] == "0" and p["data.depth_norm"] == "per_image_max"
     assert p["schedule.phases"].startswith("[{'start': 0, 'end': 2")
     assert p["n_parameters"] == "711697"
@@ -212,14 +213,15 @@ def test_a_failed_final_write_fails_the_run(make_cfg, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         with RunTracker(resolve_uri(cfg.tracking), "depthbench", "x") as tracker:
             tracker.log_metrics({"a": 1.0}, step=1)
-            monkeypatch.setattr(tracker.client, "log_batch", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+            monkeypatch.setattr(tracker.client, "log_batch", lambda *a,
+                                **k: (_ for _ in ()).throw(OSError("disk full")))
     r = MlflowClient(resolve_uri(cfg.tracking)).get_run(tracker.run_id)
     assert r.info.status == "FAILED" and "disk full" in r.data.tags["error"]
 
 
 def test_a_job_checks_once_and_the_engine_gets_the_typed_config_itself(make_cfg, monkeypatch):
-    """``config.checked`` is the job's one check and one conversion (``hydra_job.run_job`` passes its result on): ``run``
-    does not check again, and the engine, the evaluator, tracking and the search's hook read that very
+    """``config.checked`` is the job's one check and one conversion (``hydra_job.run_job`` passes its result on):
+    ``run`` does not check again, and the engine, the evaluator, tracking and the search's hook read that very
     ``schema.Config``'s groups, not a copy nor the DictConfig."""
     import depthbench.config as config
     import depthbench.engine as engine

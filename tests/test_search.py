@@ -1,6 +1,7 @@
-"""Searched schedules (sweeps/experiment/search_schedule.yaml, hydra/sweeper=search: our sweeper on Optuna's ask/tell): phases
-that stay contiguous whatever a search draws, the space's syntax, the objective each job returns, a 4-trial search
-from the command line into one parent and its report, and a pruned trial stopped early, tagged and told PRUNED."""
+"""Searched schedules (sweeps/experiment/search_schedule.yaml, hydra/sweeper=search: our sweeper on Optuna's ask/tell):
+phases that stay contiguous whatever a search draws, the space's syntax, the objective each job returns, a 4-trial
+search from the command line into one parent and its report, and a pruned trial stopped early, tagged and told
+PRUNED."""
 import itertools
 import json
 import math
@@ -73,9 +74,11 @@ def test_tpe_gets_the_constant_liar_when_trials_are_in_flight_together():
     tpe = {"_target_": "optuna.samplers.TPESampler", "seed": 0}
     assert sampler_config(tpe, 1) == tpe and sampler_config(None, 1) is None  # one at a time: as configured
     assert sampler_config(tpe, 2) == {**tpe, "constant_liar": True}
-    assert sampler_config(None, 2) == {"_target_": "optuna.samplers.TPESampler", "constant_liar": True}  # Optuna's default
+    # Optuna's default
+    assert sampler_config(None, 2) == {"_target_": "optuna.samplers.TPESampler", "constant_liar": True}
     assert sampler_config({**tpe, "constant_liar": False}, 4)["constant_liar"] is False
-    assert sampler_config({"_target_": "optuna.samplers.RandomSampler"}, 4) == {"_target_": "optuna.samplers.RandomSampler"}
+    assert sampler_config({"_target_": "optuna.samplers.RandomSampler"},
+                          4) == {"_target_": "optuna.samplers.RandomSampler"}
     assert (in_flight(2, None), in_flight(4, 3), in_flight(1, 8)) == (2, 3, 1)
     # what that changes: from one seed, the second ask while the first is RUNNING, with the liar and without (optuna 5
     # makes it TPE's default, optuna 4 does not: the sweeper sets it either way)
@@ -119,7 +122,8 @@ def test_a_four_trial_search_nests_its_trials_under_one_parent_and_names_the_bes
     children = [r for r in everything if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert len(everything) == 5 and len(children) == 4 and parent.data.tags["n_children"] == "4"
     assert parent.info.status == "FINISHED" and parent.data.tags["search"] == "SearchSweeper"
-    assert (parent.data.tags["search_metric"], parent.data.tags["search_direction"]) == ("test_norm/abs_rel", "minimize")
+    assert (parent.data.tags["search_metric"], parent.data.tags["search_direction"]) == ("test_norm/abs_rel",
+                                                                                         "minimize")
     assert "schedule.first=interval(0.05, 0.6)" in json.loads(parent.data.tags["search_space"])
     firsts = {}
     for child in children:
@@ -164,7 +168,8 @@ def test_a_pruned_trial_stops_early_is_tagged_killed_and_told_pruned(tmp_path, f
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     trial = {int(r.data.params["search.trial.number"]): r for r in runs(tmp_path)
              if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id}
-    assert parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "2" and parent.data.tags["n_pruned"] == "1"
+    assert (parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "2"
+            and parent.data.tags["n_pruned"] == "1")
     done, pruned = trial[0], trial[1]
     lr = lambda r: yaml.safe_load(r.data.params["schedule.phases"].replace("'", '"'))[0]["lr"]  # noqa: E731
     assert (lr(done), lr(pruned)) == (0.001, 0.01)
@@ -181,7 +186,8 @@ def test_a_pruned_trial_stops_early_is_tagged_killed_and_told_pruned(tmp_path, f
     assert [t.state.name for t in study.trials] == ["COMPLETE", "PRUNED"]
     told = study.trials[1]
     assert told.user_attrs[PRUNED_ATTR] == {"epoch": 1, "step": 2}
-    assert told.intermediate_values == {1: pytest.approx(pruned.data.metrics["test_norm/abs_rel"])}  # Optuna's step: epoch
+    # Optuna's step: epoch
+    assert told.intermediate_values == {1: pytest.approx(pruned.data.metrics["test_norm/abs_rel"])}
     assert told.intermediate_values[1] > study.trials[0].intermediate_values[1] + 0.1  # clearly worse
     report = (tmp_path / "reports" / parent.info.run_name / "README.md").read_text()
     assert "(1 complete, 1 pruned, 0 failed)" in report and "| PRUNED after epoch 1 |" in report

@@ -66,7 +66,8 @@ def test_a_server_that_is_down_is_named_in_seconds(tmp_path, frame_cache):
     seconds = time.monotonic() - tic
     assert rc == 2 and "Traceback" not in out, out[-3000:]
     assert f"the MLflow tracking server {url} does not answer" in out and "mlflow server --backend-store-uri" in out
-    assert seconds < 60, f"{seconds:.1f} s"  # MLflow's own retries take ~2 min; ~8 s on 2 idle cores, most of it imports
+    # MLflow's own retries take ~2 min; ~8 s on 2 idle cores, most of it imports
+    assert seconds < 60, f"{seconds:.1f} s"
     assert local_stores(tmp_path) == [] and "sweep parent run" not in out
 
 

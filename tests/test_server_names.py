@@ -1,6 +1,6 @@
-"""The team-server recipe reached by a DNS name, as through the TLS proxy docs/team-server.md describes: MLflow 3 answers
-only the Host headers and browser origins it allows, so the recipe's --allowed-hosts / --cors-allowed-origins must
-let the server's name in, keep loopback working (jobs on the machine, the recipe's own lock check) and keep every
+"""The team-server recipe reached by a DNS name, as through the TLS proxy docs/team-server.md describes: MLflow 3
+answers only the Host headers and browser origins it allows, so the recipe's --allowed-hosts / --cors-allowed-origins
+must let the server's name in, keep loopback working (jobs on the machine, the recipe's own lock check) and keep every
 other name out. The requests go to 127.0.0.1 carrying the name in their Host header, which is what a reverse proxy
 forwards; nothing leaves loopback and no /etc/hosts entry is needed."""
 import os

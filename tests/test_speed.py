@@ -36,16 +36,20 @@ def test_measure_runs_in_the_precision_and_layout_given_within_its_budget():
     model = Recorder().train()
     rgb = torch.randint(0, 256, (32, 3, 8, 8), dtype=torch.uint8)
     s = speed.measure(model, rgb, "cpu", "bf16", True, "set here", repeats=2, budget=0.6)
-    assert {seen[:2] for seen in model.seen} == {(torch.bfloat16, True)} and model.training  # eval while timed, then back
+    # eval while timed, then back
+    assert {seen[:2] for seen in model.seen} == {(torch.bfloat16, True)} and model.training
     assert not any(seen[3] for seen in model.seen)
     # 10 ms per image: batches 1, 2, 4, 8 (warm-up + 2 calls each: 0.45 s) fit 0.6 s, with room for a loaded machine's
     # late wake-ups; 16 (0.45 + 2 × 0.16 s) and 32 would not
     assert list(s.calls) == [1, 2, 4, 8] and s.skipped == [16, 32] and all(len(c) == 2 for c in s.calls.values())
     m, tags = s.metrics(), s.tags()
-    assert m["speed/ms_per_image_batch1"] == pytest.approx(1000 * min(s.calls[1])) and m["speed/best_batch"] in (1, 2, 4, 8)
+    assert m["speed/ms_per_image_batch1"] == pytest.approx(1000 * min(s.calls[1])) and m["speed/best_batch"] in (1, 2,
+                                                                                                                 4, 8)
     assert m["speed/images_per_s"] == pytest.approx(max(s.per_second().values())) and m["speed/images_per_s"] < 110
-    assert (tags["speed.precision"], tags["speed.channels_last"], tags["speed.precision_why"]) == ("bf16", "true", "set here")
-    assert tags["speed.device"].startswith("cpu: ") and "not timed (over the 0.6 s budget): batch 16, 32" in tags["speed.batches"]
+    assert (tags["speed.precision"], tags["speed.channels_last"], tags["speed.precision_why"]) == ("bf16", "true",
+                                                                                                   "set here")
+    assert (tags["speed.device"].startswith("cpu: ")
+            and "not timed (over the 0.6 s budget): batch 16, 32" in tags["speed.batches"])
     plain = Recorder()
     speed.measure(plain, rgb[:2], budget=5)
     assert {seen[:2] for seen in plain.seen} == {(False, False)}  # fp32, the plain layout: the default

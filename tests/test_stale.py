@@ -337,13 +337,15 @@ def test_kill_9_before_the_first_checkpoint_then_resume_leaves_one_finished_run(
 
     rc, out = finish(start(tmp_path, *JOB, "resume=true", cache=frame_cache))
     assert rc == 0, out[-3000:]
-    assert "no checkpoint" in out and f"run {killed.info.run_name} ({killed.info.run_id}) was RUNNING, but its process" in out
+    assert "no checkpoint" in out and (f"run {killed.info.run_name} ({killed.info.run_id}) was RUNNING, but its "
+                                       "process" in out)
     client, runs = _runs(uri)
     by_status = {s: [r for r in runs if r.info.status == s] for s in ("FINISHED", "KILLED", "RUNNING")}
     assert len(runs) == 2 and not by_status["RUNNING"], [(r.info.run_id, r.info.status) for r in runs]
     (done,), (old,) = by_status["FINISHED"], by_status["KILLED"]
     assert old.info.run_id == killed.info.run_id
-    assert f"its process {killed.data.tags[process.PID]} on {ME.host} no longer exists" == old.data.tags[tracking.STALE_REASON]
+    assert (f"its process {killed.data.tags[process.PID]} on {ME.host} no longer exists"
+            == old.data.tags[tracking.STALE_REASON])
     assert old.data.tags[tracking.REPLACED_BY] == done.info.run_id  # the one live run of this configuration
     assert old.data.tags["config_digest"] == done.data.tags["config_digest"]
 

@@ -28,7 +28,8 @@ def test_readme_lists_every_study_with_its_header_and_command():
         assert cells["gpu"].endswith(" PFLOP") and " · " in cells["cpu"], STALE  # study_cost.py's two machines
 
 
-def test_the_table_is_rewritten_from_the_studies_in_its_order_and_a_study_without_a_header_is_named(tmp_path, monkeypatch):
+def test_the_table_is_rewritten_from_the_studies_in_its_order_and_a_study_without_a_header_is_named(tmp_path,
+                                                                                                    monkeypatch):
     readme = studies.README.read_text()
     rows = {n: studies.row(n, int(c["jobs"]), c["cpu"], c["gpu"]) for n, c in TABLE.items()}
     assert studies.with_table(readme, rows) == readme  # the table as study_cost.py --readme writes it
@@ -140,5 +141,6 @@ def test_a_study_runs_from_the_command_line_into_its_report(tmp_path, frame_cach
     (parent,) = [r for r in runs(tmp_path) if r.data.tags.get("sweep") == "true"]
     (child,) = [r for r in runs(tmp_path) if "mlflow.parentRunId" in r.data.tags]
     assert parent.info.status == child.info.status == "FINISHED" and parent.data.tags["n_children"] == "1"
-    assert (child.data.params["model"], child.data.params["trainer.seed"], child.data.params["loss"]) == ("pure", "3", "rmse")
+    assert (child.data.params["model"], child.data.params["trainer.seed"], child.data.params["loss"]) == ("pure", "3",
+                                                                                                          "rmse")
     assert "1 runs selected: 1 complete" in (tmp_path / "reports" / "paper_models_5seeds" / "README.md").read_text()

@@ -59,12 +59,14 @@ def test_the_parent_holds_the_estimate_then_each_jobs_progress_then_the_wall_tim
     assert client.get_metric_history(parent, "sweep_remaining_s")[-1].value == 0
     assert run.data.metrics["sweep_estimate_s"] == pytest.approx(float(tags["estimate.seconds"]), abs=1)
     wall = run.data.metrics["sweep_wall_s"]
-    assert float(run.data.tags["estimate.ratio"]) == pytest.approx(wall / run.data.metrics["sweep_estimate_s"], abs=1e-3)
+    assert float(run.data.tags["estimate.ratio"]) == pytest.approx(wall / run.data.metrics["sweep_estimate_s"],
+                                                                   abs=1e-3)
     assert run.data.tags[DESCRIPTION_TAG].startswith(f"Sweep {run.info.run_name}: 2 jobs in ")
     # TINY's runs are start-up mostly: not taken for this machine's cost per image
     with hydra_app():
         jobs = cost.job_costs(cfg)
-    assert cost.rates(jobs, cfg.trainer.cache_dir)[1] == {"pure@228x304": tags["estimate.source"].split(", from ", 1)[1]}
+    assert cost.rates(jobs, cfg.trainer.cache_dir)[1] == {"pure@228x304": tags["estimate.source"].split(", from ",
+                                                                                                        1)[1]}
 
 
 def test_finished_runs_are_the_next_estimates_cost_per_image(make_cfg, tmp_path):

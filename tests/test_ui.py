@@ -1,5 +1,5 @@
-"""The MLflow UI as a user opens it after a sweep: ``mlflow server`` on 127.0.0.1 over the sweep's store, read in headless
-Chromium (tests/mlflow_ui.py). Screenshots of each page land in the test's tmp dir for debugging."""
+"""The MLflow UI as a user opens it after a sweep: ``mlflow server`` on 127.0.0.1 over the sweep's store, read in
+headless Chromium (tests/mlflow_ui.py). Screenshots of each page land in the test's tmp dir for debugging."""
 import os
 import subprocess
 import sys

@@ -56,7 +56,8 @@ def venv(tmp_path_factory) -> Path:
     source.mkdir()
     for name in BUILD_INPUTS:
         if (REPO / name).is_dir():
-            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "local"))  # local: a dev's config
+            # local: a dev's config
+            shutil.copytree(REPO / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "local"))
         else:
             shutil.copy2(REPO / name, source / name)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}

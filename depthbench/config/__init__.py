@@ -75,8 +75,8 @@ def checked(cfg: DictConfig) -> Config:
 
 def converted(cfg: DictConfig) -> Config:
     """``cfg`` converted into the schema's dataclasses, not checked: ``checked``'s conversion, and a sweep's own config
-    in its launching process (the sweep callback; each job is checked as it will run, ``sweep.jobs.check_jobs``). Hydra's
-    node (``hydra``), which a sweep's config carries and the schema does not type, stays out."""
+    in its launching process (the sweep callback; each job is checked as it will run, ``sweep.jobs.check_jobs``).
+    Hydra's node (``hydra``), which a sweep's config carries and the schema does not type, stays out."""
     if "hydra" not in cfg:
         return OmegaConf.to_object(cfg)
     with hydra_node_set(cfg):  # a launcher's keys read it (joblib's trainer.threads: ${hydra:launcher.n_jobs})

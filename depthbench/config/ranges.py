@@ -2,8 +2,8 @@
 
 A model, loss or data source types its own keys where they are used: ``width: Annotated[int, Range(min=1)]``,
 ``stage: Literal["joint", "coarse", "fine"]``, ``dilations: Annotated[Sequence[int], Range(min=1)]`` (for a list the
-bounds hold for each value; ``length`` fixes how many). ``depthbench.config.rules`` checks ``model.net``, ``loss.fn`` and
-``data.source`` against the class their ``_target_`` names with ``spec``; nothing else repeats the signature.
+bounds hold for each value; ``length`` fixes how many). ``depthbench.config.rules`` checks ``model.net``, ``loss.fn``
+and ``data.source`` against the class their ``_target_`` names with ``spec``; nothing else repeats the signature.
 """
 from __future__ import annotations
 
@@ -42,12 +42,14 @@ class Spec:
 
     def describe(self) -> str:
         """What it takes, as a clause: "an integer", "one of joint, coarse, fine", "a list of 2 integers or null"."""
-        one = {int: "an integer", float: "a number", bool: "true or false", str: "a string", None: "any value"}[self.kind]
+        one = {int: "an integer", float: "a number", bool: "true or false", str: "a string",
+               None: "any value"}[self.kind]
         if "choices" in self.rule:
             one = "one of " + ", ".join(map(str, self.rule["choices"]))
         if self.items:
             many = {int: "integers", float: "numbers", bool: "true/false values", str: "strings", None: "values"}
-            one = " ".join(["a list of", *([str(self.rule["length"])] if "length" in self.rule else []), many[self.kind]])
+            one = " ".join(["a list of", *([str(self.rule["length"])] if "length" in self.rule else []),
+                            many[self.kind]])
         return f"{one} or null" if self.optional else one
 
     def wrong_type(self, value) -> bool:

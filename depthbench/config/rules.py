@@ -4,8 +4,8 @@ Hydra has already refused wrong types and unknown keys of the shared keys (``dep
 Here come the ranges the schema's fields declare (``min``/``gt``/``max``/``lt``, ``choices``, ``length``),
 the keys of ``model.net``, ``loss.fn`` and ``data.source`` against the signature of the class their
 ``_target_`` names (its types and ranges: ``depthbench.config.ranges``; its own rules between keys: that class's
-``config_problems``), and the rules between keys of different groups. Each problem is one sentence naming the key, the value, the rule and a
-value that works; all of a config's problems are reported together.
+``config_problems``), and the rules between keys of different groups. Each problem is one sentence naming the key, the
+value, the rule and a value that works; all of a config's problems are reported together.
 """
 from __future__ import annotations
 
@@ -363,7 +363,8 @@ def _search_pruner(cfg) -> list[str]:
                 f"with its arguments, e.g. {example}."]
     out = []
     if not str(pruner.get("_target_")).startswith("optuna.pruners."):
-        out.append(f"search.pruner._target_={_show(pruner.get('_target_'))}: name a class of optuna.pruners, e.g. {example}.")
+        out.append(f"search.pruner._target_={_show(pruner.get('_target_'))}: name a class of optuna.pruners, e.g. "
+                   f"{example}.")
     for name, value in pruner.items():
         key = f"search.pruner.{name}"
         if name == "_target_" or value is None or isinstance(value, bool):

@@ -1,4 +1,5 @@
-"""The typed schema of the keys every option of a group shares: Hydra refuses a wrong type or an unknown key while composing.
+"""The typed schema of the keys every option of a group shares: Hydra refuses a wrong type or an unknown key while
+composing.
 
 A model's ``net``, a loss's ``fn`` and a data source's ``source`` are not typed here: their keys are the
 constructor parameters of the class their ``_target_`` names, typed and ranged in its signature
@@ -188,7 +189,8 @@ class Search:
 
 @dataclass
 class Config:
-    """Top-level keys in config.yaml's order, so the composed config prints as before; groups are typed by their option."""
+    """Top-level keys in config.yaml's order, so the composed config prints as before; groups are typed by their
+    option."""
     subset: int = _v(min=1)  # ≤ the train split and ≥ every batch: rules between keys
     subset_seed: int = _v(min=0)
     resume: bool = MISSING

@@ -13,7 +13,8 @@ import re
 from depthbench.config_roots import SWEEPS_DIR
 from depthbench.errors import DepthbenchError
 
-__all__ = ["STUDIES_DIR", "README", "HEADER", "ROW", "names", "command", "description", "row", "with_table", "read_table"]
+__all__ = ["STUDIES_DIR", "README", "HEADER", "ROW", "names", "command", "description", "row", "with_table",
+           "read_table"]
 
 STUDIES_DIR = SWEEPS_DIR / "experiment"
 README = SWEEPS_DIR / "README.md"

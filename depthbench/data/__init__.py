@@ -21,7 +21,8 @@ class DataSource(Protocol):
     """Frames of a dataset's ``train`` and ``test`` splits, by index."""
 
     @property
-    def identity(self) -> str: ...  # names the frames' content (version, seed, file size): the cache and the run's tag key on it
+    # names the frames' content (version, seed, file size): the cache and the run's tag key on it
+    def identity(self) -> str: ...
 
     @property
     def location(self) -> str: ...  # where the frames live, for the run's dataset lineage

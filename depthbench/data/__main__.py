@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
 def _download(args) -> None:
     url, size, sha, dest, always = FILES[args.dataset]
     path = fetch(args.url or url, args.dest or dest, size, sha if always or args.sha256 else None, args.timeout)
-    print(f"{path} ready" + (f": python -m depthbench data=nyu data.source.path={path}" if args.dataset == "nyu" else ""))
+    print(f"{path} ready" + (f": python -m depthbench data=nyu data.source.path={path}" if args.dataset == "nyu"
+                             else ""))
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -158,4 +158,5 @@ class NYULabeledSource:
                 for k, i in enumerate(part):
                     yield i, {"rgb": frames["rgb"][k], "raw": frames["raw"][k], "filled": frames["filled"][k]}
 
-        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading", full)
+        return load_cached(self.cache_dir / self.identity, split, indices, input_size, output_size, read, "reading",
+                           full)

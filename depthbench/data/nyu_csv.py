@@ -44,7 +44,8 @@ class _Files:
         if not path.exists():
             raise DepthbenchError(
                 f"DenseDepth NYU data not found at {path}: point data.source.path at nyu_data.zip or the folder "
-                f"it extracts to (the one holding data/nyu2_train.csv), e.g. data=nyu_csv data.source.path=/abs/nyu_data.zip."
+                "it extracts to (the one holding data/nyu2_train.csv), e.g. data=nyu_csv "
+                "data.source.path=/abs/nyu_data.zip."
             )
         self.zip = None
         if path.is_file():

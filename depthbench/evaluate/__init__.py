@@ -49,7 +49,8 @@ def _description(src: Source, c: Config, default, n: int) -> str:
              f"`{c.data.name}`. `test_m/*` and `test_norm/*`: the default protocol `{default.name}` (as a training "
              f"run logs them); every variant under `eval_m/<variant>/*` and `eval_norm/<variant>/*`.", ""]
     if src.kind == "folder":
-        lines.append("- The predictions' own metres: no scale is taken from the ground truth (unless a variant aligns).")
+        lines.append("- The predictions' own metres: no scale is taken from the ground truth (unless a variant "
+                     "aligns).")
     elif c.data.depth_norm == "per_image_max":
         lines.append("- The model predicts depth relative to each image's farthest point: metres use each test "
                      "image's ground-truth maximum as the scale (an oracle), as the training run's test_m/* did.")
@@ -65,8 +66,8 @@ def _speed_path(src: Source) -> tuple[str, bool, str]:
     either way (``sources.predict``)."""
     chosen, layout = src.tags.get("precision.chosen"), src.tags.get("channels_last.chosen")
     if chosen in ("fp32", "bf16") and layout in ("true", "false"):
-        return chosen, layout == "true", (f"the source run's (precision.chosen={chosen}, channels_last.chosen={layout}); "
-                                          f"the metrics are scored in fp32")
+        return chosen, layout == "true", (f"the source run's (precision.chosen={chosen}, "
+                                          f"channels_last.chosen={layout}); the metrics are scored in fp32")
     return "fp32", False, "fp32, plain layout: no source run says what it trained in"
 
 

@@ -25,7 +25,8 @@ def _caps(text: str) -> list[float]:
     try:
         return [float(c) for c in text.split(",") if c.strip()]
     except ValueError:
-        raise DepthbenchError(f"--caps {text}: give depth caps in metres, comma separated (e.g. --caps 8,10).") from None
+        raise DepthbenchError(f"--caps {text}: give depth caps in metres, comma separated (e.g. --caps "
+                              "8,10).") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also write the model's test predictions to DIR as test_NNNNN.npy (float32 metres)")
     parser.add_argument("--caps", default="", help="depth caps in metres scored beside data.max_depth (e.g. 8,10)")
     parser.add_argument("--variants", default="", help="only the variants matching these comma-separated globs, "
-                                                       "and the default (e.g. 'gt_raw-res_full-*'; 'default' for it alone); all 60 by "
-                                                       "default")
+                                                       "and the default (e.g. 'gt_raw-res_full-*'; 'default' for it "
+                                                       "alone); all 60 by default")
     parser.add_argument("--no-timing", action="store_true", help="do not time the model's inference (speed/*)")
     parser.add_argument("--trust-model-code", action="store_true", help=TRUST_HELP)
     parser.add_argument("--relative", action="store_true",
@@ -52,8 +53,9 @@ def _evaluate(args) -> None:
     try:
         cfg = compose_config(args.overrides)
     except (HydraException, OmegaConfBaseException) as e:
-        raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose ({' '.join(str(e).split())[:400]}"
-                              f"): use the keys and options python -m depthbench --help lists.") from None
+        raise DepthbenchError(f"the overrides {' '.join(args.overrides)} do not compose "
+                              f"({' '.join(str(e).split())[:400]}): use the keys and options python -m depthbench "
+                              "--help lists.") from None
     result = evaluate(cfg, args.source, args.overrides, args.write_predictions, _caps(args.caps), args.relative,
                       [v for v in args.variants.split(",") if v.strip()], not args.no_timing, args.trust_model_code)
     keys = ("abs_rel", "rmse", "delta1")

@@ -49,9 +49,9 @@ def _files(folder: Path, indices) -> dict[int, Path]:
     extra = [p for s, ps in found.items() if s not in expected for p in ps]
     problems = []
     if missing:
-        problems.append(f"{len(missing)} of the {len(expected)} test frames have no prediction file ({_names(missing)}; "
-                        f".png is read too): write one file per frame the data source gives, named test_NNNNN by its "
-                        f"index, or score fewer frames with data.test_limit=N")
+        problems.append(f"{len(missing)} of the {len(expected)} test frames have no prediction file "
+                        f"({_names(missing)}; .png is read too): write one file per frame the data source gives, named "
+                        f"test_NNNNN by its index, or score fewer frames with data.test_limit=N")
     if doubled:
         problems.append(f"{len(doubled)} files give a frame twice ({_names(doubled)}): keep one of .npy and .png")
     if extra:

@@ -87,8 +87,8 @@ def measure(model, rgb: torch.Tensor, device: torch.device | str = "cpu", precis
     device = torch.device(device)
     sizes = [b for b in batches if b <= len(rgb)]
     if 1 not in sizes:
-        raise DepthbenchError(f"no inference speed to measure: {len(rgb)} test frames, and batch sizes {tuple(batches)} "
-                              "do not include 1; give at least one frame and batch size 1.")
+        raise DepthbenchError(f"no inference speed to measure: {len(rgb)} test frames, and batch sizes "
+                              f"{tuple(batches)} do not include 1; give at least one frame and batch size 1.")
     m = Machine(device, precision, channels_last, feature_budget=0)  # the engine's own input and autocast: as trained
     x = as_input(rgb[: max(sizes)], device).float()
     layout = torch.channels_last if channels_last else torch.contiguous_format

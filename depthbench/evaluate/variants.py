@@ -33,7 +33,8 @@ GTS = ("filled", "raw")
 PREFIXES = ("eval_m", "eval_norm")  # every variant, in metres and in the run's units
 KEY_GRAMMAR = ("eval_m/<variant>/<metric> (metres) and eval_norm/<variant>/<metric> (the units of data.depth_norm); "
                "<variant> = gt_{filled|raw}-res_{output|full}-crop_{none|eigen|bts}-cap_<metres>-align_{"
-               + "|".join(ALIGNMENTS) + "}; test_m/* and test_norm/* are the default variant (tag eval.default_variant)")
+               + "|".join(ALIGNMENTS) + "}; test_m/* and test_norm/* are the default variant (tag "
+                                        "eval.default_variant)")
 CHUNK = 32  # images scored at a time: a 480x640 variant of NYU's 654 frames at once would take gigabytes
 
 
@@ -76,8 +77,10 @@ def grid(data_cfg, caps=(), patterns=()) -> list[Variant]:
     every = [Variant(*v) for v in itertools.product(GTS, RESOLUTIONS, CROPS, caps, ALIGNMENTS)]
     if not patterns:
         return every
-    chosen = [v for v in every if v == default_variant(data_cfg) or any(fnmatch.fnmatchcase(v.name, p) for p in patterns)]
-    if len(chosen) == 1 and "default" not in patterns and not any(fnmatch.fnmatchcase(chosen[0].name, p) for p in patterns):
+    chosen = [v for v in every if v == default_variant(data_cfg)
+              or any(fnmatch.fnmatchcase(v.name, p) for p in patterns)]
+    if len(chosen) == 1 and "default" not in patterns and not any(fnmatch.fnmatchcase(chosen[0].name, p)
+                                                                  for p in patterns):
         raise DepthbenchError(f"--variants {','.join(patterns)} matches no variant: names read like "
                               f"{every[-1].name} (globs such as 'gt_raw-res_full-*' or '*-align_median').")
     return chosen
@@ -96,8 +99,8 @@ def _part(split: DepthSplit, i: int, j: int) -> DepthSplit:
 
 def score(pred_m: torch.Tensor, splits: dict[str, DepthSplit], variants: list[Variant], data: Data, depth_norm: str,
           units_max: float) -> tuple[dict[str, float], dict[str, dict[str, np.ndarray]]]:
-    """Every variant's mean metrics (``eval_m/<variant>/*``, ``eval_norm/<variant>/*``) of ``pred_m`` (N,1,h,w metres, on
-    the output grid or at the frame's size), and each variant's per-image rows (``<metric>_m``, ``<metric>_norm``).
+    """Every variant's mean metrics (``eval_m/<variant>/*``, ``eval_norm/<variant>/*``) of ``pred_m`` (N,1,h,w metres,
+    on the output grid or at the frame's size), and each variant's per-image rows (``<metric>_m``, ``<metric>_norm``).
 
     ``splits[gt]`` is the test split holding that ground truth at the frame's size. Each variant is scored by the one
     ``Evaluator``, given ``data`` (the typed ``data`` group) with the variant's protocol in place of ``data.eval`` and

@@ -1,4 +1,5 @@
-"""Depth models: ``pure`` (paper's Model 1), ``transfer`` (Model 2), ``eigen2014`` (Model 0: Eigen et al.'s), and the contract every model keeps.
+"""Depth models: ``pure`` (paper's Model 1), ``transfer`` (Model 2), ``eigen2014`` (Model 0: Eigen et al.'s), and the
+contract every model keeps.
 
 A model is any ``nn.Module`` that ``conf/model/<name>.yaml`` builds (``net._target_``) and that is a
 ``DepthModel``; one that also is a ``StemModel`` gets its frozen stems' features cached by the engine.
@@ -14,7 +15,8 @@ from depthbench.models.eigen2014 import EigenCoarseFine
 from depthbench.models.pure import PureCNN
 from depthbench.models.transfer import TransferCNN
 
-__all__ = ["DepthModel", "StemModel", "PureCNN", "TransferCNN", "EigenCoarseFine", "check_model", "has_frozen_stems", "count_parameters"]
+__all__ = ["DepthModel", "StemModel", "PureCNN", "TransferCNN", "EigenCoarseFine", "check_model", "has_frozen_stems",
+           "count_parameters"]
 
 
 @runtime_checkable
@@ -29,7 +31,8 @@ class DepthModel(Protocol):
 
 @runtime_checkable
 class StemModel(DepthModel, Protocol):
-    """A model whose input passes through stems that can be frozen: ``forward == forward_from_stems ∘ forward_stems``."""
+    """A model whose input passes through stems that can be frozen: ``forward == forward_from_stems ∘
+    forward_stems``."""
 
     freeze_backbone: bool  # True: the stems are not trained, so the engine may compute their output once per image
 

@@ -89,7 +89,8 @@ class EigenCoarseFine(nn.Module):
             ("conv5", nn.Conv2d(384, 256, 3, padding=tuple(coarse5_padding))), ("relu5", nn.ReLU(inplace=True)),
             ("pool5", nn.MaxPool2d(2)),
             ("flatten", nn.Flatten()),
-            ("fc6", nn.Linear(256 * c5[0] * c5[1], 4096)), ("relu6", nn.ReLU(inplace=True)), ("drop6", nn.Dropout(dropout)),
+            ("fc6", nn.Linear(256 * c5[0] * c5[1], 4096)), ("relu6", nn.ReLU(inplace=True)),
+            ("drop6", nn.Dropout(dropout)),
             ("fc7", nn.Linear(4096, OUTPUT[0] * OUTPUT[1])),  # log depth, linear
         ]))
         self.fine1 = nn.Sequential(OrderedDict([  # 228×304 → 110×148 → 55×74

@@ -45,7 +45,9 @@ def load_stem(stem: nn.Module, state: dict[str, torch.Tensor], source: str, expe
     if missing or wrong:
         raise DepthbenchError(
             f"{source} does not fit the {type(stem).__name__}: missing {missing[:4] or 'none'}, "
-            f"wrong shapes {wrong[:4] or 'none'}. Use torchvision's own file ({', '.join(expected) or 'vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth'}, from https://download.pytorch.org/models/)."
+            f"wrong shapes {wrong[:4] or 'none'}. Use torchvision's own file "
+            f"({', '.join(expected) or 'vgg19-dcbb9e9d.pth, resnet50-0676ba61.pth'}, from "
+            "https://download.pytorch.org/models/)."
         )
     stem.load_state_dict({k: own[k] if k in optional else state[k] for k in own}, strict=True)
 

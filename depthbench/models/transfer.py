@@ -53,7 +53,8 @@ class TransferCNN(nn.Module):
         if net["valid_layer"] < len(net["head_channels"]):
             return []
         return [f"{key}.valid_layer={net['valid_layer']} but {key}.head_channels has {len(net['head_channels'])} "
-                f"layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. {key}.valid_layer=3)."]
+                "layers: the unpadded layer that maps 57x76 onto 55x74 must be one of them (e.g. "
+                f"{key}.valid_layer=3)."]
 
     def backbone_parameters(self):
         yield from self.vgg.parameters()

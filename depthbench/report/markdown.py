@@ -89,7 +89,8 @@ def _table2(t2: pd.DataFrame, paper_columns: bool) -> str:
             cells += [_num(row["paper_abs_rel"]), _num(row["diff_abs_rel"]), _num(row["paper_rmse"]),
                       _num(row["diff_rmse"])]
         if published:
-            cells += [_num(row["published_abs_rel"], 3), _num(row["published_rmse"], 3), _num(row["published_delta1"], 3)]
+            cells += [_num(row["published_abs_rel"], 3), _num(row["published_rmse"], 3),
+                      _num(row["published_delta1"], 3)]
         rows.append(cells)
     return _table(header, rows)
 
@@ -121,7 +122,8 @@ def _speed(sp: pd.DataFrame) -> list[str]:
         parts += [f"**{device}**", "",
                   _table(["configuration", "timed in", "n", "Abs Rel (norm)", "RMSE (norm)", "ms/image (batch 1)",
                           "images/s (best batch)", "best batch", "threads", "load"],
-                         [[r.group, r.timed_as, r.n, _num(r.abs_rel), _num(r.rmse), cell(r.ms_batch1, r.ms_batch1_std, 1),
+                         [[r.group, r.timed_as, r.n, _num(r.abs_rel), _num(r.rmse),
+                           cell(r.ms_batch1, r.ms_batch1_std, 1),
                            cell(r.images_per_s, r.images_per_s_std, 1), r.best_batch, r.threads or "–", r.load]
                           for r in g.itertuples()]), ""]
     return parts

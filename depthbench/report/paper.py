@@ -14,7 +14,8 @@ TABLE2 = {  # (model, loss) -> metric -> value
     ("transfer", "rmsle"): {"abs_rel": 0.1598, "rmse": 0.1156},
 }
 PARAMETERS = {"pure": 711_682, "transfer": 3_725_717}  # as Keras prints them (BatchNorm statistics included)
-MODEL_NAMES = {"eigen2014": "Model 0 (Eigen et al. 2014)", "pure": "Model 1 (pure CNN)", "transfer": "Model 2 (transfer)"}
+MODEL_NAMES = {"eigen2014": "Model 0 (Eigen et al. 2014)", "pure": "Model 1 (pure CNN)",
+               "transfer": "Model 2 (transfer)"}
 PUBLISHED = {  # model -> metric (metres) -> value, and the protocol those values were measured under
     "eigen2014": {
         "abs_rel": 0.215, "rmse": 0.907, "delta1": 0.611,

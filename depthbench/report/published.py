@@ -102,7 +102,8 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
     names = runs["name"].to_dict()
     for run_id, r in runs[runs["status"] == "FINISHED"].iterrows():
         base = {"run_id": run_id, "name": r["name"], "scored": _scored(r, names), "data_source": r.get("data_source"),
-                "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"), "metres": _metres(r.get("eval.metres_scale")),
+                "n_test": pd.to_numeric(r.get("n_test"), errors="coerce"),
+                "metres": _metres(r.get("eval.metres_scale")),
                 "averaging": "per image", **{k: r.get(f"metric.{k}") for k in SPEED},
                 "speed_device": r.get("speed.device"),
                 "speed_on": f"{r['speed.device']}, {speed_label(r)}" if isinstance(r.get("speed.device"), str) else "–"}
@@ -115,7 +116,8 @@ def measurements(runs: pd.DataFrame) -> pd.DataFrame:
                             **{k: r.get(f"metric.eval_m/{variant}/{k}") for k in SHOWN}})
         else:
             res = "full" if str(r.get("eval.resolution", "")).startswith("480x640") else "output"
-            out.append({**base, "kind": "trained", "key": "test_m/*", "gt": r.get("eval.gt"), "crop": r.get("eval.crop"),
+            out.append({**base, "kind": "trained", "key": "test_m/*", "gt": r.get("eval.gt"),
+                        "crop": r.get("eval.crop"),
                         "resolution": res, "cap": _cap(r.get("eval.depth_range")),
                         "alignment": "median" if r.get("eval.median_scaling") == "true" else "none",
                         **{k: r.get(f"metric.test_m/{k}") for k in SHOWN}})
@@ -165,9 +167,10 @@ def section(runs: pd.DataFrame, published: Path | str | None = None) -> str:
              "in the precision and layout it trained in, an evaluated one's in its source run's, else fp32), with the "
              "machine and precision it was timed on in `speed on` and the machine's load in `speed.load_average`: a "
              "table whose rows were timed on different machines says so under it. Each table holds "
-             "the numbers measured under one protocol (test set, ground truth, crop, resolution, depth cap, alignment, averaging, where the metres come from): a training run's `test_m/*` "
-             "under its `eval.*` tags, an evaluation run's default `test_m/*` (python -m depthbench.evaluate; its "
-             "other variants under `eval_m/<variant>/*`, in `runs.csv`). `metres oracle`: the model predicts relative "
+             "the numbers measured under one protocol (test set, ground truth, crop, resolution, depth cap, alignment, "
+             "averaging, where the metres come from): a training run's `test_m/*` under its `eval.*` tags, an "
+             "evaluation run's default `test_m/*` (python -m depthbench.evaluate; its other variants under "
+             "`eval_m/<variant>/*`, in `runs.csv`). `metres oracle`: the model predicts relative "
              "depth (`depth_norm=per_image_max`) and its metres use each test image's ground-truth maximum.", ""]
     defaults = measured[(measured["kind"] == "trained") | measured["key"].isin(
         [f"eval_m/{runs.at[r, 'eval.default_variant']}/*" for r in measured["run_id"].unique()

@@ -47,7 +47,8 @@ class Selection:
     uri: str
     experiment: str
     description: str  # how the runs were selected, for the header
-    runs: pd.DataFrame  # index run_id; PARAMS, TAGS, eval.* and speed.* tags, status, times, final metrics (metric.<key>)
+    # index run_id; PARAMS, TAGS, eval.* and speed.* tags, status, times, final metrics (metric.<key>)
+    runs: pd.DataFrame
     curves: pd.DataFrame  # run_id, key, step, value
     per_image: pd.DataFrame  # run_id, epoch, index, <metric>_m, <metric>_norm (each run's last evaluation)
     snapshots: dict[str, dict] = field(default_factory=dict)  # run_id -> {"inputs": {...}, epoch: pred}

@@ -45,6 +45,7 @@ def register_best(uri: str, report: Path, name: str, metric: str = DEFAULT_METRI
         f"({'higher' if higher else 'lower'} is better). Configuration: model {row['model']}, loss {row['loss']}, "
         f"schedule {row['schedule']}, subset {row['subset']}, seed {row['seed']}, precision {precision}. "
         f"Data: {row['data_source']}{' (synthetic rooms, not NYU)' if row['data_source'] == 'synthetic' else ''}. "
-        f"Stems: {row['backbone_weights']}{' (not ImageNet-pretrained)' if row['backbone_weights'] == 'random' else ''}. "
+        f"Stems: {row['backbone_weights']}"
+        f"{' (not ImageNet-pretrained)' if row['backbone_weights'] == 'random' else ''}. "
         f"Depth units: {row['depth_norm']}. Report: {Path(report).resolve()}.")
     return best, tracking.register_model(uri, best, name, description)

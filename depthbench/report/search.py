@@ -29,7 +29,8 @@ log = logging.getLogger(__name__)
 @dataclass
 class Study:
     name: str
-    trials: pd.DataFrame  # index run_id: trial, name, model, status, objective, best_so_far, pruned_epoch, searched keys
+    # index run_id: trial, name, model, status, objective, best_so_far, pruned_epoch, searched keys
+    trials: pd.DataFrame
     best: str | None  # the best COMPLETE trial's run id
     importances: dict[str, float] = field(default_factory=dict)  # empty: too few complete trials to estimate them
 
@@ -53,7 +54,8 @@ class SearchRecord:
 
 def space(tags: dict) -> tuple[dict, dict]:
     """A search's (Optuna distributions of the searched keys, fixed overrides) from its parent's tags
-    (``depthbench.search.sweeper.parent_tags``): keys the command line fixed are not searched, as the sweeper reads them."""
+    (``depthbench.search.sweeper.parent_tags``): keys the command line fixed are not searched, as the sweeper reads
+    them."""
     from depthbench.search.space import read
 
     return read(json.loads(tags["search_space"]))
@@ -190,7 +192,8 @@ def by_trial(runs: pd.DataFrame, s: SearchRecord) -> pd.DataFrame:
 def seeds_command(s: SearchRecord, study: Study, seeds: str = "0,1,2") -> str:
     """The command that trains ``study``'s best trial over seeds (what a verdict needs; a search trains each once)."""
     b = study.trials.loc[study.best]
-    study_keys = lambda k: k.startswith(("search.", "hydra.")) or k in ("experiment", "model", "trainer.seed")  # noqa: E731
+    study_keys = lambda k: k.startswith(("search.", "hydra.")) or k in ("experiment", "model",
+                                                                        "trainer.seed")  # noqa: E731
     fixed = [f"{k}={v}" for k, v in s.fixed.items() if not study_keys(k)]  # the study's own keys: not what runs train
     shown = lambda v: repr(float(v)) if isinstance(v, float) else str(v)  # noqa: E731  full precision
     return " ".join(["python -m depthbench -m", f"model={b['model']}", "schedule=searched", *fixed,

@@ -90,7 +90,8 @@ def table2(runs: pd.DataFrame, unit: str = "norm") -> pd.DataFrame:
         for m in ORDER:
             v = g[f"metric.test_{unit}/{m}"].astype(float)
             # a seed that logged NaN makes the mean NaN: averaging the others would hide it
-            row[f"{m}_mean"], row[f"{m}_std"] = v.mean(skipna=False), v.std(ddof=1, skipna=False) if len(v) > 1 else np.nan
+            row[f"{m}_mean"], row[f"{m}_std"] = v.mean(skipna=False), v.std(ddof=1,
+                                                                            skipna=False) if len(v) > 1 else np.nan
         if unit == "norm":
             ref = paper.TABLE2.get((row["model"], row["loss"]), {})
             for m in ("abs_rel", "rmse"):
@@ -137,7 +138,8 @@ def model_comparison(runs: pd.DataFrame, curves: pd.DataFrame, margin: float = 1
 
 
 def speed_label(r) -> str:
-    """How a run's speed was measured: precision and layout (``speed.*`` tags), e.g. ``bf16 autocast, channels_last``."""
+    """How a run's speed was measured: precision and layout (``speed.*`` tags), e.g. ``bf16 autocast,
+    channels_last``."""
     precision = "bf16 autocast" if r.get("speed.precision") == "bf16" else str(r.get("speed.precision") or "?")
     return precision + (", channels_last" if r.get("speed.channels_last") == "true" else "")
 
@@ -178,7 +180,8 @@ def incomplete(runs: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
         if r["status"] == "RUNNING":
             reason.append("still RUNNING: in progress, or its process was killed (kill -9) before it could close")
         elif r.get("pruned") == "true":
-            reason.append(f"pruned by the search after epoch {r['pruned_epoch']} (not a failure: a worse trial stopped early)")
+            reason.append(f"pruned by the search after epoch {r['pruned_epoch']} (not a failure: a worse trial stopped "
+                          "early)")
         elif r["status"] == "FINISHED":
             reason.append("finished without final test metrics")
         else:

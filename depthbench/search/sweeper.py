@@ -1,10 +1,10 @@
 """A search's sweeper side (hydra/sweeper=search): Optuna's ask/tell, each trial one Hydra job.
 
 Hydra instantiates sweepers only from the ``hydra_plugins`` package: ``hydra_plugins/depthbench_search`` holds the
-thin ``SearchSweeper`` it finds, which hands its settings to ``SearchSweep`` here. Per batch of ``n_jobs`` trials (capped
-by ``max_batch_size`` when a launcher profile sets it; TPE then runs with the constant liar) ``SearchSweep`` asks Optuna,
-launches them through the configured launcher (basic, joblib, SLURM), and tells Optuna each job's outcome: COMPLETE
-with the job's finite return value, PRUNED when the job's pruner stopped it (``depthbench.search.trial``), FAIL
+thin ``SearchSweeper`` it finds, which hands its settings to ``SearchSweep`` here. Per batch of ``n_jobs`` trials
+(capped by ``max_batch_size`` when a launcher profile sets it; TPE then runs with the constant liar) ``SearchSweep``
+asks Optuna, launches them through the configured launcher (basic, joblib, SLURM), and tells Optuna each job's outcome:
+COMPLETE with the job's finite return value, PRUNED when the job's pruner stopped it (``depthbench.search.trial``), FAIL
 otherwise, and the search goes on. The study lives in ``<sweep dir>/optuna.journal`` (Optuna's JournalStorage: a file
 under a lock, no database), which the trial jobs open to report their evaluations; ``optimization_results.yaml``
 beside it holds each study's counts and best trial.
@@ -48,8 +48,8 @@ def studies(study_name: str, per: dict | None) -> list[tuple[str, dict[str, str]
 
 
 def settings(config: DictConfig) -> "SearchSweep":
-    """The ``SearchSweep`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``): what
-    the sweep callback reads of a search, with no second set of defaults."""
+    """The ``SearchSweep`` that ``hydra.sweeper`` describes, built as Hydra builds the sweeper's (``SearchSweeper``):
+    what the sweep callback reads of a search, with no second set of defaults."""
     node = OmegaConf.to_container(config.hydra.sweeper, resolve=True)
     try:
         return SearchSweep(**{k: v for k, v in node.items() if k not in ("_target_", "_recursive_")})
@@ -88,7 +88,8 @@ def sampler_config(sampler: Any, in_flight: int) -> dict | None:
     """The sampler's config for one study. TPE with more than one trial in flight gets the constant liar
     (``constant_liar=True``: the trials asked but not yet told count as bad results, so one batch's asks spread out
     instead of piling onto the same good region) unless the config says otherwise; Optuna's default (null) is TPE.
-    optuna 5 turns the liar on by default, optuna 4 (which the ``search`` extra allows) does not: set here, both get it."""
+    optuna 5 turns the liar on by default, optuna 4 (which the ``search`` extra allows) does not: set here, both get
+    it."""
     from hydra.utils import get_class
     from optuna.samplers import TPESampler
 
@@ -144,7 +145,8 @@ class SearchSweep:
 
     def run_study(self, study, searched: dict, fixed: dict, path: str, job: int, returns: list, launcher: Any,
                   validate: Callable) -> int:
-        """Asks, launches and tells ``n_trials`` trials of one study, ``n_jobs`` at a time; returns the next job's index."""
+        """Asks, launches and tells ``n_trials`` trials of one study, ``n_jobs`` at a time; returns the next job's
+        index."""
         from optuna.trial import TrialState
 
         from depthbench.search.space import job_overrides
@@ -154,7 +156,8 @@ class SearchSweep:
         while done < self.n_trials:
             trials = [study.ask(searched) for _ in range(min(self.n_jobs, self.n_trials - done))]
             batch = [(*job_overrides(t.params, fixed),
-                      f"search.trial={{storage:'{path}',study:'{study.study_name}',number:{t.number}}}") for t in trials]
+                      f"search.trial={{storage:'{path}',study:'{study.study_name}',number:{t.number}}}")
+                     for t in trials]
             validate(batch)
             results = launcher.launch(batch, initial_job_idx=job + done)
             for trial, result in zip(trials, results):

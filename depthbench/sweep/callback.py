@@ -2,8 +2,8 @@
 
 Creating the store and the experiment here, in the launching process, is what keeps a fresh
 SQLite store from being migrated by several jobs at once. Before any of it, every job's config is
-composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the parent's id in
-``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
+composed and checked as the sweeper will launch it, and a sweep with a bad job starts nothing. Each job finds the
+parent's id in ``DEPTHBENCH_PARENT_RUN_ID`` and nests under it. At the end the parent is FINISHED, or FAILED
 when any child failed, the sweep's report is written (``report.auto``), and the process exits
 non-zero after listing the failures if there were any. A store that fails at the end, or a report that is not
 written and attached, exits non-zero too; the parent's end is then kept in its spool beside its jobs'
@@ -160,7 +160,8 @@ class SweepCallback(Callback):
         self.progress = progress.SweepProgress(seconds, report)
         if not str(config.hydra.launcher.get("_target_", "")).endswith("BasicLauncher"):  # jobs in other processes
             every = min(self.settings.tracking.heartbeat_interval, progress.WATCH_SECONDS)
-            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id), every).start()
+            self.watcher = progress.Watcher(self.progress, lambda: tracking.ended_children(uri, parent_id),
+                                            every).start()
 
     def on_job_end(self, config: DictConfig, job_return, **kwargs) -> None:
         if os.getpid() != self.pid or self.parent_id is None:  # a worker's copy (joblib, submitit): nothing to tell
@@ -262,8 +263,9 @@ class SweepCallback(Callback):
                       "%s --sweep %s", type(e).__name__, e, self.uri, parent_id)
             return False
         print(f"report: {path}")
-        summary = (f"Sweep {name} (`python -m depthbench -m {' '.join(config.hydra.overrides.task)}`): its report is in "
-                   f"this run's artifacts (report/README.md, report/figures/, report/runs.csv) and at {path.resolve()}.")
+        summary = (f"Sweep {name} (`python -m depthbench -m {' '.join(config.hydra.overrides.task)}`): its report "
+                   "is in this run's artifacts (report/README.md, report/figures/, report/runs.csv) and at "
+                   f"{path.resolve()}.")
         attached = tracking.attach(self.uri, parent_id, [path, path.parent / "runs.csv", path.parent / "figures"],
                                    "report", description=summary)
         if settings.register:

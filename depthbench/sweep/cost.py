@@ -23,7 +23,8 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from depthbench.safe_io import atomic_write
 
 __all__ = ["MACHINES", "EVAL_RATIO", "TRAIN_GFLOP", "EVAL_GFLOP", "ESTIMATED", "counted_gflop", "gflop",
-           "train_seconds", "variant", "job_images", "seconds", "human", "sweep_jobs", "table_row", "bf16_hardware", "rates",
+           "train_seconds", "variant", "job_images", "seconds", "human", "sweep_jobs", "table_row", "bf16_hardware",
+           "rates",
            "record", "JobCost", "job_costs", "MIN_RECORDED_IMAGES"]
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,10 @@ MACHINES = {
 # which processor each row was measured on (/proc/cpuinfo's model name contains it, and its core count): a sweep
 # on such a machine costs its jobs with that row
 # (and the bf16 hardware it had: another EPYC with AVX-512 bf16 trains Model 1 in bf16 5-7x faster than the row's)
-MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2, False), "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2, True)}
-EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}  # eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
+MACHINE_CPUS = {"2-core AMD EPYC, fp32": ("AMD EPYC", 2, False),
+                "2-core Intel Xeon (AMX), precision=auto": ("Xeon", 2, True)}
+# eval/train s per image, reports/bench/README.md (eigen2014: assumed, forward ≈ 1/3 of a step)
+EVAL_RATIO = {"pure": 0.27, "transfer": 0.34, "finetuned": 0.34, "eigen2014": 0.33}
 # GFLOP per image at 228×304, as the benchmark counts them (depthbench.sweep.flops.train_flops: torch's
 # FlopCounterMode over the forward, and over a step's forward and autograd backward): frozen stems cost nothing in
 # transfer's step and evaluation (cached features), fine-tuned stems are trained too. Eval: the forward.
@@ -92,7 +95,8 @@ def job_images(cfg) -> tuple[int, int]:
     phases, end = cfg.schedule.phases, cfg.schedule.phases[-1].end
     train = sum((p.end - p.start) * cfg.subset for p in phases)
     every = cfg.trainer.eval_every
-    evals = {e for e in range(1, end + 1) if e % every == 0} | {e for e in cfg.schedule.snapshot_epochs if e <= end} | {end}
+    evals = {e for e in range(1, end + 1) if e % every == 0} | {e for e in cfg.schedule.snapshot_epochs
+                                                                if e <= end} | {end}
     n_test = instantiate(cfg.data.source).size("test")
     if cfg.data.get("test_limit"):
         n_test = min(n_test, cfg.data.test_limit)
@@ -229,15 +233,16 @@ def _timed_step(job: JobCost) -> tuple[float, str]:
 def rates(jobs: list[JobCost], cache_dir: str) -> tuple[dict[str, float], dict[str, str]]:
     """({job key: train seconds per image on this machine}, {job key: where that number comes from}). In order:
     this machine's earlier sweeps (whole runs, cached under ``<cache_dir>/costs/`` by ``record``), the ``MACHINES``
-    row measured on this processor, else the precision probe's training step, timed now and cached (steps only: start-up,
-    evaluation and larger batches are not in it)."""
+    row measured on this processor, else the precision probe's training step, timed now and cached (steps only:
+    start-up, evaluation and larger batches are not in it)."""
     from depthbench.precision import cpu_name, machine
 
     device = _device(jobs[0].cfg) if jobs else None
     here = machine(device) if device is not None else ""
     path = _cache_file(cache_dir, here)
     # the rows are CPU times: a job on a GPU is costed from this GPU's own runs or a step timed on it
-    cached, row = _read(path), table_row(cpu_name(), os.cpu_count(), bf16_hardware()) if device and device.type == "cpu" else None
+    cached, row = _read(path), table_row(cpu_name(), os.cpu_count(),
+                                         bf16_hardware()) if device and device.type == "cpu" else None
     found: dict[str, float] = {}
     where: dict[str, str] = {}
     timed: dict[str, dict] = {}

@@ -6,10 +6,10 @@ out-of-memory kill) or a ``kill -9`` ends one worker, loky marks that pool broke
 ``Parallel`` raises ``TerminatedWorkerError``, the jobs in flight die with their runs left RUNNING, the queued ones
 never run, and Hydra skips ``on_multirun_end``. Here each of the ``n_jobs`` slots runs its jobs one after another in a
 one-worker loky pool of its own (the same worker processes, started the same way, as joblib's; each reused for the
-next job of its slot and kept for a search's next batch), so a death breaks one slot only: that job's run is ended KILLED at once with why
-(``tracking.stale.end_runs_of``), a fresh worker takes the slot's next job, the other jobs run to their end, and the
-sweep callback lists the killed job and exits non-zero. Of the plugin's keys only ``n_jobs`` is read (``-1``: one job
-per core, as joblib reads it); the others tune ``Parallel`` and have nothing to act on here.
+next job of its slot and kept for a search's next batch), so a death breaks one slot only: that job's run is ended
+KILLED at once with why (``tracking.stale.end_runs_of``), a fresh worker takes the slot's next job, the other jobs run
+to their end, and the sweep callback lists the killed job and exits non-zero. Of the plugin's keys only ``n_jobs`` is
+read (``-1``: one job per core, as joblib reads it); the others tune ``Parallel`` and have nothing to act on here.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """A sweep's progress: job k of N, elapsed and remaining time, as a log line, a tqdm bar and the parent run's record.
 
-The remaining time is the start's estimate of the jobs left (``depthbench.sweep.cost``), scaled by how the jobs done so far
-compared with their own estimates: a machine slower or busier than its measurement is caught after the first job.
+The remaining time is the start's estimate of the jobs left (``depthbench.sweep.cost``), scaled by how the jobs done so
+far compared with their own estimates: a machine slower or busier than its measurement is caught after the first job.
 Jobs that run in the launching process (Hydra's basic launcher) report as each ends (``SweepProgress.advance``); those
 of joblib, submitit or Slurm run elsewhere, and a ``Watcher`` thread counts their ended runs in the store instead.
 """

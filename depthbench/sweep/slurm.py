@@ -70,8 +70,8 @@ def check_launcher(config) -> None:
     missing = [tool for tool in ("sbatch", "sinfo", "scontrol") if shutil.which(tool) is None]
     if missing:
         raise DepthbenchError(f"launcher=slurm (hydra/launcher=submitit_slurm) submits the sweep's jobs with sbatch, "
-                              f"but {', '.join(missing)} is not on PATH, so nothing was started and no run was created: "
-                              f"{fix}.")
+                              f"but {', '.join(missing)} is not on PATH, so nothing was started and no run was "
+                              f"created: {fix}.")
     cmd = ["sinfo", "--noheader", "--format=%P %a"]
     where = f"SLURM_CONF={os.environ['SLURM_CONF']}" if os.environ.get("SLURM_CONF") else "the default slurm.conf"
     try:

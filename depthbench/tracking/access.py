@@ -1,6 +1,6 @@
 """Who may read or write an experiment on a tracking server with MLflow's basic-auth app (``mlflow server --app-name
-basic-auth``): its users and their permissions, through MLflow's auth client. ``depthbench.tracking.server grant`` is the
-command."""
+basic-auth``): its users and their permissions, through MLflow's auth client. ``depthbench.tracking.server grant`` is
+the command."""
 from __future__ import annotations
 
 from collections.abc import Callable

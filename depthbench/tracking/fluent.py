@@ -1,6 +1,6 @@
 """MLflow's fluent run (``mlflow.start_run`` and ``mlflow.log_metric``), as a tutorial's training loop logs.
-depthbench's own runs never use it (a failed job would leak its active run into the next job of a sweep): only the benchmark's
-textbook loop does, to measure what that way of logging costs."""
+depthbench's own runs never use it (a failed job would leak its active run into the next job of a sweep): only the
+benchmark's textbook loop does, to measure what that way of logging costs."""
 from __future__ import annotations
 
 from contextlib import contextmanager

@@ -27,8 +27,9 @@ ENDED = ("FINISHED", "FAILED", "KILLED")
 
 class Heartbeat:
     """A daemon thread that rewrites a run's ``process.heartbeat`` tag (epoch ms) every ``interval`` seconds while its
-    process lives: how a process on another host tells that this run is still being run (``depthbench.tracking.process``).
-    One tag write a beat (milliseconds); a store that does not answer costs a missed beat, never the run."""
+    process lives: how a process on another host tells that this run is still being run
+    (``depthbench.tracking.process``). One tag write a beat (milliseconds); a store that does not answer costs a missed
+    beat, never the run."""
 
     def __init__(self, uri: str, run_id: str, interval: float) -> None:
         self.uri, self.run_id, self.interval = uri, run_id, float(interval)

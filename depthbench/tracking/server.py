@@ -1,8 +1,9 @@
-"""``python -m depthbench.tracking.server``: a team's MLflow tracking server that lets in only its team (docs/team-server.md).
+"""``python -m depthbench.tracking.server``: a team's MLflow tracking server that lets in only its team
+(docs/team-server.md).
 
     python -m depthbench.tracking.server --backend-store-uri postgresql+psycopg2://mlflow@db.lan/mlflow \\
         --artifacts-destination /srv/mlflow/artifacts --host 10.0.0.5        # a team's server
-    python -m depthbench.tracking.server                                              # a try-out: SQLite, 127.0.0.1:5000
+    python -m depthbench.tracking.server                                      # a try-out: SQLite, 127.0.0.1:5000
     python -m depthbench.tracking.server grant --experiment depthbench --owners alice --readers bob,carol
 
 ``start`` (the default) runs ``mlflow server --app-name basic-auth``: every request needs a user and password, the
@@ -172,7 +173,8 @@ def start(args: argparse.Namespace) -> int:
     state = Path(args.state_dir).resolve()
     where = ("MLFLOW_AUTH_ADMIN_PASSWORD" if os.environ.get("MLFLOW_AUTH_ADMIN_PASSWORD")
              else f"{state / 'admin_password'} (mode 0600)")
-    print(f"depthbench.tracking.server: MLflow on {url} (basic auth: {'off, loopback try-out' if args.no_auth else 'on'}); "
+    print(f"depthbench.tracking.server: MLflow on {url} (basic auth: "
+          f"{'off, loopback try-out' if args.no_auth else 'on'}); "
           + ("" if args.no_auth else f"admin user {args.admin_username!r}, password in {where}. Give each member an "
              f"account and a study: python -m depthbench.tracking.server grant --tracking-uri {url} --experiment NAME "
              f"--owners A --readers B,C"), flush=True)

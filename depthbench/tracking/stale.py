@@ -3,8 +3,8 @@
 Every job, sweep and report that opens a store first calls ``end_stale`` on its experiment: each RUNNING run whose
 process is gone (``depthbench.tracking.process`` says how that is told) is ended as KILLED at its last heartbeat, tagged
 ``stale.reason`` (and ``error``, what the report lists) and ``stale.ended_by``. A run of the same configuration (or
-sweep) that comes after it names it ``stale.replaced_by``. ``python -m depthbench.tracking.stale`` does the same across a
-whole store on demand, as a dry run unless ``--end`` is given.
+sweep) that comes after it names it ``stale.replaced_by``. ``python -m depthbench.tracking.stale`` does the same across
+a whole store on demand, as a dry run unless ``--end`` is given.
 """
 from __future__ import annotations
 
@@ -54,7 +54,8 @@ def end_stale(uri: str, experiment: str, stale_after: float = process.DEFAULT_ST
         ended = _end(uri, review(uri, experiment, stale_after, me), me, stale_after)
     except tracking.STORE_ERRORS as e:
         log.warning("could not look for runs left RUNNING by a killed process in %s (%s: %s); "
-                    "python -m depthbench.tracking.stale --tracking-uri %s lists them", tracking.redact(uri), type(e).__name__,
+                    "python -m depthbench.tracking.stale --tracking-uri %s lists them", tracking.redact(uri),
+                    type(e).__name__,
                     str(e)[:200], tracking.redact(uri))
         return []
     for run, verdict in ended:
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.stale_after <= 0:
             raise DepthbenchError(f"--stale-after {args.stale_after}: give a number of seconds > 0 (a run on another "
-                                  f"host is gone once its heartbeat is this old; default {process.DEFAULT_STALE_AFTER:.0f}).")
+                                  "host is gone once its heartbeat is this old; default "
+                                  f"{process.DEFAULT_STALE_AFTER:.0f}).")
         uri = tracking.resolve_uri(args.tracking_uri)
         tracking.existing_store(uri)
         me = process.here()
@@ -126,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(a run on another host is gone after its own limit, and at least {args.stale_after:.0f} s, without a "
           f"heartbeat):")
     for run, verdict in found:
-        print(f"  {verdict.state.upper():8} {run.info.run_id}  {run.info.run_name}  last seen {_age(verdict.last_seen_ms)} "
-              f"ago: {verdict.reason}")
+        print(f"  {verdict.state.upper():8} {run.info.run_id}  {run.info.run_name}  last seen "
+              f"{_age(verdict.last_seen_ms)} ago: {verdict.reason}")
     if not found:
         print("  none")
     counts = {s: sum(v.state == s for _, v in found) for s in ("gone", "alive", "unknown")}

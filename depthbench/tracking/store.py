@@ -93,8 +93,8 @@ def auth_error(uri: str, e: BaseException, experiment: str | None = None) -> Dep
                "depthbench.tracking.server grant), in the environment rather than in the URI")
     else:
         fix = (f"that user may read but not write {exp}: ask its owner or the server's admin for EDIT (python -m "
-               f"depthbench.tracking.server grant --experiment NAME --owners USER), or log to an experiment you own with "
-               f"tracking.experiment=NAME")
+               "depthbench.tracking.server grant --experiment NAME --owners USER), or log to an experiment you own "
+               f"with tracking.experiment=NAME")
     return DepthbenchError(f"the MLflow tracking server {redact(uri)} refused {_user()} (HTTP {code}{where}): {fix}. "
                            f"Nothing was spooled or retried: a refused login or permission is not an outage.")
 
@@ -176,9 +176,9 @@ def check_store(uri: str) -> None:
                 raise store_error(uri, e) from None
             # it answered, with its own failure: most often its backend database is down or gone
             raise DepthbenchError(
-                f"the MLflow tracking server {uri} answers but cannot read its store ({' '.join(str(e).split())[:300]}): "
-                f"check the database its --backend-store-uri names (is it running, does it exist?) and the server's "
-                f"log, restart the server, or use a local store: tracking=sqlite."
+                f"the MLflow tracking server {uri} answers but cannot read its store "
+                f"({' '.join(str(e).split())[:300]}): check the database its --backend-store-uri names (is it running, "
+                f"does it exist?) and the server's log, restart the server, or use a local store: tracking=sqlite."
             ) from None
         except STORE_ERRORS as e:
             if (refused := auth_error(uri, e)) is not None:
@@ -239,7 +239,8 @@ def ensure_experiment(uri: str, name: str) -> str:
         raise store_error(uri, e, name) from None
     if exp.lifecycle_stage != "active":
         raise DepthbenchError(f"MLflow experiment {name!r} in {uri} is deleted: restore it (mlflow experiments restore "
-                              f"--experiment-id {exp.experiment_id}) or choose another name with tracking.experiment=….")
+                              f"--experiment-id {exp.experiment_id}) or choose another name with "
+                              "tracking.experiment=….")
     if EXPERIMENT_KIND[0] not in exp.tags:  # made before the tag was set (or by hand): the UI would open GenAI's view
         try:
             client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
