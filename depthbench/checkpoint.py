@@ -5,6 +5,10 @@ is trained (``resume``, where checkpoints and caches live, thread count), so re-
 command finds it. It is a plain dict: model and optimizer state, the loop position (epoch, batch,
 step), the batch-order generator and torch RNG states, and the MLflow run it belongs to: tensors and plain values
 only, which is all ``files.load_tensors`` (weights only) reads back, so a file planted in its place runs nothing.
+
+One process at a time owns a configuration: ``Checkpoints.owned()`` holds ``<name>-<digest>.lock`` beside the file for
+the life of the job, so a second process of the same configuration (a double submission, a sweep re-run while the
+first still runs) is refused, naming the first one's host and pid, instead of writing into its checkpoint and run.
 """
 from __future__ import annotations
 
@@ -12,11 +16,13 @@ import hashlib
 import json
 import logging
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 
 from depthbench.errors import DepthbenchError
+from depthbench.lockfile import Held, hold
 from depthbench.safe_io import load_tensors, probe_writable
 from depthbench.tracking import sqlite_path
 
@@ -57,6 +63,26 @@ class Checkpoints:
     def __init__(self, folder: Path, name: str, digest: str) -> None:
         self.folder, self.digest = folder, digest
         self.path = folder / f"{name}-{digest}.pt"
+        self.lock = folder / f"{name}-{digest}.lock"
+
+    @contextmanager
+    def owned(self):
+        """This configuration's lock for the block (the job's life), or a DepthbenchError naming the process that
+        has it. The kernel drops the lock when its holder dies, ``kill -9`` included, so a rerun after a kill is
+        never refused."""
+        try:
+            with hold(self.lock):
+                yield
+        except Held as e:
+            who = e.holder
+            owner = (f"process {who.get('pid')} on host {who.get('host')} (since {who.get('since')})" if who else
+                     "another process (it has not written its host and pid yet)")
+            raise DepthbenchError(
+                f"this configuration ({self.path.stem}) is being run by {owner}, which holds {self.lock}: two "
+                f"processes of one configuration would write into one checkpoint and one MLflow run. Wait for it to "
+                f"end (then resume=true continues or reports its run), or stop it first (kill {who.get('pid', 'PID')}"
+                f" on {who.get('host', 'its host')}); a config that differs (another trainer.seed) runs beside it."
+            ) from None
 
     def check_writable(self) -> None:
         """Fails before any training when the folder cannot take a checkpoint."""

@@ -122,6 +122,15 @@ class _Start:
     finished: dict | None = None  # nothing to do: this configuration's FINISHED run's test metrics
 
 
+def _finished(c: Config, uri: str, done) -> _Start:
+    """Nothing to do: ``done``, this configuration's FINISHED run, reported as it is (its test metrics)."""
+    if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
+        tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
+    log.info("resume=true: %s already finished as run %s; nothing to do", run_name(c), done.info.run_id)
+    return _Start(finished={**{k: tracking.logged_value(v) for k, v in done.data.metrics.items()
+                               if k.startswith("test")}, "run_id": done.info.run_id})
+
+
 def _start(c: Config, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
     resume = c.resume
     if (resume or slurm.restart_count()) and ckpts.exists():
@@ -136,15 +145,18 @@ def _start(c: Config, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
                      slurm.job_id(), slurm.restart_count())
             resume = True
         if resume:
-            return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
+            done = tracking.finished_run(uri, checkpoint["run_id"])
+            if done is None:
+                return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
+            # its job ended between the run's end and the checkpoint's removal (a kill, a spooled end replayed since)
+            log.info("the checkpoint %s belongs to run %s, which already FINISHED: removing it", ckpts.path,
+                     done.info.run_id)
+            ckpts.remove()
+            return _finished(c, uri, done)
     if resume:
         done = tracking.find_finished_run(uri, c.tracking.experiment, digest)
         if done is not None:
-            if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
-                tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
-            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(c), done.info.run_id)
-            return _Start(finished={**{k: tracking.logged_value(v) for k, v in done.data.metrics.items()
-                                       if k.startswith("test")}, "run_id": done.info.run_id})
+            return _finished(c, uri, done)
         log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
     elif ckpts.exists():
         log.warning("resume=false: starting a new run; the first checkpoint replaces %s (add resume=true to "
@@ -350,13 +362,22 @@ def _finish(job: _Job, tracker, model, data, machine: Machine, snapshots: list) 
 def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed: Config | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
-    ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
-    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
+    One process at a time runs a configuration (``Checkpoints.owned``): a second one is refused, naming the first.
+    ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics of its FINISHED
+    run when there is no checkpoint left or the checkpoint's run has FINISHED (the checkpoint is then removed), and
+    otherwise starts a new run. ``opened(run_id)`` is
     called once the run exists (a job attaches its log to it even when it fails). ``typed``: ``config.checked(cfg)``
     when the caller has made the job's one check already (``hydra_job.run_job``); else it is made here.
     """
     c = checked(cfg) if typed is None else typed  # every value and the rules between them, before any store or run
     job = _prepare(cfg, c)
+    with job.ckpts.owned():  # the configuration's checkpoint and run are this process' until it ends
+        return _own(job, overrides, opened)
+
+
+def _own(job: _Job, overrides: list[str] | None, opened) -> dict[str, float]:
+    """The job, while this process owns its configuration: continue, report or start its run, and train it."""
+    c = job.c
     start = _start(c, job.uri, job.digest, job.ckpts)
     if start.finished is not None:
         return start.finished

@@ -1,6 +1,12 @@
-"""The checkpoint file by itself: its digest, where it lives, atomic save, and every way a load refuses."""
+"""The checkpoint file by itself: its digest, where it lives, atomic save, every way a load refuses, and the lock that
+gives a configuration one owner."""
+import json
 import os
 import re
+import socket
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -105,3 +111,52 @@ def test_an_unwritable_folder_is_named_before_training(tmp_path):
         ck.check_writable()
     assert str(e.value).startswith(f"cannot write checkpoints to {blocker / 'sub'} (Not a directory): make it writable")
     assert "trainer.checkpoint_dir=" in str(e.value)
+
+
+# a real process that owns the configuration "run-d1" under the folder argv[1] until it is killed
+HOLDER = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    from depthbench.checkpoint import Checkpoints
+    with Checkpoints(Path(sys.argv[1]), "run", "d1").owned():
+        print("owned", flush=True)
+        time.sleep(600)
+""")
+
+
+def test_one_process_at_a_time_owns_a_configuration_and_a_kill_9_frees_it(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    ck = Checkpoints(tmp_path, "run", "d1")
+    try:
+        assert holder.stdout.readline().strip() == "owned"
+        assert ck.lock.parent == ck.path.parent  # beside the checkpoint, where resume looks for it
+        for _ in range(2):  # refused each time, and the holder's lock survives a refusal
+            with pytest.raises(DepthbenchError) as e:
+                with ck.owned():
+                    pytest.fail("a second owner got in")
+            said = str(e.value)
+            assert f"is being run by process {holder.pid} on host {socket.gethostname()}" in said, said
+            assert str(ck.lock) in said and f"kill {holder.pid}" in said
+        with Checkpoints(tmp_path, "run", "d2").owned():  # another configuration runs beside it
+            pass
+        holder.kill()  # SIGKILL: its lock file stays, but the kernel drops the lock with the process
+        holder.wait()
+        assert ck.lock.exists()
+        with ck.owned():
+            assert json.loads(ck.lock.read_text())["pid"] == os.getpid()
+            with pytest.raises(DepthbenchError, match=f"process {os.getpid()} on host"):  # even in this process
+                with ck.owned():
+                    pass
+        assert not ck.lock.exists()  # an owner that ends removes it
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_folder_that_cannot_take_the_lock_leaves_the_refusal_to_the_run(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    ck = Checkpoints(blocker / "sub", "run", "d1")
+    with ck.owned():  # check_writable names the folder through the run, as without the lock
+        with pytest.raises(DepthbenchError, match="cannot write checkpoints"):
+            ck.check_writable()

@@ -24,7 +24,7 @@ from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
 from depthbench.tracking.reader import StoreReader
 from depthbench.tracking.runs import (DESCRIPTION_TAG, KIND_TAG, LONG_PARAMS, PRUNED_TAG, RunTracker, attach,
-                                      find_finished_run, is_pruned, only_run, search_runs)
+                                      find_finished_run, finished_run, is_pruned, only_run, search_runs)
 from depthbench.tracking.store import (CREDENTIAL_ENV, DB_FILE, EXPERIMENT_KIND, HTTP_DEFAULTS, PARAM_LIMIT,
                                        STORE_ERRORS, auth_error, check_store, ensure_experiment, existing_store,
                                        global_uri, logged_value, resolve_uri, short_retries, sqlite_path, store_error,
@@ -33,6 +33,7 @@ from depthbench.tracking.store import (CREDENTIAL_ENV, DB_FILE, EXPERIMENT_KIND,
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "git_info", "PARENT_ENV", "PARENT_TAG", "find_finished_run", "set_parent",
            "start_parent_run", "end_parent_run", "child_runs", "register_model", "load_model", "attach", "global_uri",
+           "finished_run",
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",

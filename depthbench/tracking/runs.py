@@ -36,7 +36,7 @@ from depthbench.tracking.spool import BATCH_LIMIT, Spool, replay
 from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, store_error
 
 __all__ = ["KIND_TAG", "PRUNED_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "is_pruned", "search_runs", "only_run",
-           "find_finished_run", "attach", "RunTracker"]
+           "find_finished_run", "finished_run", "attach", "RunTracker"]
 
 log = logging.getLogger(__name__)
 KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
@@ -76,6 +76,19 @@ def find_finished_run(uri: str, experiment: str, digest: str):
     runs = search_runs(uri, experiment, f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'",
                        order_by=["attributes.end_time DESC"], max_results=1)
     return runs[0] if runs else None
+
+
+def finished_run(uri: str, run_id: str):
+    """Run ``run_id`` if the store holds it FINISHED (a checkpoint of it is left over, not work to do), else None."""
+    try:
+        run = MlflowClient(uri).get_run(run_id)
+    except MlflowException as e:
+        if e.error_code == "RESOURCE_DOES_NOT_EXIST":
+            return None  # resuming names it: see RunTracker._reopen
+        raise store_error(uri, e) from None
+    except STORE_ERRORS as e:
+        raise store_error(uri, e) from None
+    return run if run.info.status == "FINISHED" and run.info.lifecycle_stage == "active" else None
 
 
 def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> None:
