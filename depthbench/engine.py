@@ -198,7 +198,9 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     ``machine``: what this machine decided (``runner.fast_path``).
 
     ``resume``: a checkpoint dict to continue from. ``save(dict)`` stores one (every
-    ``checkpoint_every`` epochs, and when ``stop()`` turns true, checked between steps; then the
+    ``checkpoint_every`` epochs; with ``checkpoint_every`` > 0 also once the last step is trained, before the final
+    evaluation, so that a job killed in its tail (final evaluation, timing, model logging) resumes without training;
+    and when ``stop()`` turns true, checked between steps; then the
     loop raises KeyboardInterrupt). Checkpoints are only taken at step boundaries, so they are
     always a consistent state. ``snapshot(epoch, step)`` is called after each snapshot epoch's evaluation
     (the runner keeps a copy of the weights there, to log as a model once training is over).
@@ -248,6 +250,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
             _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, train_set.indices, phase, gen, state,
                          tracker, bar, m, data.train_depth, stopped)
             done, line = state.epoch + 1, _log_epoch(tracker, state, phase, len(train_set), tic, total_epochs)
+            if t.checkpoint_every and done == total_epochs:  # the tail: a kill from here on loses no training
+                checkpoint()  # mid-epoch with every batch done: a resume trains nothing, then evaluates
             if done % t.eval_every == 0 or done in snapshots or done == total_epochs:  # and at every snapshot
                 line = evaluated(done, line)
             log.info(line)

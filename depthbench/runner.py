@@ -196,19 +196,16 @@ def describe(cfg: DictConfig | Config, backbone_weights: str) -> str:
     return "\n".join(lines)
 
 
-def _log_models(c: Config, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
-    """The final model as ``model`` and (``tracking.log_models=snapshots``) each snapshot epoch's as
-    ``model-epoch-NNNNN``, each at its step, after training: never inside the loop."""
-    mode = c.tracking.log_models
-    if mode == "none":
+def _log_models(c: Config, tracker, model, snapshots: list, test_set, final_step: int) -> None:
+    """The trained ``model`` as ``model`` at the schedule's last step and (``tracking.log_models=snapshots``) each
+    earlier snapshot epoch's weights as ``model-epoch-NNNNN`` at its step, after training: never inside the loop.
+
+    ``model`` holds the last epoch's weights whether this process trained them or restored them from a checkpoint
+    written after the last epoch (a resume of a job killed in its tail), so the final model is always logged."""
+    if c.tracking.log_models == "none":
         return
     example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
-    final_step = next((step for epoch, step, _ in snapshots if epoch == total_epochs), None)
-    if final_step is None:  # a resume whose checkpoint was written after the last epoch: those weights are in final.pt
-        log.warning("no weights of the last epoch were kept: no model logged (checkpoints/final.pt has them)")
-        return
-    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots
-              if epoch != total_epochs and mode == "snapshots"]
+    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots]
     tracker.log_models(model, example, final_step, others)
     log.info("logged %d model(s) in %.1f s", 1 + len(others), tracker.model_seconds)
 
@@ -323,11 +320,10 @@ def _fit(job: _Job, start: _Start, tracker, signals, model, loss_fn, data, machi
     """Trains (or continues) the model; returns the final test metrics and the snapshots kept for logging. A pruned
     trial's checkpoint is removed; an interrupted run's is kept and named."""
     c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
-    snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
+    snapshots = []  # (epoch, step, weights) at each snapshot epoch before the last, logged once training is over
 
-    def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
-        mode = c.tracking.log_models
-        if mode == "snapshots" or (mode == "final" and epoch == total):
+    def keep(epoch: int, step: int) -> None:  # the last epoch's weights are the model's own at the end: not copied
+        if c.tracking.log_models == "snapshots" and epoch != total:
             snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
 
     signals.deferring = True
@@ -350,12 +346,13 @@ def _fit(job: _Job, start: _Start, tracker, signals, model, loss_fn, data, machi
 
 def _finish(job: _Job, tracker, model, data, machine: Machine, snapshots: list) -> None:
     """What a trained run records after its loop: its inference speed, its models and ``checkpoints/final.pt``."""
-    c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
+    c, (train_set, test_set) = job.c, data
+    step = total_steps(len(train_set), c.schedule.phases)
     if c.trainer.time_inference:
-        _time_inference(tracker, model, test_set, machine, total_steps(len(train_set), c.schedule.phases))
+        _time_inference(tracker, model, test_set, machine, step)
     with timed(tracker, "log_models"):
-        _log_models(c, tracker, model, snapshots, test_set, total)
-        tracker.log_state({"model": model.state_dict(), "epochs": total, "config": job.resolved},
+        _log_models(c, tracker, model, snapshots, test_set, step)
+        tracker.log_state({"model": model.state_dict(), "epochs": c.schedule.phases[-1].end, "config": job.resolved},
                           "checkpoints/final.pt")
 
 

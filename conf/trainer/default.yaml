@@ -10,7 +10,7 @@ eval_batch_size: 16
 snapshot_images: 4         # test images in each logged prediction grid
 cache_features: true       # frozen stems (model.net.freeze_backbone): compute their features once per image
 feature_cache_gb: null     # RAM for those features (null: half of what is available at the start); beyond it they spill to a file
-checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints (0: only on Ctrl-C/SIGTERM); resume=true continues one
+checkpoint_every: ${trainer.eval_every}  # epochs between checkpoints, one after the last step (0: only on Ctrl-C/SIGTERM); resume=true continues one
 checkpoint_dir: null       # null = checkpoints/ beside the SQLite store (the launch dir with a server); deleted once a run is FINISHED
 keep_freed_memory: true   # glibc keeps freed buffers for the next step instead of unmapping them (depthbench/allocator.py): 1.3x on a 2-core EPYC
 threads: null              # torch intra-op threads; null = torch's default
