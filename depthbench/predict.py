@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 from depthbench.data.preprocess import resize_rgb
 from depthbench.errors import DepthbenchError
 from depthbench.figures import DEPTH_CMAP
-from depthbench.tracking import load_model, resolve_uri
+from depthbench.tracking import load_model, ready_model_uri, resolve_uri
 from depthbench.console import bar_disabled
 
 __all__ = ["main", "read_image", "predict_depth", "output_names", "INPUT_SIZE"]
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         names = output_names(args.images)
         images = [(path, read_image(path)) for path in names]  # every file checked before the model loads
-        model = load_model(args.model_uri, resolve_uri(args.tracking_uri))
+        uri = resolve_uri(args.tracking_uri)
+        model = load_model(ready_model_uri(args.model_uri, uri), uri)  # a run's READY model, never a cut-off one
         args.out.mkdir(parents=True, exist_ok=True)
         written = []
         for path, rgb in tqdm(images, desc="predict", unit="image", disable=bar_disabled()):

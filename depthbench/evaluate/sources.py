@@ -70,7 +70,7 @@ def _from_file(path: Path, cfg) -> Source:
 def open_source(text: str, uri: str, cfg) -> Source:
     """The source ``text`` names, loaded (a model) or located (a folder); a DepthbenchError when it is none."""
     if text.startswith(("runs:/", "models:/")):
-        model = tracking.load_model(text, uri)
+        model = tracking.load_model(tracking.ready_model_uri(text, uri), uri)  # a READY model, never a cut-off one
         origin = tracking.model_origin(text, uri)
         p = origin["params"]
         return Source(text, "mlflow_model", model, p.get("data.depth_norm"),

@@ -18,7 +18,7 @@ from depthbench.tracking.redaction import redact, redact_files
 from depthbench.tracking import fluent, history
 from depthbench.tracking.heartbeat import (REPLACED_BY, STALE_REASON, Heartbeat, end_stale_run, mark_replaced, revive,
                                            running_runs)
-from depthbench.tracking.models import load_model, model_origin, register_model
+from depthbench.tracking.models import load_model, model_origin, ready_model_uri, register_model
 from depthbench.tracking.parent import (PARENT_ENV, PARENT_TAG, child_runs, end_parent_run, ended_children,
                                         set_parent, start_parent_run, sweep_parents, sweep_progress)
 from depthbench.tracking.provenance import PROJECT_ROOT, flatten, git_info, source_tags
@@ -33,7 +33,7 @@ from depthbench.tracking.store import (CREDENTIAL_ENV, DB_FILE, EXPERIMENT_KIND,
 __all__ = ["sqlite_path", "logged_value", "resolve_uri", "user_tags", "check_store", "ensure_experiment", "RunTracker",
            "flatten", "source_tags", "git_info", "PARENT_ENV", "PARENT_TAG", "find_finished_run", "set_parent",
            "start_parent_run", "end_parent_run", "child_runs", "register_model", "load_model", "attach", "global_uri",
-           "finished_run",
+           "finished_run", "ready_model_uri",
            "EXPERIMENT_KIND", "DESCRIPTION_TAG", "redact", "redact_files", "auth_error", "store_error",
            "CREDENTIAL_ENV", "LONG_PARAMS", "PRUNED_TAG", "is_pruned", "PROJECT_ROOT", "model_origin", "KIND_TAG",
            "Heartbeat", "running_runs", "end_stale_run", "mark_replaced", "revive", "STALE_REASON", "REPLACED_BY",

@@ -1,6 +1,10 @@
 """A run's models in MLflow: logged (``log_models``: torch.export's ``pt2``, and each snapshot's weights in a copy
 of it), registered with an alias (``register_model``), loaded back (``load_model``) and traced to the run that logged
-them (``model_origin``)."""
+them (``model_origin``).
+
+A LoggedModel is PENDING while its files are uploaded and READY once they all are; only READY ones are registered,
+traced or loaded by a ``runs:/`` URI (``ready_model_uri``). One cut off on the way is marked FAILED: by the process
+itself when it is interrupted, or by the resume of its run when its process was killed (``fail_pending``)."""
 from __future__ import annotations
 
 import copy
@@ -17,16 +21,19 @@ import mlflow.models
 import mlflow.pytorch
 import numpy as np
 import torch
+from mlflow.entities import LoggedModelStatus
 from mlflow.exceptions import MlflowException
 from mlflow.models import infer_signature
 from mlflow.tracking import MlflowClient
 
 from depthbench.errors import DepthbenchError
-from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, existing_store, global_uri
+from depthbench.tracking.store import PARAM_LIMIT, STORE_ERRORS, auth_error, existing_store, global_uri, sqlite_path
 
-__all__ = ["log_models", "register_model", "load_model", "model_origin"]
+__all__ = ["log_models", "register_model", "load_model", "model_origin", "fail_pending", "ready_model_uri",
+           "FAILED_TAG"]
 
 log = logging.getLogger(__name__)
+FAILED_TAG = "depthbench.failed"  # on a LoggedModel marked FAILED: why (interrupted, or its process was killed)
 
 
 def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int,
@@ -55,21 +62,29 @@ def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int
     example = example.detach().to("cpu", torch.float32)
     name = "model"
     try:
-        with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
-            out = copy.deepcopy(model).to("meta")(example.to("meta"))
-        signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
-        # every model of the run carries its params (as the run holds them: within MLflow's cap)
-        params = {k: v[:PARAM_LIMIT] for k, v in tracker.client.get_run(tracker.run_id).data.params.items()}
-        final = _log_model(tracker, name, step, params, mlflow.pytorch.log_model, pytorch_model=model,
-                           signature=signature, input_example=example.numpy(), serialization_format="pt2",
-                           validate_serving_input=False, pip_requirements=[
-                               f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+        # a resumed run may hold some already: each logged READY by the process before is kept, not logged twice
+        ready = {m.name: m for m in reversed(_models(tracker.client, tracker.experiment_id, tracker.run_id))
+                 if m.status == LoggedModelStatus.READY}
+        snapshots = [s for s in snapshots if s[0] not in ready]
+        if name in ready:
+            log.info("run %s already holds its READY model %s: not logged again", tracker.run_id, name)
+            final_uri, final_location = f"models:/{ready[name].model_id}", ready[name].artifact_location
+        else:
+            with torch.no_grad():  # shapes and dtypes only: a forward on the meta device computes nothing
+                out = copy.deepcopy(model).to("meta")(example.to("meta"))
+            signature = infer_signature(example.numpy(), np.empty(tuple(out.shape), np.float32))
+            # every model of the run carries its params (as the run holds them: within MLflow's cap)
+            final = _log_model(tracker, name, step, mlflow.pytorch.log_model, pytorch_model=model,
+                               signature=signature, input_example=example.numpy(), serialization_format="pt2",
+                               validate_serving_input=False, pip_requirements=[
+                                   f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}"])
+            final_uri, final_location = final.model_uri, final.artifact_path
         if snapshots:
             program = torch.export.export(model, (example,), dynamic_shapes=({0: torch.export.Dim.AUTO},))
             with tempfile.TemporaryDirectory() as tmp, global_uri(tracker.uri):
-                saved = mlflow.artifacts.download_artifacts(artifact_uri=final.artifact_path, dst_path=tmp)
+                saved = mlflow.artifacts.download_artifacts(artifact_uri=final_location, dst_path=tmp)
                 for name, snap_step, weights in snapshots:
-                    _log_model(tracker, name, snap_step, params, mlflow.models.Model.log, artifact_path=None,
+                    _log_model(tracker, name, snap_step, mlflow.models.Model.log, artifact_path=None,
                                flavor=_Reweighted(saved, program, weights))
     except Exception as e:  # a store that refuses, or a model torch.export cannot trace: the run's results stand
         if (refused := auth_error(tracker.uri, e, tracker.experiment)) is not None:
@@ -81,21 +96,103 @@ def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int
         return None
     finally:
         tracker.model_seconds += time.perf_counter() - tic
-    return final.model_uri
+    return final_uri
 
 
-def _log_model(tracker, name: str, step: int, params: dict[str, str], log_model, **kwargs):
+def _log_model(tracker, name: str, step: int, log_model, **kwargs):
     """``log_model`` (``mlflow.pytorch.log_model``, or the ``Model.log`` it calls) of one LoggedModel of this run
-    at ``step``, with the run's ``params``."""
+    at ``step``, with the run's params (as the run holds them: within MLflow's cap). It is PENDING until its files
+    are all in the store, then READY; one that fails or is interrupted (Ctrl-C, SIGTERM) on the way is FAILED."""
+    params = {k: v[:PARAM_LIMIT] for k, v in tracker.client.get_run(tracker.run_id).data.params.items()}
     # created here: Model.log alone would file it under the global active experiment (Default), not the run's
     logged = tracker.client.create_logged_model(tracker.experiment_id, name, source_run_id=tracker.run_id, params=params)
-    with global_uri(tracker.uri):
-        return log_model(name=name, model_id=logged.model_id, run_id=tracker.run_id, step=int(step), **kwargs)
+    try:
+        with global_uri(tracker.uri):
+            return log_model(name=name, model_id=logged.model_id, run_id=tracker.run_id, step=int(step), **kwargs)
+    except BaseException as e:  # MLflow marks an Exception FAILED itself, not a KeyboardInterrupt
+        _fail(tracker.client, logged.model_id, f"its logging stopped: {type(e).__name__}: {e}")
+        raise
+
+
+def _fail(client: MlflowClient, model_id: str, why: str) -> None:
+    """LoggedModel ``model_id`` marked FAILED, tagged ``FAILED_TAG`` with ``why``; a store that refuses is left to
+    ``fail_pending`` (the run's resume)."""
+    try:
+        client.finalize_logged_model(model_id, LoggedModelStatus.FAILED)
+        client.set_logged_model_tags(model_id, {FAILED_TAG: why[:5000]})
+    except STORE_ERRORS as e:
+        log.warning("could not mark the logged model %s FAILED (%s: %s)", model_id, type(e).__name__, str(e)[:200])
+
+
+def _models(client: MlflowClient, experiment_id: str, run_id: str, name: str | None = None) -> list:
+    """The LoggedModels run ``run_id`` logged (named ``name``), newest first, whatever their status."""
+    where = f"source_run_id = '{run_id}'" + (f" AND name = '{name}'" if name else "")
+    found, token = [], None
+    while True:
+        page = client.search_logged_models([experiment_id], filter_string=where, page_token=token)
+        found.extend(page)
+        if not (token := page.token):
+            return sorted(found, key=lambda m: m.creation_timestamp, reverse=True)
+
+
+def _ready(client: MlflowClient, run_id: str, name: str) -> list:
+    """Run ``run_id``'s READY LoggedModels named ``name``, newest first: the only ones registered, traced or
+    evaluated. A PENDING one is being logged or was left by a killed process; a FAILED one never was complete."""
+    return [m for m in _models(client, client.get_run(run_id).info.experiment_id, run_id, name)
+            if m.status == LoggedModelStatus.READY]
+
+
+def fail_pending(client: MlflowClient, experiment_id: str, run_id: str) -> list[str]:
+    """Each LoggedModel of run ``run_id`` still PENDING marked FAILED; returns their ids. Called by the process that
+    owns the run's configuration as it resumes it (``Checkpoints.owned``): no other process can be logging one, so
+    a PENDING model is one whose process was killed while logging it."""
+    stale = [m.model_id for m in _models(client, experiment_id, run_id) if m.status == LoggedModelStatus.PENDING]
+    for model_id in stale:
+        _fail(client, model_id, f"its process ended while logging it; run {run_id} was resumed, which logs it again")
+    return stale
+
+
+def ready_model_uri(model_uri: str, uri: str) -> str:
+    """The URI to load for ``model_uri``: ``runs:/<id>/<name>`` becomes ``models:/<model id>`` of the run's newest
+    READY model of that name (MLflow itself would take the newest of any status), a ``models:/<model id>`` is
+    checked READY; registered versions (``models:/<name>@<alias>``, ``/<version>``) and other URIs are unchanged
+    (``register_model`` registers READY models only). A DepthbenchError names a model that is not READY."""
+    if (db := sqlite_path(uri)) is not None and not db.is_file():
+        return model_uri  # MLflow would make an empty store: load_model names the missing one
+    client = MlflowClient(uri)
+    try:
+        if model_uri.startswith("runs:/"):
+            run_id, _, name = model_uri[len("runs:/"):].partition("/")
+            if "/" in name or not name:
+                return model_uri  # a file inside a model, or no model: MLflow's to resolve (or to refuse)
+            run = client.get_run(run_id)
+            every = _models(client, run.info.experiment_id, run_id, name)
+            ready = [m for m in every if m.status == LoggedModelStatus.READY]
+            if ready:
+                return f"models:/{ready[0].model_id}"
+            if every:
+                raise _not_ready(model_uri, every[0])
+        elif model_uri.startswith("models:/m-") and "/" not in model_uri[len("models:/"):]:
+            logged = client.get_logged_model(model_uri[len("models:/"):])
+            if logged.status != LoggedModelStatus.READY:
+                raise _not_ready(model_uri, logged)
+    except STORE_ERRORS:  # no such run or model: load_model names the URI and what to pass instead
+        return model_uri
+    return model_uri
+
+
+def _not_ready(model_uri: str, logged) -> DepthbenchError:
+    why = logged.tags.get(FAILED_TAG) or ("it is still being logged, or its process was killed while logging it"
+                                          if logged.status == LoggedModelStatus.PENDING else "its logging failed")
+    return DepthbenchError(
+        f"{model_uri} is the logged model {logged.model_id}, which is {logged.status} rather than READY ({why}), so "
+        f"its files may be incomplete: resume its run's configuration (resume=true) to log it again, or pass "
+        f"another run's model.")
 
 
 def register_model(uri: str, run_id: str, name: str, description: str, alias: str = "best") -> int:
-    """Registers the run's logged model ``model`` as a new version of ``name`` and points ``alias`` at it
-    (aliases, not the deprecated stages); returns the version number."""
+    """Registers the run's newest READY logged model ``model`` as a new version of ``name`` and points ``alias`` at
+    it (aliases, not the deprecated stages); returns the version number."""
     client = MlflowClient(uri)
     try:
         client.get_registered_model(name)
@@ -104,11 +201,11 @@ def register_model(uri: str, run_id: str, name: str, description: str, alias: st
             raise
         client.create_registered_model(name, description="depthbench depth models: RGB (B,3,228,304) in [0,1] "
                                                           "→ depth (B,1,55,74) in the run's units")
-    models = client.search_logged_models([client.get_run(run_id).info.experiment_id],
-                                         filter_string=f"source_run_id = '{run_id}' AND name = 'model'")
+    models = _ready(client, run_id, "model")
     if not models:
-        raise DepthbenchError(f"run {run_id} has no logged model named 'model' (runs before models were logged have "
-                              f"only checkpoints/final.pt): rerun its configuration, or pick another run.")
+        raise DepthbenchError(f"run {run_id} has no READY logged model named 'model' (runs before models were logged "
+                              f"have only checkpoints/final.pt; a PENDING or FAILED one was cut off while it was "
+                              f"logged): rerun its configuration (resume=true logs it again), or pick another run.")
     with global_uri(uri):
         version = client.create_model_version(name, models[0].model_uri, run_id=run_id, description=description,
                                               model_id=models[0].model_id)
@@ -134,15 +231,14 @@ def load_model(model_uri: str, uri: str):
 
 def model_origin(model_uri: str, uri: str) -> dict:
     """Where a model URI that ``load_model`` resolved comes from: ``model_id`` (its LoggedModel), ``run_id`` (the run
-    that logged it), and that run's ``params`` and ``tags`` (empty when unknown). ``runs:/<id>/<name>``,
-    ``models:/<model id>``, ``models:/<name>@<alias>`` and ``models:/<name>/<version>`` are understood."""
+    that logged it), and that run's ``params`` and ``tags`` (empty when unknown). ``runs:/<id>/<name>`` (its newest
+    READY model), ``models:/<model id>``, ``models:/<name>@<alias>`` and ``models:/<name>/<version>`` are understood."""
     client = MlflowClient(uri)
     model_id = run_id = None
     try:
         if model_uri.startswith("runs:/"):
             run_id, _, name = model_uri[len("runs:/"):].partition("/")
-            found = client.search_logged_models([client.get_run(run_id).info.experiment_id],
-                                                filter_string=f"source_run_id = '{run_id}' AND name = '{name}'")
+            found = _ready(client, run_id, name)  # what ready_model_uri loads for it
             model_id = found[0].model_id if found else None
         elif model_uri.startswith("models:/"):
             ref = model_uri[len("models:/"):]

@@ -213,6 +213,9 @@ class RunTracker:
             if k in run.data.tags:
                 self.client.delete_tag(self.run_id, k)
         self.client.update_run(self.run_id, status="RUNNING")
+        for model_id in models.fail_pending(self.client, run.info.experiment_id, self.run_id):
+            log.warning("logged model %s of run %s was left PENDING by the process killed while logging it: marked "
+                        "FAILED (this run logs it again)", model_id, self.run_id)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if self._heartbeat is not None:
