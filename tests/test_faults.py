@@ -5,13 +5,18 @@ Real processes, real signals, a real MLflow server on a loopback port; no mocks.
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 
 import pytest
+import torch
 from mlflow.tracking import MlflowClient
 
+from depthbench import tracking
+from depthbench.errors import DepthbenchError
 from depthbench.tracking import ensure_experiment
+from depthbench.tracking.models import FAILED_TAG
 from tests.conftest import TINY
 from tests.servers import start_mlflow_server, stop_server, wait_for
 from tests.helpers import LONG, ONE_EPOCH, depthbench_env, start, finish, checkpoint_files
@@ -50,6 +55,82 @@ def test_kill_9_mid_run_then_resume_continues_the_same_run(tmp_path, frame_cache
     assert r.info.run_id == killed.info.run_id and r.info.status == "FINISHED"
     assert_every_step_once(client, r, 24)
     assert not ckpt.exists()
+
+
+@pytest.mark.slow
+def test_the_same_configuration_started_twice_at_once_runs_once(tmp_path, frame_cache):
+    """Two processes of one configuration (a double submission, a sweep re-run over a live one): the first to lock it
+    runs it; the other is refused at once, naming the first's host and pid, and touches neither checkpoint nor run."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")  # an initialised store (a fresh one must not be created by two at once)
+    procs = [start(tmp_path, *LONG, "resume=true", cache=frame_cache) for _ in range(2)]
+    ended = [(proc, *finish(proc)) for proc in procs]
+    (winner, _, _), = [e for e in ended if e[1] == 0] or pytest.fail("\n\n".join(out[-3000:] for _, _, out in ended))
+    (_, rc, refused), = [e for e in ended if e[0] is not winner]
+    assert rc == 2 and "Traceback" not in refused, refused[-3000:]
+    assert f"is being run by process {winner.pid} on host {socket.gethostname()}" in refused, refused[-3000:]
+    client, r = only_run(uri)  # the refused process opened no run
+    assert r.info.status == "FINISHED"
+    assert_every_step_once(client, r, 24)
+    assert not list((tmp_path / "checkpoints").iterdir())  # no checkpoint, no lock file left
+
+
+def _not_ready_models(uri):
+    """The LoggedModels of the store's runs that are not READY yet (an empty list while there is none or no store)."""
+    try:
+        client = MlflowClient(uri)
+        exp = client.get_experiment_by_name("depthbench")
+        return [m for m in client.search_logged_models([exp.experiment_id]) if str(m.status) != "READY"]
+    except Exception:  # the job holds the SQLite file for a moment: ask again
+        return []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_job_stopped_while_logging_its_model_resumes_without_training(tmp_path, frame_cache, sig):
+    """The tail checkpoint (after the last step) is there when a job is killed while MLflow exports its model; the
+    cut-off model is never registered or loaded, and the resume trains nothing and ends with one READY model."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    ensure_experiment(uri, "depthbench")
+    tail = [*TINY, "tracking.log_models=final", "trainer.threads=1"]  # 2 epochs of 2 steps, a checkpoint each
+    proc = start(tmp_path, *tail, cache=frame_cache)
+    wait_for(lambda: _not_ready_models(uri) or proc.poll() is not None, timeout=300, what="a model being logged")
+    proc.send_signal(sig)
+    rc, out = finish(proc)
+    assert rc != 0, out[-3000:]
+    client, killed = only_run(uri)
+    run_id = killed.info.run_id
+    (cut,) = client.search_logged_models([killed.info.experiment_id])
+    if sig == signal.SIGKILL:  # nothing ran after the kill: the run and its model are as the process left them
+        assert killed.info.status == "RUNNING" and str(cut.status) == "PENDING"
+    else:
+        assert killed.info.status == "KILLED" and str(cut.status) == "FAILED" and "KeyboardInterrupt" in cut.tags[FAILED_TAG]
+    with pytest.raises(DepthbenchError, match="no READY logged model"):
+        tracking.register_model(uri, run_id, "depth", "a model cut off while it was logged")
+    with pytest.raises(DepthbenchError, match="rather than READY"):
+        tracking.ready_model_uri(f"runs:/{run_id}/model", uri)
+    (path,) = checkpoint_files(tmp_path / "checkpoints")
+    ckpt = torch.load(path, weights_only=True)
+    assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 1, "batch": 2, "step": 4}
+
+    rc, out = finish(start(tmp_path, *tail, "resume=true", cache=frame_cache))
+    assert rc == 0, out[-3000:]
+    assert "resumed at epoch 1, batch 2, step 4" in out
+    client, r = only_run(uri)
+    assert r.info.run_id == run_id and r.info.status == "FINISHED"
+    for key in r.data.metrics:
+        steps = [m.step for m in client.get_metric_history(run_id, key)]
+        assert len(steps) == len(set(steps)), f"{key}: duplicated steps"
+    assert sorted(m.step for m in client.get_metric_history(run_id, "train/loss")) == [1, 2, 3, 4]
+    final = torch.load(client.download_artifacts(run_id, "checkpoints/final.pt", str(tmp_path)), weights_only=True)
+    assert all(torch.equal(final["model"][k], v) for k, v in ckpt["model"].items())  # not trained any further
+    models = client.search_logged_models([r.info.experiment_id])
+    (ready,) = [m for m in models if str(m.status) == "READY"]
+    assert ready.name == "model" and [str(m.status) for m in models if m is not ready] == ["FAILED"]
+    assert tracking.ready_model_uri(f"runs:/{run_id}/model", uri) == f"models:/{ready.model_id}"
+    version = tracking.register_model(uri, run_id, "depth", "the resumed run's model")
+    assert client.get_model_version("depth", str(version)).source == f"models:/{ready.model_id}"
+    assert not list((tmp_path / "checkpoints").iterdir())
 
 
 @pytest.mark.slow

@@ -20,6 +20,8 @@ from PIL import Image
 from depthbench import predict, tracking
 from depthbench.config import compose_config
 from depthbench.data import load_splits
+from depthbench.errors import DepthbenchError
+from depthbench.evaluate.sources import open_source
 from depthbench.evaluation import Evaluator
 from depthbench.report.__main__ import main as report_main
 from depthbench.report.register import register_best
@@ -219,6 +221,32 @@ def test_predict_names_an_unreadable_image_and_a_bad_uri(finished, tmp_path, cap
     assert "cannot load the model runs:/0123456789abcdef/model" in capsys.readouterr().err
     assert predict.main(["models:/x@best", str(photo), "--tracking-uri", f"sqlite:///{tmp_path / 'none.db'}"]) == 2
     assert "no MLflow store at" in capsys.readouterr().err and not (tmp_path / "none.db").exists()
+
+
+def test_a_model_cut_off_while_logged_is_never_registered_traced_or_loaded(finished, tmp_path):
+    """A PENDING ``model`` newer than the run's READY one, as a process killed while MLflow uploads a model leaves it
+    (until the run's resume marks it FAILED). MLflow resolves ``runs:/<id>/model`` to a run's newest model of any
+    status; register, trace, evaluate and predict take the READY one, and a cut-off one named by id is refused."""
+    _, uri, r, _ = finished
+    client, run_id = MlflowClient(uri), r.info.run_id
+    (ready,) = client.search_logged_models([r.info.experiment_id],
+                                           filter_string=f"source_run_id = '{run_id}' AND name = 'model'")
+    cut = client.create_logged_model(r.info.experiment_id, "model", source_run_id=run_id)
+    try:
+        assert str(cut.status) == "PENDING" and cut.creation_timestamp >= ready.creation_timestamp
+        assert tracking.ready_model_uri(f"runs:/{run_id}/model", uri) == f"models:/{ready.model_id}"
+        assert tracking.model_origin(f"runs:/{run_id}/model", uri)["model_id"] == ready.model_id
+        version = tracking.register_model(uri, run_id, "depth-ready", "the run's READY model")
+        assert client.get_model_version("depth-ready", str(version)).source == f"models:/{ready.model_id}"
+        source = open_source(f"runs:/{run_id}/model", uri, None)  # python -m depthbench.evaluate runs:/<id>/model
+        assert source.model_id == ready.model_id and source.model(torch.rand(2, 3, 228, 304)).shape == (2, 1, 55, 74)
+        with pytest.raises(DepthbenchError, match=f"{cut.model_id}, which is PENDING rather than READY"):
+            tracking.ready_model_uri(f"models:/{cut.model_id}", uri)
+        photo = tmp_path / "room.png"
+        Image.fromarray(np.zeros((40, 60, 3), dtype=np.uint8)).save(photo)
+        assert predict.main([f"runs:/{run_id}/model", str(photo), "--out", str(tmp_path), "--tracking-uri", uri]) == 0
+    finally:
+        client.delete_logged_model(cut.model_id)
 
 
 def test_run_shows_in_the_training_view_with_a_description(finished):

@@ -1,5 +1,7 @@
 """Checkpoints and ``resume=true``: an interrupted run continues in the same MLflow run and ends where an
 uninterrupted one ends, with every metric step written once."""
+import logging
+import os
 import signal
 
 import pytest
@@ -113,6 +115,55 @@ def test_a_checkpoint_is_never_ahead_of_the_store(make_cfg, monkeypatch, referen
     assert [s for s, _ in history(client, died.info.run_id, "train/loss")] == [1, 2]
     result, client, r = resume(cfg)
     _assert_same_as_reference(client, r.info.run_id, result, reference)
+
+
+@pytest.mark.slow
+def test_a_stop_in_the_last_evaluation_resumes_to_one_model_and_a_leftover_checkpoint_is_done(make_cfg, monkeypatch,
+                                                                                                  caplog):
+    """SIGTERM during the final evaluation: the checkpoint is written after the last epoch, and the resume trains
+    nothing, logs the model from the checkpoint's weights and ends FINISHED. That checkpoint put back beside the
+    FINISHED run (as a job killed between its run's end and the checkpoint's removal leaves it) is reported done and
+    removed: nothing reopened, retrained or logged twice."""
+    caplog.set_level(logging.INFO, logger="depthbench")
+    cfg = make_cfg(*LONGER, "tracking.log_models=final")
+    real = RunTracker.log_metrics
+
+    def stop_in_the_last_evaluation(self, metrics, step):
+        real(self, metrics, step=step)
+        if step == 6 and "test/epoch" in metrics:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(RunTracker, "log_metrics", stop_in_the_last_evaluation)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg)
+    monkeypatch.undo()
+    path = checkpoints_of(cfg).path
+    left, ckpt = path.read_bytes(), torch.load(path, weights_only=True)
+    assert {k: ckpt["loop"][k] for k in ("epoch", "batch", "step")} == {"epoch": 3, "batch": 0, "step": 6}
+
+    result, client, r = resume(cfg)
+    assert r.info.status == "FINISHED" and not path.exists()
+    assert "no model" not in caplog.text
+    (model,) = client.search_logged_models([r.info.experiment_id], filter_string=f"source_run_id = '{r.info.run_id}'")
+    assert model.name == "model" and str(model.status) == "READY"
+    assert {m.key: m.step for m in model.metrics}["test_norm/abs_rel"] == 6  # linked to the last step's metrics
+    final = torch.load(client.download_artifacts(r.info.run_id, "checkpoints/final.pt", str(path.parent)),
+                       weights_only=True)
+    assert all(torch.equal(final["model"][k], v) for k, v in ckpt["model"].items())  # trained no further
+    assert [s for s, _ in history(client, r.info.run_id, "train/loss")] == [1, 2, 3, 4, 5, 6]
+
+    path.write_bytes(left)
+    before = client.get_run(r.info.run_id)
+    caplog.clear()
+    again = run(cfg)
+    assert "which already FINISHED: removing it" in caplog.text and not path.exists()
+    assert again == result
+    after = client.get_run(r.info.run_id)
+    assert (after.info.status, after.info.end_time, after.data.tags, after.data.metrics) == \
+           (before.info.status, before.info.end_time, before.data.tags, before.data.metrics)
+    assert [s for s, _ in history(client, r.info.run_id, "train/loss")] == [1, 2, 3, 4, 5, 6]
+    assert len(client.search_logged_models([r.info.experiment_id])) == 1  # exactly one model
+    assert len(runs_of(cfg)[1]) == 1
 
 
 def test_resume_without_checkpoint_starts_once_then_reports_the_finished_run(make_cfg):
