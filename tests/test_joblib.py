@@ -33,12 +33,12 @@ def test_threads_split_the_cores_between_the_jobs(monkeypatch):
 
 
 def expected_steps(key: str) -> list[int]:
-    """TINY's steps: 2 epochs of 2 steps, a test evaluation after each epoch (a checkpoint after the first), the
-    baseline once at step 0."""
+    """TINY's steps: 2 epochs of 2 steps, a test evaluation and a checkpoint after each epoch (the last one before
+    its evaluation: the tail's), the baseline once at step 0."""
     if key.startswith("baseline"):
         return [0]
-    if key.startswith("time/"):  # the run's parts (engine.timed): evaluations, the one checkpoint, else once at 0
-        return {"time/eval_seconds": [2, 4], "time/checkpoint_seconds": [2]}.get(key, [0])
+    if key.startswith("time/"):  # the run's parts (engine.timed): evaluations, checkpoints, else once at 0
+        return {"time/eval_seconds": [2, 4], "time/checkpoint_seconds": [2, 4]}.get(key, [0])
     if key.startswith("test") or key.startswith("train/epoch_"):
         return [2, 4]
     return [1, 2, 3, 4]  # train/loss, train/lr, train/batch_size, train/epoch: every step
