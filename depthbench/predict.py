@@ -33,8 +33,8 @@ from tqdm.auto import tqdm
 from depthbench import command, images
 from depthbench.data.preprocess import resize_rgb
 from depthbench.figures import DEPTH_CMAP
+from depthbench.tracking import TRUST_HELP, load_model, ready_model_uri, resolve_uri
 from depthbench.console import bar_disabled
-from depthbench.tracking import TRUST_HELP, load_model, resolve_uri
 
 __all__ = ["main", "check_image", "read_image", "predict_depth", "output_names", "INPUT_SIZE", "MAX_PIXELS"]
 
@@ -108,7 +108,8 @@ def _predict(args) -> None:
     names = output_names(args.images)
     for path in names:  # every file checked before the model loads
         check_image(path)
-    model = load_model(args.model_uri, resolve_uri(args.tracking_uri), args.trust_model_code)
+    uri = resolve_uri(args.tracking_uri)
+    model = load_model(ready_model_uri(args.model_uri, uri), uri, args.trust_model_code)  # READY, never cut off
     args.out.mkdir(parents=True, exist_ok=True)
     written = []
     for path in tqdm(names, desc="predict", unit="image", disable=bar_disabled()):  # one image in memory at once

@@ -122,6 +122,15 @@ class _Start:
     finished: dict | None = None  # nothing to do: this configuration's FINISHED run's test metrics
 
 
+def _finished(c: Config, uri: str, done) -> _Start:
+    """Nothing to do: ``done``, this configuration's FINISHED run, reported as it is (its test metrics)."""
+    if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
+        tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
+    log.info("resume=true: %s already finished as run %s; nothing to do", run_name(c), done.info.run_id)
+    return _Start(finished={**{k: tracking.logged_value(v) for k, v in done.data.metrics.items()
+                               if k.startswith("test")}, "run_id": done.info.run_id})
+
+
 def _start(c: Config, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
     resume = c.resume
     if (resume or slurm.restart_count()) and ckpts.exists():
@@ -136,15 +145,18 @@ def _start(c: Config, uri: str, digest: str, ckpts: Checkpoints) -> _Start:
                      slurm.job_id(), slurm.restart_count())
             resume = True
         if resume:
-            return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
+            done = tracking.finished_run(uri, checkpoint["run_id"])
+            if done is None:
+                return _Start(checkpoint=checkpoint, run_id=checkpoint["run_id"])
+            # its job ended between the run's end and the checkpoint's removal (a kill, a spooled end replayed since)
+            log.info("the checkpoint %s belongs to run %s, which already FINISHED: removing it", ckpts.path,
+                     done.info.run_id)
+            ckpts.remove()
+            return _finished(c, uri, done)
     if resume:
         done = tracking.find_finished_run(uri, c.tracking.experiment, digest)
         if done is not None:
-            if os.environ.get(tracking.PARENT_ENV):  # a sweep re-run with resume=true: its parent lists every job
-                tracking.set_parent(uri, done.info.run_id, os.environ[tracking.PARENT_ENV])
-            log.info("resume=true: %s already finished as run %s; nothing to do", run_name(c), done.info.run_id)
-            return _Start(finished={**{k: tracking.logged_value(v) for k, v in done.data.metrics.items()
-                                       if k.startswith("test")}, "run_id": done.info.run_id})
+            return _finished(c, uri, done)
         log.info("resume=true but no checkpoint at %s: starting a new run", ckpts.path)
     elif ckpts.exists():
         log.warning("resume=false: starting a new run; the first checkpoint replaces %s (add resume=true to "
@@ -184,19 +196,16 @@ def describe(cfg: DictConfig | Config, backbone_weights: str) -> str:
     return "\n".join(lines)
 
 
-def _log_models(c: Config, tracker, model, snapshots: list, test_set, total_epochs: int) -> None:
-    """The final model as ``model`` and (``tracking.log_models=snapshots``) each snapshot epoch's as
-    ``model-epoch-NNNNN``, each at its step, after training: never inside the loop."""
-    mode = c.tracking.log_models
-    if mode == "none":
+def _log_models(c: Config, tracker, model, snapshots: list, test_set, final_step: int) -> None:
+    """The trained ``model`` as ``model`` at the schedule's last step and (``tracking.log_models=snapshots``) each
+    earlier snapshot epoch's weights as ``model-epoch-NNNNN`` at its step, after training: never inside the loop.
+
+    ``model`` holds the last epoch's weights whether this process trained them or restored them from a checkpoint
+    written after the last epoch (a resume of a job killed in its tail), so the final model is always logged."""
+    if c.tracking.log_models == "none":
         return
     example = test_set.rgb[torch.arange(2) % len(test_set)].float() / 255  # 2 frames: the batch size stays dynamic
-    final_step = next((step for epoch, step, _ in snapshots if epoch == total_epochs), None)
-    if final_step is None:  # a resume whose checkpoint was written after the last epoch: those weights are in final.pt
-        log.warning("no weights of the last epoch were kept: no model logged (checkpoints/final.pt has them)")
-        return
-    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots
-              if epoch != total_epochs and mode == "snapshots"]
+    others = [(f"model-epoch-{epoch:05d}", step, state) for epoch, step, state in snapshots]
     tracker.log_models(model, example, final_step, others)
     log.info("logged %d model(s) in %.1f s", 1 + len(others), tracker.model_seconds)
 
@@ -312,11 +321,10 @@ def _fit(job: _Job, start: _Start, tracker, signals, model, loss_fn, data, machi
     """Trains (or continues) the model; returns the final test metrics and the snapshots kept for logging. A pruned
     trial's checkpoint is removed; an interrupted run's is kept and named."""
     c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
-    snapshots = []  # (epoch, step, weights) at each snapshot epoch, logged as models once training is over
+    snapshots = []  # (epoch, step, weights) at each snapshot epoch before the last, logged once training is over
 
-    def keep(epoch: int, step: int) -> None:  # only the weights _log_models will log are copied
-        mode = c.tracking.log_models
-        if mode == "snapshots" or (mode == "final" and epoch == total):
+    def keep(epoch: int, step: int) -> None:  # the last epoch's weights are the model's own at the end: not copied
+        if c.tracking.log_models == "snapshots" and epoch != total:
             snapshots.append((epoch, step, {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()}))
 
     signals.deferring = True
@@ -339,25 +347,35 @@ def _fit(job: _Job, start: _Start, tracker, signals, model, loss_fn, data, machi
 
 def _finish(job: _Job, tracker, model, data, machine: Machine, snapshots: list) -> None:
     """What a trained run records after its loop: its inference speed, its models and ``checkpoints/final.pt``."""
-    c, (train_set, test_set), total = job.c, data, job.c.schedule.phases[-1].end
+    c, (train_set, test_set) = job.c, data
+    step = total_steps(len(train_set), c.schedule.phases)
     if c.trainer.time_inference:
-        _time_inference(tracker, model, test_set, machine, total_steps(len(train_set), c.schedule.phases))
+        _time_inference(tracker, model, test_set, machine, step)
     with timed(tracker, "log_models"):
-        _log_models(c, tracker, model, snapshots, test_set, total)
-        tracker.log_state({"model": model.state_dict(), "epochs": total, "config": job.resolved},
+        _log_models(c, tracker, model, snapshots, test_set, step)
+        tracker.log_state({"model": model.state_dict(), "epochs": c.schedule.phases[-1].end, "config": job.resolved},
                           "checkpoints/final.pt")
 
 
 def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed: Config | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
-    ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics
-    of its FINISHED run when there is no checkpoint left, and otherwise starts a new run. ``opened(run_id)`` is
+    One process at a time runs a configuration (``Checkpoints.owned``): a second one is refused, naming the first.
+    ``resume=true`` continues the configuration's checkpoint (same MLflow run), returns the metrics of its FINISHED
+    run when there is no checkpoint left or the checkpoint's run has FINISHED (the checkpoint is then removed), and
+    otherwise starts a new run. ``opened(run_id)`` is
     called once the run exists (a job attaches its log to it even when it fails). ``typed``: ``config.checked(cfg)``
     when the caller has made the job's one check already (``hydra_job.run_job``); else it is made here.
     """
     c = checked(cfg) if typed is None else typed  # every value and the rules between them, before any store or run
     job = _prepare(cfg, c)
+    with job.ckpts.owned():  # the configuration's checkpoint and run are this process' until it ends
+        return _own(job, overrides, opened)
+
+
+def _own(job: _Job, overrides: list[str] | None, opened) -> dict[str, float]:
+    """The job, while this process owns its configuration: continue, report or start its run, and train it."""
+    c = job.c
     start = _start(c, job.uri, job.digest, job.ckpts)
     if start.finished is not None:
         return start.finished

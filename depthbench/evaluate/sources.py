@@ -77,7 +77,7 @@ def open_source(text: str, uri: str, cfg, trust_model_code: bool = False) -> Sou
     """The source ``text`` names, loaded (a model) or located (a folder); a DepthbenchError when it is none.
     ``trust_model_code``: an MLflow model is loaded even when pickled or carrying code (``tracking.load_model``)."""
     if text.startswith(("runs:/", "models:/")):
-        model = tracking.load_model(text, uri, trust_model_code)
+        model = tracking.load_model(tracking.ready_model_uri(text, uri), uri, trust_model_code)  # READY, never cut off
         origin = tracking.model_origin(text, uri)
         p = origin["params"]
         return Source(text, "mlflow_model", model, p.get("data.depth_norm"),

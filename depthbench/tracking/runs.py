@@ -37,8 +37,8 @@ from depthbench.tracking.spool import BATCH_LIMIT, SPOOL_ERROR, Spool, replay
 from depthbench.tracking.store import (PARAM_LIMIT, STORE_ERRORS, auth_error, ensure_experiment, local_artifacts,
                                        store_error)
 
-__all__ = ["KIND_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "search_runs", "only_run", "find_finished_run", "attach",
-           "RunTracker"]
+__all__ = ["KIND_TAG", "DESCRIPTION_TAG", "LONG_PARAMS", "search_runs", "only_run", "find_finished_run", "finished_run",
+           "attach", "RunTracker"]
 
 log = logging.getLogger(__name__)
 KIND_TAG = "depthbench.kind"  # "evaluation" on a run of python -m depthbench.evaluate (a training run has none)
@@ -76,6 +76,19 @@ def find_finished_run(uri: str, experiment: str, digest: str):
     runs = search_runs(uri, experiment, f"tags.config_digest = '{digest}' and attributes.status = 'FINISHED'",
                        order_by=["attributes.end_time DESC"], max_results=1)
     return runs[0] if runs else None
+
+
+def finished_run(uri: str, run_id: str):
+    """Run ``run_id`` if the store holds it FINISHED (a checkpoint of it is left over, not work to do), else None."""
+    try:
+        run = MlflowClient(uri).get_run(run_id)
+    except MlflowException as e:
+        if e.error_code == "RESOURCE_DOES_NOT_EXIST":
+            return None  # resuming names it: see RunTracker._reopen
+        raise store_error(uri, e) from None
+    except STORE_ERRORS as e:
+        raise store_error(uri, e) from None
+    return run if run.info.status == "FINISHED" and run.info.lifecycle_stage == "active" else None
 
 
 def attach(uri: str, run_id: str, paths: list[Path], folder: str, description: str | None = None) -> bool:
@@ -210,6 +223,9 @@ class RunTracker:
         if ENDING in run.data.tags:  # its last end is over: a stale review must not complete this run with it
             self.client.delete_tag(self.run_id, ENDING)
         self.client.update_run(self.run_id, status="RUNNING")
+        for model_id in models.fail_pending(self.client, run.info.experiment_id, self.run_id):
+            log.warning("logged model %s of run %s was left PENDING by the process killed while logging it: marked "
+                        "FAILED (this run logs it again)", model_id, self.run_id)
 
     def __exit__(self, exc_type, exc, tb) -> bool:
         if self._heartbeat is not None:
