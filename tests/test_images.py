@@ -9,12 +9,12 @@ from depthbench import predict
 from tests.helpers import png_bomb
 
 
-def test_a_photo_bomb_is_refused_before_the_model_loads(tmp_path, capsys):
+def test_a_photo_bomb_is_refused_before_the_model_loads(tmp_path, caplog):
     bomb = png_bomb(tmp_path / "room.png", 9000, 8000, bits=8)  # 72 MP of zeros, 70 KB on disk
     rc = predict.main(["runs:/0123456789abcdef/model", str(bomb), "--tracking-uri", f"sqlite:///{tmp_path / 'x.db'}"])
-    err = capsys.readouterr().err
-    assert rc == 2 and err.startswith(f"error: {bomb} claims 9000 x 8000 = 72,000,000 pixels, more than the "
-                                      f"64,000,000 (64 MP")
+    err = caplog.text  # the one-paragraph refusal (depthbench.command)
+    assert rc == 2 and err.count("\n") == 1  # one paragraph
+    assert f"{bomb} claims 9000 x 8000 = 72,000,000 pixels, more than the 64,000,000 (64 MP" in err
     assert "refused before decoding" in err and "downscale" in err and "0123456789abcdef" not in err  # no model asked
 
 

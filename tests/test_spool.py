@@ -237,13 +237,15 @@ def test_a_spool_that_cannot_be_read_ends_the_run_failed_and_says_what_to_do(tmp
 
 def test_a_replayed_end_keeps_its_time_and_undoes_a_stale_end(tmp_path, capsys):
     from depthbench import tracking
+    from depthbench.tracking import process
 
     uri = premade_store(tmp_path)
     run_id = _open_run(uri)
     ended = int(time.time() * 1000) - 120_000
     spool.Spool(tmp_path, uri, run_id).end("FINISHED", {"logging_seconds": "0.2"}, ended)
     # the store came back; the next job's review found the run RUNNING and its process gone
-    tracking.end_stale_run(uri, run_id, "its process 1 on vm no longer exists", ended - 30_000, "the next job")
+    gone = process.Verdict("gone", "its process 1 on vm no longer exists", ended - 30_000)
+    tracking.end_stale_run(uri, run_id, lambda tags, start_ms: gone, "the next job")
     assert spool.main([str(tmp_path / f"{run_id}.spool.jsonl")]) == 0
     r = MlflowClient(uri).get_run(run_id)
     assert r.info.status == "FINISHED" and r.info.end_time == ended
