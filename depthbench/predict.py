@@ -30,7 +30,8 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from depthbench import command, images
+from depthbench import command
+from depthbench.data import images
 from depthbench.data.preprocess import resize_rgb
 from depthbench.figures import DEPTH_CMAP
 from depthbench.tracking import TRUST_HELP, load_model, ready_model_uri, resolve_uri

@@ -1,5 +1,5 @@
-"""Image files read by size first (``depthbench.images.opened``): a photo for ``python -m depthbench.predict`` whose
-header claims more than it may decode is refused before any pixel is decoded, and before the model loads."""
+"""Image files read by size first (``depthbench.data.images.opened``): a photo for ``python -m depthbench.predict``
+whose header claims more than it may decode is refused before any pixel is decoded, and before the model loads."""
 import subprocess
 import sys
 
@@ -24,8 +24,9 @@ def test_decoding_is_never_started(tmp_path, whole):
     error, so PIL alone would decode it: 432 MB as RGB) and a 900 MP header cost nothing over the imports."""
     bomb = png_bomb(tmp_path / "bomb.png", 12000, 12000, bits=8) if whole else \
         png_bomb(tmp_path / "bomb.png", 30000, 30000, bits=8, whole=False)
-    # predict.read_image's own steps (its bound, then RGB), without importing torch and MLflow into the child
-    code = ("import resource, sys; import numpy as np; from depthbench import images, errors\n"
+    # predict.read_image's own steps (its bound, then RGB); the child's peak is counted from after its imports
+    code = ("import resource, sys; import numpy as np\n"
+            "from depthbench import errors; from depthbench.data import images\n"
             "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
             "try:\n"
             f"    with images.opened(sys.argv[1], sys.argv[1], {predict.MAX_PIXELS}, 'bound', 'fix') as img:\n"

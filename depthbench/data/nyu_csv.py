@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from depthbench import images
+from depthbench.data import images
 from depthbench.data.split import DepthSplit
 from depthbench.data.frame_cache import load_cached
 from depthbench.errors import DepthbenchError

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from depthbench import images
+from depthbench.data import images
 from depthbench.errors import DepthbenchError
 
 __all__ = ["frame_id", "read", "write", "digest", "SUFFIXES", "UNITS_FACTOR"]
