@@ -232,7 +232,8 @@ def train(model: torch.nn.Module, loss_fn: torch.nn.Module, train_set: DepthSpli
     def evaluated(done: int, line: str) -> str:  # the test metrics, a snapshot, and the pruner's say
         with timed(tracker, "eval", state.step):
             state.final = evaluate(forward, model, test_x, test_set, evaluator, tracker, done, state.step, cfg, m)
-        line += f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} rmse {state.final['test_norm/rmse']:.4f} (norm)"
+        line += (f" | test abs_rel {state.final['test_norm/abs_rel']:.4f} "
+                 f"rmse {state.final['test_norm/rmse']:.4f} (norm)")
         if snapshot is not None and done in snapshots:
             snapshot(done, state.step)
         if after_eval is not None and done < total_epochs and after_eval(state.final, done, state.step):
@@ -277,7 +278,8 @@ def _training_target(train_set: DepthSplit, data) -> tuple[torch.Tensor, torch.T
     target, _ = normalize_depth(train_set.depth(data.train_depth), data.depth_norm, data.max_depth)
     measured = valid_mask(target).flatten(1).any(1)
     if not measured.any():
-        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid data.train_depth={data.train_depth} "
+        raise DepthbenchError(f"none of the {len(train_set)} training images has a valid "
+                              f"data.train_depth={data.train_depth} "
                               f"pixel, so no loss can be computed: use data.train_depth=filled, or check the data.")
     return target, measured
 
@@ -291,9 +293,11 @@ def _checkpointer(save, model: torch.nn.Module, optimizer, state: LoopState, tra
             log.error("not writing a checkpoint: the model has non-finite weights")  # the last good one stays
             return
         with timed(tracker, "checkpoint", state.step):
-            tracker.flush(force=True)  # the store (or its spool) is never behind a checkpoint: a resume skips those steps
+            # the store (or its spool) is never behind a checkpoint: a resume skips those steps
+            tracker.flush(force=True)
             save({"model": model.state_dict(), "optimizer": optimizer.state_dict(), "loop": asdict(state),
-                  "torch_rng": torch.get_rng_state(), "fast_path": {"precision": m.precision, "channels_last": m.channels_last},
+                  "torch_rng": torch.get_rng_state(),
+                  "fast_path": {"precision": m.precision, "channels_last": m.channels_last},
                   **({"cuda_rng": torch.cuda.get_rng_state_all()} if m.device.type == "cuda" else {})})
     return checkpoint
 
@@ -364,7 +368,8 @@ def _train_epoch(forward, loss_fn, optimizer, train_x, target, measured, indices
         idx = order[i : i + phase.batch_size]
         if not measured[idx].any():  # a zero loss would still move Adam's weights, on no evidence
             raise DepthbenchError(
-                f"the training batch at step {state.step + 1} (epoch {state.epoch}, images {indices[idx.numpy()].tolist()}) "
+                f"the training batch at step {state.step + 1} (epoch {state.epoch}, "
+                f"images {indices[idx.numpy()].tolist()}) "
                 f"has no valid data.train_depth={train_depth} pixel, so its loss measures nothing: use "
                 f"data.train_depth=filled, a larger batch, or drop those images from the data.")
         loss = step_loss(forward, loss_fn, train_x[idx], target[idx], m)

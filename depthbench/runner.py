@@ -357,7 +357,8 @@ def _finish(job: _Job, tracker, model, data, machine: Machine, snapshots: list) 
                           "checkpoints/final.pt")
 
 
-def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None, typed: Config | None = None) -> dict[str, float]:
+def run(cfg: DictConfig, overrides: list[str] | None = None, opened=None,
+        typed: Config | None = None) -> dict[str, float]:
     """Trains and evaluates one configuration, logging everything to MLflow; returns the final test metrics.
 
     One process at a time runs a configuration (``Checkpoints.owned``): a second one is refused, naming the first.

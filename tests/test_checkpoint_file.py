@@ -51,7 +51,8 @@ def test_the_digest_ignores_where_things_go_and_nothing_else():
 
 def test_checkpoints_live_where_the_config_or_the_store_says(tmp_path, monkeypatch):
     assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": str(tmp_path / "c")}), "http://h") == tmp_path / "c"
-    assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": None}), f"sqlite:///{tmp_path}/m.db") == tmp_path / "checkpoints"
+    assert (checkpoint_dir(OmegaConf.create({"checkpoint_dir": None}), f"sqlite:///{tmp_path}/m.db")
+            == tmp_path / "checkpoints")
     monkeypatch.chdir(tmp_path)
     assert checkpoint_dir(OmegaConf.create({"checkpoint_dir": None}), "http://h") == tmp_path / "checkpoints"
     monkeypatch.setenv("HOME", str(tmp_path))

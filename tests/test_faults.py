@@ -1,4 +1,5 @@
-"""Faults as a user meets them, through ``python -m depthbench``: each test says what survived and what the user is told.
+"""Faults as a user meets them, through ``python -m depthbench``: each test says what survived and what the user is
+told.
 
 Real processes, real signals, a real MLflow server on a loopback port; no mocks.
 """
@@ -105,7 +106,8 @@ def test_a_job_stopped_while_logging_its_model_resumes_without_training(tmp_path
     if sig == signal.SIGKILL:  # nothing ran after the kill: the run and its model are as the process left them
         assert killed.info.status == "RUNNING" and str(cut.status) == "PENDING"
     else:
-        assert killed.info.status == "KILLED" and str(cut.status) == "FAILED" and "KeyboardInterrupt" in cut.tags[FAILED_TAG]
+        assert (killed.info.status == "KILLED" and str(cut.status) == "FAILED"
+                and "KeyboardInterrupt" in cut.tags[FAILED_TAG])
     with pytest.raises(DepthbenchError, match="no READY logged model"):
         tracking.register_model(uri, run_id, "depth", "a model cut off while it was logged")
     with pytest.raises(DepthbenchError, match="rather than READY"):
@@ -152,8 +154,8 @@ def test_a_server_killed_mid_run_loses_no_metric(tmp_path, frame_cache):
         assert "kept in" in out and "is not marked FINISHED" in out
 
         server = start_mlflow_server(store, artifacts, port=server.port)
-        replay = subprocess.run([sys.executable, "-m", "depthbench.tracking.spool", str(spool_file)], capture_output=True,
-                                text=True, timeout=120, env=depthbench_env(frame_cache))
+        replay = subprocess.run([sys.executable, "-m", "depthbench.tracking.spool", str(spool_file)],
+                                capture_output=True, text=True, timeout=120, env=depthbench_env(frame_cache))
         assert replay.returncode == 0, replay.stdout + replay.stderr
         assert "1 final status set" in replay.stdout
         client, r = only_run(uri)
@@ -254,8 +256,8 @@ def test_a_read_only_folder_is_named_before_training(tmp_path, frame_cache, wher
     ro.chmod(0o555)
     store = (ro if where == "store" else tmp_path) / "mlflow.db"
     try:
-        rc, out = finish(start(tmp_path, *TINY, *ONE_EPOCH, f"tracking.uri=sqlite:///{store}", f"trainer.checkpoint_dir={ro}",
-                               cache=frame_cache, prefix=prefix))
+        rc, out = finish(start(tmp_path, *TINY, *ONE_EPOCH, f"tracking.uri=sqlite:///{store}",
+                               f"trainer.checkpoint_dir={ro}", cache=frame_cache, prefix=prefix))
     finally:
         ro.chmod(0o755)
     assert rc == 2 and "Traceback" not in out, out[-3000:]
@@ -296,7 +298,8 @@ def test_a_full_disk_is_named_as_one_in_the_failed_run(tmp_path, frame_cache, wh
 
 
 @pytest.mark.parametrize("override,told", [
-    ("trainer.learning_rate=0.1", ["Could not override 'trainer.learning_rate'", "Key 'learning_rate' not in 'Trainer'"]),
+    ("trainer.learning_rate=0.1",
+     ["Could not override 'trainer.learning_rate'", "Key 'learning_rate' not in 'Trainer'"]),
     ("model=resnet", ["Could not find 'model/resnet'", "Available options in 'model'", "pure", "transfer"]),
 ])
 def test_an_unknown_option_is_rejected_before_anything_runs(tmp_path, frame_cache, override, told):

@@ -236,15 +236,9 @@ def test_no_import_circle_between_modules(folder):
         " ↔ ".join(group) for group in found)
 
 
-SKIP_LONG = {  # files still being edited elsewhere: fill in below
-    "depthbench/engine.py", "depthbench/evaluate/sources.py", "depthbench/runner.py", "depthbench/tracking/models.py",
-    "depthbench/tracking/runs.py", "tests/test_checkpoint_file.py", "tests/test_faults.py", "tests/test_joblib.py",
-    "tests/test_mlflow_models.py", "tests/test_resume.py"}
-
-
 def test_no_code_line_is_longer_than_120_characters():
     """A reader's window and a side-by-side diff hold 120 characters; a longer line wraps or hides its end."""
     found = [f"{path}:{n}: {len(line)}" for path, source in sources() if path.parts[0] in ("depthbench", "tests",
-             "scripts", "benchmarks") and str(path) not in SKIP_LONG for n, line in enumerate(source.splitlines(), 1)
+             "scripts", "benchmarks") for n, line in enumerate(source.splitlines(), 1)
              if len(line) > 120]
     assert not found, "wrap these lines (at most 120 characters):\n" + "\n".join(found)

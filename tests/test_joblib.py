@@ -51,8 +51,9 @@ def expected_steps(key: str) -> list[int]:
 def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_path, frame_cache):
     # fp32: no precision probe, which four jobs on an empty probe cache would each run at once
     job = [*TINY, "trainer.precision=fp32"]
-    proc = subprocess.Popen([sys.executable, "-m", "depthbench", "-m", *job, "launcher=joblib", "hydra.launcher.n_jobs=4",
-                             "trainer.seed=0,1,2,3"], cwd=tmp_path, env=depthbench_env(frame_cache), stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "depthbench", "-m", *job, "launcher=joblib",
+                             "hydra.launcher.n_jobs=4", "trainer.seed=0,1,2,3"], cwd=tmp_path,
+                            env=depthbench_env(frame_cache), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:  # ~1 min on 2 quiet cores; 5-14 min were seen on 2 cores shared with 5 other test sessions
         out, _ = proc.communicate(timeout=1200)
@@ -70,12 +71,14 @@ def test_four_parallel_jobs_into_one_sqlite_store_lose_no_run_and_no_metric(tmp_
     assert len(runs) == 5 and parent.info.status == "FINISHED" and parent.data.tags["n_children"] == "4"
     assert all(r.data.tags["mlflow.parentRunId"] == parent.info.run_id for r in children)
     # the jobs ran in loky's workers: the sweep's progress came from their runs in the store (progress.Watcher)
-    assert "sweep: 4 jobs, estimated" in out and "sweep: job 4 of 4 done" in out and parent.data.tags["progress"] == "4/4"
+    assert ("sweep: 4 jobs, estimated" in out and "sweep: job 4 of 4 done" in out
+            and parent.data.tags["progress"] == "4/4")
     assert sorted(r.data.params["trainer.seed"] for r in children) == ["0", "1", "2", "3"]
     # every key of the job's config logged, in every job; the same tags and the same metrics in each
     expected = flatten(OmegaConf.to_container(compose_config([*job, "trainer.threads=1"]), resolve=True)).keys()
     assert all(expected <= r.data.params.keys() for r in children)
-    assert len({frozenset(r.data.params) for r in children}) == 1 and len({frozenset(r.data.tags) for r in children}) == 1
+    assert (len({frozenset(r.data.params) for r in children}) == 1
+            and len({frozenset(r.data.tags) for r in children}) == 1)
     # MLflow's system/* metrics are sampled by time (every tracking.system_metrics_interval s), not by step
     trained = [sorted(k for k in r.data.metrics if not k.startswith("system/")) for r in children]
     assert len({tuple(keys) for keys in trained}) == 1
@@ -187,7 +190,8 @@ def _log_same_datasets(uri, barrier, rounds, failures):
 def test_parallel_jobs_logging_the_same_dataset_all_get_it(tmp_path):
     uri, rounds, writers = f"sqlite:///{tmp_path / 'mlflow.db'}", 8, 4
     ensure_experiment(uri, "depthbench")  # the store made once, as the sweep callback does
-    ctx = mp.get_context("spawn")  # as loky starts its workers; a forked child would share this one's SQLite connections
+    # as loky starts its workers; a forked child would share this one's SQLite connections
+    ctx = mp.get_context("spawn")
     barrier, failures = ctx.Barrier(writers), ctx.Queue()
     procs = [ctx.Process(target=_log_same_datasets, args=(uri, barrier, rounds, failures)) for _ in range(writers)]
     for p in procs:

@@ -130,7 +130,8 @@ def test_a_snapshot_model_reproduces_its_epochs_metrics(finished, tmp_path):
                                            filter_string=f"source_run_id = '{r.info.run_id}' AND name = 'model'")
     with tracking.global_uri(uri):
         final, info = Model.load(f"models:/{final.model_id}"), Model.load(f"models:/{snap.model_id}")
-    assert info.signature == final.signature and set(info.flavors) == set(final.flavors) == {"pytorch", "python_function"}
+    assert (info.signature == final.signature
+            and set(info.flavors) == set(final.flavors) == {"pytorch", "python_function"})
     assert final.saved_input_example_info is not None and info.saved_input_example_info is None
 
 
@@ -172,7 +173,8 @@ def test_register_twice_adds_a_version_and_moves_the_alias(finished, tmp_path, c
     runs.loc[r.info.run_id, ["precision", "precision_chosen"]] = ["auto", "bf16"]
     runs.to_csv(csv)
     _, version = register_best(uri, tmp_path / "report" / "README.md", "depth")
-    assert "precision bf16 (trainer.precision=auto chose it)." in client.get_model_version("depth", str(version)).description
+    assert ("precision bf16 (trainer.precision=auto chose it)."
+            in client.get_model_version("depth", str(version)).description)
 
 
 def test_predict_writes_a_depth_map_of_the_image_size(finished, tmp_path, capsys):
@@ -297,8 +299,8 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
     env = {**os.environ, "TQDM_DISABLE": "1", "MLFLOW_DISABLE_TELEMETRY": "true"}
     env.pop(tracking.PARENT_ENV, None)
     env.pop("MLFLOW_TRACKING_URI", None)
-    out = subprocess.run([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.seed=0,1", "report.register=best-depth",
-                          "tracking.log_models=final",
+    out = subprocess.run([sys.executable, "-m", "depthbench", "-m", *TINY, "trainer.seed=0,1",
+                          "report.register=best-depth", "tracking.log_models=final",
                           f"data.source.cache_dir={frame_cache}", f"trainer.cache_dir={frame_cache}"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -312,12 +314,14 @@ def test_a_sweep_attaches_its_report_and_job_logs_and_registers_its_best(tmp_pat
     assert "its report is in this run's artifacts" in parent.data.tags["mlflow.note.content"]
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tracking.PROJECT_ROOT, capture_output=True,
                           text=True).stdout.strip() or "unknown"
-    for run_ in runs:  # MLflow's context providers: a Hydra job's sys.argv[0] is depthbench/__main__.py, in this checkout
+    # MLflow's context providers: a Hydra job's sys.argv[0] is depthbench/__main__.py, in this checkout
+    for run_ in runs:
         assert run_.data.tags["mlflow.source.type"] == "LOCAL" and run_.data.tags["mlflow.source.git.commit"] == head
     for child in children:
         hydra = {f.path for f in client.list_artifacts(child.info.run_id, "hydra")}
         assert "hydra/.hydra" in hydra and any(p.endswith(".log") for p in hydra)
-        assert "hydra/.hydra/overrides.yaml" in {f.path for f in client.list_artifacts(child.info.run_id, "hydra/.hydra")}
+        assert "hydra/.hydra/overrides.yaml" in {f.path for f in client.list_artifacts(child.info.run_id,
+                                                                                     "hydra/.hydra")}
     best = client.get_model_version_by_alias("best-depth", "best")
     assert best.run_id in {r.info.run_id for r in children}
     assert "models:/best-depth@best" in out.stdout

@@ -36,7 +36,8 @@ def _assert_same_as_reference(client, run_id, result, reference):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_run(make_cfg, monkeypatch, reference, sig):
+def test_a_signal_mid_epoch_checkpoints_and_resume_ends_like_an_uninterrupted_run(make_cfg, monkeypatch, reference,
+                                                                                  sig):
     cfg = make_cfg(*LONGER)
     signal_at(monkeypatch, 3, sig)  # step 3: the first batch of epoch 2
     with pytest.raises(KeyboardInterrupt):

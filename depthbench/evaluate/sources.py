@@ -60,15 +60,18 @@ def _from_file(path: Path, cfg) -> Source:
     saved, data = _part(config, "model"), _part(config, "data")
     # the file's network only as one of depthbench's model options, checked before anything is imported or built
     net = saved_net(_part(saved, "net"), f"the config saved in {path}") if config else cfg.model.net
-    where = f"the config saved in {path}" if config else f"model={cfg.model.name} of this command (the file has no config)"
+    where = (f"the config saved in {path}" if config
+             else f"model={cfg.model.name} of this command (the file has no config)")
     from depthbench.runner import build  # the one instantiate with our errors unwrapped; imported late: runner is heavy
 
     model = check_model(build(net), net._target_)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as e:
-        raise DepthbenchError(f"the weights in {path} do not fit the network of {where} ({str(e).splitlines()[0][:200]}):"
-                              f" pass model=<the option it was trained with> (and its model.net.* overrides).") from None
+        raise DepthbenchError(f"the weights in {path} do not fit the network of {where} "
+                              f"({str(e).splitlines()[0][:200]}):"
+                              f" pass model=<the option it was trained with> "
+                              f"(and its model.net.* overrides).") from None
     return Source(str(path), "checkpoint", model.eval(), _part(data, "depth_norm"), _part(data, "max_depth"),
                   _part(saved, "name") or (None if config else str(cfg.model.name)))
 

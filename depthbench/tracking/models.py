@@ -49,8 +49,8 @@ def log_models(tracker, model: torch.nn.Module, example: torch.Tensor, step: int
                snapshots: list[tuple[str, int, dict]] = ()) -> str | None:
     """``model`` as the MLflow LoggedModel ``model`` at ``step`` of ``tracker``'s run (an open ``RunTracker``), and
     each ``(name, step, weights)`` of ``snapshots`` as one more at its step (the run's metrics at a model's step are
-    linked to it, so ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when the store
-    refused it (the run goes on: final.pt has the weights).
+    linked to it, so ``search_logged_models`` ranks them); returns the final model's ``models:/`` URI, or None when
+    the store refused it (the run goes on: final.pt has the weights).
 
     The final model goes through ``mlflow.pytorch.log_model`` with torch.export (``pt2``: a graph of aten
     operators and the weights, so loading it needs torch and mlflow but not depthbench), its signature and
@@ -114,7 +114,8 @@ def _log_model(tracker, name: str, step: int, log_model, **kwargs):
     are all in the store, then READY; one that fails or is interrupted (Ctrl-C, SIGTERM) on the way is FAILED."""
     params = {k: v[:PARAM_LIMIT] for k, v in tracker.client.get_run(tracker.run_id).data.params.items()}
     # created here: Model.log alone would file it under the global active experiment (Default), not the run's
-    logged = tracker.client.create_logged_model(tracker.experiment_id, name, source_run_id=tracker.run_id, params=params)
+    logged = tracker.client.create_logged_model(tracker.experiment_id, name, source_run_id=tracker.run_id,
+                                                params=params)
     try:
         with global_uri(tracker.uri):
             return log_model(name=name, model_id=logged.model_id, run_id=tracker.run_id, step=int(step), **kwargs)
@@ -340,7 +341,8 @@ def model_origin(model_uri: str, uri: str) -> dict:
                 version = None
                 logged = client.get_logged_model(ref)
                 model_id, run_id = logged.model_id, logged.source_run_id
-            if version is not None:  # a version made from a LoggedModel has source models:/<model id> (model_id may be unset)
+            # a version made from a LoggedModel has source models:/<model id> (model_id may be unset)
+            if version is not None:
                 source = str(version.source or "")
                 model_id = getattr(version, "model_id", None) or (source[len("models:/"):] if source.startswith(
                     "models:/m-") else None)

@@ -154,7 +154,8 @@ class RunTracker:
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> "RunTracker":
         self.experiment_id = exp_id = ensure_experiment(self.uri, self.experiment)
-        # who runs it (host, pid, start time, heartbeat): depthbench.tracking.stale ends it KILLED once that process is gone
+        # who runs it (host, pid, start time, heartbeat): depthbench.tracking.stale ends it KILLED once that process
+        # is gone
         tags = redact({MLFLOW_RUN_NAME: self.run_name, **source_tags(), **self.extra_tags,
                       **process.identity_tags(self.heartbeat, self.stale_after)})
         tags.update(parent_from_env())  # a resumed run moves to the sweep that continues it: it lists every job
@@ -244,7 +245,8 @@ class RunTracker:
         message = None
         if isinstance(error, TrialPruned):  # stopped by the search, not broken: KILLED (not a result), tagged why
             status = "KILLED"
-            tags.update({PRUNED_TAG: "true", "search.pruned_epoch": str(error.epoch), "search.pruned_step": str(error.step)})
+            tags.update({PRUNED_TAG: "true", "search.pruned_epoch": str(error.epoch),
+                         "search.pruned_step": str(error.step)})
         elif error is not None:
             status = "KILLED" if isinstance(error, KeyboardInterrupt) else "FAILED"
             tags["error"] = redact(f"{type(error).__name__}: {error}")[:5000]
@@ -290,7 +292,8 @@ class RunTracker:
             end_own_run(self.client, self.run_id, status, end_ms)  # a stale end landing meanwhile is undone
             return None
         except STORE_ERRORS as e:
-            if (refused := auth_error(self.uri, e, self.experiment)) is not None:  # not spooled: it would be refused again
+            # not spooled: it would be refused again
+            if (refused := auth_error(self.uri, e, self.experiment)) is not None:
                 log.error("run %s could not be marked %s either: the server refuses this user (it stays RUNNING "
                           "until someone with EDIT on the experiment ends it)", self.run_id, status)
                 return refused
@@ -301,7 +304,8 @@ class RunTracker:
                 if message is not None:
                     self._spool_text(message, "error.txt")
                 self.spool.end(status, tags, end_ms)
-            except OSError as spooling:  # nowhere left to write: the review of stale runs ends it KILLED once we are gone
+            # nowhere left to write: the review of stale runs ends it KILLED once we are gone
+            except OSError as spooling:
                 why = f"the disk is full: {spooling}" if disk_full(spooling) else spooling.strerror or str(spooling)
                 error = DepthbenchError(
                     f"run {self.run_id} cannot be marked {status}: neither the MLflow store {self.uri} nor its spool "
@@ -360,7 +364,8 @@ class RunTracker:
             self.log_dict(long, LONG_PARAMS)
             self.set_tags({"params_cut": ",".join(sorted(long))})
             log.warning("params %s of run %s are longer than MLflow's %d characters: each param holds its start, "
-                        "the artifact %s the whole value", ", ".join(sorted(long)), self.run_id, PARAM_LIMIT, LONG_PARAMS)
+                        "the artifact %s the whole value", ", ".join(sorted(long)), self.run_id, PARAM_LIMIT,
+                        LONG_PARAMS)
         items = [Param(k, v) for k, v in values.items()]
         for i in range(0, len(items), 100):
             self._timed(self.client.log_batch, self.run_id, params=items[i : i + 100])
