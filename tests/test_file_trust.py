@@ -3,6 +3,7 @@ class's keyword arguments as plain values; an MLflow model is loaded only when i
 ``--trust-model-code``. Each refusal is checked through the command a user runs, on a real file whose payload is live
 (a marker file it writes, a file it empties: each test's control shows the payload does run when loaded the way the
 file asks), and each ends with exit status 2, one paragraph and no traceback."""
+import os
 import shutil
 import subprocess
 import sys
@@ -175,7 +176,9 @@ def logged(tmp_path_factory):
     marker = tmp / "marker"
     (tmp / "trojan.py").write_text(TROJAN.format(marker=str(marker)))
     uri = f"sqlite:///{tmp / 'mlflow.db'}"
-    out = subprocess.run([sys.executable, "-c", LOG, uri], cwd=tmp, capture_output=True, text=True, timeout=600)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MLFLOW_") or k == "MLFLOW_DISABLE_TELEMETRY"}
+    out = subprocess.run([sys.executable, "-c", LOG, uri], cwd=tmp, capture_output=True, text=True, timeout=600,
+                         env=env)  # another test's MLFLOW_EXPERIMENT_ID would name an experiment this store lacks
     assert out.returncode == 0, out.stderr[-3000:]
     assert marker.exists()  # the logging process imported trojan too: the payload is live
     marker.unlink()

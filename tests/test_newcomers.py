@@ -35,9 +35,9 @@ def newcomer_files(root: Path) -> list[Path]:
         # a copy of PureCNN under a new name, with one more constructor parameter (dropout before the output layer)
         "depthbench/models/newcomer.py": _copy(pure, "", ("__all__ = [\"PureCNN\"]", "__all__ = [\"NewcomerCNN\"]"),
             ("class PureCNN(nn.Module):", "class NewcomerCNN(nn.Module):"),
-            ("dilations: Annotated[Sequence[int], Range(min=1)] = (4, 8, 16)) -> None:",
-             "dilations: Annotated[Sequence[int], Range(min=1)] = (4, 8, 16),\n"
-             "                 dropout: Annotated[float, Range(min=0, lt=1)] = 0.1) -> None:"),
+            ("dilations: Annotated[Sequence[int], Range(min=1)]) -> None:",
+             "dilations: Annotated[Sequence[int], Range(min=1)],\n"
+             "                 dropout: Annotated[float, Range(min=0, lt=1)]) -> None:"),
             ("self.head = DepthHead(mix_channels)",
              "self.head = nn.Sequential(nn.Dropout2d(dropout), DepthHead(mix_channels))")),
         "conf/model/newcomer_cnn.yaml": _copy((REPO / "conf/model/pure.yaml").read_text(), "",
@@ -55,7 +55,7 @@ from depthbench.config.ranges import Range
 
 
 class NewcomerL1Loss(nn.Module):
-    def __init__(self, scale: Annotated[float, Range(gt=0)] = 1.0) -> None:
+    def __init__(self, *, scale: Annotated[float, Range(gt=0)]) -> None:
         super().__init__()
         self.scale = scale
 
