@@ -1,6 +1,7 @@
 """Everything else is in pyproject.toml. This file says the one thing pyproject's ``packages.find`` cannot: the
 configs and the studies, ``conf/`` and ``sweeps/`` at the repo's top level, ship inside the wheel as
-``depthbench/conf`` and ``depthbench/sweeps`` (depthbench.config_roots finds them in either place; no symlink needed)."""
+``depthbench/conf`` and ``depthbench/sweeps`` (depthbench.config_roots finds them in either place; no symlink
+needed)."""
 from setuptools import find_namespace_packages, setup
 
 TOP = ("conf", "sweeps")  # top-level folders of YAML groups, each a data package of the wheel

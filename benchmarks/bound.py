@@ -368,8 +368,8 @@ def model_section(r: dict) -> list[str]:
     conv_at = bound["at_peak"]["conv_fwd"] + bound["at_peak"]["conv_bwd"]
     lines += ["",
               f"**Bound.** {r['model']}'s step: {profiled:.3f} s measured (under the profiler; {measured:.3f} s "
-              f"alone); {bound['seconds']:.3f} s if every convolution ran at the {prec} 3×3 conv peak ({conv_peak:.0f} "
-              f"GFLOP/s: {conv_at:.3f} s for {(f['conv_fwd'] + f['conv_bwd']) / 1e9:.1f} GFLOP)"
+              f"alone); {bound['seconds']:.3f} s if every convolution ran at the {prec} 3×3 conv peak "
+              f"({conv_peak:.0f} GFLOP/s: {conv_at:.3f} s for {(f['conv_fwd'] + f['conv_bwd']) / 1e9:.1f} GFLOP)"
               + (f" and every matmul at the {prec} matmul peak ({bound['at_peak']['matmul']:.3f} s)" if f["matmul"]
                  else "")
               + f" and the memory-bound rest kept its measured {bound['kept']:.3f} s. The 85 % target (the step's "

@@ -90,8 +90,8 @@ def table(rows: list[dict], argv: list[str]) -> str:
              "SQLite store. *Runs open*: time with at least one MLflow run open; *overlap*: run time hidden by "
              "another run open at once; *first run opens*: from the command's start; *after the last*: to its exit.",
              "",
-             "| launcher | jobs | at once | wall (s) | Σ run times (s) | runs open (s) | overlap (s) | first run opens "
-             "(s) "
+             "| launcher | jobs | at once | wall (s) | Σ run times (s) | runs open (s) | overlap (s) | "
+             "first run opens (s) "
              "| after the last (s) | **start-up per job (s)** |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['launcher']} | {r['jobs']} | {r['at_once']} | {r['wall']:.1f} | {r['runs']:.1f} | "

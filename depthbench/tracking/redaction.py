@@ -25,7 +25,8 @@ _HTTP_URL = re.compile(r"https?://[^\s,'\"]+")
 
 
 def redact(value):
-    """``value`` with the user info cut out of every URL in it (``http://user:secret@host:5000`` → ``http://host:5000``;
+    """``value`` with the user info cut out of every URL in it
+    (``http://user:secret@host:5000`` → ``http://host:5000``;
     strings inside dicts and lists too): what depthbench writes wherever a URI can land — params, tags, the logged
     config, Hydra's files, checkpoints, reports, log lines, error messages. The cut URI is also what the client uses
     (its credentials come from the environment), so a record and the store it names agree."""
